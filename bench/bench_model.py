@@ -1,0 +1,88 @@
+"""µs per tick of ``update()`` plus the software muscle, and simulated seconds per wall second.
+
+Compares the production tick with the straightforward transcription in tests/straightforward.py
+(same numbers, checked bit for bit by the tests). Prints figures; never fails on time.
+
+    python bench/bench_model.py [--duration-s 15] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from straightforward import simulate_straightforward
+
+from virtual_env.controller import HopperController
+from virtual_env.params import ModelParams, Trial
+from virtual_env.simulation import SoftwareMuscle, simulate
+
+
+def tick_loop_us(trial: Trial) -> float:
+    """The bare loop a rig-less run executes: read, update, write — nothing recorded."""
+    controller = HopperController(trial.params)
+    state = controller.initial_state(trial)
+    plant = SoftwareMuscle(trial.params, state.l_mtc_frozen_m)
+    update, read, write = controller.update, plant.read, plant.write
+    ticks = trial.ticks
+    start = time.perf_counter()
+    for _ in range(ticks):
+        state, out = update(state, read())
+        write(out.l_mtc_cmd_m, out.stim)
+    return (time.perf_counter() - start) / ticks * 1e6
+
+
+def best_of(fn, repeats: int) -> float:
+    return min(fn() for _ in range(repeats))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration-s", type=float, default=15.0)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    trial = Trial(params=ModelParams(gain=1.0, offset=0.05), duration_s=args.duration_s)
+
+    def timed(fn):
+        def run():
+            start = time.perf_counter()
+            fn(trial)
+            return (time.perf_counter() - start) / trial.ticks * 1e6
+        return run
+
+    results = {
+        "tick_us": best_of(lambda: tick_loop_us(trial), args.repeats),
+        "simulate_us_per_tick": best_of(timed(simulate), args.repeats),
+        "straightforward_us_per_tick": best_of(timed(simulate_straightforward), args.repeats),
+    }
+    results["tick_x_real_time"] = trial.params.dt_s * 1e6 / results["tick_us"]
+    results["simulate_x_real_time"] = trial.params.dt_s * 1e6 / results["simulate_us_per_tick"]
+    results["speedup_vs_straightforward"] = (
+        results["straightforward_us_per_tick"] / results["simulate_us_per_tick"])
+    results["machine"] = (f"{platform.node()} {platform.machine()} "
+                          f"Python {platform.python_version()}")
+    samples = [tick_loop_us(trial) for _ in range(args.repeats)]
+    results["tick_us_median"] = statistics.median(samples)
+    if args.json:
+        print(json.dumps(results))
+        return
+    print(f"machine: {results['machine']}, {trial.ticks} ticks per run, best of {args.repeats}")
+    print(f"  update() + software muscle  {results['tick_us']:6.2f} µs/tick "
+          f"(median {results['tick_us_median']:.2f})  "
+          f"{results['tick_x_real_time']:5.1f}× real time")
+    print(f"  simulate() with recording   {results['simulate_us_per_tick']:6.2f} µs/tick  "
+          f"{results['simulate_x_real_time']:5.1f}× real time")
+    print(f"  straightforward version     {results['straightforward_us_per_tick']:6.2f} µs/tick  "
+          f"(×{results['speedup_vs_straightforward']:.2f} slower)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Device interfaces and their CAN and serial implementations; the rig emulator."""

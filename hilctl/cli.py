@@ -1,0 +1,55 @@
+"""The ``hilctl`` command: one sub-command per module in :mod:`hilctl.commands`.
+
+Each command module exposes ``register(subparsers)``, which adds its parser and sets ``run`` to a
+function of the parsed arguments returning the exit status. Errors the user can fix are printed as
+one message, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from pydantic import ValidationError
+
+from hilctl import __version__
+from hilctl.errors import UserError
+from virtual_env.params import describe_validation_error
+
+#: Command modules, in the order ``hilctl --help`` lists them.
+COMMANDS = [
+    "hilctl.commands.simulate",
+    "hilctl.commands.ddf",
+    "hilctl.commands.workloop",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hilctl", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"hilctl {__version__}")
+    subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMANDS:
+        importlib.import_module(name).register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except ValidationError as exc:
+        print(f"hilctl {args.command}: invalid parameters:\n{describe_validation_error(exc)}",
+              file=sys.stderr)
+    except UserError as exc:
+        print(f"hilctl {args.command}: {exc}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print(f"hilctl {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

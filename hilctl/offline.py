@@ -1,0 +1,53 @@
+"""Offline trials end to end: run the model, score it, and write the same MCAP the rig writes."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from hilctl import __version__
+from hilctl.trial_log import EVENTS_TOPIC, TICK_FIELDS, TICK_TOPIC, TrialLogWriter
+from virtual_env.metrics import trial_metrics
+from virtual_env.params import Trial
+from virtual_env.simulation import TrialSeries, simulate, simulate_reference
+
+
+@dataclass(frozen=True)
+class OfflineResult:
+    series: TrialSeries
+    metrics: dict
+    wall_s: float
+
+
+def run_offline(trial: Trial, n_sub: int | None = None) -> OfflineResult:
+    """Simulate ``trial`` (the default scheme, or the ode5 reference with ``n_sub`` sub-steps)."""
+    start = time.perf_counter()
+    series = simulate(trial) if n_sub is None else simulate_reference(trial, n_sub)
+    wall_s = time.perf_counter() - start
+    return OfflineResult(series, trial_metrics(series.columns, trial.params, series.collapsed),
+                         wall_s)
+
+
+def trial_metadata(trial: Trial, mode: str, **extra: object) -> dict[str, dict]:
+    """The metadata records every trial file carries, offline or real-time."""
+    return {
+        "hilctl.params": trial.params.model_dump(mode="json"),
+        "hilctl.trial": {"initial_height_m": trial.initial_height_m,
+                         "duration_s": trial.duration_s, "mode": mode, **extra},
+        "hilctl.software": {"version": __version__},
+    }
+
+
+def write_offline_log(path: str | Path, trial: Trial, series: TrialSeries, mode: str,
+                      **extra: object) -> None:
+    """Write ``series`` as a trial MCAP: one ``/hil/tick`` message per tick, events, metadata."""
+    columns = [(name, series.columns[name].tolist()) for name in TICK_FIELDS]
+    with TrialLogWriter(path, trial.params.dt_s) as log:
+        for name, values in trial_metadata(trial, mode, **extra).items():
+            log.write_metadata(name, values)
+        for row in zip(*(values for _, values in columns), strict=True):
+            record = dict(zip(TICK_FIELDS, row, strict=True))
+            log.write(TICK_TOPIC, record["tick"], record)
+        for tick, kind in series.events:
+            log.write(EVENTS_TOPIC, tick, {"tick": tick, "kind": kind})

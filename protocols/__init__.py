@@ -1,0 +1,1 @@
+"""Experiment protocols: schema, runner and the shipped library."""
