@@ -110,3 +110,22 @@ def test_copy_is_independent():
     b = a.copy()
     c.update(a, 0.5)
     assert a != b and b.tick == 0 and b.delay_buf == [0.0] * 40
+
+
+@pytest.mark.parametrize(("before_ms", "after_ms"), [(20.0, 10.0), (10.0, 20.0), (20.0, 0.0),
+                                                     (0.0, 5.0)])
+def test_a_live_delay_change_keeps_the_samples_it_needs(before_ms, after_ms):
+    c = HopperController(ModelParams(delay_ms=before_ms))
+    s = c.initial_state(Trial(params=c.params))
+    for k in range(100):
+        c.reflex(s, float(k + 1))
+        s.tick += 1
+    c = HopperController(ModelParams(delay_ms=after_ms))
+    s.resize_delay(c.delay_ticks)
+    d_old, d_new = round(before_ms * 2), round(after_ms * 2)
+    for k in range(100, 160):
+        f_del, _ = c.reflex(s, float(k + 1))
+        s.tick += 1
+        sample_tick = k - d_new
+        known = d_new == 0 or sample_tick >= 100 - d_old
+        assert f_del == (float(sample_tick + 1) if known else 0.0)

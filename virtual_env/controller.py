@@ -58,6 +58,18 @@ class ControllerState:
         other.delay_buf = list(self.delay_buf)
         return other
 
+    def resize_delay(self, delay_ticks: int) -> None:
+        """Re-lay the delay line for a new length, keeping the samples it still needs.
+
+        At tick k slot ``k mod D`` holds F_{k−D}; the new line must hold F_{k−i} at
+        ``(k − i) mod D'`` for i = 1..D'. Samples older than the old line are zeros, as at start.
+        """
+        old, k = self.delay_buf, self.tick
+        new = [0.0] * delay_ticks
+        for i in range(1, min(len(old), delay_ticks) + 1):
+            new[(k - i) % delay_ticks] = old[(k - i) % len(old)]
+        self.delay_buf = new
+
     def __eq__(self, other: object) -> bool:
         return isinstance(other, ControllerState) and all(
             getattr(self, n) == getattr(other, n) for n in ControllerState.__slots__

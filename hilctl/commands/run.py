@@ -1,0 +1,131 @@
+"""``hilctl run``: one trial at 2 kHz on the simulated rig or a bench, recorded to MCAP."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from drivers.interfaces import DriverError
+from drivers.rig import open_rig
+from hilctl.commands.simulate import add_trial_arguments, trial_from_args
+from hilctl.control import CommandServer
+from hilctl.errors import UserError
+from hilctl.loop import LoopRuntime, TrialSummary
+from hilctl.recorder import start_recorder_process
+from hilctl.rigs import rig_configuration
+from hilctl.ring import TickRing
+from hilctl.safety import OverrunMode, SafetyLimits
+from virtual_env.hil import CouplingParams, SeriesElastic
+from virtual_env.params import Trial
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "run", help="run one real-time trial on a rig",
+        description="Run one trial at 2 kHz on the simulated rig (--rig sim starts hilctl "
+                    "rig-sim) or a bench (--rig CONFIG.toml), recorded to one MCAP file.")
+    add_trial_arguments(p)
+    add_rig_arguments(p)
+    p.add_argument("--out", metavar="TRIAL.mcap",
+                   help="the trial's file (default hilctl-trial-<time>.mcap here)")
+    p.add_argument("--control-socket", metavar="PATH",
+                   help="accept live commands (set_params, estop, stop_trial, status) here")
+    p.add_argument("--json", action="store_true", help="print the timing summary as JSON")
+    p.set_defaults(run=run)
+
+
+def add_rig_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rig", default="sim", metavar="sim|CONFIG.toml",
+                   help="'sim' starts the simulated rig; otherwise a bench configuration file")
+    p.add_argument("--seed", type=int, default=0, help="simulated rig's seed (default 0)")
+    p.add_argument("--faults", default="", metavar="SPEC", help="simulated rig's fault injection")
+    p.add_argument("--series-elastic", choices=[m.value for m in SeriesElastic],
+                   default=SeriesElastic.PHYSICAL.value,
+                   help="tendon on the rig (physical) or in software (virtual, the thesis split)")
+    p.add_argument("--force-lowpass-hz", type=float, default=0.0, metavar="HZ",
+                   help="low-pass on the force feeding the virtual tendon (0 = off)")
+    p.add_argument("--vcm-zero-mm", type=float, default=None, metavar="MM",
+                   help="muscle length at VCM position 0 (default 33.5 physical, 26.5 virtual)")
+    p.add_argument("--overrun-policy", choices=[m.value for m in OverrunMode],
+                   default=OverrunMode.ALLOW.value, help="what a missed deadline does")
+    p.add_argument("--allowed-overruns", type=int, default=SafetyLimits().allowed_overruns,
+                   help="overruns allowed per window with --overrun-policy allow")
+    p.add_argument("--no-realtime", action="store_true",
+                   help="do not ask for SCHED_FIFO, affinity and mlockall")
+
+
+def coupling_from_args(args: argparse.Namespace) -> CouplingParams:
+    return CouplingParams(
+        series_elastic=args.series_elastic, force_lowpass_hz=args.force_lowpass_hz,
+        vcm_zero_m=None if args.vcm_zero_mm is None else args.vcm_zero_mm * 1e-3)
+
+
+def limits_from_args(args: argparse.Namespace) -> SafetyLimits:
+    return SafetyLimits(overrun_mode=args.overrun_policy, allowed_overruns=args.allowed_overruns)
+
+
+def run_realtime_trial(trial: Trial, args: argparse.Namespace, out: Path,
+                       progress: bool = False) -> TrialSummary:
+    """Start the rig, the loop and the recorder; run ``trial``; stop everything."""
+    coupling, limits = coupling_from_args(args), limits_from_args(args)
+    with rig_configuration(args.rig, coupling, args.seed, args.faults) as (config, rig_meta):
+        try:
+            rig = open_rig(config)
+        except DriverError as exc:
+            raise UserError(str(exc)) from None
+        runtime = LoopRuntime(rig, coupling, limits, trial.params.dt_s,
+                              realtime=not args.no_realtime)
+        server = None
+        try:
+            runtime.configure()
+            if args.control_socket:
+                server = CommandServer(args.control_socket, runtime.handle_command)
+                runtime.idle_hook = server.poll
+            with TickRing.create() as ring:
+                metadata = runtime.trial_metadata(trial, rig_meta, "realtime")
+                recorder = start_recorder_process(ring.name, out, metadata, trial.params.dt_s,
+                                                  time.time_ns())
+                try:
+                    summary = runtime.run_trial(trial, ring)
+                finally:
+                    _finish_recorder(recorder)
+        finally:
+            if server is not None:
+                server.close()
+            runtime.close()
+    return summary
+
+
+def _finish_recorder(recorder: subprocess.Popen) -> None:
+    """Wait for the recorder to drain the ring; if the END record never came, stop it."""
+    try:
+        recorder.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        recorder.terminate()  # SIGTERM: it drains what is left and finishes the file
+        recorder.wait(timeout=30)
+    if recorder.returncode != 0:
+        print(f"hilctl run: recorder exited with status {recorder.returncode}", file=sys.stderr)
+
+
+def run(args: argparse.Namespace) -> int:
+    trial = trial_from_args(args)
+    out = Path(args.out or time.strftime("hilctl-trial-%Y%m%d-%H%M%S.mcap"))
+    if not out.parent.is_dir():
+        raise UserError(f"--out {str(out)!r}: no such directory {str(out.parent)!r}")
+    summary = run_realtime_trial(trial, args, out)
+    result = summary.as_json(str(out))
+    if args.json:
+        print(json.dumps(result))
+    else:
+        late, tet = result["lateness_us"], result["tet_us"]
+        print(f"{summary.status}: {summary.ticks} ticks, {summary.overruns} overruns, "
+              f"{summary.ring_drops} ring drops, {len(summary.faults)} faults\n"
+              f"  lateness µs p50 {late['p50']:.1f} p99 {late['p99']:.1f} "
+              f"p99.9 {late['p999']:.1f} max {late['max']:.1f}\n"
+              f"  TET µs      p50 {tet['p50']:.1f} p99 {tet['p99']:.1f} max {tet['max']:.1f}\n"
+              f"  wrote {out}")
+    return 0 if summary.status in ("done", "collapsed") else 1

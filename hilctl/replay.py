@@ -1,0 +1,96 @@
+"""Bit-exact replay: re-run the HIL tick on a trial's logged inputs and compare every output.
+
+``update()`` is pure, so the logged force samples and parameter changes must reproduce the logged
+phase, height, velocity, stimulation, pulses and length commands exactly. A tick the loop faulted
+on carries the safe outputs (no stimulation, the previous command held) instead, and ends the
+comparison, as it ended the trial.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from hilctl.errors import UserError
+from hilctl.safety import FaultReason
+from hilctl.trial_log import TrialLog, read_trial_log
+from virtual_env.hil import CouplingParams, HilController
+from virtual_env.params import ModelParams, Trial, with_overrides
+
+#: Outputs compared bit for bit, by their /hil/tick names.
+COMPARED = ("phase", "y_m", "ydot_m_per_s", "stim", "pulse", "l_cmd_m")
+_LOOP_FAULTS = int(~FaultReason.NONE & ~0xFF)
+
+
+@dataclass(frozen=True)
+class ReplayReport:
+    ticks: int
+    mismatched_ticks: int
+    first_mismatch_tick: int | None
+    first_mismatch_fields: tuple[str, ...] = ()
+
+    def as_json(self) -> dict:
+        return {"ticks": self.ticks, "mismatched_ticks": self.mismatched_ticks,
+                "first_mismatch_tick": self.first_mismatch_tick}
+
+
+def replay(path: str | Path) -> ReplayReport:
+    """Replay a real-time trial file; raises UserError if it is not one."""
+    try:
+        log = read_trial_log(path)
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{path}: cannot read the trial file ({exc})") from None
+    return replay_log(log, str(path))
+
+
+def replay_log(log: TrialLog, name: str = "trial") -> ReplayReport:
+    meta = log.metadata
+    if "hilctl.loop" not in meta or "l_cmd_m" not in log.columns:
+        raise UserError(f"{name}: no real-time tick data (hilctl.loop metadata, l_cmd_m); "
+                        f"only files written by 'hilctl run' can be replayed")
+    params = ModelParams.model_validate(meta["hilctl.params"])
+    trial_meta = meta["hilctl.trial"]
+    trial = Trial(params=params, initial_height_m=trial_meta["initial_height_m"],
+                  duration_s=trial_meta["duration_s"])
+    hil = HilController(params, CouplingParams.model_validate(meta["hilctl.loop"]["coupling"]))
+    state = hil.initial_state(trial)
+    cols = log.columns
+    force = cols["force_n"].tolist()
+    ticks = cols["tick"].tolist()
+    faults = cols["fault_bits"].tolist()
+    logged = {name: cols[name].tolist() for name in COMPARED}
+    changes = _changes_by_tick(log.param_changes)
+    mismatched, first, first_fields = 0, None, ()
+    for i, k in enumerate(ticks):
+        if k != i:
+            raise UserError(f"{name}: ticks are not contiguous (tick {i} missing); "
+                            f"run 'hilctl recover' first if the trial was interrupted")
+        for change in changes.get(k, ()):
+            new = with_overrides(hil.params, **{f: v for f, v in change.items()
+                                                if f in ModelParams.model_fields})
+            if new.delay_ticks != hil.controller.delay_ticks:
+                state.controller.resize_delay(new.delay_ticks)
+            hil = hil.with_params(new)
+        if faults[i] & _LOOP_FAULTS:  # the fault tick: safe outputs, and the trial's end
+            held = logged["l_cmd_m"][i - 1] if i else logged["l_cmd_m"][i]
+            bad = [n for n, ok in (("stim", logged["stim"][i] == 0.0),
+                                   ("pulse", logged["pulse"][i] == 0),
+                                   ("l_cmd_m", logged["l_cmd_m"][i] == held)) if not ok]
+        else:
+            state, out = hil.update(state, force[i])
+            actual = {"phase": int(out.tick.phase), "y_m": out.tick.y_m,
+                      "ydot_m_per_s": out.tick.ydot_m_per_s, "stim": out.tick.stim,
+                      "pulse": int(out.pulse), "l_cmd_m": hil.zero_m + out.setpoint_um * 1e-6}
+            bad = [n for n in COMPARED if actual[n] != logged[n][i]]
+        if bad:
+            mismatched += 1
+            if first is None:
+                first, first_fields = k, tuple(bad)
+    return ReplayReport(len(ticks), mismatched, first, first_fields)
+
+
+def _changes_by_tick(param_changes: list[dict]) -> dict[int, list[dict]]:
+    by_tick: dict[int, list[dict]] = {}
+    for change in param_changes:
+        by_tick.setdefault(int(change["tick"]), []).append(change["changes"])
+    return by_tick

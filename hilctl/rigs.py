@@ -1,0 +1,88 @@
+"""Which rig a run talks to: ``sim`` (a ``hilctl rig-sim`` child process) or a bench TOML file.
+
+The simulated rig is a separate process speaking the real wire protocols over pseudo-terminals;
+this module starts it, reads its one ready line, turns it into a :class:`RigConfig`, and stops
+it afterwards. The sim's load-cell calibration is the emulator's own, as a bench's would be read
+off its calibration sheet.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import selectors
+import signal
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+from drivers.config import RigConfig, load_rig_config, rig_config
+from drivers.sim.plant import PlantConfig
+from hilctl.errors import UserError
+from virtual_env.hil import CouplingParams
+
+_READY_TIMEOUT_S = 30.0
+
+
+@contextlib.contextmanager
+def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults: str = ""
+                      ) -> Iterator[tuple[RigConfig, dict]]:
+    """Yield (rig configuration, description for the trial metadata) for ``--rig``."""
+    if rig != "sim":
+        path = Path(rig)
+        if not path.is_file():
+            raise UserError(f"--rig {rig!r}: not 'sim' and no such configuration file")
+        config = load_rig_config(path)
+        yield config, {"kind": "bench", "file": str(path), **config.model_dump(mode="json")}
+        return
+    with sim_rig_process(coupling, seed, faults) as ready:
+        plant = PlantConfig()
+        config = rig_config({
+            "can": {"interface": ready["can"]["interface"], "channel": ready["can"]["channel"],
+                    "bitrate": ready["can"]["bitrate"]},
+            "stimulator": {"port": ready["stimulator"]["port"],
+                           "baudrate": ready["stimulator"]["baudrate"]},
+            "load_cell": {"offset_counts": plant.loadcell_offset_counts,
+                          "n_per_count": plant.loadcell_n_per_count},
+        })
+        yield config, {"kind": "sim", "seed": seed, "faults": faults,
+                       "series_elastic": coupling.series_elastic.value,
+                       "vcm_zero_m": coupling.zero_m, **config.model_dump(mode="json")}
+
+
+@contextlib.contextmanager
+def sim_rig_process(coupling: CouplingParams, seed: int = 0, faults: str = ""
+                    ) -> Iterator[dict]:
+    """Start ``hilctl rig-sim``, yield its ready line, stop it with SIGTERM."""
+    cmd = [sys.executable, "-m", "hilctl.cli", "rig-sim", "--seed", str(seed),
+           "--series-elastic", coupling.series_elastic.value,
+           "--vcm-zero-mm", repr(coupling.zero_m * 1e3)]
+    if faults:
+        cmd += ["--faults", faults]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        yield _ready_line(proc)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        for stream in (proc.stdout, proc.stderr):
+            stream.close()
+
+
+def _ready_line(proc: subprocess.Popen) -> dict:
+    with selectors.DefaultSelector() as sel:
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        if not sel.select(_READY_TIMEOUT_S):
+            raise UserError(f"rig-sim: no ready line within {_READY_TIMEOUT_S:g} s")
+    line = proc.stdout.readline()
+    if not line:
+        proc.wait()
+        raise UserError(f"rig-sim exited with status {proc.returncode}: "
+                        f"{proc.stderr.read().strip()}")
+    return json.loads(line)

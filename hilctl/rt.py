@@ -1,0 +1,140 @@
+"""Real-time primitives for the loop process: absolute-deadline waits and process guarantees.
+
+The wait sleeps with ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` until shortly before the
+deadline, then spins on the same clock: a plain sleep is ≈ 63 µs late with millisecond tails here,
+sleep-then-spin under SCHED_FIFO is late by well under 20 µs at p99.9 (DESIGN.md). Spinning only
+the last ``spin_ns`` keeps the loop far below the kernel's 95 % real-time throttle.
+
+Guarantees (SCHED_FIFO, CPU affinity, ``mlockall``, a frozen and disabled garbage collector) are
+requested, never assumed: each one that the system refuses is reported, so a trial's metadata says
+what it actually ran with.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import ctypes.util
+import gc
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+
+CLOCK_MONOTONIC = 1
+TIMER_ABSTIME = 1
+MCL_CURRENT, MCL_FUTURE = 1, 2
+_NS = 1_000_000_000
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+_libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+_clock_nanosleep = getattr(_libc, "clock_nanosleep", None)
+
+
+def monotonic_ns() -> int:
+    """CLOCK_MONOTONIC, the clock every deadline is on."""
+    return time.monotonic_ns()
+
+
+class DeadlineWaiter:
+    """Waits for absolute CLOCK_MONOTONIC deadlines: sleep, then spin the last ``spin_ns``."""
+
+    __slots__ = ("_ts", "spin_ns")
+
+    def __init__(self, spin_ns: int = 100_000) -> None:
+        self.spin_ns = spin_ns
+        self._ts = _Timespec()
+
+    def wait_until(self, deadline_ns: int) -> int:
+        """Return the wake time (ns); it is never before ``deadline_ns``."""
+        sleep_until = deadline_ns - self.spin_ns
+        now = time.monotonic_ns()
+        if now < sleep_until:
+            if _clock_nanosleep is not None:
+                self._ts.tv_sec, self._ts.tv_nsec = divmod(sleep_until, _NS)
+                _clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, ctypes.byref(self._ts), None)
+            else:  # pragma: no cover - non-Linux fallback
+                time.sleep((sleep_until - now) / _NS)
+        now = time.monotonic_ns()
+        while now < deadline_ns:
+            now = time.monotonic_ns()
+        return now
+
+
+@dataclass
+class Guarantees:
+    """What the loop process actually got; recorded in every trial's metadata."""
+
+    sched_fifo: bool = False
+    priority: int = 0
+    cpu: int | None = None
+    mlockall: bool = False
+    gc_frozen: bool = False
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def full(self) -> bool:
+        return self.sched_fifo and self.mlockall and self.gc_frozen and self.cpu is not None
+
+    def as_dict(self) -> dict:
+        return {**asdict(self), "full": self.full}
+
+
+def acquire_guarantees(priority: int = 80, cpu: int | None = None, realtime: bool = True
+                       ) -> Guarantees:
+    """Ask for real-time scheduling, a pinned CPU and locked memory; report what was refused.
+
+    ``cpu`` defaults to the last CPU this process may run on (the first is busiest with
+    interrupts). ``realtime=False`` asks for nothing (tests, replay) and says so.
+    """
+    g = Guarantees()
+    if realtime:
+        try:
+            allowed = sorted(os.sched_getaffinity(0))
+            target = allowed[-1] if cpu is None else cpu
+            os.sched_setaffinity(0, {target})
+            g.cpu = target
+        except (OSError, AttributeError) as exc:
+            g.warnings.append(f"CPU affinity refused: {exc}")
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            g.sched_fifo, g.priority = True, priority
+        except (OSError, AttributeError) as exc:
+            g.warnings.append(f"SCHED_FIFO priority {priority} refused: {exc}")
+        if _libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+            g.mlockall = True
+        else:
+            g.warnings.append(f"mlockall refused: {os.strerror(ctypes.get_errno())}")
+    else:
+        g.warnings.append("real-time scheduling not requested")
+    return g
+
+
+def release_guarantees(g: Guarantees) -> None:
+    """Back to normal scheduling when the loop process stops being real-time."""
+    if g.sched_fifo:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        g.sched_fifo = False
+    if g.mlockall:
+        _libc.munlockall()
+        g.mlockall = False
+
+
+@contextlib.contextmanager
+def collector_paused(g: Guarantees) -> Iterator[None]:
+    """No garbage collection during a trial: everything alive now is frozen out of its reach."""
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    g.gc_frozen = True
+    try:
+        yield
+    finally:
+        gc.enable()
+        gc.unfreeze()
+        g.gc_frozen = False

@@ -1,0 +1,95 @@
+"""Safety limits and the fault reasons that stop stimulation and hold the VCM (DESIGN.md, Safety).
+
+The tissue is irreplaceable, so every check runs every tick, on the sample before ``update()``
+and on the command after it; the first failing check names the fault. Limits are configuration,
+validated when they are loaded or changed live.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import IntFlag, StrEnum
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from drivers.interfaces import Fault
+
+
+class FaultReason(IntFlag):
+    """Loop-level fault bits; logged in ``fault_bits`` above the drivers' own (<< 8)."""
+
+    NONE = 0
+    SENSOR = 1 << 8  # a fatal driver fault: timeout, stuck sensor, drive fault
+    OVER_RANGE = 1 << 9
+    VCM_RANGE = 1 << 10
+    VCM_SLEW = 1 << 11
+    NON_FINITE = 1 << 12
+    ESTOP = 1 << 13
+    OVERRUNS = 1 << 14
+
+
+#: Driver faults that stop a trial; the others (CRC, nack, sequence gap, late) are counted.
+FATAL_DRIVER_FAULTS = Fault.TIMEOUT | Fault.STALE | Fault.DRIVE_FAULT
+
+
+class OverrunMode(StrEnum):
+    HALT = "halt"  # the first overrun is a fault
+    ALLOW = "allow"  # up to ``allowed_overruns`` per ``window_ticks``, then a fault
+    SKIP = "skip"  # re-phase and go on; overruns are only counted
+
+
+class SafetyLimits(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    travel_um: float = Field(3000.0, gt=0.0, le=20_000.0, description="VCM command, ± from zero")
+    slew_m_per_s: float = Field(0.5, gt=0.0, le=10.0, description="VCM command rate limit")
+    force_max_n: float = Field(4.5, gt=0.0, le=1000.0, description="load-cell over-range")
+    overrun_mode: OverrunMode = OverrunMode.ALLOW
+    allowed_overruns: int = Field(20, ge=0, le=1_000_000, description="per window (allow)")
+    window_ticks: int = Field(2000, ge=1, le=10_000_000, description="overrun window")
+
+
+class SafetyMonitor:
+    """Applies :class:`SafetyLimits` to each tick's sample and command."""
+
+    __slots__ = ("force_max_n", "limits", "max_step_um", "overrun_ticks", "travel_um")
+
+    def __init__(self, limits: SafetyLimits, dt_s: float) -> None:
+        self.limits = limits
+        self.travel_um = limits.travel_um
+        self.max_step_um = limits.slew_m_per_s * dt_s * 1e6
+        self.force_max_n = limits.force_max_n
+        self.overrun_ticks: list[int] = []
+
+    def check_sample(self, force_n: float, driver_faults: int) -> FaultReason:
+        if driver_faults & FATAL_DRIVER_FAULTS:
+            return FaultReason.SENSOR
+        if not math.isfinite(force_n):
+            return FaultReason.NON_FINITE
+        if abs(force_n) > self.force_max_n:
+            return FaultReason.OVER_RANGE
+        return FaultReason.NONE
+
+    def check_command(self, setpoint_um: float, last_setpoint_um: float, y_m: float
+                      ) -> FaultReason:
+        if not (math.isfinite(setpoint_um) and math.isfinite(y_m)):
+            return FaultReason.NON_FINITE
+        if abs(setpoint_um) > self.travel_um:
+            return FaultReason.VCM_RANGE
+        if abs(setpoint_um - last_setpoint_um) > self.max_step_um:
+            return FaultReason.VCM_SLEW
+        return FaultReason.NONE
+
+    def on_overrun(self, tick: int) -> FaultReason:
+        """Count an overrun at ``tick``; a fault when the policy says enough."""
+        mode = self.limits.overrun_mode
+        if mode == OverrunMode.HALT:
+            return FaultReason.OVERRUNS
+        if mode == OverrunMode.SKIP:
+            return FaultReason.NONE
+        window = self.overrun_ticks
+        window.append(tick)
+        while window and window[0] <= tick - self.limits.window_ticks:
+            window.pop(0)
+        return FaultReason.OVERRUNS if len(window) > self.limits.allowed_overruns else (
+            FaultReason.NONE)

@@ -1,0 +1,129 @@
+"""The hardware-in-the-loop tick: the hopper controller, the muscle-length coupling, pulse coding.
+
+In a HIL run the real muscle replaces the software one. Each tick the controller takes the
+calibrated load-cell force, runs :meth:`HopperController.update`, and turns its outputs into what
+the rig obeys: a VCM length command and stimulus pulses. Where the tendon sits decides the command
+(MODEL.md §8):
+
+* ``physical`` — the tendon is on the rig: command the MTC length l_mtc(y_{k+1}).
+* ``virtual`` — the thesis's split, the SE in software: command the fibre length
+  ``l_mtc(y_{k+1}) − l_se(F)``. Fed with the raw force this explicit coupling oscillates at the
+  Nyquist rate; ``force_lowpass_hz`` (a first-order low-pass on the force feeding l_se) is the
+  remedy offered as configuration.
+
+Stimulation u is rate-coded (DESIGN.md): pulses at u·f_max per second, each on a tick, from a
+phase accumulator that fires at the train's start, so the pulses are a deterministic function
+of the logged u.
+Like the controller, :meth:`HilController.update` is pure: same state and sample, same outputs.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import StrEnum
+from typing import NamedTuple
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from virtual_env.controller import ControllerState, HopperController, TickOutput
+from virtual_env.muscle import HillMuscle
+from virtual_env.params import ModelParams, Trial
+
+
+class SeriesElastic(StrEnum):
+    PHYSICAL = "physical"
+    VIRTUAL = "virtual"
+
+
+#: Centre of the ±3 mm VCM travel: the MTC spans ≈ 31.4–36 mm in the hopping cells (physical
+#: tendon), the fibre ≈ 24.1–29.0 mm (virtual tendon, MODEL.md §8).
+DEFAULT_VCM_ZERO_M = {SeriesElastic.PHYSICAL: 0.0335, SeriesElastic.VIRTUAL: 0.0265}
+
+
+class CouplingParams(BaseModel):
+    """How controller outputs become rig commands."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    series_elastic: SeriesElastic = SeriesElastic.PHYSICAL
+    vcm_zero_m: float | None = Field(None, gt=0.0, le=1.0,
+                                     description="muscle length at VCM position 0 (MTC or CE); "
+                                                 "default by series_elastic")
+    force_lowpass_hz: float = Field(0.0, ge=0.0, le=1000.0,
+                                    description="low-pass on the force feeding the virtual SE "
+                                                "(0 = off)")
+    f_max_pps: float = Field(120.0, gt=0.0, le=1000.0, description="pulse rate at u = 1")
+
+    @property
+    def zero_m(self) -> float:
+        return DEFAULT_VCM_ZERO_M[self.series_elastic] if self.vcm_zero_m is None else (
+            self.vcm_zero_m)
+
+
+class HilState:
+    """Controller state plus the coupling's own memory."""
+
+    __slots__ = ("controller", "force_filtered_n", "pulse_phase")
+
+    def __init__(self, controller: ControllerState) -> None:
+        self.controller = controller
+        self.force_filtered_n = 0.0
+        self.pulse_phase = -1.0  # negative: no train running
+
+    def copy(self) -> HilState:
+        other = HilState(self.controller.copy())
+        other.force_filtered_n = self.force_filtered_n
+        other.pulse_phase = self.pulse_phase
+        return other
+
+
+class HilOutput(NamedTuple):
+    tick: TickOutput
+    pulse: bool
+    l_cmd_m: float  # the length the VCM must produce (MTC or CE, by coupling)
+    setpoint_um: float  # the same, as VCM position relative to its zero
+
+
+class HilController:
+    """One validated parameter set compiled for the real-time tick."""
+
+    __slots__ = ("controller", "coupling", "lp_alpha", "muscle", "pulses_per_tick", "virtual",
+                 "zero_m")
+
+    def __init__(self, params: ModelParams, coupling: CouplingParams) -> None:
+        self.controller = HopperController(params)
+        self.coupling = coupling
+        self.muscle = HillMuscle(params)
+        self.virtual = coupling.series_elastic == SeriesElastic.VIRTUAL
+        self.zero_m = coupling.zero_m
+        self.pulses_per_tick = coupling.f_max_pps * params.dt_s
+        fc = coupling.force_lowpass_hz
+        self.lp_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * params.dt_s) if fc > 0.0 else 1.0
+
+    @property
+    def params(self) -> ModelParams:
+        return self.controller.params
+
+    def initial_state(self, trial: Trial) -> HilState:
+        return HilState(self.controller.initial_state(trial))
+
+    def update(self, s: HilState, force_n: float) -> tuple[HilState, HilOutput]:
+        _, out = self.controller.update(s.controller, force_n)
+        if out.stim > 0.0 and s.pulse_phase < 0.0:
+            s.pulse_phase = 1.0  # a train starts with a pulse, not a wait of one interval
+        elif out.stim == 0.0:
+            s.pulse_phase = -1.0
+        else:
+            s.pulse_phase += out.stim * self.pulses_per_tick
+        pulse = s.pulse_phase >= 1.0
+        if pulse:
+            s.pulse_phase -= 1.0
+        if self.virtual:
+            s.force_filtered_n += self.lp_alpha * (force_n - s.force_filtered_n)
+            l_cmd = out.l_mtc_cmd_m - self.muscle.se_length(s.force_filtered_n)
+        else:
+            l_cmd = out.l_mtc_cmd_m
+        return s, HilOutput(out, pulse, l_cmd, (l_cmd - self.zero_m) * 1e6)
+
+    def with_params(self, params: ModelParams) -> HilController:
+        return HilController(params, self.coupling)
