@@ -262,8 +262,8 @@ class LoopRuntime:
         summary.timing = times.summary()
         if summary.status == "running":
             summary.status = "done"
+        self.rig.deactivate()  # outputs safe; a fault stays latched until recover()
         if self.state == LoopState.ACTIVE:
-            self.rig.deactivate()
             self.state = LoopState.INACTIVE
         if recorder is not None:  # a slot holds little: the full summary goes to metadata later
             recorder.push_end({"tick": summary.ticks, "status": summary.status,

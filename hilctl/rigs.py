@@ -23,6 +23,7 @@ from hilctl.errors import UserError
 from virtual_env.hil import CouplingParams
 
 _READY_TIMEOUT_S = 30.0
+_SIM_SAMPLE_TIMEOUT_TICKS = 100  # 50 ms: above the VM's throttling stalls (15–20 ms)
 
 
 @contextlib.contextmanager
@@ -45,6 +46,8 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
                            "baudrate": ready["stimulator"]["baudrate"]},
             "load_cell": {"offset_counts": plant.loadcell_offset_counts,
                           "n_per_count": plant.loadcell_n_per_count},
+            # a pty's tty worker runs at normal priority, with tails of ≈ 5 ms (DESIGN.md)
+            "timing": {"sample_timeout_ticks": _SIM_SAMPLE_TIMEOUT_TICKS},
         })
         yield config, {"kind": "sim", "seed": seed, "faults": faults,
                        "series_elastic": coupling.series_elastic.value,

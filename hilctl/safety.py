@@ -29,7 +29,9 @@ class FaultReason(IntFlag):
 
 
 #: Driver faults that stop a trial; the others (CRC, nack, sequence gap, late) are counted.
-FATAL_DRIVER_FAULTS = Fault.TIMEOUT | Fault.STALE | Fault.DRIVE_FAULT
+#: The drivers debounce timeouts and stuck sensors themselves; a drive fault (the drive holding
+#: after missing setpoints) stops the trial once it persists for ``drive_fault_ticks``.
+FATAL_DRIVER_FAULTS = Fault.TIMEOUT | Fault.STALE
 
 
 class OverrunMode(StrEnum):
@@ -47,12 +49,14 @@ class SafetyLimits(BaseModel):
     overrun_mode: OverrunMode = OverrunMode.ALLOW
     allowed_overruns: int = Field(20, ge=0, le=1_000_000, description="per window (allow)")
     window_ticks: int = Field(2000, ge=1, le=10_000_000, description="overrun window")
+    drive_fault_ticks: int = Field(10, ge=1, le=10_000, description="drive fault persistence")
 
 
 class SafetyMonitor:
     """Applies :class:`SafetyLimits` to each tick's sample and command."""
 
-    __slots__ = ("force_max_n", "limits", "max_step_um", "overrun_ticks", "travel_um")
+    __slots__ = ("drive_fault_run", "force_max_n", "limits", "max_step_um", "overrun_ticks",
+                 "travel_um")
 
     def __init__(self, limits: SafetyLimits, dt_s: float) -> None:
         self.limits = limits
@@ -60,10 +64,17 @@ class SafetyMonitor:
         self.max_step_um = limits.slew_m_per_s * dt_s * 1e6
         self.force_max_n = limits.force_max_n
         self.overrun_ticks: list[int] = []
+        self.drive_fault_run = 0
 
     def check_sample(self, force_n: float, driver_faults: int) -> FaultReason:
         if driver_faults & FATAL_DRIVER_FAULTS:
             return FaultReason.SENSOR
+        if driver_faults & Fault.DRIVE_FAULT:
+            self.drive_fault_run += 1
+            if self.drive_fault_run >= self.limits.drive_fault_ticks:
+                return FaultReason.SENSOR
+        else:
+            self.drive_fault_run = 0
         if not math.isfinite(force_n):
             return FaultReason.NON_FINITE
         if abs(force_n) > self.force_max_n:

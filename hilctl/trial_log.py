@@ -8,15 +8,21 @@ loses well under a second of ticks.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import struct
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.reader import make_reader
-from mcap.writer import CompressionType, Writer
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Metadata
+from mcap.stream_reader import get_chunk_data_stream
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from hilctl import __version__
 
@@ -84,6 +90,13 @@ EVENTS_SCHEMA = {
 _CHUNK_BYTES = 64 * 1024
 
 
+def parameter_hash(params: Mapping[str, Any]) -> str:
+    """sha256 of the canonical JSON of ``params`` (sorted keys, no spaces): equal parameters,
+    equal hash, whatever process or dict order produced them."""
+    canonical = json.dumps(params, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(canonical.encode()).hexdigest()
+
+
 class TrialLogWriter:
     """Writes one trial's channels and metadata to an MCAP file."""
 
@@ -120,6 +133,11 @@ class TrialLogWriter:
         """A metadata record; values are stored as JSON text so they round-trip exactly."""
         self._writer.add_metadata(name, {k: json.dumps(v) for k, v in values.items()})
 
+    def flush(self) -> None:
+        """Close the chunk in progress and hand everything to the OS, so a kill loses nothing
+        written so far (a power cut still may: no fsync)."""
+        self._writer.flush()
+
     def close(self) -> None:
         self._writer.finish()
         self._file.close()
@@ -142,20 +160,70 @@ class TrialLog:
 
 
 def read_trial_log(path: str | Path) -> TrialLog:
-    """Read a trial's MCAP file, decoding all ticks in one pass."""
-    ticks: list[bytes] = []
-    others: dict[str, list[bytes]] = {PARAMS_TOPIC: [], EVENTS_TOPIC: []}
-    with Path(path).open("rb") as f:
-        reader = make_reader(f)
-        metadata = {m.name: {k: json.loads(v) for k, v in m.metadata.items()}
-                    for m in reader.iter_metadata()}
-        for _schema, channel, message in reader.iter_messages():
-            if channel.topic == TICK_TOPIC:
-                ticks.append(message.data)
-            elif channel.topic in others:
-                others[channel.topic].append(message.data)
-    return TrialLog(metadata, _columns(_decode_all(ticks)),
-                    _decode_all(others[PARAMS_TOPIC]), _decode_all(others[EVENTS_TOPIC]))
+    """Read a trial's MCAP file, decoding all ticks in one pass.
+
+    The file's records are walked once, in write order, and message payloads are cut straight
+    out of each decompressed chunk: the generic reader's per-message objects, its message-index
+    parsing and its log-time heap took 80 % of reading 120,000 ticks. Ticks, parameter changes
+    and events are put in tick order (a sort that costs nothing when, as usual, they were
+    written in order). A file whose writer was killed is read up to its last complete record.
+    """
+    payloads: dict[int, list[bytes]] = {}
+    topics: dict[int, str] = {}
+    metadata: dict[str, dict[str, Any]] = {}
+    data = Path(path).read_bytes()
+    if data[:len(MCAP0_MAGIC)] != MCAP0_MAGIC:
+        raise ValueError(f"{path}: not an MCAP file (bad magic)")
+    for opcode, body in _records(data, len(MCAP0_MAGIC)):
+        if opcode == Opcode.CHUNK:
+            chunk = Chunk.read(ReadDataStream(BytesIO(body)))
+            stream, size = get_chunk_data_stream(chunk)
+            for inner, content in _records(stream.read(size), 0):
+                _take(inner, content, payloads, topics)
+        elif opcode == Opcode.METADATA:
+            m = Metadata.read(ReadDataStream(BytesIO(body)))
+            metadata[m.name] = {k: json.loads(v) for k, v in m.metadata.items()}
+        else:
+            _take(opcode, body, payloads, topics)
+    by_topic: dict[str, list[bytes]] = {}
+    for channel_id, messages in payloads.items():
+        by_topic.setdefault(topics.get(channel_id, ""), []).extend(messages)
+    return TrialLog(metadata, _columns(_decode_all(by_topic.get(TICK_TOPIC, []))),
+                    _by_tick(_decode_all(by_topic.get(PARAMS_TOPIC, []))),
+                    _by_tick(_decode_all(by_topic.get(EVENTS_TOPIC, []))))
+
+
+def _by_tick(records: list[dict]) -> list[dict]:
+    """In tick (log-time) order, ties in write order, as a log-time-ordered reader gives them."""
+    return sorted(records, key=lambda r: r.get("tick", 0))
+
+
+_RECORD_HEADER = struct.Struct("<BQ")  # opcode, content length
+_MESSAGE_CHANNEL = struct.Struct("<H")
+_MESSAGE_HEADER_BYTES = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
+
+
+def _records(data: bytes, pos: int):
+    """(opcode, content) of each complete record from ``pos`` on (a truncated tail is dropped)."""
+    header = _RECORD_HEADER.size
+    size = len(data)
+    while pos + header <= size:
+        opcode, length = _RECORD_HEADER.unpack_from(data, pos)
+        body = pos + header
+        if body + length > size:
+            return
+        yield opcode, data[body:body + length]
+        pos = body + length
+
+
+def _take(opcode: int, content: bytes, payloads: dict[int, list[bytes]],
+          topics: dict[int, str]) -> None:
+    if opcode == Opcode.MESSAGE:
+        (channel_id,) = _MESSAGE_CHANNEL.unpack_from(content, 0)
+        payloads.setdefault(channel_id, []).append(content[_MESSAGE_HEADER_BYTES:])
+    elif opcode == Opcode.CHANNEL:
+        channel = Channel.read(ReadDataStream(BytesIO(content)))
+        topics[channel.id] = channel.topic
 
 
 def _decode_all(messages: list[bytes]) -> list[dict]:
@@ -171,4 +239,7 @@ def _columns(records: Iterable[dict]) -> dict[str, np.ndarray]:
     columns = {n: np.array([r[n] for r in records]) for n in names}
     for name in ("tick", "phase"):
         columns[name] = columns[name].astype(np.int64 if name == "tick" else np.int8)
+    if np.any(np.diff(columns["tick"]) < 0):
+        order = np.argsort(columns["tick"], kind="stable")
+        columns = {n: c[order] for n, c in columns.items()}
     return columns

@@ -1,0 +1,198 @@
+"""``hilctl protocol``: list, validate, plan and run experiment protocols (``protocols/``).
+
+``FILE`` is a path, or the name of a shipped protocol (``hilctl protocol list``). Invalid files
+list every problem with its path in the file and run nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import yaml
+from pydantic import ValidationError
+
+import protocols
+from hilctl.errors import UserError
+from hilctl.registry import Registry
+from protocols.plan import (
+    RigLimits,
+    Schedule,
+    expand,
+    format_duration,
+    format_schedule,
+    plan_protocol,
+)
+from protocols.registered import RegisteredExecutor
+from protocols.runner import Progress, ProtocolRunner, TrialExecutor
+from protocols.schema import LoadedProtocol, ProtocolError, describe_errors, load_protocol
+
+LIBRARY = Path(protocols.__file__).resolve().parent / "library"
+DEFAULT_DATA_DIR = Path("data")  # as the service's data_dir: protocol_runs/, registry.sqlite
+
+
+def _offline(args: argparse.Namespace) -> TrialExecutor:
+    from protocols.offline import OfflineExecutor
+
+    return OfflineExecutor(seed=args.seed)
+
+
+#: ``--rig`` names and how to build their executor; the real-time rigs register here.
+RIGS: dict[str, Callable[[argparse.Namespace], TrialExecutor]] = {"offline": _offline}
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("protocol", help="list, validate, plan and run experiment protocols",
+                              description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+
+    ls = sub.add_parser("list", help="the shipped protocol library")
+    ls.set_defaults(run=run_list)
+
+    val = sub.add_parser("validate", help="check files; list every error with its path")
+    val.add_argument("files", nargs="+", metavar="FILE")
+    val.set_defaults(run=run_validate)
+
+    plan = sub.add_parser("plan", help="print the schedule and its total duration; runs nothing")
+    plan.add_argument("file", metavar="FILE")
+    _add_limits(plan)
+    plan.set_defaults(run=run_plan)
+
+    run = sub.add_parser("run", help="run a protocol, one MCAP per trial, resumable")
+    run.add_argument("file", metavar="FILE")
+    run.add_argument("--rig", default="offline", metavar="RIG",
+                     help=f"where to run: {', '.join(RIGS)} (default %(default)s)")
+    run.add_argument("--time-scale", type=float, default=1.0, metavar="K",
+                     help="divide rests by K (simulated rigs only; default %(default)s)")
+    run.add_argument("--resume", metavar="RUN_ID", help="continue a run; completed steps skip")
+    run.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, metavar="DIR",
+                     help="run directories go to DIR/protocol_runs, registry rows to "
+                          "DIR/registry.sqlite (default %(default)s)")
+    run.add_argument("--seed", type=int, default=0, help="simulation noise seed (default 0)")
+    _add_limits(run)
+    run.set_defaults(run=run_run)
+
+
+def _add_limits(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--limits", type=Path, metavar="YAML",
+                   help="rig limits (RigLimits fields) to check the plan against")
+
+
+# -- actions ---------------------------------------------------------------------------------------
+
+
+def run_list(args: argparse.Namespace) -> int:
+    for path in sorted(LIBRARY.glob("*.yaml")):
+        schedule = expand(load_protocol(path))
+        meta = schedule.loaded.protocol.metadata
+        print(f"{meta.name:<26} v{meta.version:<5} {len(schedule.steps):>3} steps  "
+              f"{format_duration(schedule.total_duration_s):>14}")
+        if meta.reproduces:
+            print(f"    reproduces: {meta.reproduces}")
+    return 0
+
+
+def run_validate(args: argparse.Namespace) -> int:
+    failed = 0
+    for name in args.files:
+        try:
+            schedule = expand(resolve(name))
+        except UserError as exc:  # ProtocolError lists every problem of the file
+            print(exc, file=sys.stderr)
+            failed += 1
+            continue
+        print(f"{name}: ok ({len(schedule.steps)} steps, "
+              f"{format_duration(schedule.total_duration_s)})")
+    return 2 if failed else 0
+
+
+def run_plan(args: argparse.Namespace) -> int:
+    print(format_schedule(plan_protocol(resolve(args.file), load_limits(args.limits))))
+    return 0
+
+
+def run_run(args: argparse.Namespace) -> int:
+    if args.rig not in RIGS:
+        raise UserError(f"--rig {args.rig}: unknown rig; available: {', '.join(RIGS)}")
+    schedule = plan_protocol(resolve(args.file), load_limits(args.limits))
+    registry = Registry(args.data_dir / "registry.sqlite")
+    executor = RegisteredExecutor(RIGS[args.rig](args), registry)
+    try:
+        with _ProgressBar(schedule) as bar:
+            runner = ProtocolRunner(schedule, executor, args.data_dir / "protocol_runs",
+                                    time_scale=args.time_scale, on_progress=bar.update)
+            try:
+                result = runner.run(resume=args.resume)
+            except BaseException as exc:
+                if runner.progress is not None:
+                    _close_run(registry, schedule, runner.progress.run_id, "failed",
+                               f"{type(exc).__name__}: {exc}")
+                raise
+        _close_run(registry, schedule, result.run_id,
+                   "aborted" if result.status == "aborted" else "done", result.reason or None)
+    finally:
+        registry.close()
+    print(f"run {result.run_id}: {result.status}; {len(result.ran)} steps run, "
+          f"{len(result.skipped)} skipped; {result.run_dir}")
+    if result.status == "aborted":
+        print(f"aborted: {result.reason}\nresume with: hilctl protocol run {args.file} "
+              f"--resume {result.run_id}", file=sys.stderr)
+        return 1
+    return 0
+
+
+# -- helpers ---------------------------------------------------------------------------------------
+
+
+def _close_run(registry: Registry, schedule: Schedule, run_id: str, status: str,
+               error: str | None) -> None:
+    if registry.get_protocol_run(run_id) is None:  # a run of rests only has no step rows
+        registry.create_protocol_run(run_id, schedule.loaded.protocol.metadata.name,
+                                     schedule.loaded.sha256)
+    registry.set_protocol_run(run_id, status, error)
+
+
+def resolve(name: str) -> LoadedProtocol:
+    """A file path, or the name of a shipped protocol."""
+    path = Path(name)
+    if not path.exists() and (LIBRARY / f"{name}.yaml").exists():
+        path = LIBRARY / f"{name}.yaml"
+    return load_protocol(path)
+
+
+def load_limits(path: Path | None) -> RigLimits:
+    if path is None:
+        return RigLimits()
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+        return RigLimits.model_validate(data)
+    except OSError as exc:
+        raise UserError(f"--limits {path}: cannot read: {exc.strerror}") from exc
+    except yaml.YAMLError as exc:
+        raise UserError(f"--limits {path}: not valid YAML: {exc}") from exc
+    except ValidationError as exc:
+        raise ProtocolError(str(path), describe_errors(exc)) from exc
+
+
+class _ProgressBar:
+    """A tqdm bar over the planned seconds (it hides itself when stderr is not a terminal)."""
+
+    def __init__(self, schedule: Schedule) -> None:
+        from tqdm import tqdm
+
+        self._bar = tqdm(total=round(schedule.total_duration_s, 1), unit="s", disable=None,
+                         bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} planned s [{elapsed}]")
+
+    def update(self, p: Progress) -> None:
+        self._bar.n = round(p.planned_done_s, 1)
+        where = "" if p.state == "finished" else f" {p.step_index + 1}/{p.n_steps} {p.kind}"
+        self._bar.set_description(p.state + where)
+        self._bar.refresh()
+
+    def __enter__(self) -> _ProgressBar:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._bar.close()

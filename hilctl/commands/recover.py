@@ -1,0 +1,34 @@
+"""``hilctl recover``: make a trial file left by a killed recorder readable and indexed again."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from hilctl.errors import UserError
+from hilctl.recovery import recover_trial_log
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "recover", help="rebuild the index of a trial file cut short by a crash",
+        description="Rebuild a trial MCAP that a killed recorder left without its summary and "
+                    "index: keeps every complete chunk (all but the last fraction of a second). "
+                    "In place by default, keeping the original as TRIAL.mcap.bak; a complete "
+                    "file is left alone.")
+    p.add_argument("path", metavar="TRIAL.mcap")
+    p.add_argument("--out", metavar="FIXED.mcap",
+                   help="write the rebuilt file here and leave TRIAL.mcap untouched")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    path = Path(args.path)
+    if not path.is_file():
+        raise UserError(f"TRIAL.mcap = {str(path)!r}: no such file")
+    try:
+        report = recover_trial_log(path, args.out)
+    except ValueError as exc:
+        raise UserError(str(exc)) from exc
+    print(report.describe())
+    return 0

@@ -1,0 +1,212 @@
+"""The recorder: a process of its own that drains a :class:`~hilctl.ring.TickRing` into one MCAP.
+
+It lives outside the loop because the MCAP writer costs 12–19 µs a message and stalls for
+milliseconds on every chunk (DESIGN.md, measured figures); the loop only pays a ``pack_into``. The
+recorder is not real-time: it polls the ring, sleeping a few milliseconds when it is empty.
+
+Crash safety: chunks are small (64 KiB) and the file is flushed to the OS at least every
+``flush_every_ticks`` ticks (0.25 s of trial) and every 0.25 s of wall time, so a SIGKILL loses
+well under a second; ``hilctl recover`` rebuilds the index of such a file.
+
+One recorder records one trial: it finishes the file on the ring's END record, on SIGTERM/SIGINT,
+or when its parent (the loop) dies — the last two leave a ``recorder_stopped`` event saying why.
+
+    python -m hilctl.recorder --ring NAME --out TRIAL.mcap --metadata-json FILE|-
+                              [--dt-s DT] [--start-time-ns NS] [--parent-pid PID]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+from hilctl.ring import TICK_RECORD_FIELDS, RecordKind, TickRing
+from hilctl.trial_log import EVENTS_TOPIC, PARAMS_TOPIC, TICK_TOPIC, TrialLogWriter
+
+DEFAULT_DT_S = 0.0005
+BATCH_RECORDS = 256
+FLUSH_EVERY_TICKS = 500
+FLUSH_EVERY_S = 0.25
+IDLE_SLEEP_S = 0.003
+SUMMARY_METADATA = "hilctl.summary"
+
+
+class Recorder:
+    """Drains one ring into one trial file. Use :meth:`run`, or :meth:`poll` to step it."""
+
+    def __init__(self, ring: TickRing, out_path: str | Path,
+                 metadata: Mapping[str, Mapping[str, Any]], dt_s: float = DEFAULT_DT_S,
+                 start_time_ns: int = 0, flush_every_ticks: int = FLUSH_EVERY_TICKS) -> None:
+        self._ring = ring
+        self._log = TrialLogWriter(out_path, dt_s, start_time_ns)
+        for name, values in metadata.items():
+            self._log.write_metadata(name, values)
+        self._log.flush()
+        self._flush_every_ticks = flush_every_ticks
+        self._unflushed_ticks = 0
+        self._unflushed_records = 0
+        self._last_flush_s = time.monotonic()
+        self._reported_drops = 0
+        self._last_tick = -1
+        self.ticks_written = 0
+        self.ended = False
+        self._closed = False
+
+    def poll(self) -> int:
+        """Write one batch of records from the ring; returns how many there were (0: idle)."""
+        records = self._ring.pop_batch(BATCH_RECORDS)
+        drops = self._ring.drops  # read after the pop: covers every gap inside this batch
+        gap_tick = None
+        for kind, payload in records:
+            if kind is RecordKind.TICK:
+                tick = payload[0]
+                if gap_tick is None and tick != self._last_tick + 1 and self._last_tick >= 0:
+                    gap_tick = self._last_tick + 1
+                self._write_tick(payload)
+                self._last_tick = tick
+            elif kind is RecordKind.PARAMS:
+                self._log.write(PARAMS_TOPIC, payload["tick"], payload)
+            elif kind is RecordKind.EVENT:
+                self._log.write(EVENTS_TOPIC, payload["tick"], payload)
+            elif kind is RecordKind.END:
+                self._log.write_metadata(SUMMARY_METADATA, payload)
+                self.ended = True
+                break
+        self._report_drops(drops, gap_tick, drained=len(records) < BATCH_RECORDS)
+        self._unflushed_records += len(records)
+        self._maybe_flush()
+        return len(records)
+
+    def _write_tick(self, values: tuple) -> None:
+        record = dict(zip(TICK_RECORD_FIELDS, values, strict=True))
+        try:
+            self._log.write(TICK_TOPIC, values[0], record)
+        except ValueError:  # a non-finite value: JSON has no NaN, so it is logged as null
+            self._log.write(TICK_TOPIC, values[0], {
+                k: None if isinstance(v, float) and not math.isfinite(v) else v
+                for k, v in record.items()})
+        self.ticks_written += 1
+        self._unflushed_ticks += 1
+
+    def _report_drops(self, drops: int, gap_tick: int | None, drained: bool) -> None:
+        """One ``ring_full`` event per episode, at the first tick the ring refused.
+
+        The refused pushes happened after every record then in the ring, so the gap lies at or
+        after this batch: in it (a jump in the tick index) or, once the ring is drained, at its end.
+        """
+        new = drops - self._reported_drops
+        if new <= 0 or (gap_tick is None and not drained):
+            return
+        tick = self._last_tick + 1 if gap_tick is None else gap_tick
+        self._log.write(EVENTS_TOPIC, tick, {"tick": tick, "kind": "ring_full", "detail": str(new)})
+        self._reported_drops = drops
+
+    def _maybe_flush(self) -> None:
+        now = time.monotonic()
+        if self._unflushed_ticks >= self._flush_every_ticks or (
+                self._unflushed_records and now - self._last_flush_s >= FLUSH_EVERY_S):
+            self._log.flush()
+            self._unflushed_ticks = self._unflushed_records = 0
+            self._last_flush_s = now
+
+    def run(self, should_stop: Callable[[], str | None] = lambda: None,
+            idle_sleep_s: float = IDLE_SLEEP_S) -> None:
+        """Record until END, or until ``should_stop()`` returns a reason; then finish the file."""
+        reason = None
+        while not self.ended:
+            reason = should_stop()
+            if reason:
+                break
+            if not self.poll():
+                time.sleep(idle_sleep_s)
+        while not self.ended and self.poll():  # what was published before the stop
+            pass
+        self.close(None if self.ended else reason)
+
+    def close(self, reason: str | None = None) -> None:
+        """Finish the file (summary, index); ``reason`` records why it ended without END."""
+        if self._closed:
+            return
+        self._closed = True
+        if reason:
+            tick = self._last_tick + 1
+            self._log.write(EVENTS_TOPIC, tick,
+                            {"tick": tick, "kind": "recorder_stopped", "detail": reason})
+        self._log.close()
+
+
+def start_recorder_process(ring_name: str, out_path: str | Path,
+                           metadata: Mapping[str, Mapping[str, Any]],
+                           dt_s: float = DEFAULT_DT_S, start_time_ns: int = 0) -> subprocess.Popen:
+    """Start ``python -m hilctl.recorder`` for one trial; the metadata goes through its stdin.
+
+    The ring keeps every record from its creation, so the loop can start ticking at once.
+    Stop it early with ``terminate()`` (SIGTERM: it drains the ring and finishes the file).
+    """
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hilctl.recorder", "--ring", ring_name, "--out", str(out_path),
+         "--metadata-json", "-", "--dt-s", repr(dt_s), "--start-time-ns", str(start_time_ns),
+         "--parent-pid", str(os.getpid())],
+        stdin=subprocess.PIPE)
+    proc.stdin.write(json.dumps(metadata, allow_nan=False).encode())
+    proc.stdin.close()
+    return proc
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m hilctl.recorder",
+                                     description="Record one trial from a tick ring to MCAP.")
+    parser.add_argument("--ring", required=True, help="shared-memory name of the tick ring")
+    parser.add_argument("--out", required=True, metavar="TRIAL.mcap")
+    parser.add_argument("--metadata-json", required=True, metavar="FILE",
+                        help="JSON object: metadata record name -> object ('-' for stdin)")
+    parser.add_argument("--dt-s", type=float, default=DEFAULT_DT_S, help="tick period")
+    parser.add_argument("--start-time-ns", type=int, default=0,
+                        help="log time of tick 0 (ns since the epoch, or 0)")
+    parser.add_argument("--parent-pid", type=int, default=os.getppid(),
+                        help="the loop's pid: finish the file when it is no longer our parent")
+    args = parser.parse_args(argv)
+    metadata = _read_metadata(args.metadata_json)
+    try:
+        ring = TickRing.attach(args.ring)
+    except FileNotFoundError:
+        parser.exit(2, f"recorder: --ring {args.ring!r}: no such shared-memory ring\n")
+    stop: list[str] = []
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda s, _f: stop.append(signal.Signals(s).name))
+    def should_stop() -> str | None:
+        if stop:
+            return stop[0]
+        return "producer exited without END" if os.getppid() != args.parent_pid else None
+
+    recorder = Recorder(ring, args.out, metadata, args.dt_s, args.start_time_ns)
+    recorder.run(should_stop)
+    print(f"recorder: {recorder.ticks_written} ticks to {args.out}, ring drops {ring.drops}",
+          file=sys.stderr)
+    ring.close()
+    return 0
+
+
+def _read_metadata(source: str) -> dict[str, dict[str, Any]]:
+    text = sys.stdin.read() if source == "-" else Path(source).read_text()
+    try:
+        metadata = json.loads(text)
+    except json.JSONDecodeError as exc:
+        sys.exit(f"recorder: --metadata-json {source}: not JSON ({exc})")
+    if not isinstance(metadata, dict) or not all(isinstance(v, dict) for v in metadata.values()):
+        sys.exit(f"recorder: --metadata-json {source}: expected an object of objects "
+                 "(record name -> {key: value})")
+    return metadata
+
+
+if __name__ == "__main__":
+    sys.exit(main())

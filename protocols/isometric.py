@@ -1,0 +1,112 @@
+"""Isometric contractions (twitch, tetanus): their metrics and their MCAP file.
+
+The same functions score an offline contraction and one recorded on the rig, so the registry
+holds comparable numbers: peak force above the pre-stimulus baseline, time to peak from the first
+pulse, 10–90 % rise time, 90–10 % relaxation time and half-relaxation time (NaN where the trace
+does not reach the level — a tetanus recorded without enough relaxation, for instance).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from hilctl import __version__
+
+ISOMETRIC_TOPIC = "/hil/isometric"
+ISOMETRIC_SCHEMA = {
+    "title": "hilctl.IsometricSample",
+    "type": "object",
+    "properties": {
+        "tick": {"type": "integer", "description": "tick index k"},
+        "time_s": {"type": "number", "description": "k·dt since the recording started"},
+        "force_n": {"type": "number", "description": "calibrated load-cell force"},
+        "pulses": {"type": "integer", "description": "stimulus pulses triggered this tick"},
+    },
+    "required": ["tick", "time_s", "force_n", "pulses"],
+}
+
+
+def contraction_metrics(time_s: np.ndarray, force_n: np.ndarray, onset_s: float,
+                        last_pulse_s: float | None = None) -> dict[str, float]:
+    """Metrics of a force trace whose pulses run from ``onset_s`` to ``last_pulse_s``.
+
+    Relaxation is taken on the final descent, so the ripple of an unfused tetanus does not count
+    as relaxing; half-relaxation runs from the later of the peak and the last pulse.
+    """
+    t = np.asarray(time_s, dtype=float)
+    f = np.asarray(force_n, dtype=float)
+    before = f[t < onset_s]
+    baseline = float(before.mean()) if before.size else float(f[0])
+    active = f - baseline
+    after = np.flatnonzero(t >= onset_s)
+    nan = math.nan
+    if after.size == 0 or active[after].max() <= 0.0:
+        return {"baseline_force_n": baseline, "peak_force_n": 0.0, "time_to_peak_s": nan,
+                "rise_time_s": nan, "relaxation_time_s": nan, "half_relaxation_s": nan}
+    k_peak = int(after[0] + np.argmax(active[after]))
+    peak = float(active[k_peak])
+    t_peak = float(t[k_peak])
+    rise = _first_rise(t, active, after[0], 0.9 * peak) - _first_rise(t, active, after[0],
+                                                                        0.1 * peak)
+    end = max(t_peak, onset_s if last_pulse_s is None else last_pulse_s)
+    return {
+        "baseline_force_n": baseline,
+        "peak_force_n": peak,
+        "time_to_peak_s": t_peak - onset_s,
+        "rise_time_s": rise,
+        "relaxation_time_s": _final_fall(t, active, 0.1 * peak) - _final_fall(t, active,
+                                                                              0.9 * peak),
+        "half_relaxation_s": _final_fall(t, active, 0.5 * peak) - end,
+    }
+
+
+def _first_rise(t: np.ndarray, f: np.ndarray, start: int, level: float) -> float:
+    """First time from ``t[start]`` at which ``f`` reaches ``level``, interpolated."""
+    hits = np.flatnonzero(f[start:] >= level)
+    if hits.size == 0:
+        return math.nan
+    j = start + int(hits[0])
+    if j == start:
+        return float(t[j])
+    return _interpolate(t, f, j - 1, level)
+
+
+def _final_fall(t: np.ndarray, f: np.ndarray, level: float) -> float:
+    """Time at which ``f`` last drops below ``level``; NaN if it ends the record above it."""
+    above = np.flatnonzero(f >= level)
+    if above.size == 0 or above[-1] == len(f) - 1:
+        return math.nan
+    return _interpolate(t, f, int(above[-1]), level)
+
+
+def _interpolate(t: np.ndarray, f: np.ndarray, j: int, level: float) -> float:
+    """Where the segment from sample ``j`` to ``j + 1`` crosses ``level``."""
+    f0, f1 = f[j], f[j + 1]
+    return float(t[j] + (level - f0) / (f1 - f0) * (t[j + 1] - t[j]))
+
+
+def write_isometric_log(path: str | Path, dt_s: float, force_n: np.ndarray, pulses: np.ndarray,
+                        metadata: Mapping[str, Mapping[str, Any]]) -> None:
+    """One message per tick on ``/hil/isometric``, and metadata records stored as JSON text."""
+    with Path(path).open("wb") as f:
+        writer = Writer(f, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
+        writer.start(profile="", library=f"hilctl {__version__}")
+        schema = writer.register_schema(name=ISOMETRIC_SCHEMA["title"], encoding="jsonschema",
+                                        data=json.dumps(ISOMETRIC_SCHEMA).encode())
+        channel = writer.register_channel(topic=ISOMETRIC_TOPIC, message_encoding="json",
+                                          schema_id=schema)
+        for name, values in metadata.items():
+            writer.add_metadata(name, {k: json.dumps(v) for k, v in values.items()})
+        dt_ns = round(dt_s * 1e9)
+        for k, (force, count) in enumerate(zip(force_n.tolist(), pulses.tolist(), strict=True)):
+            record = {"tick": k, "time_s": k * dt_s, "force_n": force, "pulses": int(count)}
+            writer.add_message(channel, log_time=k * dt_ns, publish_time=k * dt_ns, sequence=k,
+                               data=json.dumps(record, allow_nan=False).encode())
+        writer.finish()

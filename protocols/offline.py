@@ -1,0 +1,104 @@
+"""The offline executor: a protocol's steps run on the pure simulation, as fast as the CPU allows.
+
+Trials go through :func:`virtual_env.simulation.simulate` and are logged with the same
+``/hil/tick`` MCAP the rig writes (:mod:`hilctl.offline`). Isometric contractions drive the
+simulated rig's physics (:class:`drivers.sim.plant.Plant`, VCM held, tendon in the plant) with
+the pulse train the stimulator would deliver, read through its noisy load cell. The plant has no
+recruitment model, so an amplitude sweep gives the same force at every amplitude offline.
+Rests are waited out in wall-clock time (the runner has already applied ``--time-scale``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from drivers.sim.plant import Plant, PlantConfig
+from hilctl.offline import write_offline_log
+from protocols.isometric import contraction_metrics, write_isometric_log
+from protocols.plan import PlannedIsometric, PlannedTrial
+from protocols.runner import Provenance, TrialOutcome
+from virtual_env.metrics import trial_metrics
+from virtual_env.params import ModelParams
+from virtual_env.simulation import TrialSeries, simulate
+
+#: Quiet recording before the first pulse, for the force baseline.
+PRE_STIMULUS_S = 0.02
+
+
+class OfflineExecutor:
+    """:class:`protocols.runner.TrialExecutor` on the pure model; deterministic given ``seed``."""
+
+    simulated = True
+
+    def __init__(self, seed: int = 0, plant: PlantConfig | None = None,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
+        self.seed = seed
+        self.plant_config = plant or PlantConfig()
+        self.sleep = sleep
+
+    def run_trial(self, step: PlannedTrial, out_path: Path, provenance: Provenance
+                  ) -> TrialOutcome:
+        trial = step.trial
+        series = simulate(trial)
+        if step.n_hops is not None:
+            series = first_hops(series, step.n_hops)
+        metrics = trial_metrics(series.columns, trial.params, series.collapsed)
+        metrics["peak_force_n"] = float(series["force_n"].max()) if len(series) else 0.0
+        write_offline_log(out_path, trial, series, "protocol-offline", n_hops=step.n_hops,
+                          **{"protocol": provenance.model_dump(mode="json")})
+        return TrialOutcome(status="collapsed" if series.collapsed else "completed",
+                            metrics=metrics, mcap_path=out_path)
+
+    def run_isometric(self, step: PlannedIsometric, out_path: Path, provenance: Provenance
+                      ) -> TrialOutcome:
+        params = ModelParams()
+        dt = params.dt_s
+        plant = Plant(self.plant_config, seed=self.seed + step.index, params=params)
+        n_ticks = round((PRE_STIMULUS_S + step.duration_s) / dt)
+        pulses = np.zeros(n_ticks, dtype=np.int64)
+        times = pulse_times(step.rate_pps, step.train_s)
+        for t in times:
+            pulses[min(n_ticks - 1, round((PRE_STIMULUS_S + t) / dt))] += 1
+        cfg = self.plant_config
+        force = np.empty(n_ticks)
+        for k in range(n_ticks):
+            counts, _ = plant.loadcell_counts()
+            force[k] = (counts - cfg.loadcell_offset_counts) * cfg.loadcell_n_per_count
+            if pulses[k]:
+                plant.pulse(int(pulses[k]))
+            plant.advance(dt)
+        metrics = contraction_metrics(np.arange(n_ticks) * dt, force, PRE_STIMULUS_S,
+                                      PRE_STIMULUS_S + times[-1])
+        metadata = {
+            "hilctl.isometric": {**step.model_dump(mode="json", exclude={"field_sources"}),
+                                 "mode": "protocol-offline", "pre_stimulus_s": PRE_STIMULUS_S},
+            "hilctl.protocol": provenance.model_dump(mode="json"),
+        }
+        write_isometric_log(out_path, dt, force, pulses, metadata)
+        return TrialOutcome(status="completed", metrics=metrics, mcap_path=out_path)
+
+    def rest(self, duration_s: float) -> None:
+        self.sleep(duration_s)
+
+
+def pulse_times(rate_pps: float | None, train_s: float | None) -> list[float]:
+    """Pulse times from the first pulse: one for a twitch, ``rate·train`` for a tetanus."""
+    if not rate_pps:
+        return [0.0]
+    count = max(1, math.floor((train_s or 0.0) * rate_pps + 1e-9))
+    return [i / rate_pps for i in range(count)]
+
+
+def first_hops(series: TrialSeries, n_hops: int) -> TrialSeries:
+    """``series`` cut at the touchdown that would start hop ``n_hops + 1``."""
+    touchdowns = [k for k, kind in series.events if kind == "touchdown"]
+    if len(touchdowns) <= n_hops:
+        return series
+    cut = touchdowns[n_hops]
+    return TrialSeries(series.params, {k: v[:cut] for k, v in series.columns.items()},
+                       collapsed=False, events=[(k, e) for k, e in series.events if k < cut])

@@ -1,0 +1,72 @@
+"""A :class:`~protocols.runner.TrialExecutor` wrapper that gives every step its registry row.
+
+Used where no service owns the registry (``hilctl protocol run`` from a shell): each trial or
+contraction becomes a ``trials`` row linked to its ``protocol_runs`` row and the protocol file's
+hash, ``running`` while it executes, then ``done`` (metrics attached) or ``failed``. The service
+keeps its own rows and does not use this.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+from hilctl.registry import Registry
+from protocols.plan import PlannedIsometric, PlannedTrial
+from protocols.runner import Provenance, TrialExecutor, TrialOutcome
+
+
+class RegisteredExecutor:
+    def __init__(self, inner: TrialExecutor, registry: Registry) -> None:
+        self.inner = inner
+        self.registry = registry
+        self.simulated = inner.simulated
+
+    def run_trial(self, step: PlannedTrial, out_path: Path, provenance: Provenance
+                  ) -> TrialOutcome:
+        params = step.trial.model_dump(mode="json")
+        return self._recorded(params, out_path, provenance,
+                              lambda: self.inner.run_trial(step, out_path, provenance))
+
+    def run_isometric(self, step: PlannedIsometric, out_path: Path, provenance: Provenance
+                      ) -> TrialOutcome:
+        params = {"isometric": step.model_dump(mode="json", exclude={"field_sources"})}
+        return self._recorded(params, out_path, provenance,
+                              lambda: self.inner.run_isometric(step, out_path, provenance))
+
+    def rest(self, duration_s: float) -> None:
+        self.inner.rest(duration_s)
+
+    def _recorded(self, params: dict[str, Any], out_path: Path, provenance: Provenance,
+                  run: Any) -> TrialOutcome:
+        reg = self.registry
+        if reg.get_protocol_run(provenance.run_id) is None:
+            reg.create_protocol_run(provenance.run_id, provenance.protocol_name,
+                                    provenance.protocol_sha256)
+        reg.set_protocol_run(provenance.run_id, "running")
+        trial_id = f"{provenance.run_id}-{provenance.step_index:03d}-a{provenance.attempt}"
+        reg.create_trial(trial_id, params, protocol_run_id=provenance.run_id,
+                         protocol_step=provenance.step_index,
+                         protocol_name=provenance.protocol_name,
+                         protocol_hash=provenance.protocol_sha256)
+        reg.mark_running(trial_id, str(out_path), None)
+        try:
+            outcome = run()
+        except BaseException as exc:
+            reg.finish(trial_id, "failed", error=f"{type(exc).__name__}: {exc}")
+            raise
+        reg.finish(trial_id, "failed" if outcome.status == "fault" else "done",
+                   metrics=finite(outcome.metrics))
+        return outcome
+
+
+def finite(value: Any) -> Any:
+    """``value`` with NaN and infinities as None, so it is strict JSON (the registry's rule)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [finite(v) for v in value]
+    return value

@@ -1,0 +1,79 @@
+"""Running the real loop against the in-process rig emulator, for tests."""
+
+from __future__ import annotations
+
+from drivers.sim.faults import FaultSpec
+from drivers.sim.inprocess import InProcessRig
+from drivers.sim.plant import PlantConfig
+from hilctl.loop import LoopRuntime
+from hilctl.safety import SafetyLimits
+from virtual_env.hil import CouplingParams
+
+
+class SteppedRig:
+    """The in-process emulator advanced one rig tick per loop read: the hardware edge."""
+
+    def __init__(self, rig: InProcessRig) -> None:
+        self.sim = rig
+        self.io = rig.open()
+        self.force_override = None  # a callable(tick, force) -> force, to inject bad samples
+
+    def configure(self) -> None:
+        self.io.configure()
+
+    def activate(self) -> None:
+        self.io.activate()
+
+    def deactivate(self) -> None:
+        self.io.deactivate()
+
+    def close(self) -> None:
+        self.io.close()
+        self.sim.close()
+
+    def read(self):
+        self.sim.tick()
+        sample = self.io.read()
+        if self.force_override is not None:
+            sample = sample._replace(force_n=self.force_override(sample.tick, sample.force_n))
+        return sample
+
+    def write(self, setpoint_um: float, enable: bool, pulse: bool) -> None:
+        self.io.write(setpoint_um, enable, pulse)
+
+
+class ListRecorder:
+    """Collects what the loop would push into the shared-memory ring."""
+
+    def __init__(self) -> None:
+        self.ticks: list[tuple] = []
+        self.params: list[dict] = []
+        self.events: list[dict] = []
+        self.end: dict | None = None
+
+    def push_tick(self, values: tuple) -> bool:
+        self.ticks.append(values)
+        return True
+
+    def push_params(self, change: dict) -> bool:
+        self.params.append(change)
+        return True
+
+    def push_event(self, event: dict) -> bool:
+        self.events.append(event)
+        return True
+
+    def push_end(self, summary: dict) -> bool:
+        self.end = summary
+        return True
+
+
+def make_runtime(limits: SafetyLimits | None = None, faults: str = "", seed: int = 0
+                 ) -> tuple[LoopRuntime, SteppedRig]:
+    coupling = CouplingParams()
+    sim = InProcessRig(seed, FaultSpec.parse(faults), PlantConfig(vcm_zero_m=coupling.zero_m))
+    rig = SteppedRig(sim)
+    runtime = LoopRuntime(rig, coupling, limits or SafetyLimits(overrun_mode="skip"),
+                          realtime=False)
+    runtime.configure()
+    return runtime, rig

@@ -1,0 +1,175 @@
+"""The loop against the in-process rig: faults made safe within one tick, overrun policies,
+live changes on one tick boundary, refusals, recovery without a restart."""
+
+import math
+
+import pytest
+from loop_helpers import ListRecorder, make_runtime
+
+from hilctl.loop import LoopState, ParamError
+from hilctl.rt import monotonic_ns
+from hilctl.safety import SafetyLimits
+from virtual_env.params import ModelParams, Trial
+
+TRIAL = Trial(params=ModelParams(), duration_s=1.0)
+TICK, STIM, PULSE, L_CMD, FAULT_BITS = 0, 9, 17, 16, 18
+
+
+def _stall(us: float) -> None:
+    end = monotonic_ns() + int(us * 1e3)
+    while monotonic_ns() < end:
+        pass
+
+
+def _assert_made_safe_at(rec: ListRecorder, tick: int, reason: str) -> None:
+    last = rec.ticks[-1]
+    assert last[TICK] == tick, "the trial ends on the fault tick"
+    assert [r[TICK] for r in rec.ticks] == list(range(tick + 1)), "every tick up to it is kept"
+    assert last[STIM] == 0.0 and last[PULSE] == 0, "stimulation off on the fault tick"
+    assert last[L_CMD] == rec.ticks[-2][L_CMD], "VCM held on the fault tick"
+    assert last[FAULT_BITS] >= 1 << 8
+    faults = [e for e in rec.events if e["kind"] == "fault"]
+    assert len(faults) == 1 and faults[0]["tick"] == tick and reason in faults[0]["detail"]
+
+
+def _run(runtime, hook=None):
+    rec = ListRecorder()
+    summary = runtime.run_trial(TRIAL, rec, hook)
+    return summary, rec
+
+
+def _recovers(runtime) -> None:
+    assert runtime.state == LoopState.FAULT
+    runtime.recover()
+    assert runtime.state == LoopState.INACTIVE
+    summary, rec = _run(runtime)
+    assert summary.status == "done" and len(rec.ticks) == TRIAL.ticks
+
+
+@pytest.mark.parametrize(("name", "reason"), [
+    ("estop", "estop"), ("vcm_range", "vcm_range"), ("over_range", "over_range"),
+    ("non_finite", "non_finite"),
+])
+def test_a_fault_makes_the_rig_safe_on_the_next_tick_and_recovers(name, reason):
+    runtime, rig = make_runtime()
+    try:
+        def hook(k):
+            if k != 500:
+                return
+            if name == "estop":
+                runtime.request_estop()
+            elif name == "vcm_range":
+                runtime.request_change({"travel_um": 1.0})
+            elif name == "over_range":
+                runtime.request_change({"force_max_n": 1e-6})
+            else:
+                rig.force_override = lambda _tick, _force: math.nan
+
+        summary, rec = _run(runtime, hook)
+        assert summary.status == "failed"
+        _assert_made_safe_at(rec, 501, reason)
+        rig.force_override = None
+        if name in ("vcm_range", "over_range"):  # limits stay as set: put them back first
+            runtime.request_change({"travel_um": 3000.0, "force_max_n": 4.5})
+            runtime._apply_pending(None, runtime.tick, None)
+        _recovers(runtime)
+    finally:
+        runtime.close()
+
+
+@pytest.mark.parametrize("faults", ["disconnect_after_s=0.3", "stuck_loadcell_after_s=0.3"])
+def test_a_sensor_fault_stops_the_trial_safely(faults):
+    runtime, _ = make_runtime(faults=faults)
+    try:
+        summary, rec = _run(runtime)
+        assert summary.status == "failed"
+        fault_tick = rec.ticks[-1][TICK]
+        assert fault_tick < TRIAL.ticks - 1
+        _assert_made_safe_at(rec, fault_tick, "sensor")
+    finally:
+        runtime.close()
+
+
+def test_halt_policy_faults_on_the_first_overrun():
+    runtime, _ = make_runtime(SafetyLimits(overrun_mode="halt"))
+    try:
+        summary, rec = _run(runtime, lambda k: _stall(2000) if k == 300 else None)
+        assert summary.faults[-1]["reason"] == "overruns"
+        assert rec.ticks[-1][TICK] <= 300  # an unlucky earlier stall may halt it first
+    finally:
+        runtime.close()
+
+
+def test_allow_policy_tolerates_its_budget_then_faults():
+    limits = SafetyLimits(overrun_mode="allow", allowed_overruns=1000, window_ticks=2000)
+    runtime, _ = make_runtime(limits)
+    try:
+        summary, _ = _run(runtime, lambda k: _stall(1000) if k in (100, 200, 300) else None)
+        assert summary.status == "done" and summary.overruns >= 3
+    finally:
+        runtime.close()
+    runtime, _ = make_runtime(SafetyLimits(overrun_mode="allow", allowed_overruns=0))
+    try:
+        summary, _ = _run(runtime, lambda k: _stall(1000) if k == 100 else None)
+        assert summary.status == "failed" and summary.faults[-1]["reason"] == "overruns"
+    finally:
+        runtime.close()
+
+
+def test_skip_policy_counts_overruns_and_keeps_every_tick():
+    runtime, _ = make_runtime(SafetyLimits(overrun_mode="skip"))
+    try:
+        summary, rec = _run(runtime, lambda k: _stall(3000) if k in (100, 900) else None)
+        assert summary.status == "done"
+        assert summary.overruns >= 2
+        assert [r[TICK] for r in rec.ticks] == list(range(TRIAL.ticks))
+        overruns = {e["tick"] for e in rec.events if e["kind"] == "overrun"}
+        assert {100, 900} <= overruns
+        dt = TRIAL.params.dt_s
+        assert [r[1] for r in rec.ticks[99:103]] == [k * dt for k in range(99, 103)]
+        assert rec.ticks[101][11] - rec.ticks[100][11] > 4 * dt  # while the wall clock jumped
+    finally:
+        runtime.close()
+
+
+def test_a_live_change_lands_on_one_tick_boundary():
+    runtime, _ = make_runtime()
+    applied = []
+    try:
+        _, rec = _run(runtime, lambda k: runtime.request_change(
+            {"offset": 0.6, "gain": 0.0}, applied.append) if k == 700 else None)
+        assert applied == [701]
+        assert rec.params == [{"tick": 701, "changes": {"offset": 0.6, "gain": 0.0},
+                               "source": "live"}]
+        stance = [r for r in rec.ticks if r[2] == 1]
+        assert all(r[STIM] == 0.6 for r in stance if r[TICK] >= 701)
+        assert all(r[STIM] != 0.6 for r in stance if r[TICK] < 701)
+    finally:
+        runtime.close()
+
+
+@pytest.mark.parametrize(("changes", "needle"), [
+    ({"gain": -1.0}, "gain = -1.0"),
+    ({"offset": 2.0}, "allowed [0, 1]"),
+    ({"delay_ms": 0.3}, "whole number of ticks"),
+    ({"mass_kg": 1.0}, "not changeable during a trial"),
+    ({"travel_um": -5.0}, "travel_um = -5.0"),
+])
+def test_an_invalid_change_is_refused_and_changes_nothing(changes, needle):
+    runtime, _ = make_runtime()
+    try:
+        before = (runtime.params, runtime.limits)
+        with pytest.raises(ParamError, match=needle.replace("[", r"\[")):
+            runtime.request_change(changes)
+        assert runtime._pending == [] and (runtime.params, runtime.limits) == before
+    finally:
+        runtime.close()
+
+
+def test_recover_refused_unless_in_fault():
+    runtime, _ = make_runtime()
+    try:
+        with pytest.raises(ParamError, match="not in fault"):
+            runtime.recover()
+    finally:
+        runtime.close()

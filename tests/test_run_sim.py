@@ -1,0 +1,135 @@
+"""``hilctl run`` on the simulated rig over real pseudo-terminals: replay, live commands, crashes."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from hilctl.control import request
+from hilctl.recovery import recover_trial_log
+from hilctl.replay import replay, replay_log
+from hilctl.trial_log import read_trial_log
+
+RUN_KEYS = {"ticks", "overruns", "lateness_us", "tet_us", "ring_drops", "faults", "out"}
+
+
+def _hilctl(*args: str) -> list[str]:
+    return [sys.executable, "-m", "hilctl.cli", *args]
+
+
+def _wait_for_ticks(sock, proc, ticks: int) -> dict:
+    """Ask the loop for its status until it has run ``ticks`` ticks (each answer takes a tick)."""
+    while True:
+        assert proc.poll() is None, proc.communicate()
+        try:
+            status = request(sock, {"id": 0, "op": "status"})
+        except (FileNotFoundError, ConnectionRefusedError):
+            continue
+        if status["state"] == "active" and status["tick"] >= ticks:
+            return status
+
+
+def test_five_second_trial_logs_10000_contiguous_ticks_and_replays_exactly(tmp_path):
+    out = tmp_path / "trial.mcap"
+    result = subprocess.run(_hilctl("run", "--rig", "sim", "--duration-s", "5", "--out", str(out),
+                                    "--overrun-policy", "skip", "--json"),
+                            capture_output=True, text=True, timeout=120, check=False)
+    assert result.returncode == 0, (result.stdout, result.stderr)
+    summary = json.loads(result.stdout)
+    assert set(summary) >= RUN_KEYS and summary["ticks"] == 10_000
+    assert set(summary["lateness_us"]) == {"p50", "p99", "p999", "max"}
+    log = read_trial_log(out)
+    assert log.columns["tick"].tolist() == list(range(10_000))
+    assert log.columns["pulse"].sum() > 0, "the reflex stimulated the muscle"
+    assert np.ptp(log.columns["encoder_um"]) > 500.0, "the VCM moved the muscle"
+    assert {"hilctl.loop", "hilctl.rig", "hilctl.params"} <= set(log.metadata)
+    assert log.metadata["hilctl.loop"]["params_hash"]
+    report = replay(out)
+    assert (report.ticks, report.mismatched_ticks, report.first_mismatch_tick) == (10_000, 0, None)
+    cli = subprocess.run(_hilctl("replay", str(out), "--verify", "--json"), capture_output=True,
+                         text=True, timeout=60, check=False)
+    assert cli.returncode == 0 and json.loads(cli.stdout)["mismatched_ticks"] == 0
+
+    # replay can fail: one changed force sample changes what follows it
+    log.columns["force_n"][4000] += 1e-3
+    tampered = replay_log(log)
+    assert tampered.first_mismatch_tick is not None and tampered.first_mismatch_tick >= 4000
+
+
+def test_live_commands_over_the_socket_and_estop(tmp_path):
+    out, sock = tmp_path / "live.mcap", tmp_path / "loop.sock"
+    proc = subprocess.Popen(_hilctl("run", "--rig", "sim", "--duration-s", "20", "--out", str(out),
+                                    "--overrun-policy", "skip", "--control-socket", str(sock),
+                                    "--json"), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        _wait_for_ticks(sock, proc, 1000)
+        bad = request(sock, {"id": 1, "op": "set_params", "changes": {"gain": -1}})
+        assert bad == {"id": 1, "ok": False,
+                       "error": "gain = -1: Input should be greater than or equal to 0; "
+                                "allowed [0, 100]"}
+        assert request(sock, {"id": 2, "op": "set_params", "changes": {"mass_kg": 1}})[
+            "ok"] is False
+        assert "unknown op" in request(sock, {"id": 3, "op": "launch"})["error"]
+        good = request(sock, {"id": 4, "op": "set_params", "changes": {"offset": 1.0}})
+        assert good["ok"] and good["id"] == 4
+        changed_at = good["tick"]
+        _wait_for_ticks(sock, proc, changed_at + 2000)
+        stop = request(sock, {"id": 5, "op": "estop"})
+        assert stop["ok"]
+        stdout, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    summary = json.loads(stdout)
+    assert summary["faults"][0]["reason"] == "estop"
+    log = read_trial_log(out)
+    assert log.param_changes == [{"tick": changed_at, "changes": {"offset": 1.0},
+                                  "source": "live"}]
+    cols = log.columns
+    last = int(cols["tick"][-1])
+    assert last < 40_000 and cols["stim"][-1] == 0.0 and cols["pulse"][-1] == 0
+    assert cols["l_cmd_m"][-1] == cols["l_cmd_m"][-2]
+    assert [e["tick"] for e in log.events if e["kind"] == "fault"] == [last]
+    stance = cols["phase"] == 1
+    after = cols["tick"] >= changed_at
+    assert np.all(cols["stim"][stance & after & (cols["tick"] < last)] == 1.0)
+    assert np.all(cols["stim"][stance & ~after] < 1.0)
+    assert replay(out).mismatched_ticks == 0
+
+
+def test_sigkill_of_loop_and_recorder_leaves_a_recoverable_file(tmp_path):
+    out, sock = tmp_path / "killed.mcap", tmp_path / "loop.sock"
+    proc = subprocess.Popen(_hilctl("run", "--rig", "sim", "--duration-s", "30", "--out", str(out),
+                                    "--overrun-policy", "skip", "--control-socket", str(sock)),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        status = _wait_for_ticks(sock, proc, 6000)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the loop, its recorder and its rig-sim
+        proc.communicate()
+    report = recover_trial_log(out)
+    assert report.status == "recovered"
+    log = read_trial_log(out)
+    ticks = log.columns["tick"]
+    assert ticks.tolist() == list(range(len(ticks)))
+    assert len(ticks) >= status["tick"] - 2000, "at most the last second is lost"
+    assert replay(out).mismatched_ticks == 0
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--rig", "/no/such/rig.toml"], "no such configuration file"),
+    (["--offset", "3"], "offset = 3.0"),
+    (["--out", "/no/such/dir/x.mcap"], "no such directory"),
+    (["--faults", "explode=1"], "unknown fault"),
+])
+def test_bad_run_arguments_are_refused_clearly(args, needle):
+    result = subprocess.run(_hilctl("run", "--duration-s", "1", *args), capture_output=True,
+                            text=True, timeout=60, check=False)
+    assert result.returncode == 2 and needle in result.stderr and "Traceback" not in result.stderr
