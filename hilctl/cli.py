@@ -21,8 +21,17 @@ from virtual_env.params import describe_validation_error
 #: Command modules, in the order ``hilctl --help`` lists them.
 COMMANDS = [
     "hilctl.commands.simulate",
+    "hilctl.commands.run",
+    "hilctl.commands.replay",
     "hilctl.commands.ddf",
     "hilctl.commands.workloop",
+    "hilctl.commands.rig_sim",
+    "hilctl.commands.protocol",
+    "hilctl.commands.recover",
+    "hilctl.commands.serve",
+    "hilctl.commands.analyze",
+    "hilctl.commands.report",
+    "hilctl.commands.sweep",
 ]
 
 

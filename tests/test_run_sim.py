@@ -1,4 +1,4 @@
-"""``hilctl run`` on the simulated rig over real pseudo-terminals: replay, live commands, crashes."""
+"""``hilctl run`` on the simulated rig over pseudo-terminals: replay, live commands, crashes."""
 
 import json
 import os
