@@ -23,6 +23,7 @@ COMMANDS = [
     "hilctl.commands.simulate",
     "hilctl.commands.run",
     "hilctl.commands.replay",
+    "hilctl.commands.bench",
     "hilctl.commands.ddf",
     "hilctl.commands.workloop",
     "hilctl.commands.rig_sim",

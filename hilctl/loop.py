@@ -14,7 +14,6 @@ an overrun for the overrun policy.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import sys
@@ -35,6 +34,7 @@ from hilctl.rt import (
 )
 from hilctl.safety import FaultReason, SafetyLimits, SafetyMonitor
 from hilctl.timing import LiveHistogram, TickTimes
+from hilctl.trial_log import parameter_hash
 from virtual_env.controller import Phase
 from virtual_env.hil import CouplingParams, HilController, HilOutput, HilState, SeriesElastic
 from virtual_env.params import ModelParams, Trial, describe_validation_error, with_overrides
@@ -94,10 +94,6 @@ class TrialSummary:
         return {"ticks": self.ticks, "overruns": self.overruns, **self.timing,
                 "ring_drops": self.ring_drops, "faults": self.faults, "status": self.status,
                 "out": out}
-
-
-def params_hash(params: ModelParams) -> str:
-    return hashlib.sha256(params.model_dump_json().encode()).hexdigest()
 
 
 class LoopRuntime:
@@ -275,7 +271,8 @@ class LoopRuntime:
         meta = trial_metadata(trial, mode)
         meta["hilctl.loop"] = {"coupling": self.coupling.model_dump(mode="json"),
                                "limits": self.limits.model_dump(mode="json"),
-                               "params_hash": params_hash(trial.params),
+                               "params_hash": parameter_hash(
+                                   trial.params.model_dump(mode="json")),
                                "software_version": __version__,
                                # trials always run with the collector paused
                                "guarantees": replace(self.guarantees, gc_frozen=True).as_dict()}

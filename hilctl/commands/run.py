@@ -68,9 +68,12 @@ def limits_from_args(args: argparse.Namespace) -> SafetyLimits:
     return SafetyLimits(overrun_mode=args.overrun_policy, allowed_overruns=args.allowed_overruns)
 
 
-def run_realtime_trial(trial: Trial, args: argparse.Namespace, out: Path,
-                       progress: bool = False) -> TrialSummary:
-    """Start the rig, the loop and the recorder; run ``trial``; stop everything."""
+def run_realtime_trial(trial: Trial, args: argparse.Namespace, out: Path | None
+                       ) -> TrialSummary:
+    """Start the rig, the loop and the recorder; run ``trial``; stop everything.
+
+    ``out=None`` runs the loop alone, unrecorded (the benchmark's baseline condition).
+    """
     coupling, limits = coupling_from_args(args), limits_from_args(args)
     with rig_configuration(args.rig, coupling, args.seed, args.faults) as (config, rig_meta):
         try:
@@ -85,6 +88,8 @@ def run_realtime_trial(trial: Trial, args: argparse.Namespace, out: Path,
             if args.control_socket:
                 server = CommandServer(args.control_socket, runtime.handle_command)
                 runtime.idle_hook = server.poll
+            if out is None:
+                return runtime.run_trial(trial, None)
             with TickRing.create() as ring:
                 metadata = runtime.trial_metadata(trial, rig_meta, "realtime")
                 recorder = start_recorder_process(ring.name, out, metadata, trial.params.dt_s,

@@ -1,0 +1,76 @@
+"""``hilctl rig-sim``: the simulated rig as its own process, on pseudo-terminals, at 2 kHz.
+
+It prints one JSON line naming its endpoints — exactly the ``can`` and ``stimulator`` sections of a
+rig configuration — and then runs its own clock until SIGINT or SIGTERM. The clock uses absolute
+deadlines and sleeps (no spinning: the emulator must leave the cores to the loop it is testing);
+after a stall it re-phases instead of bursting ticks to catch up, as the loop itself does.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import time
+from typing import TextIO
+
+from drivers.sim.emulator import TICK_S, RigEmulator
+from drivers.sim.faults import FaultSpec
+from drivers.sim.plant import PlantConfig
+from drivers.sim.ports import RigRunner, SlcanPtyPort
+from drivers.sim.pty import Pty
+from drivers.stimulator.protocol import check_link_budget
+
+STIM_BAUDRATE = 115_200
+BITRATE = 1_000_000
+#: Lateness (in ticks) after which the clock re-phases rather than catching up.
+_REPHASE_TICKS = 20
+
+
+def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.stdout) -> int:
+    check_link_budget(STIM_BAUDRATE, plant.f_max_pps)
+    stopping = []
+
+    def _stop(signum: int, _frame: object) -> None:
+        stopping.append(signum)
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    can_port, stim_port = SlcanPtyPort(), Pty()
+    runner = RigRunner(RigEmulator(seed, plant, faults), can_port, stim_port)
+    ready = {"can": {"interface": "slcan", "channel": can_port.pty.path, "bitrate": BITRATE},
+             "stimulator": {"port": stim_port.path, "baudrate": STIM_BAUDRATE}}
+    out.write(json.dumps(ready) + "\n")
+    out.flush()
+    _like_hardware()
+    period_ns = round(TICK_S * 1e9)
+    deadline = time.monotonic_ns()
+    rephased = 0
+    try:
+        while not stopping:
+            deadline += period_ns
+            now = time.monotonic_ns()
+            if now < deadline:
+                time.sleep((deadline - now) * 1e-9)
+            elif now - deadline > _REPHASE_TICKS * period_ns:
+                deadline, rephased = now, rephased + 1
+            runner.tick()
+    finally:
+        runner.close()
+    emu = runner.emulator
+    print(f"rig-sim: stopped after {emu.ticks} ticks; frames sent {emu.frames_sent}, dropped "
+          f"{emu.frames_dropped}; pulses {emu.plant.pulses_seen}; re-phased {rephased}; "
+          f"pty overruns {can_port.pty.overruns + stim_port.overruns}; faults {faults}",
+          file=sys.stderr)
+    return 0
+
+
+def _like_hardware(priority: int = 60) -> None:
+    """Run like the rig's own controller, not like a background job: real-time priority below
+    the loop's, on the first CPU (the loop takes the last), when the system allows it."""
+    try:
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        print(f"rig-sim: running at normal priority ({exc})", file=sys.stderr)
