@@ -24,6 +24,7 @@ COMMANDS = [
     "hilctl.commands.run",
     "hilctl.commands.replay",
     "hilctl.commands.bench",
+    "hilctl.commands.loop",
     "hilctl.commands.ddf",
     "hilctl.commands.workloop",
     "hilctl.commands.rig_sim",

@@ -1,0 +1,29 @@
+"""``hilctl loop``: the long-lived loop process (the operator service starts it)."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+from pathlib import Path
+
+from hilctl.commands.run import add_rig_arguments, coupling_from_args, limits_from_args
+from hilctl.loop_daemon import run_daemon
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "loop", help="the loop process: one rig, trials on command (started by hilctl serve)",
+        description="Own one rig and run trials on command over a Unix socket (newline-"
+                    "delimited JSON: status, start_trial, set_params, estop, recover, stop_trial, "
+                    "shutdown).")
+    p.add_argument("--socket", required=True, metavar="PATH", help="command socket to create")
+    p.add_argument("--data-dir", default="data", metavar="DIR",
+                   help="trial files must lie inside it (default ./data)")
+    add_rig_arguments(p)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # finally-blocks make the rig safe
+    return run_daemon(Path(args.socket), Path(args.data_dir), args.rig, coupling_from_args(args),
+                      limits_from_args(args), args.seed, args.faults, not args.no_realtime)

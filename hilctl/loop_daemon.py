@@ -1,0 +1,129 @@
+"""The loop process the operator service starts: one rig, trials on command, for its whole life.
+
+Between trials it waits on its command socket (outputs safe, rig inactive); ``start_trial`` is
+answered at once and the trial then runs on the 2 kHz loop, which keeps serving the socket in
+the slack of each tick (set_params, estop, stop_trial, status). Each trial gets its own
+shared-memory ring and recorder process, so a crashed trial never corrupts the next.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import select
+import subprocess
+import time
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from drivers.rig import open_rig
+from hilctl.control import CommandServer
+from hilctl.loop import LoopRuntime, LoopState
+from hilctl.recorder import start_recorder_process
+from hilctl.rigs import rig_configuration
+from hilctl.ring import TickRing
+from hilctl.safety import SafetyLimits
+from virtual_env.hil import CouplingParams
+from virtual_env.params import Trial, describe_validation_error
+
+_IDLE_POLL_S = 0.005
+
+
+class LoopDaemon:
+    def __init__(self, runtime: LoopRuntime, data_dir: Path, rig_meta: dict) -> None:
+        self.runtime = runtime
+        self.data_dir = data_dir.resolve()
+        self.rig_meta = rig_meta
+        self.pending: dict | None = None
+        self.trial: dict | None = None
+        self.last_trial: dict | None = None
+        self.ring_name: str | None = None
+        self.stopping = False
+
+    def handle(self, request: dict, answer) -> None:
+        op = request.get("op")
+        if op == "start_trial":
+            self._start(request, answer)
+        elif op == "shutdown":
+            self.stopping = True
+            self.runtime.request_stop()
+            answer({"ok": True})
+        elif op == "status":
+            answer({"ok": True, **self.runtime.status(), "trial": self.trial,
+                    "last_trial": self.last_trial, "ring": self.ring_name})
+        else:
+            self.runtime.handle_command(request, answer)
+
+    def _start(self, request: dict, answer) -> None:
+        if self.trial is not None or self.pending is not None:
+            answer({"ok": False, "error": "start_trial: a trial is already running"})
+            return
+        if self.runtime.state != LoopState.INACTIVE:
+            answer({"ok": False, "error": f"start_trial: the loop is {self.runtime.state}; "
+                                          f"recover it first"})
+            return
+        try:
+            trial = Trial.model_validate(request.get("trial") or {})
+        except ValidationError as exc:
+            answer({"ok": False, "error": describe_validation_error(exc)})
+            return
+        out = Path(str(request.get("out", ""))).resolve()
+        if not out.is_relative_to(self.data_dir) or out.suffix != ".mcap":
+            answer({"ok": False, "error": f"out = {str(out)!r}: must be an .mcap file inside "
+                                          f"the data directory {str(self.data_dir)!r}"})
+            return
+        self.pending = {"id": str(request.get("trial_id") or out.stem), "trial": trial,
+                        "out": out}
+        answer({"ok": True, "tick": 0})
+
+    def serve(self, server: CommandServer) -> None:
+        listener = server._listener
+        while not self.stopping:
+            if self.pending is None:
+                with contextlib.suppress(InterruptedError):
+                    select.select([listener, *[c.sock for c in server._clients]], [], [],
+                                  _IDLE_POLL_S)
+                server.poll(10**9)
+                continue
+            self._run(self.pending)
+
+    def _run(self, pending: dict) -> None:
+        trial, out = pending["trial"], pending["out"]
+        out.parent.mkdir(parents=True, exist_ok=True)
+        self.trial = {"id": pending["id"], "out": str(out), "started_tick": 0}
+        self.pending = None
+        with TickRing.create() as ring:
+            self.ring_name = ring.name
+            metadata = self.runtime.trial_metadata(trial, self.rig_meta, "realtime")
+            metadata["hilctl.trial"]["trial_id"] = pending["id"]
+            recorder = start_recorder_process(ring.name, out, metadata, trial.params.dt_s,
+                                              time.time_ns())
+            try:
+                summary = self.runtime.run_trial(trial, ring)
+            finally:
+                try:
+                    recorder.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    recorder.terminate()
+                    recorder.wait(timeout=30)
+            self.ring_name = None
+        self.last_trial = {"id": pending["id"], "out": str(out), **summary.as_json(str(out))}
+        self.trial = None
+
+
+def run_daemon(socket_path: Path, data_dir: Path, rig: str, coupling: CouplingParams,
+               limits: SafetyLimits, seed: int = 0, faults: str = "", realtime: bool = True
+               ) -> int:
+    data_dir.mkdir(parents=True, exist_ok=True)
+    with rig_configuration(rig, coupling, seed, faults) as (config, rig_meta):
+        runtime = LoopRuntime(open_rig(config), coupling, limits, realtime=realtime)
+        runtime.configure()
+        daemon = LoopDaemon(runtime, data_dir, rig_meta)
+        server = CommandServer(socket_path, daemon.handle)
+        runtime.idle_hook = server.poll
+        try:
+            daemon.serve(server)
+        finally:
+            server.close()
+            runtime.close()
+    return 0
