@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import select
 import socket
 from collections.abc import Callable
 from pathlib import Path
@@ -79,6 +80,11 @@ class CommandServer:
             while b"\n" in client.buf:
                 line, client.buf = client.buf.split(b"\n", 1)
                 self._dispatch(client, line)
+
+    def wait(self, timeout_s: float) -> None:
+        """Block until a connection or a request arrives, or ``timeout_s`` passes (idle only)."""
+        with contextlib.suppress(InterruptedError):
+            select.select([self._listener, *(c.sock for c in self._clients)], [], [], timeout_s)
 
     def _dispatch(self, client: _Client, line: bytes) -> None:
         try:

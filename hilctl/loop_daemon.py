@@ -8,8 +8,6 @@ shared-memory ring and recorder process, so a crashed trial never corrupts the n
 
 from __future__ import annotations
 
-import contextlib
-import select
 import subprocess
 import time
 from pathlib import Path
@@ -77,12 +75,9 @@ class LoopDaemon:
         answer({"ok": True, "tick": 0})
 
     def serve(self, server: CommandServer) -> None:
-        listener = server._listener
         while not self.stopping:
             if self.pending is None:
-                with contextlib.suppress(InterruptedError):
-                    select.select([listener, *[c.sock for c in server._clients]], [], [],
-                                  _IDLE_POLL_S)
+                server.wait(_IDLE_POLL_S)
                 server.poll(10**9)
                 continue
             self._run(self.pending)
