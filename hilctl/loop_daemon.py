@@ -107,10 +107,11 @@ class LoopDaemon:
 
 
 def run_daemon(socket_path: Path, data_dir: Path, rig: str, coupling: CouplingParams,
-               limits: SafetyLimits, seed: int = 0, faults: str = "", realtime: bool = True
-               ) -> int:
+               limits: SafetyLimits, seed: int = 0, faults: str = "", realtime: bool = True,
+               sample_timeout_ticks: int | None = None) -> int:
     data_dir.mkdir(parents=True, exist_ok=True)
-    with rig_configuration(rig, coupling, seed, faults) as (config, rig_meta):
+    with rig_configuration(rig, coupling, seed, faults, sample_timeout_ticks) as (
+            config, rig_meta):
         runtime = LoopRuntime(open_rig(config), coupling, limits, realtime=realtime)
         runtime.configure()
         daemon = LoopDaemon(runtime, data_dir, rig_meta)

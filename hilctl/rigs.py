@@ -27,14 +27,21 @@ _SIM_SAMPLE_TIMEOUT_TICKS = 100  # 50 ms: above the VM's throttling stalls (15â€
 
 
 @contextlib.contextmanager
-def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults: str = ""
+def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults: str = "",
+                      sample_timeout_ticks: int | None = None
                       ) -> Iterator[tuple[RigConfig, dict]]:
-    """Yield (rig configuration, description for the trial metadata) for ``--rig``."""
+    """Yield (rig configuration, description for the trial metadata) for ``--rig``.
+
+    ``sample_timeout_ticks`` overrides the configuration's sensor-timeout budget.
+    """
     if rig != "sim":
         path = Path(rig)
         if not path.is_file():
             raise UserError(f"--rig {rig!r}: not 'sim' and no such configuration file")
         config = load_rig_config(path)
+        if sample_timeout_ticks is not None:
+            config = rig_config({**config.model_dump(), "timing": {
+                **config.timing.model_dump(), "sample_timeout_ticks": sample_timeout_ticks}})
         yield config, {"kind": "bench", "file": str(path), **config.model_dump(mode="json")}
         return
     with sim_rig_process(coupling, seed, faults) as ready:
@@ -47,7 +54,7 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
             "load_cell": {"offset_counts": plant.loadcell_offset_counts,
                           "n_per_count": plant.loadcell_n_per_count},
             # a pty's tty worker runs at normal priority, with tails of â‰ˆ 5 ms (DESIGN.md)
-            "timing": {"sample_timeout_ticks": _SIM_SAMPLE_TIMEOUT_TICKS},
+            "timing": {"sample_timeout_ticks": sample_timeout_ticks or _SIM_SAMPLE_TIMEOUT_TICKS},
         })
         yield config, {"kind": "sim", "seed": seed, "faults": faults,
                        "series_elastic": coupling.series_elastic.value,

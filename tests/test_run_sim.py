@@ -35,8 +35,10 @@ def _wait_for_ticks(sock, proc, ticks: int) -> dict:
 
 def test_five_second_trial_logs_10000_contiguous_ticks_and_replays_exactly(tmp_path):
     out = tmp_path / "trial.mcap"
+    # this test is about logging and replay: a loaded machine's stalls must not end it early
     result = subprocess.run(_hilctl("run", "--rig", "sim", "--duration-s", "5", "--out", str(out),
-                                    "--overrun-policy", "skip", "--json"),
+                                    "--overrun-policy", "skip", "--sample-timeout-ticks", "4000",
+                                    "--json"),
                             capture_output=True, text=True, timeout=120, check=False)
     assert result.returncode == 0, (result.stdout, result.stderr)
     summary = json.loads(result.stdout)

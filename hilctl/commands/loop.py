@@ -26,4 +26,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # finally-blocks make the rig safe
     return run_daemon(Path(args.socket), Path(args.data_dir), args.rig, coupling_from_args(args),
-                      limits_from_args(args), args.seed, args.faults, not args.no_realtime)
+                      limits_from_args(args), args.seed, args.faults, not args.no_realtime,
+                      args.sample_timeout_ticks)

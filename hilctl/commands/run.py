@@ -54,6 +54,9 @@ def add_rig_arguments(p: argparse.ArgumentParser) -> None:
                    default=OverrunMode.ALLOW.value, help="what a missed deadline does")
     p.add_argument("--allowed-overruns", type=int, default=SafetyLimits().allowed_overruns,
                    help="overruns allowed per window with --overrun-policy allow")
+    p.add_argument("--sample-timeout-ticks", type=int, default=None, metavar="N",
+                   help="ticks without a load-cell sample before a sensor fault "
+                        "(default: the rig configuration's; 100 on the simulated rig)")
     p.add_argument("--no-realtime", action="store_true",
                    help="do not ask for SCHED_FIFO, affinity and mlockall")
 
@@ -75,7 +78,8 @@ def run_realtime_trial(trial: Trial, args: argparse.Namespace, out: Path | None
     ``out=None`` runs the loop alone, unrecorded (the benchmark's baseline condition).
     """
     coupling, limits = coupling_from_args(args), limits_from_args(args)
-    with rig_configuration(args.rig, coupling, args.seed, args.faults) as (config, rig_meta):
+    with rig_configuration(args.rig, coupling, args.seed, args.faults,
+                           args.sample_timeout_ticks) as (config, rig_meta):
         try:
             rig = open_rig(config)
         except DriverError as exc:

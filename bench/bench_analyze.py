@@ -1,0 +1,65 @@
+"""Reading and analysing a 60 s trial (120,000 ticks): target ≤ 2 s (issue 7 item 1).
+
+Writes the trial with ``hilctl simulate --duration-s 60 --out``, then times, in this process,
+``read_trial_log`` alone and ``analyze_file`` (read + metrics + hop table + return map), and the
+``hilctl analyze --json`` command end to end. Prints figures; never fails on time.
+
+    python bench/bench_analyze.py [--repeats 5] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from hilctl.analysis import analyze_file
+from hilctl.trial_log import read_trial_log
+
+
+def best_of(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    cli = [sys.executable, "-m", "hilctl.cli"]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "trial60.mcap"
+        subprocess.run([*cli, "simulate", "--duration-s", "60", "--out", str(path)],
+                       check=True, capture_output=True)
+        res = {
+            "ticks": int(read_trial_log(path).columns["tick"].size),
+            "file_mb": path.stat().st_size / 1e6,
+            "read_s": best_of(lambda: read_trial_log(path), args.repeats),
+            "analyze_s": best_of(lambda: analyze_file(path), args.repeats),
+            "cli_s": best_of(lambda: subprocess.run([*cli, "analyze", str(path), "--json"],
+                                                    check=True, capture_output=True), 2),
+            "machine": f"{platform.machine()}, Python {platform.python_version()}",
+        }
+    if args.json:
+        print(json.dumps(res))
+        return
+    print(f"machine: {res['machine']}; 60 s trial: {res['ticks']} ticks, "
+          f"{res['file_mb']:.1f} MB MCAP; best of {args.repeats}")
+    print(f"  read_trial_log              {res['read_s']:.3f} s")
+    print(f"  read + analyse              {res['analyze_s']:.3f} s   (target ≤ 2 s)")
+    print(f"  `hilctl analyze --json`     {res['cli_s']:.3f} s   (incl. interpreter start and "
+          "imports of every command)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,109 @@
+"""Sweep throughput: the 5 × 5 grid of 15 s trials (issue 7 item 5), against the baseline.
+
+Times ``run_sweep`` (compiled batch engine, metrics and the cell files included) with 1 and 2
+jobs in fresh output directories, the first call's one-off kernel load or compile, the
+``hilctl sweep`` command end to end, and — as the measured baseline — ``simulate()`` on one cell.
+The issue's baseline figure is a pure-Python loop at 22,000 ticks/s per core (5 × 5 × 15 s in
+≈ 35 s on one core); the target is ≥ 10× that. Prints figures; never fails on time.
+
+    python bench/bench_sweep.py [--repeats 3] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+
+from hilctl.sweep import SweepSpec, parse_values, run_sweep
+from hilctl.sweep_engine import COMPILED
+from virtual_env.params import ModelParams, Trial
+from virtual_env.simulation import simulate
+
+BASELINE_TICKS_PER_S = 22_000.0
+GAINS, OFFSETS, DURATION_S = "1:4:5", "0.01:0.2:5", 15.0
+
+
+def _spec() -> SweepSpec:
+    return SweepSpec({"gain": parse_values("--gain", GAINS),
+                      "offset": parse_values("--offset", OFFSETS),
+                      "delay_ms": [20.0], "initial_height_m": [1.2]}, DURATION_S, {})
+
+
+def timed_sweep(jobs: int) -> tuple[float, int]:
+    with tempfile.TemporaryDirectory() as out:
+        start = time.perf_counter()
+        result = run_sweep(_spec(), out, jobs=jobs, progress=False)
+        return time.perf_counter() - start, sum(r["ticks"] for r in result.rows)
+
+
+def first_call_s(cache_dir: str | None) -> float:
+    """A fresh interpreter's first batch call: kernel load from the cache, or compile without."""
+    env = {**os.environ, **({"NUMBA_CACHE_DIR": cache_dir} if cache_dir else {})}
+    code = ("import time; from hilctl.sweep_engine import simulate_batch; "
+            "from virtual_env.params import Trial; t = time.perf_counter(); "
+            "simulate_batch([Trial(duration_s=0.01)]); print(time.perf_counter() - t)")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True)
+    return float(out.stdout)
+
+
+def cli_s(jobs: int) -> float:
+    with tempfile.TemporaryDirectory() as out:
+        start = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "hilctl.cli", "sweep", "--gain", GAINS, "--offset",
+                        OFFSETS, "--duration-s", str(DURATION_S), "--jobs", str(jobs), "--out",
+                        out, "--no-plots", "--json"], check=True, capture_output=True)
+        return time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+
+    timed_sweep(1)  # load the kernel in this process
+    res: dict = {"compiled": COMPILED, "cpus": os.cpu_count(),
+                 "machine": f"{platform.processor() or platform.machine()}, "
+                            f"Python {platform.python_version()}"}
+    for jobs in (1, 2):
+        runs = [timed_sweep(jobs) for _ in range(args.repeats)]
+        wall = min(w for w, _ in runs)
+        ticks = runs[0][1]
+        res[f"jobs{jobs}"] = {"wall_s": wall, "ticks": ticks, "ticks_per_s": ticks / wall,
+                              "x_baseline": ticks / wall / BASELINE_TICKS_PER_S}
+    trial = Trial(params=ModelParams(gain=2.5, offset=0.105), duration_s=DURATION_S)
+    start = time.perf_counter()
+    simulate(trial)
+    res["simulate_ticks_per_s"] = trial.ticks / (time.perf_counter() - start)
+    res["first_call_cached_s"] = first_call_s(None)
+    with tempfile.TemporaryDirectory() as cache:
+        res["first_call_compile_s"] = first_call_s(cache)
+    res["cli_jobs2_s"] = cli_s(2)
+    if args.json:
+        print(json.dumps(res))
+        return
+    print(f"machine: {res['machine']}, {res['cpus']} CPUs, engine "
+          f"{'compiled (numba)' if COMPILED else 'interpreted (no numba)'}")
+    print(f"5 × 5 grid ({GAINS} × {OFFSETS}), {DURATION_S:g} s each, "
+          f"{res['jobs1']['ticks']} ticks simulated (collapsed cells stop early), "
+          f"best of {args.repeats}")
+    for jobs in (1, 2):
+        r = res[f"jobs{jobs}"]
+        print(f"  --jobs {jobs}: {r['wall_s']:6.3f} s  {r['ticks_per_s']:>11,.0f} ticks/s  "
+              f"{r['x_baseline']:6.1f}× the 22,000 ticks/s baseline")
+    print(f"  simulate() on one cell here: {res['simulate_ticks_per_s']:,.0f} ticks/s")
+    print(f"  first call in a new process: {res['first_call_cached_s']:.2f} s (cached kernel), "
+          f"{res['first_call_compile_s']:.2f} s (compiling, empty cache)")
+    print(f"  `hilctl sweep --jobs 2` end to end (interpreter start, imports): "
+          f"{res['cli_jobs2_s']:.2f} s")
+
+
+if __name__ == "__main__":
+    main()

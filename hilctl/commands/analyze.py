@@ -1,0 +1,92 @@
+"""``hilctl analyze``: score a trial log (offline or real-time) as ``hilctl simulate`` does."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from hilctl.analysis import TrialAnalysis, analyze_file
+from hilctl.commands.simulate import _json_safe
+from hilctl.errors import UserError
+from hilctl.trial_log import TrialLog
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "analyze", help="metrics, hop table, return map and timing of a trial log",
+        description="Read a trial's MCAP file and print MODEL.md §9's metrics (the keys of "
+                    "`hilctl simulate --json`), a per-hop table, the return map (apex n+1 "
+                    "against apex n: fixed point and slope, |slope| < 1 is locally stable) "
+                    "and, for real-time logs, a timing summary.")
+    p.add_argument("trial", metavar="TRIAL.mcap")
+    p.add_argument("--json", action="store_true", help="print everything as one JSON object")
+    p.add_argument("--plots", metavar="DIR", help="write the trial's figures (PNG) to DIR")
+    p.set_defaults(run=run)
+
+
+def load(path: str) -> tuple[TrialLog, TrialAnalysis]:
+    """The log and its analysis; unreadable files become one clear error."""
+    if not Path(path).is_file():
+        raise UserError(f"TRIAL {path!r}: no such file")
+    try:
+        return analyze_file(path)
+    except (OSError, ValueError, KeyError) as exc:
+        raise UserError(f"TRIAL {path!r}: cannot be analysed: {exc}") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    start = time.perf_counter()
+    log, a = load(args.trial)
+    wall_s = time.perf_counter() - start
+    written = []
+    if args.plots:
+        # imported here, not at the top: matplotlib would slow every `hilctl` start
+        from hilctl import plots
+        from hilctl.report import trial_figures
+
+        out = Path(args.plots)
+        out.mkdir(parents=True, exist_ok=True)
+        written = [str(plots.save(fig, out / f"{name}.png"))
+                   for name, fig in trial_figures(log, a).items()]
+    if args.json:
+        print(json.dumps(_json_safe({**a.summary(), "wall_s": wall_s, "plots": written})))
+    else:
+        print(human_summary(a, args.trial, wall_s))
+        if written:
+            print(f"wrote {len(written)} figures to {args.plots}")
+    return 0
+
+
+def human_summary(a: TrialAnalysis, path: str, wall_s: float) -> str:
+    m, p, rm = a.metrics, a.params, a.return_map
+    lines = [
+        f"{path}: gain {p.gain:g}, offset {p.offset:g}, delay {p.delay_ms:g} ms, from "
+        f"{a.initial_height_m:g} m; {m['ticks']} ticks, {len(m['apex_heights_m'])} hops"
+        + (" — COLLAPSED" if m["collapsed"] else ""),
+        f"  steady apex     {m['steady_apex_m'] * 1e3:8.1f} mm above landing "
+        f"(spread {m['apex_spread_m'] * 1e3:.1f} mm, cycle {m['cycle'] or 'irregular'})",
+        f"  hop frequency   {m['hop_frequency_hz']:8.3f} Hz; leg stiffness "
+        f"{m['leg_stiffness_n_per_m']:.4f} N/m; max compression {m['max_compression'] * 100:.1f} %",
+        f"  return map      slope {rm['slope']:.3f}, fixed point {rm['fixed_point_m'] * 1e3:.1f} mm"
+        f" over {rm['pairs']} pairs"
+        + ("" if rm["stable"] is None else " — locally " + ("stable" if rm["stable"]
+                                                             else "unstable")),
+        "",
+        "   hop   apex mm  flight s  contact s  peak F N  peak stim",
+    ]
+    lines += [f"  {h['hop']:4d} {h['apex_m'] * 1e3:9.1f} {h['flight_time_s']:9.4f} "
+              f"{h['contact_time_s']:10.4f} {h['peak_force_n']:9.4f} {h['peak_stim']:10.3f}"
+              + ("" if h["complete"] else "  (incomplete)") for h in a.hops]
+    if a.timing:
+        lines.append("")
+        for name in ("lateness_us", "tet_us"):
+            if name in a.timing:
+                t = a.timing[name]
+                lines.append(f"  {name:12s} p50 {t['p50']:.1f}  p99 {t['p99']:.1f}  "
+                             f"p99.9 {t['p999']:.1f}  max {t['max']:.1f}")
+        lines.append(f"  overruns     {a.timing['ticks_over_budget']} ticks over budget, "
+                     f"{a.timing['overrun_events']} overrun events")
+    lines.append(f"  read and analysed in {wall_s:.2f} s")
+    return "\n".join(lines)

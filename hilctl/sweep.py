@@ -1,0 +1,294 @@
+"""Parameter sweeps: a grid of offline trials, run in parallel, resumable, saved as CSV and JSON.
+
+Each cell is one ``hilctl simulate`` trial; the batch engine (:mod:`hilctl.sweep_engine`) makes
+its metrics equal to ``simulate``'s, so a sweep is a faster way to run many simulations, not a
+different model. Cells go to a local process pool, or to a Dask cluster when a scheduler is given.
+A finished cell is written to ``DIR/cells/`` at once, so an interrupted sweep resumes where it
+stopped.
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import math
+import multiprocessing
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+from pydantic import ValidationError
+from tqdm import tqdm
+
+from hilctl import plots
+from hilctl.commands.simulate import _json_safe
+from hilctl.errors import UserError
+from hilctl.sweep_engine import batch_metrics, simulate_batch
+from virtual_env.params import ModelParams, Trial, describe_validation_error
+
+#: The swept axes, in grid order (the last one varies fastest), as the CLI flags name them.
+AXES = ("gain", "offset", "delay_ms", "initial_height_m")
+_MANIFEST = "sweep.json"
+_CELLS_DIR = "cells"
+_CHUNKS_PER_JOB = 4
+
+
+def parse_values(flag: str, text: str) -> list[float]:
+    """``a,b,c`` or ``start:stop:count`` (evenly spaced, both ends included) as a list of floats."""
+    text = text.strip()
+    if ":" in text:
+        parts = text.split(":")
+        if len(parts) != 3:
+            raise UserError(f"{flag} {text!r}: expected start:stop:count, e.g. 1:4:4")
+        start, stop = (_number(flag, text, p) for p in parts[:2])
+        try:
+            count = int(parts[2])
+        except ValueError:
+            count = 0
+        if count < 1 or str(count) != parts[2].strip():
+            raise UserError(f"{flag} {text!r}: count {parts[2]!r} must be a whole number ≥ 1")
+        if count == 1 and start != stop:
+            raise UserError(f"{flag} {text!r}: a count of 1 needs start = stop")
+        values = [float(f"{v:.12g}") for v in np.linspace(start, stop, count)]
+    else:
+        values = [_number(flag, text, p) for p in text.split(",")]
+    repeated = sorted({v for v in values if values.count(v) > 1})
+    if repeated:
+        raise UserError(f"{flag} {text!r}: repeated value(s) {', '.join(map(repr, repeated))}")
+    return values
+
+
+def _number(flag: str, text: str, item: str) -> float:
+    try:
+        value = float(item)
+    except ValueError:
+        raise UserError(f"{flag} {text!r}: {item.strip()!r} is not a number") from None
+    if not math.isfinite(value):
+        raise UserError(f"{flag} {text!r}: {item.strip()!r} is not a finite number")
+    return value
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One grid point; its key names its result file, so a resumed sweep recognises it."""
+
+    gain: float
+    offset: float
+    delay_ms: float
+    initial_height_m: float
+
+    @property
+    def key(self) -> str:
+        return "_".join(f"{name}={getattr(self, name)!r}" for name in AXES)
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """The grid and what every cell shares: duration and model overrides."""
+
+    axes: dict[str, list[float]]
+    duration_s: float
+    overrides: dict[str, object]
+
+    def cells(self) -> list[Cell]:
+        return [Cell(*values) for values in itertools.product(*(self.axes[a] for a in AXES))]
+
+    def trial(self, cell: Cell) -> Trial:
+        """The cell's trial, validated; a bad value is reported with the cell it belongs to."""
+        try:
+            params = ModelParams.model_validate(
+                {**self.overrides, "gain": cell.gain, "offset": cell.offset,
+                 "delay_ms": cell.delay_ms})
+            return Trial(params=params, initial_height_m=cell.initial_height_m,
+                         duration_s=self.duration_s)
+        except ValidationError as exc:
+            where = ", ".join(f"{a} {getattr(cell, a)!r}" for a in AXES)
+            raise UserError(f"cell ({where}): {describe_validation_error(exc)}") from None
+
+    def manifest(self) -> dict:
+        return {"duration_s": self.duration_s, "overrides": self.overrides}
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    rows: list[dict]  # one per cell in grid order: the cell's axes, then its metrics
+    skipped: int
+    wall_s: float
+
+
+def run_sweep(spec: SweepSpec, out_dir: str | Path, jobs: int = 1,
+              scheduler: str | None = None, progress: bool | None = None) -> SweepResult:
+    """Run every cell not already in ``out_dir`` and write cells.csv and cells.json there."""
+    start = time.perf_counter()
+    out = Path(out_dir)
+    cells = spec.cells()
+    trials = {c: spec.trial(c) for c in cells}  # validate the whole grid before running any
+    cell_dir = _prepare(out, spec)
+    todo = [c for c in cells if not (cell_dir / f"{c.key}.json").exists()]
+    runner = _dask_runner(scheduler) if scheduler else _pool_runner(jobs)
+    chunks = _chunks(todo, max(1, jobs) * _CHUNKS_PER_JOB)
+    disable = None if progress is None else not progress  # None: a bar only on a terminal
+    with tqdm(total=len(todo), unit="cell", file=sys.stderr, disable=disable) as bar:
+        for chunk, metrics in runner([[trials[c] for c in ch] for ch in chunks], chunks):
+            for cell, m in zip(chunk, metrics, strict=True):
+                _write_json(cell_dir / f"{cell.key}.json", {**asdict(cell), **_json_safe(m)})
+            bar.update(len(chunk))
+    rows = [json.loads((cell_dir / f"{c.key}.json").read_text()) for c in cells]
+    _write_tables(out, rows)
+    return SweepResult(rows, len(cells) - len(todo), time.perf_counter() - start)
+
+
+def _prepare(out: Path, spec: SweepSpec) -> Path:
+    """Create ``out``, or check that the sweep already in it was run with the same settings."""
+    manifest = out / _MANIFEST
+    if manifest.exists():
+        before = json.loads(manifest.read_text())
+        if before != spec.manifest():
+            raise UserError(
+                f"--out {out}: holds a sweep with {json.dumps(before)}, not "
+                f"{json.dumps(spec.manifest())}; use another directory to keep both")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        _write_json(manifest, spec.manifest())
+    (out / _CELLS_DIR).mkdir(exist_ok=True)
+    return out / _CELLS_DIR
+
+
+def _chunks(cells: list[Cell], n: int) -> list[list[Cell]]:
+    size = max(1, math.ceil(len(cells) / n))
+    return [cells[i:i + size] for i in range(0, len(cells), size)]
+
+
+Runner = Callable[[list[list[Trial]], list[list[Cell]]], Iterator[tuple[list[Cell], list[dict]]]]
+
+
+def _pool_runner(jobs: int) -> Runner:
+    """In this process for one job; else a process pool, forked so workers inherit the kernel."""
+    if jobs < 1:
+        raise UserError(f"--jobs {jobs}: must be a whole number ≥ 1")
+
+    def run(work: list[list[Trial]], chunks: list[list[Cell]]):
+        if jobs == 1 or len(work) <= 1:
+            for trials, chunk in zip(work, chunks, strict=True):
+                yield chunk, batch_metrics(trials)
+            return
+        simulate_batch([Trial(duration_s=0.001)])  # load the compiled kernel once, before fork
+        methods = multiprocessing.get_all_start_methods()
+        ctx = multiprocessing.get_context("fork" if "fork" in methods else None)
+        with ProcessPoolExecutor(max_workers=min(jobs, len(work)), mp_context=ctx) as pool:
+            yield from _as_completed({pool.submit(batch_metrics, t): c
+                                      for t, c in zip(work, chunks, strict=True)})
+
+    return run
+
+
+def _as_completed(pending: dict) -> Iterator[tuple[list[Cell], list[dict]]]:
+    while pending:
+        done, _ = wait(pending, return_when=FIRST_COMPLETED)
+        for future in done:
+            yield pending.pop(future), future.result()
+
+
+def _dask_runner(address: str) -> Runner:
+    """Chunks as Dask tasks; the workers need hilctl installed (and numba for speed)."""
+    try:
+        from dask.distributed import Client, as_completed
+    except ImportError:
+        raise UserError(f"--scheduler {address}: needs Dask; install the extra with "
+                        "`pip install 'hilctl[dask]'`") from None
+
+    def run(work: list[list[Trial]], chunks: list[list[Cell]]):
+        try:
+            client = Client(address, timeout="10s")
+        except (OSError, TimeoutError) as exc:
+            raise UserError(f"--scheduler {address}: cannot connect ({exc})") from None
+        with client:
+            futures = client.map(batch_metrics, work, pure=False)
+            index = {f.key: c for f, c in zip(futures, chunks, strict=True)}
+            for future in as_completed(futures):
+                yield index[future.key], future.result()
+
+    return run
+
+
+def _write_json(path: Path, value: object) -> None:
+    """Write-then-rename, so a killed sweep never leaves a half-written cell behind."""
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(value, indent=1))
+    os.replace(tmp, path)
+
+
+def _write_tables(out: Path, rows: Sequence[dict]) -> None:
+    _write_json(out / "cells.json", list(rows))
+    flat = [flatten(r) for r in rows]
+    with (out / "cells.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(flat[0]) if flat else list(AXES))
+        writer.writeheader()
+        writer.writerows(flat)
+
+
+def flatten(row: dict) -> dict:
+    """A CSV row: ``work_loop`` fields as ``work_loop.NAME``, the apex list as JSON text."""
+    flat: dict = {}
+    for name, value in row.items():
+        if isinstance(value, dict):
+            flat.update({f"{name}.{k}": v for k, v in value.items()})
+        elif isinstance(value, list):
+            flat[name] = json.dumps(value)
+        else:
+            flat[name] = value
+    return flat
+
+
+def grid_table(rows: Iterable[dict], x: str, y: str, value: str, **fixed: float
+               ) -> tuple[list[float], list[float], np.ndarray]:
+    """``value`` on the x × y grid at the given fixed axes (NaN where missing or undefined)."""
+    chosen = [r for r in rows if all(r[k] == v for k, v in fixed.items())]
+    xs = sorted({r[x] for r in chosen})
+    ys = sorted({r[y] for r in chosen})
+    z = np.full((len(ys), len(xs)), np.nan)
+    for r in chosen:
+        v = r[value]
+        z[ys.index(r[y]), xs.index(r[x])] = np.nan if v is None else v
+    return xs, ys, z
+
+
+def sweep_figures(rows: Sequence[dict], spec: SweepSpec) -> Iterator[tuple[str, Figure]]:
+    """(file name, figure): apex contours over gain × offset (Figs 4-4/4-5/D-4) for every delay
+    and initial height, delay curves (D-1–D-3) when several delays were swept, and convergence
+    from the initial heights (Fig 4-9) when several were."""
+    gains, offsets = spec.axes["gain"], spec.axes["offset"]
+    delays, heights = spec.axes["delay_ms"], spec.axes["initial_height_m"]
+    if len(gains) > 1 and len(offsets) > 1:
+        for d, h in itertools.product(delays, heights):
+            xs, ys, z = grid_table(rows, "gain", "offset", "steady_apex_m",
+                                   delay_ms=d, initial_height_m=h)
+            yield (f"apex_contour_delay{d:g}ms_h{h:g}m.png",
+                   plots.apex_contour_figure(xs, ys, z, f"Steady apex, delay {d:g} ms, "
+                                             f"from {h:g} m"))
+    if len(delays) > 1:
+        for o, h in itertools.product(offsets, heights):
+            curves = {f"G_n {g:g}": [_pick(rows, g, o, d, h)["steady_apex_m"] for d in delays]
+                      for g in gains}
+            yield (f"delay_curves_offset{o:g}_h{h:g}m.png",
+                   plots.delay_curves_figure(delays, curves,
+                                             f"Steady apex against delay, offset {o:g}"))
+    if len(heights) > 1:
+        y_land = spec.trial(spec.cells()[0]).params.landing_height_m
+        for g, o, d in itertools.product(gains, offsets, delays):
+            runs = [(f"from {h:g} m", [h - y_land, *_pick(rows, g, o, d, h)["apex_heights_m"]])
+                    for h in heights]
+            yield (f"convergence_gain{g:g}_offset{o:g}_delay{d:g}ms.png",
+                   plots.convergence_figure(runs))
+
+
+def _pick(rows: Sequence[dict], g: float, o: float, d: float, h: float) -> dict:
+    want = {"gain": g, "offset": o, "delay_ms": d, "initial_height_m": h}
+    return next(r for r in rows if all(r[k] == v for k, v in want.items()))

@@ -1,0 +1,308 @@
+"""A compiled batch engine for sweeps: many offline trials, each bit-identical to ``simulate``.
+
+The tick of :func:`virtual_env.simulation.simulate` (controller, ode5 leg, backward-Euler muscle
+with Illinois regula falsi) is transcribed here as one flat loop over plain floats, so that numba
+can compile it (the ``fast`` extra). Every float operation is the one the model performs, in the
+same order, and numba's ``math.exp``/``math.asin``/``math.sqrt`` are the C library's, exactly as
+CPython's, so a cell's record is bit for bit the record ``simulate`` writes (tested).
+
+Why not numpy vectorised across cells: numpy's SIMD ``exp`` and ``arcsin`` differ from libm in
+the last bit for 4.6 % and 8.4 % of arguments on this machine (measured on 10⁶ samples), which
+would break bit-equality and, on irregular cells, the 1e-9 equality of the metrics; and a tick
+needs ~300 small-array operations once the Illinois iteration is counted, at ~0.8 µs each here,
+so ~250 µs per tick whatever the number of cells (an estimate): a few times the baseline, not 10×.
+
+Without numba the same function runs interpreted: correct, at about the speed of ``simulate``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from virtual_env.controller import HopperController, Phase
+from virtual_env.metrics import trial_metrics
+from virtual_env.muscle import _ECC_SLOPE, _MAX_ITER, HillMuscle
+from virtual_env.ode5 import DormandPrince5
+from virtual_env.params import FlightMuscle, Trial
+
+try:
+    import numba
+except ImportError:  # the ``fast`` extra is optional: run the same kernel interpreted
+    numba = None
+
+#: True when the kernel is compiled (numba installed).
+COMPILED = numba is not None
+
+_A = DormandPrince5.A
+_A21 = _A[1][0]
+_A31, _A32 = _A[2]
+_A41, _A42, _A43 = _A[3]
+_A51, _A52, _A53, _A54 = _A[4]
+_A61, _A62, _A63, _A64, _A65 = _A[5]
+_B1, _B2, _B3, _B4, _B5, _B6 = DormandPrince5.B
+
+_FLIGHT = int(Phase.FLIGHT)
+_STANCE = int(Phase.STANCE)
+_EXT_FLIGHT = int(Phase.EXT_FLIGHT)
+_COLLAPSED = int(Phase.COLLAPSED)
+_RELAX, _RESET, _FREEZE = 0, 1, 2
+_FLIGHT_MODES = {FlightMuscle.RELAX: _RELAX, FlightMuscle.RESET: _RESET,
+                 FlightMuscle.FREEZE: _FREEZE}
+
+#: Float constants of one cell, in the kernel's order; each is taken from the model's own objects.
+_CONSTS = (
+    "dt", "y_land", "collapse", "gain_per_n", "offset", "r", "half_inv_ls", "l_at_theta0",
+    "r_over_m_ls", "g", "l_slack", "k_se", "l_opt", "inv_w", "fl_c", "n", "k", "v_max", "a_min",
+    "f_max", "tau_decay", "tol", "y0", "l_mtc0",
+)
+#: Integer settings of one cell: ticks to run, delay-line length, extended-flight ticks, mode.
+_INTS = ("ticks", "delay_ticks", "ext_ticks", "flight_mode")
+
+
+def _se_force(l_se, l_slack, k_se):
+    eps = (l_se - l_slack) / l_slack
+    return k_se * eps * eps if eps > 0.0 else 0.0
+
+
+def _residual(v, l_ce, l_mtc_next, a_eff, c):
+    dt, l_slack, k_se, l_opt, inv_w, fl_c, n, k, v_max = (
+        c[0], c[10], c[11], c[12], c[13], c[14], c[15], c[16], c[17])
+    l_ce_next = l_ce + dt * v
+    x = abs(l_ce_next - l_opt) * inv_w
+    f_l = math.exp(fl_c * x * x * x)
+    if v < 0.0:
+        f_v = (v_max + v) / (v_max - k * v)
+    else:
+        f_v = n + (n - 1.0) * (v - v_max) / (_ECC_SLOPE * k * v + v_max)
+    return _se_force(l_mtc_next - l_ce_next, l_slack, k_se) - (a_eff * f_l * f_v)
+
+
+def _contract(l_ce, a_next, l_mtc_next, c):
+    """HillMuscle.contract with its Illinois iteration, operation for operation."""
+    dt, l_slack, v_max, a_min, f_max, tol = c[0], c[10], c[17], c[18], c[19], c[21]
+    lo = -v_max
+    hi = (l_mtc_next - l_ce - l_slack) / dt
+    if hi <= lo:
+        return l_ce + dt * lo
+    a_eff = (a_min if a_min > a_next else a_next) * f_max
+    g_lo = _residual(lo, l_ce, l_mtc_next, a_eff, c)
+    g_hi = _residual(hi, l_ce, l_mtc_next, a_eff, c)
+    if g_lo <= tol:
+        return l_ce + dt * lo
+    if -g_hi <= tol:
+        return l_ce + dt * hi
+    side = 0
+    v = lo
+    for _ in range(_MAX_ITER):
+        v = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
+        g = _residual(v, l_ce, l_mtc_next, a_eff, c)
+        if abs(g) <= tol or not (lo < v and v < hi):
+            break
+        if g > 0.0:
+            lo, g_lo = v, g
+            if side == 1:
+                g_hi *= 0.5
+            side = 1
+        else:
+            hi, g_hi = v, g
+            if side == -1:
+                g_lo *= 0.5
+            side = -1
+    return l_ce + dt * v
+
+
+def _leg_step(y, v, force, stance, c):
+    """Leg.step: one ode5 step, stance with the force held, or ballistic flight."""
+    h, s, r_over_m_ls, g = c[0], c[6], c[8], c[9]
+    if not stance:
+        acc = -g
+        k3y = v + h * (_A31 * acc + _A32 * acc)
+        k4y = v + h * (_A41 * acc + _A42 * acc + _A43 * acc)
+        k5y = v + h * (_A51 * acc + _A52 * acc + _A53 * acc + _A54 * acc)
+        k6y = v + h * (_A61 * acc + _A62 * acc + _A63 * acc + _A64 * acc + _A65 * acc)
+        return (y + h * (_B1 * v + _B3 * k3y + _B4 * k4y + _B5 * k5y + _B6 * k6y),
+                v + h * (_B1 * acc + _B3 * acc + _B4 * acc + _B5 * acc + _B6 * acc))
+    cf = r_over_m_ls * force
+    k1y = v
+    q = y * s
+    k1v = cf / math.sqrt(1.0 - q * q) - g
+    y2 = y + h * (_A21 * k1y)
+    k2y = v + h * (_A21 * k1v)
+    q = y2 * s
+    k2v = cf / math.sqrt(1.0 - q * q) - g
+    y3 = y + h * (_A31 * k1y + _A32 * k2y)
+    k3y = v + h * (_A31 * k1v + _A32 * k2v)
+    q = y3 * s
+    k3v = cf / math.sqrt(1.0 - q * q) - g
+    y4 = y + h * (_A41 * k1y + _A42 * k2y + _A43 * k3y)
+    k4y = v + h * (_A41 * k1v + _A42 * k2v + _A43 * k3v)
+    q = y4 * s
+    k4v = cf / math.sqrt(1.0 - q * q) - g
+    y5 = y + h * (_A51 * k1y + _A52 * k2y + _A53 * k3y + _A54 * k4y)
+    k5y = v + h * (_A51 * k1v + _A52 * k2v + _A53 * k3v + _A54 * k4v)
+    q = y5 * s
+    k5v = cf / math.sqrt(1.0 - q * q) - g
+    y6 = y + h * (_A61 * k1y + _A62 * k2y + _A63 * k3y + _A64 * k4y + _A65 * k5y)
+    k6y = v + h * (_A61 * k1v + _A62 * k2v + _A63 * k3v + _A64 * k4v + _A65 * k5v)
+    q = y6 * s
+    k6v = cf / math.sqrt(1.0 - q * q) - g
+    return (y + h * (_B1 * k1y + _B3 * k3y + _B4 * k4y + _B5 * k5y + _B6 * k6y),
+            v + h * (_B1 * k1v + _B3 * k3v + _B4 * k4v + _B5 * k5v + _B6 * k6v))
+
+
+def _mtc_length(y, c):
+    return c[7] - c[5] * 2.0 * math.asin(y * c[6])
+
+
+def _run_cell(c, ints, buf, phase_out, y_out, ydot_out, force_out, mtime_out):
+    """One trial of ``simulate``'s loop, recording the columns the metrics need; returns ticks."""
+    dt, y_land, collapse, gain_per_n, offset = c[0], c[1], c[2], c[3], c[4]
+    l_slack, k_se, tau_decay = c[10], c[11], c[20]
+    ticks, n_buf, ext_ticks, mode = ints[0], ints[1], ints[2], ints[3]
+    phase = _FLIGHT
+    y, ydot = c[22], 0.0
+    saved_ydot = 0.0
+    ext_left = 0
+    model_time = 0.0
+    l_frozen = c[23]
+    l_mtc = l_frozen  # the plant's MTC length
+    l_ce = l_mtc - l_slack
+    act = 0.0
+    for tick in range(ticks):
+        force = _se_force(l_mtc - l_ce, l_slack, k_se)
+        mtime_out[tick] = model_time
+        # MODEL.md §5: phase switches, in order, on the state at the start of the tick
+        event_contact = False
+        if phase == _FLIGHT and y <= y_land and ydot < 0.0:
+            event_contact = True
+            if ext_ticks > 0:
+                phase = _EXT_FLIGHT
+                ext_left = ext_ticks
+                saved_ydot = ydot
+                ydot = 0.0
+            else:
+                phase = _STANCE
+        if phase == _EXT_FLIGHT and ext_left == 0:
+            event_contact = False
+            phase = _STANCE
+            ydot = saved_ydot
+        if phase == _STANCE and y >= y_land and ydot > 0.0:
+            event_contact = True
+            phase = _FLIGHT
+            l_frozen = _mtc_length(y, c)
+        if not (y >= collapse and abs(ydot) < math.inf):
+            phase = _COLLAPSED
+        phase_out[tick] = phase
+        y_out[tick] = y
+        ydot_out[tick] = ydot
+        force_out[tick] = force
+        if phase == _COLLAPSED:
+            return tick + 1
+        stance = phase == _STANCE
+        # delay line (read, then write) and reflex
+        if n_buf > 0:
+            j = tick % n_buf
+            f_del = buf[j]
+            buf[j] = force
+        else:
+            f_del = force
+        stim = 0.0
+        if stance:
+            stim = offset + gain_per_n * f_del
+            stim = 0.0 if stim < 0.0 else 1.0 if stim > 1.0 else stim
+        if stance or phase == _FLIGHT:
+            y, ydot = _leg_step(y, ydot, force, stance, c)
+        l_cmd = _mtc_length(y, c) if stance else l_frozen
+        if phase == _EXT_FLIGHT:
+            ext_left -= 1
+        else:
+            model_time += dt
+        # the software muscle (SoftwareMuscle.write, or frozen / reset per flight_muscle)
+        if mode == _FREEZE and not stance:
+            l_mtc = l_cmd
+        else:
+            a_next = stim + (act - stim) * tau_decay
+            l_ce = _contract(l_ce, a_next, l_cmd, c)
+            act = a_next
+            l_mtc = l_cmd
+        if mode == _RESET and event_contact:
+            l_ce = l_mtc - l_slack
+            act = 0.0
+    return ticks
+
+
+def _run_cells(consts, ints, bufs, phase, y, ydot, force, mtime, n_ticks):
+    """Every cell in turn; interpreted, plain lists avoid numpy-scalar arithmetic (5× faster)."""
+    for i in range(consts.shape[0]):
+        c, k = (consts[i], ints[i]) if COMPILED else (consts[i].tolist(), ints[i].tolist())
+        n_ticks[i] = _run_cell(c, k, bufs[i], phase[i], y[i], ydot[i], force[i], mtime[i])
+
+
+if numba is not None:
+    _jit = numba.njit(cache=True, nogil=True)
+    _se_force = _jit(_se_force)
+    _residual = _jit(_residual)
+    _contract = _jit(_contract)
+    _leg_step = _jit(_leg_step)
+    _mtc_length = _jit(_mtc_length)
+    _run_cell = _jit(_run_cell)
+    _run_cells = _jit(_run_cells)
+
+
+@dataclass(frozen=True)
+class CellRecord:
+    """The columns of one simulated trial that :func:`trial_metrics` reads."""
+
+    columns: dict[str, np.ndarray]
+    collapsed: bool
+
+
+def cell_constants(trial: Trial) -> tuple[list[float], list[int]]:
+    """A trial's kernel constants, read from the model's own objects so nothing is re-derived."""
+    p = trial.params
+    ctl = HopperController(p)
+    leg, mus = ctl.leg, HillMuscle(p)
+    values = {
+        "dt": p.dt_s, "y_land": ctl.y_land_m, "collapse": ctl.collapse_height_m,
+        "gain_per_n": ctl.gain_per_n, "offset": ctl.offset, "r": leg.r,
+        "half_inv_ls": leg.half_inv_ls, "l_at_theta0": leg.l_at_theta0,
+        "r_over_m_ls": leg.r_over_m_ls, "g": leg.g, "l_slack": mus.l_slack_m, "k_se": mus.k_se,
+        "l_opt": mus.l_opt_m, "inv_w": mus.inv_width_l_opt, "fl_c": mus.fl_c, "n": mus.n,
+        "k": mus.k, "v_max": mus.v_max, "a_min": mus.a_min, "f_max": mus.f_max_n,
+        "tau_decay": mus.tau_decay, "tol": mus.root_tol_n, "y0": trial.initial_height_m,
+        "l_mtc0": leg.mtc_length(ctl.y_land_m),
+    }
+    ints = {"ticks": trial.ticks, "delay_ticks": ctl.delay_ticks, "ext_ticks": ctl.ext_ticks,
+            "flight_mode": _FLIGHT_MODES[p.flight_muscle]}
+    return [values[k] for k in _CONSTS], [ints[k] for k in _INTS]
+
+
+def simulate_batch(trials: Sequence[Trial]) -> list[CellRecord]:
+    """Run every trial with the default scheme; each record equals ``simulate``'s columns."""
+    n = len(trials)
+    packed = [cell_constants(t) for t in trials]
+    consts = np.array([c for c, _ in packed], dtype=np.float64).reshape(n, len(_CONSTS))
+    ints = np.array([i for _, i in packed], dtype=np.int64).reshape(n, len(_INTS))
+    max_ticks = int(ints[:, 0].max()) if n else 0
+    bufs = np.zeros((n, max(1, int(ints[:, 1].max()) if n else 1)))
+    phase = np.zeros((n, max_ticks), dtype=np.int8)
+    y, ydot, force, mtime = (np.zeros((n, max_ticks)) for _ in range(4))
+    n_ticks = np.zeros(n, dtype=np.int64)
+    _run_cells(consts, ints, bufs, phase, y, ydot, force, mtime, n_ticks)
+    records = []
+    for i in range(n):
+        m = int(n_ticks[i])
+        cols = {"phase": phase[i, :m], "y_m": y[i, :m], "ydot_m_per_s": ydot[i, :m],
+                "force_n": force[i, :m], "model_time_s": mtime[i, :m]}
+        records.append(CellRecord(cols, bool(m and phase[i, m - 1] == _COLLAPSED)))
+    return records
+
+
+def batch_metrics(trials: Sequence[Trial]) -> list[dict]:
+    """``trial_metrics`` of every trial, as ``run_offline`` computes them (no ``wall_s``)."""
+    return [trial_metrics(r.columns, t.params, r.collapsed)
+            for r, t in zip(simulate_batch(trials), trials, strict=True)]
