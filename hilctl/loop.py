@@ -254,6 +254,10 @@ class LoopRuntime:
                 self._ticks(hs, trial.ticks, recorder, summary, times, on_tick_boundary)
         finally:
             self._make_safe()
+        return self._finish(summary, times, recorder)
+
+    def _finish(self, summary: TrialSummary, times: TickTimes, recorder: Recorder | None
+                ) -> TrialSummary:
         times.n = summary.ticks
         summary.timing = times.summary()
         if summary.status == "running":
@@ -261,10 +265,67 @@ class LoopRuntime:
         self.rig.deactivate()  # outputs safe; a fault stays latched until recover()
         if self.state == LoopState.ACTIVE:
             self.state = LoopState.INACTIVE
+        self._stop_requested = False
         if recorder is not None:  # a slot holds little: the full summary goes to metadata later
             recorder.push_end({"tick": summary.ticks, "status": summary.status,
                                "overruns": summary.overruns, "faults": len(summary.faults)})
         return summary
+
+    def run_isometric(self, trial: Trial, pulse_ticks: frozenset[int], recorder: Recorder | None
+                      ) -> TrialSummary:
+        """An isometric contraction: the VCM held at the landing length, pulses on given ticks.
+
+        The calibration steps of a protocol (twitch, tetanus, force–frequency) run here, through
+        the same deadlines, safety checks and recorder as a hopping trial.
+        """
+        if self.state != LoopState.INACTIVE:
+            raise ParamError(f"start_trial: the loop is {self.state}; it must be inactive")
+        self._hil = HilController(trial.params, self.coupling)
+        monitor = self._monitor = SafetyMonitor(self.limits, self.dt_s)
+        hs = self._hil.initial_state(trial)
+        c = hs.controller
+        setpoint = (self._first_length(hs) - self._hil.zero_m) * 1e6
+        summary, times = TrialSummary(), TickTimes(trial.ticks)
+        try:
+            self.rig.activate()
+            self.state = LoopState.ACTIVE
+            self._approach(setpoint)
+            with collector_paused(self.guarantees):
+                t0 = deadline = monotonic_ns() + self.period_ns
+                for k in range(trial.ticks):
+                    wake = self.waiter.wait_until(deadline)
+                    sample = self.rig.read()
+                    reason = FaultReason.ESTOP if self._estop_requested else (
+                        monitor.check_sample(sample.force_n, sample.faults))
+                    pulse = not reason and k in pulse_ticks
+                    self.rig.write(setpoint, True, pulse)
+                    late_us = (wake - deadline) * 1e-3
+                    tet_us = (monotonic_ns() - wake) * 1e-3
+                    times.lateness_us[k], times.tet_us[k] = late_us, tet_us
+                    if recorder is not None:
+                        recorder.push_tick((
+                            k, k * self.dt_s, int(c.phase), c.y_m, 0.0, sample.force_n,
+                            c.l_mtc_frozen_m, 0.0, 0.0, 0.0, 0.0, (wake - t0) * 1e-9, late_us,
+                            tet_us, sample.raw_counts, sample.position_um,
+                            self._hil.zero_m + setpoint * 1e-6, int(pulse),
+                            int(sample.faults) | int(reason)))
+                    summary.ticks = self.tick = k + 1
+                    if reason:
+                        self._enter_fault(reason, k, sample, recorder, summary)
+                        break
+                    if self._stop_requested:
+                        summary.status = "aborted"
+                        break
+                    deadline += self.period_ns
+                    now = monotonic_ns()
+                    if now >= deadline:
+                        deadline += ((now - deadline) // self.period_ns + 1) * self.period_ns
+                        summary.overruns += 1
+                    elif self.idle_hook is not None:
+                        self.idle_hook(deadline - now)
+        finally:
+            self._make_safe()
+        return self._finish(summary, times, recorder)
 
     def trial_metadata(self, trial: Trial, rig_config: dict | None, mode: str) -> dict:
         from hilctl.offline import trial_metadata

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable
 from pathlib import Path
 
 import yaml
@@ -39,8 +38,22 @@ def _offline(args: argparse.Namespace) -> TrialExecutor:
     return OfflineExecutor(seed=args.seed)
 
 
-#: ``--rig`` names and how to build their executor; the real-time rigs register here.
-RIGS: dict[str, Callable[[argparse.Namespace], TrialExecutor]] = {"offline": _offline}
+def _realtime(args: argparse.Namespace) -> TrialExecutor:
+    from hilctl.protocol_rig import RealtimeExecutor
+    from hilctl.safety import SafetyLimits
+    from virtual_env.hil import CouplingParams
+
+    return RealtimeExecutor(args.rig, CouplingParams(), SafetyLimits(overrun_mode="skip"),
+                            args.seed)
+
+
+def _executor(args: argparse.Namespace) -> TrialExecutor:
+    """``offline`` (the pure model), ``sim`` (hilctl rig-sim) or a bench's CONFIG.toml."""
+    if args.rig == "offline":
+        return _offline(args)
+    if args.rig == "sim" or Path(args.rig).is_file():
+        return _realtime(args)
+    raise UserError(f"--rig {args.rig}: unknown rig; choose offline, sim or a CONFIG.toml file")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -63,7 +76,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     run = sub.add_parser("run", help="run a protocol, one MCAP per trial, resumable")
     run.add_argument("file", metavar="FILE")
     run.add_argument("--rig", default="offline", metavar="RIG",
-                     help=f"where to run: {', '.join(RIGS)} (default %(default)s)")
+                     help="offline (the pure model), sim (hilctl rig-sim) or a bench CONFIG.toml "
+                          "(default %(default)s)")
     run.add_argument("--time-scale", type=float, default=1.0, metavar="K",
                      help="divide rests by K (simulated rigs only; default %(default)s)")
     run.add_argument("--resume", metavar="RUN_ID", help="continue a run; completed steps skip")
@@ -114,11 +128,10 @@ def run_plan(args: argparse.Namespace) -> int:
 
 
 def run_run(args: argparse.Namespace) -> int:
-    if args.rig not in RIGS:
-        raise UserError(f"--rig {args.rig}: unknown rig; available: {', '.join(RIGS)}")
     schedule = plan_protocol(resolve(args.file), load_limits(args.limits))
+    inner = _executor(args)
     registry = Registry(args.data_dir / "registry.sqlite")
-    executor = RegisteredExecutor(RIGS[args.rig](args), registry)
+    executor = RegisteredExecutor(inner, registry)
     try:
         with _ProgressBar(schedule) as bar:
             runner = ProtocolRunner(schedule, executor, args.data_dir / "protocol_runs",
@@ -134,6 +147,9 @@ def run_run(args: argparse.Namespace) -> int:
                    "aborted" if result.status == "aborted" else "done", result.reason or None)
     finally:
         registry.close()
+        close = getattr(inner, "close", None)
+        if close is not None:  # a real-time rig: stop rig-sim, release the loop
+            close()
     print(f"run {result.run_id}: {result.status}; {len(result.ran)} steps run, "
           f"{len(result.skipped)} skipped; {result.run_dir}")
     if result.status == "aborted":

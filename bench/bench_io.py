@@ -1,0 +1,145 @@
+"""Benchmark: codec µs per frame, and one tick's driver I/O over slcan on a pty and in-process.
+
+One tick's I/O is what the loop spends in the drivers: ``RigIO.read()`` (drain the status and
+load-cell frames, poll the stimulator) plus ``RigIO.write()`` (setpoint out, one stimulator
+trigger). Over the pty it runs against ``hilctl rig-sim`` in its own process, paced at 2 kHz with
+absolute deadlines; the trigger is sent every tick (worst case for the serial link; the simulated
+muscle is over-driven, which does not matter here). Prints figures; never pass/fail.
+
+    .venv/bin/python bench/bench_io.py [--seconds 5] [--stock] [--fifo]
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import time
+import timeit
+
+import cantools
+
+from drivers.can.codec import DEFAULT_DBC, default_codecs
+from drivers.config import rig_config
+from drivers.rig import RigIO, open_rig
+from drivers.sim.inprocess import InProcessRig
+
+PERIOD_NS = 500_000
+
+
+def bench_codecs() -> None:
+    db = cantools.database.load_file(str(DEFAULT_DBC))
+    print("codec µs per frame (compiled struct | cantools):")
+    for name, codec in default_codecs().items():
+        values = tuple(1 for _ in codec.signal_names)
+        data = codec.encode(*values)
+        as_dict = dict(zip(codec.signal_names, values, strict=True))
+        n = 200_000
+        enc = min(timeit.repeat(lambda c=codec, v=values: c.encode(*v), number=n, repeat=5)) / n
+        dec = min(timeit.repeat(lambda c=codec, d=data: c.decode(d), number=n, repeat=5)) / n
+        msg = db.get_message_by_name(name)
+        m = 5_000
+        ref_enc = min(timeit.repeat(lambda msg=msg, v=as_dict: msg.encode(v), number=m,
+                                    repeat=3)) / m
+        ref_dec = min(timeit.repeat(lambda msg=msg, d=data: msg.decode(d), number=m,
+                                    repeat=3)) / m
+        print(f"  {name:16s} encode {enc * 1e6:5.2f} | {ref_enc * 1e6:6.1f}   "
+              f"decode {dec * 1e6:5.2f} | {ref_dec * 1e6:6.1f}")
+
+
+def _percentiles(label: str, samples_ns: list[int], fresh: int, ticks: int) -> None:
+    xs = sorted(samples_ns)
+    q = statistics.quantiles(xs, n=1000)
+    print(f"  {label:34s} p50 {q[499] / 1e3:6.1f}  p99 {q[989] / 1e3:6.1f}  "
+          f"p99.9 {q[998] / 1e3:7.1f}  max {xs[-1] / 1e3:8.1f} µs   "
+          f"fresh samples {fresh / ticks:.0%} of {ticks} ticks")
+
+
+def _tick_loop(io: RigIO, ticks: int, step=None, paced: bool = True) -> tuple[list[int], int]:
+    io_ns, fresh = [], 0
+    clock = time.perf_counter_ns
+    deadline = time.monotonic_ns()
+    for tick in range(ticks):
+        if paced:
+            deadline += PERIOD_NS
+            left = deadline - time.monotonic_ns()
+            if left > 200_000:
+                time.sleep((left - 150_000) * 1e-9)
+            while time.monotonic_ns() < deadline:
+                pass
+        if step is not None:
+            step()
+        t0 = clock()
+        sample = io.read()
+        io.write(100.0 * (tick % 2), True, True)
+        io_ns.append(clock() - t0)
+        fresh += sample.fresh
+    return io_ns, fresh
+
+
+def _normal_priority() -> None:
+    """The rig emulator runs at normal priority even when the loop side is SCHED_FIFO."""
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def bench_pty(seconds: float, slcan_impl: str) -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "hilctl.cli", "rig-sim", "--seed", "1"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_normal_priority)
+    try:
+        ready = json.loads(proc.stdout.readline())
+        ready["can"]["slcan_impl"] = slcan_impl
+        io = open_rig(rig_config({"can": ready["can"], "stimulator": ready["stimulator"]}))
+        io.configure()
+        io.activate()
+        ticks = round(seconds * 2000)
+        io_ns, fresh = _tick_loop(io, ticks)
+        counters = io.counters
+        io.close()
+        _percentiles(f"pty, slcan ({slcan_impl})", io_ns, fresh, ticks)
+        print(f"    counters: {counters}\n    (stale samples: a trigger every tick over-drives "
+              "the muscle until the load cell clips, and clipped counts are frozen counts)")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=20)
+
+
+def bench_inprocess(ticks: int) -> None:
+    rig = InProcessRig(seed=1)
+    io = rig.open()
+    io.configure()
+    io.activate()
+    io_ns, fresh = _tick_loop(io, ticks, step=rig.tick, paced=False)
+    io.close()
+    rig.close()
+    _percentiles("in-process (virtual bus, memory)", io_ns, fresh, ticks)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=5.0, help="pty run length")
+    parser.add_argument("--stock", action="store_true", help="also python-can's own slcan")
+    parser.add_argument("--fifo", action="store_true",
+                        help="run the loop side SCHED_FIFO with GC frozen, as the loop will")
+    args = parser.parse_args()
+    if args.fifo:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+    bench_codecs()
+    print("one tick's I/O (read: status + load-cell in, stimulator poll; write: setpoint + "
+          "trigger):")
+    bench_inprocess(20_000)
+    bench_pty(args.seconds, "fast")
+    if args.stock:
+        bench_pty(args.seconds, "python-can")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,157 @@
+"""Rig configuration: which buses and ports, calibration, timing budgets — validated at load.
+
+Moving from the simulated rig to the bench is a change of this file: ``can.interface`` picks the
+python-can backend (``socketcan`` on the bench, ``slcan`` for USB adapters and ``hilctl rig-sim``,
+``virtual`` in-process) the way python-can's own ``interface=`` string does. Everything that can
+be checked before the tissue is on the rig is checked here: the bus load the DBC implies at the
+loop rate, the stimulator link budget, the limits of the pulse train.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from drivers.calibration import EncoderCalibration, LoadCellCalibration
+from drivers.can.budget import MAX_BUS_LOAD, bus_load
+from drivers.can.codec import default_codecs
+from drivers.can.slcan_fast import SLCAN_BITRATES
+from drivers.interfaces import ConfigurationError
+from drivers.stimulator.protocol import (
+    AMPLITUDE_MV_RANGE,
+    PULSE_WIDTH_US_RANGE,
+    PULSES_PER_TRIGGER_RANGE,
+    check_link_budget,
+)
+
+CAN_INTERFACES = ("socketcan", "slcan", "virtual")
+SLCAN_IMPLEMENTATIONS = ("fast", "python-can")
+
+_FROZEN = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+
+class CanConfig(BaseModel):
+    model_config = _FROZEN
+
+    interface: str = Field("virtual", description="python-can interface")
+    channel: str = Field("hilrig", description="can0 | tty path | virtual channel name")
+    bitrate: int = Field(1_000_000, gt=0, le=1_000_000, description="classic CAN bit rate")
+    slcan_impl: str = Field("fast", description="fast (chunked reads) or python-can's own slcan")
+
+    @field_validator("interface")
+    @classmethod
+    def _known_interface(cls, value: str) -> str:
+        if value not in CAN_INTERFACES:
+            raise ValueError(f"can.interface = {value!r}: unknown; choose one of "
+                             f"{', '.join(CAN_INTERFACES)}")
+        return value
+
+    @field_validator("slcan_impl")
+    @classmethod
+    def _known_impl(cls, value: str) -> str:
+        if value not in SLCAN_IMPLEMENTATIONS:
+            raise ValueError(f"can.slcan_impl = {value!r}: unknown; choose one of "
+                             f"{', '.join(SLCAN_IMPLEMENTATIONS)}")
+        return value
+
+    @model_validator(mode="after")
+    def _channel_and_rate(self) -> CanConfig:
+        if not self.channel:
+            raise ValueError(f"can.channel = {self.channel!r}: required for {self.interface}")
+        if self.interface == "slcan" and self.bitrate not in SLCAN_BITRATES:
+            raise ValueError(f"can.bitrate = {self.bitrate}: an SLCAN adapter supports "
+                             f"{', '.join(map(str, SLCAN_BITRATES))}")
+        return self
+
+
+class StimulatorConfig(BaseModel):
+    model_config = _FROZEN
+
+    port: str = Field("", description="serial device path; empty only for in-process rigs")
+    baudrate: int = Field(115_200, gt=0, le=12_000_000, description="serial baud rate")
+    max_pulse_rate_pps: float = Field(120.0, gt=0.0, le=1000.0, description="f_max")
+    pulse_width_us: int = Field(200, ge=PULSE_WIDTH_US_RANGE[0], le=PULSE_WIDTH_US_RANGE[1])
+    amplitude_mv: int = Field(1000, ge=AMPLITUDE_MV_RANGE[0], le=AMPLITUDE_MV_RANGE[1])
+    pulses_per_trigger: int = Field(1, ge=PULSES_PER_TRIGGER_RANGE[0],
+                                    le=PULSES_PER_TRIGGER_RANGE[1])
+
+    @model_validator(mode="after")
+    def _link_budget(self) -> StimulatorConfig:
+        check_link_budget(self.baudrate, self.max_pulse_rate_pps)
+        train_us = self.pulse_width_us * self.pulses_per_trigger
+        if train_us * 1e-6 * self.max_pulse_rate_pps >= 1.0:
+            raise ValueError(
+                f"stimulator.pulses_per_trigger = {self.pulses_per_trigger}: a {train_us} µs "
+                f"train does not fit between pulses at {self.max_pulse_rate_pps:g} pulses/s")
+        return self
+
+
+class TimingConfig(BaseModel):
+    """Loop rate and the fault budgets the drivers count against, in ticks."""
+
+    model_config = _FROZEN
+
+    loop_hz: float = Field(2000.0, gt=0.0, le=10_000.0, description="tick rate")
+    sample_timeout_ticks: int = Field(10, ge=1, le=10_000, description="no sample → timeout")
+    max_lag_ticks: int = Field(3, ge=1, le=255, description="setpoint echo older → late")
+    stale_after_samples: int = Field(10, ge=2, le=10_000, description="frozen counts → stale")
+    ack_timeout_ticks: int = Field(40, ge=1, le=100_000, description="stimulator reply budget")
+
+
+class RigConfig(BaseModel):
+    """Everything the drivers need; logged with every trial (calibration included)."""
+
+    model_config = _FROZEN
+
+    can: CanConfig = CanConfig()
+    stimulator: StimulatorConfig = StimulatorConfig()
+    timing: TimingConfig = TimingConfig()
+    load_cell: LoadCellCalibration = LoadCellCalibration()
+    encoder: EncoderCalibration = EncoderCalibration()
+    travel_um: float = Field(3000.0, gt=0.0, le=20_000.0, description="VCM travel, ± from zero")
+
+    @model_validator(mode="after")
+    def _bus_budget(self) -> RigConfig:
+        load = bus_load(default_codecs().values(), self.timing.loop_hz, self.can.bitrate)
+        if load > MAX_BUS_LOAD:
+            raise ValueError(
+                f"can.bitrate = {self.can.bitrate}: the DBC's frames at timing.loop_hz = "
+                f"{self.timing.loop_hz:g} load the bus {load:.0%}; the limit is "
+                f"{MAX_BUS_LOAD:.0%} (raise the bit rate or lower the loop rate)")
+        return self
+
+    @property
+    def bus_load(self) -> float:
+        return bus_load(default_codecs().values(), self.timing.loop_hz, self.can.bitrate)
+
+
+def describe(exc: ValidationError) -> str:
+    """One line per problem: field, value, what is allowed."""
+    lines = []
+    for err in exc.errors():
+        field = ".".join(str(p) for p in err["loc"]) or "rig"
+        msg = err["msg"].removeprefix("Value error, ")
+        lines.append(msg if " = " in msg else f"{field} = {err.get('input')!r}: {msg}")
+    return "\n".join(lines)
+
+
+def rig_config(data: dict[str, Any]) -> RigConfig:
+    """Validate a mapping; bad input raises ConfigurationError with one line per problem."""
+    try:
+        return RigConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigurationError(describe(exc)) from None
+
+
+def load_rig_config(path: Path) -> RigConfig:
+    """Load a TOML rig file (tables ``[can]``, ``[stimulator]``, ``[timing]``, ...)."""
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ConfigurationError(f"rig config = {str(path)!r}: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigurationError(f"rig config = {str(path)!r}: not TOML ({exc})") from None
+    return rig_config(data)

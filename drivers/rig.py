@@ -1,0 +1,166 @@
+"""The loop's one handle on the hardware: ``read()`` and ``write()`` once per tick.
+
+:func:`open_rig` builds it from a :class:`~drivers.config.RigConfig` — bench (socketcan + a serial
+port), simulated rig (``hilctl rig-sim``'s SLCAN and serial ptys) or in-process (virtual bus +
+in-memory serial) — and nothing above this module knows which. ``read`` drains what arrived and
+returns the newest sample with per-tick fault flags; ``write`` sends the setpoint and, if asked, a
+stimulation pulse, and returns without waiting for either.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import serial
+
+from drivers.can.devices import CanRig
+from drivers.config import RigConfig
+from drivers.interfaces import ConfigurationError, Fault, LifecycleState
+from drivers.lifecycle import Lifecycle
+from drivers.stimulator.device import SerialStimulator
+
+#: Servo fault bits that count as a drive fault (travel and slew limits are information).
+_DRIVE_FAULT_MASK = 0x1
+
+
+class RigSample(NamedTuple):
+    """One tick's reading (a NamedTuple: built every tick, so it must be cheap to make)."""
+
+    tick: int
+    force_n: float
+    raw_counts: int
+    position_um: float
+    servo_state: int
+    drive_fault_bits: int
+    lag_ticks: int
+    fresh: bool  # a new load-cell sample arrived since the last read
+    faults: Fault
+
+
+@dataclass(slots=True)
+class RigCounters:
+    """Totals since configure; the loop logs them and applies its fault policy."""
+
+    sequence_gaps: int = 0
+    timeouts: int = 0
+    stale_samples: int = 0
+    late_samples: int = 0
+    crc_errors: int = 0
+    nacks: int = 0
+    ack_timeouts: int = 0
+
+
+class RigIO(Lifecycle):
+    def __init__(self, config: RigConfig, can_rig: CanRig, stimulator: SerialStimulator) -> None:
+        self.config = config
+        self.can = can_rig
+        self.stimulator = stimulator
+        self.counters = RigCounters()
+        self.tick = 0
+        self._timing = config.timing
+        self._last_fresh_tick = 0
+        self._lc_frames = 0
+        self._gaps = 0
+        self._crc = 0
+        self._nacks = 0
+        self._ack_timeouts = 0
+
+    def _on_configure(self) -> None:
+        self.can.configure()
+        try:
+            self.stimulator.configure()
+        except Exception:
+            self.can.close()
+            raise
+
+    def _on_activate(self) -> None:
+        self.stimulator.activate()
+        self.can.activate()
+        self._last_fresh_tick = self.tick
+
+    def _on_deactivate(self) -> None:
+        self.can.deactivate()
+        self.stimulator.deactivate()
+
+    def _on_close(self) -> None:
+        self.can.close()
+        self.stimulator.close()
+
+    def read(self) -> RigSample:
+        """Drain both links; the newest sample, with the faults detected this tick."""
+        self.tick = tick = self.tick + 1
+        can_rig, stim, c, timing = self.can, self.stimulator, self.counters, self._timing
+        can_rig.poll()
+        stim.poll(tick)
+        faults = Fault.NONE
+        fresh = can_rig.loadcell_frames != self._lc_frames
+        self._lc_frames = can_rig.loadcell_frames
+        if fresh:
+            self._last_fresh_tick = tick
+        elif (self._state is LifecycleState.ACTIVE
+              and tick - self._last_fresh_tick > timing.sample_timeout_ticks):
+            faults |= Fault.TIMEOUT
+            c.timeouts += 1
+        if can_rig.sequence_gaps != self._gaps:
+            faults |= Fault.SEQUENCE_GAP
+            c.sequence_gaps += can_rig.sequence_gaps - self._gaps
+            self._gaps = can_rig.sequence_gaps
+        if fresh and can_rig.stale:
+            faults |= Fault.STALE
+            c.stale_samples += 1
+        lag = can_rig.lag_ticks
+        if fresh and can_rig.status_frames and lag > timing.max_lag_ticks:
+            faults |= Fault.LATE
+            c.late_samples += 1
+        crc = stim.parser.crc_errors
+        if crc != self._crc:
+            faults |= Fault.CRC
+            c.crc_errors, self._crc = c.crc_errors + crc - self._crc, crc
+        if stim.nacks != self._nacks:
+            faults |= Fault.NACK
+            c.nacks, self._nacks = c.nacks + stim.nacks - self._nacks, stim.nacks
+        if stim.ack_timeouts != self._ack_timeouts:
+            faults |= Fault.STIM_TIMEOUT
+            c.ack_timeouts += stim.ack_timeouts - self._ack_timeouts
+            self._ack_timeouts = stim.ack_timeouts
+        if can_rig.fault_bits & _DRIVE_FAULT_MASK:
+            faults |= Fault.DRIVE_FAULT
+        counts = can_rig.raw_counts
+        return RigSample(tick, can_rig.load_cell_cal.force_n(counts), counts,
+                         can_rig.encoder_cal.position_um(can_rig.encoder_counts),
+                         can_rig.servo_state, can_rig.fault_bits, lag, fresh, faults)
+
+    def write(self, setpoint_um: float, enable: bool, pulse: bool) -> None:
+        """Setpoint out and, if ``pulse``, one stimulator trigger; neither waits for a reply."""
+        self.can.write_setpoint(setpoint_um, enable)
+        if pulse:
+            self.stimulator.trigger()
+
+
+def open_rig(config: RigConfig, stimulator_port: Any = None,
+             pump: Callable[[], None] | None = None) -> RigIO:
+    """Build (unconfigured) the rig the configuration names.
+
+    ``stimulator_port`` replaces opening ``config.stimulator.port`` (in-process rigs pass their
+    in-memory end); ``pump`` steps an in-process rig while a lifecycle call waits for a reply.
+    """
+    if stimulator_port is None:
+        stimulator_port = open_serial(config.stimulator.port, config.stimulator.baudrate)
+    stim = SerialStimulator(stimulator_port, config.stimulator, config.timing.ack_timeout_ticks,
+                            pump)
+    return RigIO(config, CanRig(config), stim)
+
+
+def open_serial(port: str, baudrate: int) -> serial.Serial:
+    """A non-blocking pyserial port (read and write timeouts 0: the tick never waits)."""
+    if not port:
+        raise ConfigurationError("stimulator.port = '': required (a serial device path)")
+    if not Path(port).exists():
+        raise ConfigurationError(f"stimulator.port = {port!r}: no such device")
+    try:
+        return serial.Serial(port, baudrate=baudrate, timeout=0, write_timeout=0)
+    except serial.SerialException as exc:
+        raise ConfigurationError(f"stimulator.port = {port!r}: {exc}") from None

@@ -1,0 +1,1 @@
+"""The simulated rig: plant, device nodes, fault injection, transports and ``hilctl rig-sim``."""

@@ -1,0 +1,66 @@
+"""The rig emulator: plant, CAN node and stimulator behind fault injection, one tick at a time.
+
+Transport-free on purpose: it takes the frames and bytes that arrived and returns what the rig
+sends back, so the same code runs under ``hilctl rig-sim`` (SLCAN and serial on pseudo-terminals,
+its own 2 kHz clock) and in-process (python-can ``virtual`` bus, in-memory serial, stepped by a
+test). Deterministic for a seed: the same inputs at the same ticks give the same outputs.
+"""
+
+from __future__ import annotations
+
+import random
+
+from drivers.sim.can_node import RigCanNode
+from drivers.sim.faults import DelayLine, FaultSpec, corrupt_bytes
+from drivers.sim.plant import Plant, PlantConfig
+from drivers.sim.stim_node import StimNode
+
+TICK_S = 0.5e-3
+
+
+class RigEmulator:
+    def __init__(self, seed: int = 0, plant: PlantConfig | None = None,
+                 faults: FaultSpec | None = None) -> None:
+        self.faults = faults or FaultSpec()
+        self.plant = Plant(plant or PlantConfig(), seed)
+        self._rng = random.Random(f"{seed}:faults")
+        self.can_node = RigCanNode(self.plant)
+        self.can_node.stuck_after_s = self.faults.stuck_loadcell_after_s
+        self.stim_node = StimNode(self.plant, self._rng, self.faults.nack)
+        self._delay = DelayLine(self.faults.latency_ms * 1e-3)
+        self.ticks = 0
+        self.frames_sent = 0
+        self.frames_dropped = 0
+
+    @property
+    def now_s(self) -> float:
+        return self.ticks * TICK_S
+
+    @property
+    def disconnected(self) -> bool:
+        start, after = self.can_node.stream_start_s, self.faults.disconnect_after_s
+        return start is not None and after is not None and self.now_s - start >= after
+
+    def step(self, can_in: list[tuple[int, bytes]], stim_in: bytes
+             ) -> tuple[list[tuple[int, bytes]], bytes]:
+        """One rig tick: take inputs at t_k, advance the plant to t_k+1, return the rig's output."""
+        if self.disconnected:
+            self.ticks += 1
+            return [], b""
+        now = self.now_s
+        for frame_id, data in can_in:
+            self.can_node.receive(frame_id, data, now)
+        stim_out = corrupt_bytes(self.stim_node.receive(stim_in), self.faults.corrupt, self._rng)
+        self.plant.advance(TICK_S)
+        self.ticks += 1
+        frames = self.can_node.tick(self.now_s)
+        if self.faults.drop:
+            kept = [f for f in frames if self._rng.random() >= self.faults.drop]
+            self.frames_dropped += len(frames) - len(kept)
+            frames = kept
+        if self.faults.latency_ms:
+            for frame in frames:
+                self._delay.push(self.now_s, frame)
+            frames = self._delay.pop_due(self.now_s)  # type: ignore[assignment]
+        self.frames_sent += len(frames)
+        return frames, stim_out

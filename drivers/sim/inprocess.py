@@ -1,0 +1,39 @@
+"""The simulated rig in the test's own process, stepped by the caller: fast and deterministic."""
+
+from __future__ import annotations
+
+import itertools
+
+from drivers.config import RigConfig, rig_config
+from drivers.rig import RigIO, open_rig
+from drivers.sim.emulator import RigEmulator
+from drivers.sim.faults import FaultSpec
+from drivers.sim.memory_serial import serial_pair
+from drivers.sim.plant import PlantConfig
+from drivers.sim.ports import MemoryBytePort, RigRunner, VirtualCanPort
+
+_CHANNELS = itertools.count()
+
+
+class InProcessRig:
+    """``rig.open()`` gives the driver-side RigIO; ``rig.tick()`` runs one rig tick (0.5 ms)."""
+
+    def __init__(self, seed: int = 0, faults: FaultSpec | None = None,
+                 plant: PlantConfig | None = None) -> None:
+        self.channel = f"hilrig-inprocess-{next(_CHANNELS)}"
+        self.emulator = RigEmulator(seed, plant, faults)
+        self.host_serial, device_serial = serial_pair(self.channel)
+        self.runner = RigRunner(self.emulator, VirtualCanPort(self.channel),
+                                MemoryBytePort(device_serial))
+
+    def config(self, **sections: dict) -> RigConfig:
+        return rig_config({"can": {"interface": "virtual", "channel": self.channel}, **sections})
+
+    def open(self, **sections: dict) -> RigIO:
+        return open_rig(self.config(**sections), stimulator_port=self.host_serial, pump=self.tick)
+
+    def tick(self) -> None:
+        self.runner.tick()
+
+    def close(self) -> None:
+        self.runner.close()

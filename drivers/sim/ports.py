@@ -1,0 +1,102 @@
+"""The emulator's transports, and the one function that runs a rig tick over them.
+
+In-process: a python-can ``virtual`` bus and an in-memory serial end. Subprocess: the SLCAN
+adapter and the stimulator on pseudo-terminals. :class:`RigRunner` is shared by both, so the
+in-process tests exercise exactly the code ``hilctl rig-sim`` runs.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import can
+
+from drivers.sim.emulator import RigEmulator
+from drivers.sim.memory_serial import MemorySerial
+from drivers.sim.pty import Pty
+from drivers.sim.slcan_adapter import SlcanAdapter
+
+
+class CanPort(Protocol):
+    def receive(self) -> list[tuple[int, bytes]]: ...
+    def send(self, frames: list[tuple[int, bytes]]) -> None: ...
+    def close(self) -> None: ...
+
+
+class BytePort(Protocol):
+    def read(self) -> bytes: ...
+    def write(self, data: bytes) -> None: ...
+    def close(self) -> None: ...
+
+
+class VirtualCanPort:
+    def __init__(self, channel: str) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel)
+
+    def receive(self) -> list[tuple[int, bytes]]:
+        out, recv = [], self.bus.recv
+        while (msg := recv(0.0)) is not None:
+            out.append((msg.arbitration_id, bytes(msg.data)))
+        return out
+
+    def send(self, frames: list[tuple[int, bytes]]) -> None:
+        for frame_id, data in frames:
+            self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+
+class SlcanPtyPort:
+    def __init__(self) -> None:
+        self.pty = Pty()
+        self.adapter = SlcanAdapter()
+
+    def receive(self) -> list[tuple[int, bytes]]:
+        data = self.pty.read()
+        if not data:
+            return []
+        frames, replies = self.adapter.receive(data)
+        self.pty.write(replies)
+        return frames
+
+    def send(self, frames: list[tuple[int, bytes]]) -> None:
+        if frames:
+            encode = self.adapter.encode
+            self.pty.write(b"".join(encode(f, d) for f, d in frames))
+
+    def close(self) -> None:
+        self.pty.close()
+
+
+class MemoryBytePort:
+    def __init__(self, end: MemorySerial) -> None:
+        self.end = end
+
+    def read(self) -> bytes:
+        return self.end.read(65536)
+
+    def write(self, data: bytes) -> None:
+        if data:
+            self.end.write(data)
+
+    def close(self) -> None:
+        self.end.close()
+
+
+class RigRunner:
+    """One rig tick: inputs from the ports into the emulator, its outputs back out."""
+
+    def __init__(self, emulator: RigEmulator, can_port: CanPort, stim_port: BytePort) -> None:
+        self.emulator = emulator
+        self.can_port = can_port
+        self.stim_port = stim_port
+
+    def tick(self) -> None:
+        frames, stim_out = self.emulator.step(self.can_port.receive(), self.stim_port.read())
+        self.can_port.send(frames)
+        self.stim_port.write(stim_out)
+
+    def close(self) -> None:
+        self.can_port.close()
+        self.stim_port.close()

@@ -1,0 +1,1 @@
+"""The serial nerve stimulator: its binary protocol and its driver."""

@@ -1,0 +1,215 @@
+"""The serial stimulator driver: write and go in the tick, replies matched up later by sequence.
+
+pyserial on a pty has ≈ 5 ms tails (DESIGN.md), so the tick never waits for the stimulator: a
+trigger is written and remembered by sequence number; :meth:`SerialStimulator.poll` (once per tick)
+parses whatever replies arrived, matches them, and expires those unanswered for too many ticks.
+Only the lifecycle calls (configure, activate) wait for an answer, because a stimulator that does
+not answer must stop the trial before it starts.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from drivers.config import StimulatorConfig
+from drivers.interfaces import (
+    LifecycleError,
+    LifecycleState,
+    PulseTrain,
+    StimulatorNack,
+    StimulatorTimeout,
+)
+from drivers.lifecycle import Lifecycle
+from drivers.stimulator.protocol import (
+    CONFIGURE_LAYOUT,
+    STATUS_LAYOUT,
+    Command,
+    FrameParser,
+    NackReason,
+    StimState,
+    encode_frame,
+)
+
+#: How long configure/activate wait for each answer, and how often they ask.
+REPLY_TIMEOUT_S = 0.5
+REQUEST_ATTEMPTS = 3
+IDLE_READ_TICKS = 64
+
+
+@dataclass(frozen=True, slots=True)
+class StimulatorStatus:
+    state: StimState
+    pulses_delivered: int
+    crc_errors: int
+    nacks_sent: int
+
+
+class SerialStimulator(Lifecycle):
+    """Implements :class:`drivers.interfaces.Stimulator` over the binary serial protocol.
+
+    ``port`` is an open pyserial port (timeout 0, write_timeout 0) or anything with the same
+    ``read``/``write``/``close``; ``pump`` is called while waiting for a reply, for in-process rigs
+    that only run when stepped.
+    """
+
+    def __init__(self, port: Any, config: StimulatorConfig, ack_timeout_ticks: int,
+                 pump: Callable[[], None] | None = None) -> None:
+        self._port = port
+        self._read, self._write = _byte_io(port)
+        self.config = config
+        self._ack_timeout_ticks = ack_timeout_ticks
+        self._pump = pump
+        self.parser = FrameParser()
+        self._seq = 0
+        self._pending: dict[int, tuple[int, int]] = {}  # seq -> (command, tick sent)
+        self._tick = 0
+        self.status: StimulatorStatus | None = None
+        self.triggers_sent = 0
+        self.acks = 0
+        self.nacks = 0
+        self.last_nack_reason: NackReason | None = None
+        self.ack_timeouts = 0
+        self.write_shortfalls = 0  # bytes the OS would not take: a stuck or unplugged port
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+
+    def _on_configure(self) -> None:
+        self._request(Command.STATUS)
+
+    def _on_activate(self) -> None:
+        c = self.config
+        self._request(Command.CONFIGURE, CONFIGURE_LAYOUT.pack(
+            c.pulse_width_us, c.amplitude_mv, c.pulses_per_trigger))
+
+    def _on_deactivate(self) -> None:
+        self.stop()
+
+    def _on_close(self) -> None:
+        self._port.close()
+
+    # -- the Stimulator protocol -------------------------------------------------------------------
+
+    def configure_train(self, train: PulseTrain) -> None:
+        """Change the train; takes effect at the next activate (outputs are re-armed then)."""
+        self.config = self.config.model_copy(update={
+            "pulse_width_us": train.pulse_width_us, "amplitude_mv": train.amplitude_mv,
+            "pulses_per_trigger": train.pulses_per_trigger})
+
+    def trigger(self) -> None:
+        if self._state is not LifecycleState.ACTIVE:
+            raise LifecycleError(f"SerialStimulator.trigger() in state {self._state.value}")
+        self._send(Command.TRIGGER)
+        self.triggers_sent += 1
+
+    def stop(self) -> None:
+        self._send(Command.STOP)
+
+    def request_status(self) -> None:
+        self._send(Command.STATUS)
+
+    # -- tick path ---------------------------------------------------------------------------------
+
+    def fileno(self) -> int:
+        """The port's descriptor, for callers that wait on replies with select."""
+        return self._port.fileno()
+
+    @property
+    def pending(self) -> int:
+        return len(self._pending)
+
+    def poll(self, tick: int) -> None:
+        """Parse replies that arrived and expire unanswered commands; never blocks.
+
+        The port is read only while a reply is awaited (and every ``IDLE_READ_TICKS`` to drain
+        late or unsolicited bytes): an idle stimulator costs the tick no system call.
+        """
+        self._tick = tick
+        if not self._pending and tick % IDLE_READ_TICKS:
+            return
+        data = self._read(4096)
+        if data:
+            for frame in self.parser.feed(data):
+                sent = self._pending.pop(frame.seq, None)
+                if frame.cmd == Command.ACK:
+                    self.acks += 1
+                elif frame.cmd == Command.NACK and len(frame.payload) == 2:
+                    self.nacks += 1
+                    self.last_nack_reason = _reason(frame.payload[1])
+                elif frame.cmd == Command.STATUS_REPLY and len(frame.payload) == STATUS_LAYOUT.size:
+                    state, pulses, crc, nacks = STATUS_LAYOUT.unpack(frame.payload)
+                    self.status = StimulatorStatus(StimState(state), pulses, crc, nacks)
+                elif sent is not None:
+                    self._pending[frame.seq] = sent  # not a reply to it after all
+        if self._pending:
+            limit = tick - self._ack_timeout_ticks
+            for seq in [s for s, (_, t) in self._pending.items() if t < limit]:
+                del self._pending[seq]
+                self.ack_timeouts += 1
+
+    # -- internals ---------------------------------------------------------------------------------
+
+    def _send(self, cmd: Command, payload: bytes = b"") -> int:
+        self._seq = seq = (self._seq + 1) & 0xFF
+        frame = encode_frame(seq, cmd, payload)
+        written = self._write(frame) or 0
+        if written < len(frame):
+            self.write_shortfalls += len(frame) - written
+        self._pending[seq] = (cmd, self._tick)
+        return seq
+
+    def _request(self, cmd: Command, payload: bytes = b"") -> None:
+        """Send and block (lifecycle only) until answered; retried, as line noise can eat a
+        reply. A NACK, or silence on every attempt, raises."""
+        for _ in range(REQUEST_ATTEMPTS):
+            seq, nacks = self._send(cmd, payload), self.nacks
+            deadline = time.monotonic() + REPLY_TIMEOUT_S
+            while seq in self._pending and time.monotonic() < deadline:
+                if self._pump is not None:
+                    self._pump()
+                else:
+                    select.select([self._port.fileno()], [], [], 0.01)
+                self.poll(self._tick)
+            if self.nacks != nacks:
+                raise StimulatorNack(f"stimulator refused {cmd.name}: {self.last_nack_reason!r}")
+            if seq not in self._pending:
+                return
+            del self._pending[seq]
+        raise StimulatorTimeout(f"stimulator.port = {self.config.port!r}: no reply to {cmd.name} "
+                                f"in {REQUEST_ATTEMPTS} attempts of {REPLY_TIMEOUT_S:g} s")
+
+
+def _byte_io(port: Any) -> tuple[Callable[[int], bytes], Callable[[bytes], int]]:
+    """Read/write for the tick: straight ``os.read``/``os.write`` on a tty's descriptor
+    (pyserial still set it up; its own ``read`` adds a select and a timeout object per call),
+    the port's own methods for anything without one (the in-memory pair)."""
+    try:
+        fd = port.fileno()
+    except (AttributeError, OSError, ValueError):
+        return port.read, port.write
+    os.set_blocking(fd, False)
+
+    def read(size: int) -> bytes:
+        try:
+            return os.read(fd, size)
+        except BlockingIOError:
+            return b""
+
+    def write(data: bytes) -> int:
+        try:
+            return os.write(fd, data)
+        except BlockingIOError:
+            return 0
+
+    return read, write
+
+
+def _reason(code: int) -> NackReason | None:
+    try:
+        return NackReason(code)
+    except ValueError:
+        return None

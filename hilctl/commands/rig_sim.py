@@ -1,0 +1,38 @@
+"""``hilctl rig-sim``: run the simulated rig (SLCAN adapter + stimulator on pseudo-terminals)."""
+
+from __future__ import annotations
+
+import argparse
+
+from drivers.sim.faults import FaultSpec
+from drivers.sim.plant import PlantConfig, SeriesElastic
+from drivers.sim.process import serve
+from hilctl.errors import UserError
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "rig-sim", help="simulated rig on pseudo-terminals (SLCAN + stimulator)",
+        description="Open pseudo-terminals that behave like the rig's SLCAN adapter (VCM drive, "
+                    "encoder, load cell) and its stimulator; print one JSON line with their paths "
+                    "and run until SIGINT/SIGTERM.")
+    p.add_argument("--seed", type=int, default=0, help="seed of noise and faults (default 0)")
+    p.add_argument("--faults", default="", metavar="SPEC",
+                   help="e.g. drop=0.01,corrupt=0.001,latency_ms=2,stuck_loadcell_after_s=1,"
+                        "nack=0.05,disconnect_after_s=1.5")
+    p.add_argument("--series-elastic", choices=[m.value for m in SeriesElastic],
+                   default=SeriesElastic.PHYSICAL.value,
+                   help="tendon in the plant (physical) or left to the controller (virtual)")
+    p.add_argument("--vcm-zero-mm", type=float, default=None,
+                   help="muscle length at VCM position 0 (default 32.5 physical, 26.5 virtual)")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        faults = FaultSpec.parse(args.faults)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    zero_m = None if args.vcm_zero_mm is None else args.vcm_zero_mm * 1e-3
+    plant = PlantConfig(series_elastic=SeriesElastic(args.series_elastic), vcm_zero_m=zero_m)
+    return serve(args.seed, faults, plant)

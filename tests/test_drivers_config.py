@@ -1,0 +1,150 @@
+"""Bad rig configuration is refused with a message naming the field, the value and the options."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from drivers.can.slcan_fast import FastSlcanBus
+from drivers.config import load_rig_config, rig_config
+from drivers.interfaces import (
+    ConfigurationError,
+    ForceSensor,
+    LifecycleError,
+    LifecycleState,
+    PositionActuator,
+    PositionSensor,
+    PulseTrain,
+    Stimulator,
+)
+from drivers.rig import open_rig
+from drivers.sim.inprocess import InProcessRig
+
+
+def test_unknown_interface() -> None:
+    with pytest.raises(ConfigurationError, match=r"can.interface = 'foo': unknown; choose one "
+                                                 r"of socketcan, slcan, virtual"):
+        rig_config({"can": {"interface": "foo"}})
+
+
+def test_over_budget_bus() -> None:
+    with pytest.raises(ConfigurationError, match=r"can.bitrate = 500000: .* load the bus 122%; "
+                                                 r"the limit is 70%"):
+        rig_config({"can": {"bitrate": 500_000}})
+
+
+def test_bus_load_of_the_default_rig() -> None:
+    assert rig_config({}).bus_load == pytest.approx(0.61)
+
+
+def test_slow_stimulator_link() -> None:
+    with pytest.raises(ConfigurationError, match=r"stimulator.baudrate = 9600: too slow"):
+        rig_config({"stimulator": {"baudrate": 9600}})
+
+
+def test_missing_stimulator_port(tmp_path: Path) -> None:
+    config = rig_config({"stimulator": {"port": str(tmp_path / "ttyNOPE")}})
+    with pytest.raises(ConfigurationError, match=r"stimulator.port = '.*ttyNOPE': no such device"):
+        open_rig(config)
+
+
+def test_missing_can_channel(tmp_path: Path) -> None:
+    rig = InProcessRig()
+    try:
+        config = rig_config({"can": {"interface": "slcan", "channel": str(tmp_path / "ttyX")}})
+        io = open_rig(config, stimulator_port=rig.host_serial, pump=rig.tick)
+        with pytest.raises(ConfigurationError, match=r"can.channel = '.*ttyX': no such device"):
+            io.configure()
+    finally:
+        rig.close()
+
+
+def test_silent_tty_is_not_an_slcan_adapter() -> None:
+    master, slave = os.openpty()
+    try:
+        with pytest.raises(Exception, match=r"no SLCAN adapter answered b'C' within 0.1 s"):
+            FastSlcanBus(os.ttyname(slave), open_timeout_s=0.1)
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_toml_round_trip_and_errors(tmp_path: Path) -> None:
+    good = tmp_path / "rig.toml"
+    good.write_text('[can]\ninterface = "socketcan"\nchannel = "can0"\n'
+                    '[load_cell]\noffset_counts = 120\nn_per_count = 1e-6\n')
+    config = load_rig_config(good)
+    assert config.can.interface == "socketcan"
+    assert config.load_cell.force_n(1120) == pytest.approx(1e-3)
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[timing]\nloop_hz = -1\n[encoder]\nspeed = 3\n')
+    with pytest.raises(ConfigurationError) as info:
+        load_rig_config(bad)
+    assert "timing.loop_hz = -1: Input should be greater than 0" in str(info.value)
+    assert "encoder.speed = 3: Extra inputs are not permitted" in str(info.value)
+    with pytest.raises(ConfigurationError, match="No such file"):
+        load_rig_config(tmp_path / "none.toml")
+
+
+def test_devices_implement_the_protocols_and_tare() -> None:
+    rig = InProcessRig()
+    io = rig.open()
+    try:
+        assert isinstance(io.can, ForceSensor)
+        assert isinstance(io.can, PositionSensor)
+        assert isinstance(io.can, PositionActuator)
+        assert isinstance(io.stimulator, Stimulator)
+        io.configure()
+        io.activate()
+        for _ in range(20):
+            io.write(0.0, True, False)
+            rig.tick()
+            sample = io.read()
+        assert sample.force_n > 1e-3  # the bridge offset of the simulated load cell
+        cal = io.can.tare()
+        assert cal.force_n(sample.raw_counts) == 0.0
+        assert io.can.read_force()[0] == 0.0
+    finally:
+        io.close()
+        rig.close()
+
+
+def test_lifecycle_is_enforced() -> None:
+    rig = InProcessRig()
+    io = rig.open()
+    try:
+        with pytest.raises(LifecycleError, match=r"RigIO.activate\(\) in state unconfigured"):
+            io.activate()
+        io.configure()
+        with pytest.raises(LifecycleError, match=r"\(enable=True\) in state inactive"):
+            io.write(0.0, True, False)
+        io.activate()
+        io.write(0.0, True, False)
+        io.deactivate()
+        assert io.state is LifecycleState.INACTIVE
+        with pytest.raises(LifecycleError, match=r"trigger\(\) in state inactive"):
+            io.stimulator.trigger()
+    finally:
+        io.close()
+        rig.close()
+    assert io.state is LifecycleState.FINALIZED
+
+
+def test_a_new_train_takes_effect_at_the_next_activate() -> None:
+    rig = InProcessRig()
+    io = rig.open()
+    try:
+        io.configure()
+        io.stimulator.configure_train(PulseTrain(pulse_width_us=100, amplitude_mv=500,
+                                                 pulses_per_trigger=3))
+        io.activate()
+        io.write(0.0, True, True)
+        for _ in range(3):
+            rig.tick()
+            io.read()
+        assert rig.emulator.stim_node.pulses_delivered == 3
+    finally:
+        io.close()
+        rig.close()
