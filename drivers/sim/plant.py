@@ -21,23 +21,16 @@ from __future__ import annotations
 
 import math
 import random
-from enum import StrEnum
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from virtual_env.hil import DEFAULT_VCM_ZERO_M, SeriesElastic
 from virtual_env.muscle import HillMuscle
 from virtual_env.params import ModelParams, with_overrides
 
 ADC_MIN, ADC_MAX = -(1 << 23), (1 << 23) - 1
 
 
-class SeriesElastic(StrEnum):
-    PHYSICAL = "physical"
-    VIRTUAL = "virtual"
-
-
-#: VCM zero (muscle length at position 0): MTC for physical, CE for virtual (MODEL.md §8).
-DEFAULT_ZERO_M = {SeriesElastic.PHYSICAL: 0.0325, SeriesElastic.VIRTUAL: 0.0265}
 
 
 class PlantConfig(BaseModel):
@@ -59,7 +52,7 @@ class PlantConfig(BaseModel):
 
     @property
     def zero_m(self) -> float:
-        return DEFAULT_ZERO_M[self.series_elastic] if self.vcm_zero_m is None else self.vcm_zero_m
+        return DEFAULT_VCM_ZERO_M[self.series_elastic] if self.vcm_zero_m is None else self.vcm_zero_m
 
 
 class Plant:

@@ -24,7 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    default=SeriesElastic.PHYSICAL.value,
                    help="tendon in the plant (physical) or left to the controller (virtual)")
     p.add_argument("--vcm-zero-mm", type=float, default=None,
-                   help="muscle length at VCM position 0 (default 32.5 physical, 26.5 virtual)")
+                   help="muscle length at VCM position 0 (default 33.5 physical, 26.5 virtual)")
     p.set_defaults(run=run)
 
 
