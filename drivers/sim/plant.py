@@ -52,7 +52,9 @@ class PlantConfig(BaseModel):
 
     @property
     def zero_m(self) -> float:
-        return DEFAULT_VCM_ZERO_M[self.series_elastic] if self.vcm_zero_m is None else self.vcm_zero_m
+        if self.vcm_zero_m is None:
+            return DEFAULT_VCM_ZERO_M[self.series_elastic]
+        return self.vcm_zero_m
 
 
 class Plant:
