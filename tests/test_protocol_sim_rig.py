@@ -2,6 +2,7 @@
 rests time-scaled, the initial-height set's apexes, and a resume that skips what completed."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,7 +22,7 @@ LIBRARY_FILE = "protocols/library/initial_height_set.yaml"
 @pytest.fixture(scope="module")
 def sim_run(tmp_path_factory):
     """The shipped initial-height set, 12 s trials at three of its heights, on rig-sim."""
-    data = yaml.safe_load(open(LIBRARY_FILE).read())
+    data = yaml.safe_load(Path(LIBRARY_FILE).read_text())
     data["defaults"]["duration_s"] = 12.0
     data["steps"][1]["values"]["initial_height_m"] = [1.0098, 1.1385, 1.188]
     loaded = parse_protocol(yaml.safe_dump(data), "initial_height_set-short.yaml")
