@@ -27,9 +27,9 @@ from hilctl import __version__
 from hilctl.rt import (
     DeadlineWaiter,
     Guarantees,
+    VirtualClock,
     acquire_guarantees,
     collector_paused,
-    monotonic_ns,
     release_guarantees,
 )
 from hilctl.safety import FaultReason, SafetyLimits, SafetyMonitor
@@ -100,7 +100,8 @@ class LoopRuntime:
     """One rig, one controller at a time; trials run back to back in the same process."""
 
     def __init__(self, rig: Rig, coupling: CouplingParams, limits: SafetyLimits,
-                 dt_s: float = ModelParams().dt_s, realtime: bool = True) -> None:
+                 dt_s: float = ModelParams().dt_s, realtime: bool = True,
+                 clock: DeadlineWaiter | VirtualClock | None = None) -> None:
         self.rig = rig
         self.coupling = coupling
         self.limits = limits
@@ -109,7 +110,7 @@ class LoopRuntime:
         self.realtime = realtime
         self.state = LoopState.UNCONFIGURED
         self.guarantees = Guarantees()
-        self.waiter = DeadlineWaiter()
+        self.waiter = clock or DeadlineWaiter()  # now() and wait_until(deadline)
         self.lateness = LiveHistogram()
         self.tet = LiveHistogram()
         self.faults: list[dict] = []
@@ -291,7 +292,8 @@ class LoopRuntime:
             self.state = LoopState.ACTIVE
             self._approach(setpoint)
             with collector_paused(self.guarantees):
-                t0 = deadline = monotonic_ns() + self.period_ns
+                now_ns = self.waiter
+                t0 = deadline = now_ns() + self.period_ns
                 for k in range(trial.ticks):
                     wake = self.waiter.wait_until(deadline)
                     sample = self.rig.read()
@@ -300,7 +302,7 @@ class LoopRuntime:
                     pulse = not reason and k in pulse_ticks
                     self.rig.write(setpoint, True, pulse)
                     late_us = (wake - deadline) * 1e-3
-                    tet_us = (monotonic_ns() - wake) * 1e-3
+                    tet_us = (now_ns() - wake) * 1e-3
                     times.lateness_us[k], times.tet_us[k] = late_us, tet_us
                     if recorder is not None:
                         recorder.push_tick((
@@ -317,7 +319,7 @@ class LoopRuntime:
                         summary.status = "aborted"
                         break
                     deadline += self.period_ns
-                    now = monotonic_ns()
+                    now = now_ns()
                     if now >= deadline:
                         deadline += ((now - deadline) // self.period_ns + 1) * self.period_ns
                         summary.overruns += 1
@@ -352,7 +354,7 @@ class LoopRuntime:
     def _approach(self, target_um: float) -> None:
         """Bring the VCM to the first command at a gentle rate, then let the muscle settle."""
         step = _APPROACH_M_PER_S * self.dt_s * 1e6
-        deadline = monotonic_ns() + self.period_ns
+        deadline = self.waiter() + self.period_ns
         settle = round(_SETTLE_S / self.dt_s)
         while True:
             delta = target_um - self.setpoint_um
@@ -378,7 +380,8 @@ class LoopRuntime:
         push = recorder.push_tick if recorder is not None else None
         late_hist, tet_hist = self.lateness, self.tet
         lateness_arr, tet_arr = times.lateness_us, times.tet_us
-        t0 = monotonic_ns() + period
+        now_ns = waiter
+        t0 = now_ns() + period
         deadline = t0
         last_setpoint = self.setpoint_um
         for k in range(n_ticks):
@@ -402,7 +405,7 @@ class LoopRuntime:
             else:
                 pulse, stim, setpoint = out.pulse, out.tick.stim, out.setpoint_um
                 rig.write(setpoint, True, pulse)
-            done = monotonic_ns()
+            done = now_ns()
             late_us = (wake - deadline) * 1e-3
             tet_us = (done - wake) * 1e-3
             lateness_arr[k] = late_us
@@ -431,7 +434,7 @@ class LoopRuntime:
             if on_tick_boundary is not None:
                 on_tick_boundary(k)
             deadline += period
-            now = monotonic_ns()
+            now = now_ns()
             if now >= deadline:
                 missed = (now - deadline) // period + 1
                 deadline += missed * period

@@ -1,9 +1,10 @@
 """Protocols on a real-time rig: every step through the 2 kHz loop, one rig for the whole run.
 
 :class:`RealtimeExecutor` is the :class:`protocols.runner.TrialExecutor` of ``hilctl protocol run
---rig sim|CONFIG.toml``. It opens the rig (starting ``hilctl rig-sim`` for ``sim``) at the first
-step and keeps it, with one loop runtime, until :meth:`close`; each trial or contraction gets its
-own ring and recorder process and so its own MCAP file, with the run's provenance in its metadata.
+--rig sim|lockstep|CONFIG.toml``. It opens the rig at the first step (``sim`` starts ``hilctl
+rig-sim``; ``lockstep`` runs the emulator in-process, one rig tick per loop tick, on a virtual
+clock) and keeps it, with one loop runtime, until :meth:`close`. Each trial or contraction gets
+its own ring and recorder process, and so its own MCAP file with the run's provenance.
 """
 
 from __future__ import annotations
@@ -14,10 +15,13 @@ import time
 from pathlib import Path
 
 from drivers.rig import open_rig
+from drivers.sim.inprocess import InProcessRig, LockstepRig
+from drivers.sim.plant import PlantConfig
 from hilctl.loop import LoopRuntime, TrialSummary
 from hilctl.recorder import start_recorder_process
 from hilctl.rigs import rig_configuration
 from hilctl.ring import TickRing
+from hilctl.rt import VirtualClock
 from hilctl.safety import SafetyLimits
 from hilctl.trial_log import read_trial_log
 from protocols.isometric import contraction_metrics
@@ -28,11 +32,14 @@ from virtual_env.hil import CouplingParams
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import Trial
 
+#: ``--rig lockstep``: the rig emulator in-process, deterministic and faster than real time.
+LOCKSTEP = "lockstep"
+
 
 class RealtimeExecutor:
     def __init__(self, rig: str, coupling: CouplingParams, limits: SafetyLimits, seed: int = 0,
                  realtime: bool = True, sample_timeout_ticks: int | None = None) -> None:
-        self.simulated = rig == "sim"
+        self.simulated = rig in ("sim", LOCKSTEP)
         self._rig, self._coupling, self._limits = rig, coupling, limits
         self._seed, self._realtime = seed, realtime
         self._sample_timeout_ticks = sample_timeout_ticks
@@ -42,15 +49,28 @@ class RealtimeExecutor:
 
     def _loop(self) -> LoopRuntime:
         if self._runtime is None:
-            config, self._rig_meta = self._stack.enter_context(
-                rig_configuration(self._rig, self._coupling, self._seed,
-                                  sample_timeout_ticks=self._sample_timeout_ticks))
-            runtime = LoopRuntime(open_rig(config), self._coupling, self._limits,
-                                  realtime=self._realtime)
+            if self._rig == LOCKSTEP:
+                runtime = self._lockstep_runtime()
+            else:
+                config, self._rig_meta = self._stack.enter_context(
+                    rig_configuration(self._rig, self._coupling, self._seed,
+                                      sample_timeout_ticks=self._sample_timeout_ticks))
+                runtime = LoopRuntime(open_rig(config), self._coupling, self._limits,
+                                      realtime=self._realtime)
             runtime.configure()
             self._stack.callback(runtime.close)
             self._runtime = runtime
         return self._runtime
+
+    def _lockstep_runtime(self) -> LoopRuntime:
+        """The emulator in this process, one rig tick per loop tick, on a virtual clock."""
+        plant = PlantConfig(series_elastic=self._coupling.series_elastic.value,
+                            vcm_zero_m=self._coupling.zero_m)
+        rig = LockstepRig(InProcessRig(self._seed, plant=plant))
+        self._rig_meta = {"kind": LOCKSTEP, "seed": self._seed,
+                          **plant.model_dump(mode="json")}
+        return LoopRuntime(rig, self._coupling, self._limits, realtime=False,
+                           clock=VirtualClock())
 
     def _recorded(self, trial: Trial, out: Path, provenance: Provenance, run) -> TrialSummary:
         runtime = self._loop()
@@ -60,7 +80,7 @@ class RealtimeExecutor:
             recorder = start_recorder_process(ring.name, out, metadata, trial.params.dt_s,
                                               time.time_ns())
             try:
-                return run(runtime, ring)
+                return run(runtime, _WaitingRing(ring) if self._rig == LOCKSTEP else ring)
             finally:
                 try:
                     recorder.wait(timeout=30)
@@ -101,3 +121,18 @@ class RealtimeExecutor:
 
 def _outcome(summary: TrialSummary) -> str:
     return {"done": "completed", "collapsed": "collapsed"}.get(summary.status, "fault")
+
+
+class _WaitingRing:
+    """A ring the lock-step loop may wait on: with no real time to keep, a full ring means
+    "let the recorder catch up", not "drop the tick"."""
+
+    def __init__(self, ring: TickRing) -> None:
+        self._ring = ring
+        self.push_params, self.push_event = ring.push_params, ring.push_event
+        self.push_end = ring.push_end
+
+    def push_tick(self, values: tuple) -> bool:
+        while self._ring.backlog >= self._ring.capacity - 64:  # room for events and END
+            time.sleep(0.001)
+        return self._ring.push_tick(values)

@@ -49,6 +49,10 @@ class DeadlineWaiter:
         self.spin_ns = spin_ns
         self._ts = _Timespec()
 
+    def __call__(self) -> int:
+        """Now, on the deadlines' clock."""
+        return time.monotonic_ns()
+
     def wait_until(self, deadline_ns: int) -> int:
         """Return the wake time (ns); it is never before ``deadline_ns``."""
         sleep_until = deadline_ns - self.spin_ns
@@ -63,6 +67,27 @@ class DeadlineWaiter:
         while now < deadline_ns:
             now = time.monotonic_ns()
         return now
+
+
+class VirtualClock:
+    """A clock that jumps to each deadline instead of waiting for it.
+
+    For a lock-step plant (the in-process rig emulator, advanced one tick per read) the loop
+    needs no wall clock: with this clock a trial runs as fast as the CPU allows, every tick
+    exactly on time, and the results are deterministic.
+    """
+
+    __slots__ = ("now_ns",)
+
+    def __init__(self) -> None:
+        self.now_ns = 0
+
+    def __call__(self) -> int:
+        return self.now_ns
+
+    def wait_until(self, deadline_ns: int) -> int:
+        self.now_ns = max(self.now_ns, deadline_ns)
+        return self.now_ns
 
 
 @dataclass

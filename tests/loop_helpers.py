@@ -1,45 +1,26 @@
-"""Running the real loop against the in-process rig emulator, for tests."""
+"""Running the real loop against the in-process rig emulator, in lock-step on a virtual clock."""
 
 from __future__ import annotations
 
 from drivers.sim.faults import FaultSpec
-from drivers.sim.inprocess import InProcessRig
+from drivers.sim.inprocess import InProcessRig, LockstepRig
 from drivers.sim.plant import PlantConfig
 from hilctl.loop import LoopRuntime
+from hilctl.rt import VirtualClock
 from hilctl.safety import SafetyLimits
 from virtual_env.hil import CouplingParams
 
 
-class SteppedRig:
-    """The in-process emulator advanced one rig tick per loop read: the hardware edge."""
+class SteppedRig(LockstepRig):
+    """The lock-step in-process rig, with a hook to inject bad samples at the hardware edge."""
 
-    def __init__(self, rig: InProcessRig) -> None:
-        self.sim = rig
-        self.io = rig.open()
-        self.force_override = None  # a callable(tick, force) -> force, to inject bad samples
-
-    def configure(self) -> None:
-        self.io.configure()
-
-    def activate(self) -> None:
-        self.io.activate()
-
-    def deactivate(self) -> None:
-        self.io.deactivate()
-
-    def close(self) -> None:
-        self.io.close()
-        self.sim.close()
+    force_override = None  # a callable(tick, force) -> force
 
     def read(self):
-        self.sim.tick()
-        sample = self.io.read()
+        sample = super().read()
         if self.force_override is not None:
             sample = sample._replace(force_n=self.force_override(sample.tick, sample.force_n))
         return sample
-
-    def write(self, setpoint_um: float, enable: bool, pulse: bool) -> None:
-        self.io.write(setpoint_um, enable, pulse)
 
 
 class ListRecorder:
@@ -74,6 +55,6 @@ def make_runtime(limits: SafetyLimits | None = None, faults: str = "", seed: int
     sim = InProcessRig(seed, FaultSpec.parse(faults), PlantConfig(vcm_zero_m=coupling.zero_m))
     rig = SteppedRig(sim)
     runtime = LoopRuntime(rig, coupling, limits or SafetyLimits(overrun_mode="skip"),
-                          realtime=False)
+                          realtime=False, clock=VirtualClock())
     runtime.configure()
     return runtime, rig

@@ -7,7 +7,6 @@ import pytest
 from loop_helpers import ListRecorder, make_runtime
 
 from hilctl.loop import LoopState, ParamError
-from hilctl.rt import monotonic_ns
 from hilctl.safety import SafetyLimits
 from virtual_env.params import ModelParams, Trial
 
@@ -15,10 +14,9 @@ TRIAL = Trial(params=ModelParams(), duration_s=1.0)
 TICK, STIM, PULSE, L_CMD, FAULT_BITS = 0, 9, 17, 16, 18
 
 
-def _stall(us: float) -> None:
-    end = monotonic_ns() + int(us * 1e3)
-    while monotonic_ns() < end:
-        pass
+def _stall(runtime, us: float) -> None:
+    """A tick that runs ``us`` long: the virtual clock moves on while the tick still works."""
+    runtime.waiter.now_ns += int(us * 1e3)
 
 
 def _assert_made_safe_at(rec: ListRecorder, tick: int, reason: str) -> None:
@@ -93,9 +91,9 @@ def test_a_sensor_fault_stops_the_trial_safely(faults):
 def test_halt_policy_faults_on_the_first_overrun():
     runtime, _ = make_runtime(SafetyLimits(overrun_mode="halt"))
     try:
-        summary, rec = _run(runtime, lambda k: _stall(2000) if k == 300 else None)
+        summary, rec = _run(runtime, lambda k: _stall(runtime, 2000) if k == 300 else None)
         assert summary.faults[-1]["reason"] == "overruns"
-        assert rec.ticks[-1][TICK] <= 300  # an unlucky earlier stall may halt it first
+        assert rec.ticks[-1][TICK] == 300 and summary.overruns == 1
     finally:
         runtime.close()
 
@@ -104,13 +102,14 @@ def test_allow_policy_tolerates_its_budget_then_faults():
     limits = SafetyLimits(overrun_mode="allow", allowed_overruns=1000, window_ticks=2000)
     runtime, _ = make_runtime(limits)
     try:
-        summary, _ = _run(runtime, lambda k: _stall(1000) if k in (100, 200, 300) else None)
-        assert summary.status == "done" and summary.overruns >= 3
+        summary, _ = _run(runtime,
+                          lambda k: _stall(runtime, 1000) if k in (100, 200, 300) else None)
+        assert summary.status == "done" and summary.overruns == 3
     finally:
         runtime.close()
     runtime, _ = make_runtime(SafetyLimits(overrun_mode="allow", allowed_overruns=0))
     try:
-        summary, _ = _run(runtime, lambda k: _stall(1000) if k == 100 else None)
+        summary, _ = _run(runtime, lambda k: _stall(runtime, 1000) if k == 100 else None)
         assert summary.status == "failed" and summary.faults[-1]["reason"] == "overruns"
     finally:
         runtime.close()
@@ -119,12 +118,12 @@ def test_allow_policy_tolerates_its_budget_then_faults():
 def test_skip_policy_counts_overruns_and_keeps_every_tick():
     runtime, _ = make_runtime(SafetyLimits(overrun_mode="skip"))
     try:
-        summary, rec = _run(runtime, lambda k: _stall(3000) if k in (100, 900) else None)
+        summary, rec = _run(runtime, lambda k: _stall(runtime, 3000) if k in (100, 900) else None)
         assert summary.status == "done"
-        assert summary.overruns >= 2
+        assert summary.overruns == 2
         assert [r[TICK] for r in rec.ticks] == list(range(TRIAL.ticks))
         overruns = {e["tick"] for e in rec.events if e["kind"] == "overrun"}
-        assert {100, 900} <= overruns
+        assert overruns == {100, 900}
         dt = TRIAL.params.dt_s
         assert [r[1] for r in rec.ticks[99:103]] == [k * dt for k in range(99, 103)]
         assert rec.ticks[101][11] - rec.ticks[100][11] > 4 * dt  # while the wall clock jumped

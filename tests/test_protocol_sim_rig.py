@@ -1,5 +1,5 @@
-"""A protocol run on the simulated rig through the real-time loop: every step its own MCAP,
-rests time-scaled, the initial-height set's apexes, and a resume that skips what completed."""
+"""Protocols through the real-time loop: over rig-sim's pseudo-terminals, and on the rig
+emulator in lock-step (deterministic), where the shipped initial-height set is checked."""
 
 import json
 from pathlib import Path
@@ -8,43 +8,39 @@ import numpy as np
 import pytest
 import yaml
 
-from hilctl.protocol_rig import RealtimeExecutor
+from hilctl.protocol_rig import LOCKSTEP, RealtimeExecutor
 from hilctl.safety import SafetyLimits
 from hilctl.trial_log import read_trial_log
-from protocols.plan import plan_protocol
+from protocols.plan import PlannedTrial, plan_protocol
 from protocols.runner import JOURNAL, ProtocolRunner
-from protocols.schema import parse_protocol
+from protocols.schema import load_protocol, parse_protocol
 from virtual_env.hil import CouplingParams
 
-LIBRARY_FILE = "protocols/library/initial_height_set.yaml"
+LIBRARY_FILE = Path("protocols/library/initial_height_set.yaml")
 
 
-@pytest.fixture(scope="module")
-def sim_run(tmp_path_factory):
-    """The shipped initial-height set, 12 s trials at three of its heights, on rig-sim."""
-    data = yaml.safe_load(Path(LIBRARY_FILE).read_text())
-    data["defaults"]["duration_s"] = 12.0
-    data["steps"][1]["values"]["initial_height_m"] = [1.0098, 1.1385, 1.188]
-    loaded = parse_protocol(yaml.safe_dump(data), "initial_height_set-short.yaml")
-    schedule = plan_protocol(loaded)
-    # about the run, not fault detection: a loaded machine's stalls must not abort it
-    executor = RealtimeExecutor("sim", CouplingParams(), SafetyLimits(overrun_mode="skip"),
-                                sample_timeout_ticks=4000)
-    runs = tmp_path_factory.mktemp("runs")
+def _run(loaded, rig: str, tmp_path, **executor):
+    executor = RealtimeExecutor(rig, CouplingParams(), SafetyLimits(overrun_mode="skip"),
+                                **executor)
     try:
-        result = ProtocolRunner(schedule, executor, runs, time_scale=1000.0).run()
+        result = ProtocolRunner(plan_protocol(loaded), executor, tmp_path,
+                                time_scale=1000.0).run()
     finally:
         executor.close()
     records = [json.loads(line) for line in (result.run_dir / JOURNAL).read_text().splitlines()]
-    return result, records, loaded
+    return result, [r for r in records if r["event"] == "step_completed"]
 
 
-def test_every_step_ran_through_the_loop_with_its_own_file(sim_run):
-    result, records, loaded = sim_run
+def test_a_protocol_runs_through_the_loop_on_rig_sim(tmp_path):
+    data = yaml.safe_load(LIBRARY_FILE.read_text())
+    data["defaults"]["duration_s"] = 4.0
+    data["steps"][1]["values"]["initial_height_m"] = [1.1385, 1.188]
+    loaded = parse_protocol(yaml.safe_dump(data), "initial_height_set-short.yaml")
+    # about the run, not fault detection: a loaded machine's stalls must not abort it
+    result, done = _run(loaded, "sim", tmp_path, sample_timeout_ticks=4000)
     assert result.status == "finished"
-    done = [r for r in records if r["event"] == "step_completed"]
     kinds = [r["kind"] for r in done]
-    assert kinds.count("trial") == 3 and kinds.count("twitch") == 3
+    assert kinds.count("trial") == 2 and kinds.count("twitch") == 2 and "rest" in kinds
     for r in done:
         if r["kind"] in ("trial", "twitch"):
             log = read_trial_log(r["mcap_path"])
@@ -55,15 +51,37 @@ def test_every_step_ran_through_the_loop_with_its_own_file(sim_run):
     assert all(0.2 < t["peak_force_n"] < 1.0 and t["time_to_peak_s"] > 0 for t in twitches)
 
 
-def test_initial_heights_on_the_rig_settle_on_its_hopping_attractors(sim_run):
-    _, records, _ = sim_run
-    trials = [r["metrics"] for r in records
-              if r["event"] == "step_completed" and r["kind"] == "trial"]
-    apexes = [m["steady_apex_m"] for m in trials]
-    firsts = [m["apex_heights_m"][0] for m in trials]
-    # drops from well above landing converge on one apex, whatever the height ...
-    assert abs(firsts[2] - firsts[1]) > 0.02
-    assert abs(apexes[2] - apexes[1]) < 0.05 * np.mean(apexes[1:])
-    # ... while the lowest drop settles on a low-hop attractor of the rate-coded stimulation
-    # (README, Known limits): the rig, unlike the continuous model, is bistable here
-    assert apexes[0] < 0.2 * apexes[1]
+@pytest.fixture(scope="module")
+def lockstep_run(tmp_path_factory):
+    loaded = load_protocol(LIBRARY_FILE)
+    return (*_run(loaded, LOCKSTEP, tmp_path_factory.mktemp("runs")), loaded)
+
+
+def test_the_initial_height_set_on_the_rig_emulator(lockstep_run):
+    result, done, loaded = lockstep_run
+    assert result.status == "finished"
+    heights = [s.trial.initial_height_m for s in plan_protocol(loaded).steps
+               if isinstance(s, PlannedTrial)]
+    trials = [r["metrics"] for r in done if r["kind"] == "trial"]
+    assert len(trials) == len(heights) == 5 and not any(m["collapsed"] for m in trials)
+    apexes = np.array([m["steady_apex_m"] for m in trials])
+    firsts = np.array([m["apex_heights_m"][0] for m in trials])
+    high = heights.index(1.089)
+    # from 1.10 y_land up the drops start far apart and end at one apex ...
+    assert np.ptp(firsts[high:]) > 0.05
+    assert np.ptp(apexes[high:]) < 0.01 * apexes[high:].mean()
+    # ... the two lowest drops settle together on the low-hop attractor that rate-coded
+    # stimulation gives the rig at offset 0.01 (README, Known limits)
+    assert np.ptp(apexes[:high]) < 0.1 * apexes[:high].mean()
+    assert apexes[:high].max() < 0.1 * apexes[high:].min()
+
+
+def test_the_lockstep_rig_is_deterministic(lockstep_run, tmp_path):
+    _, done, _ = lockstep_run
+    data = yaml.safe_load(LIBRARY_FILE.read_text())
+    data["steps"][1]["values"]["initial_height_m"] = [1.0098]
+    _, again = _run(parse_protocol(yaml.safe_dump(data), "one.yaml"), LOCKSTEP, tmp_path)
+    first = read_trial_log(next(r for r in done if r["kind"] == "trial")["mcap_path"])
+    second = read_trial_log(next(r for r in again if r["kind"] == "trial")["mcap_path"])
+    for name in ("force_n", "y_m", "stim", "pulse", "l_cmd_m"):
+        assert np.array_equal(first.columns[name], second.columns[name]), name

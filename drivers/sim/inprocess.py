@@ -5,7 +5,7 @@ from __future__ import annotations
 import itertools
 
 from drivers.config import RigConfig, rig_config
-from drivers.rig import RigIO, open_rig
+from drivers.rig import RigIO, RigSample, open_rig
 from drivers.sim.emulator import RigEmulator
 from drivers.sim.faults import FaultSpec
 from drivers.sim.memory_serial import serial_pair
@@ -37,3 +37,36 @@ class InProcessRig:
 
     def close(self) -> None:
         self.runner.close()
+
+
+class LockstepRig:
+    """The in-process rig behind the loop's ``Rig`` interface, advanced one rig tick per read.
+
+    Controller and emulator then alternate exactly once per tick, so a trial is deterministic
+    and, with a virtual clock on the loop, runs as fast as the CPU allows. The drivers, codecs
+    and wire protocols are the real ones; only the clock and the transport are in-process.
+    """
+
+    def __init__(self, rig: InProcessRig, **sections: dict) -> None:
+        self.sim = rig
+        self.io = rig.open(**sections)
+
+    def configure(self) -> None:
+        self.io.configure()
+
+    def activate(self) -> None:
+        self.io.activate()
+
+    def deactivate(self) -> None:
+        self.io.deactivate()
+
+    def close(self) -> None:
+        self.io.close()
+        self.sim.close()
+
+    def read(self) -> RigSample:
+        self.sim.tick()
+        return self.io.read()
+
+    def write(self, setpoint_um: float, enable: bool, pulse: bool) -> None:
+        self.io.write(setpoint_um, enable, pulse)

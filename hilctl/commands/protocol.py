@@ -48,12 +48,14 @@ def _realtime(args: argparse.Namespace) -> TrialExecutor:
 
 
 def _executor(args: argparse.Namespace) -> TrialExecutor:
-    """``offline`` (the pure model), ``sim`` (hilctl rig-sim) or a bench's CONFIG.toml."""
+    """``offline`` (the pure model), ``sim`` (hilctl rig-sim), ``lockstep`` (the rig emulator
+    in-process, deterministic) or a bench's CONFIG.toml."""
     if args.rig == "offline":
         return _offline(args)
-    if args.rig == "sim" or Path(args.rig).is_file():
+    if args.rig in ("sim", "lockstep") or Path(args.rig).is_file():
         return _realtime(args)
-    raise UserError(f"--rig {args.rig}: unknown rig; choose offline, sim or a CONFIG.toml file")
+    raise UserError(f"--rig {args.rig}: unknown rig; choose offline, sim, lockstep or a "
+                    f"CONFIG.toml file")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -76,8 +78,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     run = sub.add_parser("run", help="run a protocol, one MCAP per trial, resumable")
     run.add_argument("file", metavar="FILE")
     run.add_argument("--rig", default="offline", metavar="RIG",
-                     help="offline (the pure model), sim (hilctl rig-sim) or a bench CONFIG.toml "
-                          "(default %(default)s)")
+                     help="offline (the pure model), sim (hilctl rig-sim), lockstep (the rig "
+                          "emulator in-process) or a bench CONFIG.toml (default %(default)s)")
     run.add_argument("--time-scale", type=float, default=1.0, metavar="K",
                      help="divide rests by K (simulated rigs only; default %(default)s)")
     run.add_argument("--resume", metavar="RUN_ID", help="continue a run; completed steps skip")

@@ -1,0 +1,57 @@
+"""Health, status, e-stop and recovery."""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, Depends
+
+from hilctl import __version__
+from hilctl.api.deps import ESTOP, MUTATING, registry, supervisor
+from hilctl.api.models import CommandResult, Health, Status
+from hilctl.api.supervisor import Supervisor
+from hilctl.api.trials import trial_out
+from hilctl.registry import Registry
+
+router = APIRouter(tags=["control"])
+Sup = Annotated[Supervisor, Depends(supervisor)]
+
+
+@router.get("/health", response_model=Health)
+async def health(sup: Sup) -> Health:
+    """Liveness of the service (200 even when the loop is down: the answer says so)."""
+    return Health(ok=True, version=__version__,
+                  loop="connected" if sup.status is not None else "unavailable")
+
+
+@router.get("/status", response_model=Status)
+async def status(sup: Sup, reg: Annotated[Registry, Depends(registry)]) -> Status:
+    """Lifecycle state, phase, tick, timing statistics, faults and the active trial.
+
+    Served from the status the service polls from the loop (``status_age_s`` old).
+    """
+    running = reg.running()
+    active = trial_out(running) if running else None
+    s = sup.status
+    if s is None:
+        return Status(state="unavailable", loop_error=sup.status_error, active_trial=active)
+    return Status(state=s.get("state", "unavailable"), tick=s.get("tick"), phase=s.get("phase"),
+                  faults=s.get("faults") or [], timing=s.get("timing"),
+                  guarantees=s.get("guarantees"),
+                  loop_trial=s.get("trial"), last_trial=s.get("last_trial"),
+                  active_trial=active, status_age_s=time.monotonic() - sup.status_at)
+
+
+@router.post("/estop", response_model=CommandResult, dependencies=ESTOP)
+async def estop(sup: Sup) -> CommandResult:
+    """Stimulation off and VCM held within one tick; the loop enters ``fault``."""
+    answer = await sup.command("estop")
+    return CommandResult(tick=answer.get("tick"))
+
+
+@router.post("/recover", response_model=CommandResult, dependencies=MUTATING)
+async def recover(sup: Sup) -> CommandResult:
+    """From ``fault`` back to ``inactive`` (the loop refuses while a fault persists)."""
+    answer = await sup.command("recover")
+    return CommandResult(tick=answer.get("tick"))

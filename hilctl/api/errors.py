@@ -1,0 +1,75 @@
+"""Error answers: every refusal names the field, the value given and what is allowed."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from hilctl.api.loop_client import LoopRefused, LoopUnavailable
+from hilctl.api.models import ParamsPatch, TrialRequest
+from hilctl.api.supervisor import TrialConflict
+from hilctl.safety import SafetyLimits
+from protocols.schema import ProtocolError
+from virtual_env.params import ModelParams, Trial, allowed_range
+
+_RANGE_MODELS = (TrialRequest, ParamsPatch, ModelParams, Trial, SafetyLimits)
+
+
+def describe(err: dict[str, Any]) -> str:
+    """``body.gain = -1.0: Input should be greater than or equal to 0; allowed [0, 100]``."""
+    loc = [str(p) for p in err.get("loc", ())]
+    where = ".".join(loc) or "request"
+    msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+    if err.get("type") == "value_error" and " = " in msg:
+        return f"{where}: {msg}" if len(loc) > 1 else msg
+    if err.get("type") == "missing":
+        return f"{where}: {msg}"
+    name = loc[-1] if loc else ""
+    ranges = [r for m in _RANGE_MODELS if (r := _range(m, name))]
+    allowed = f"; allowed {ranges[0]}" if ranges and err.get("type") != "extra_forbidden" else ""
+    return f"{where} = {err.get('input')!r}: {msg}{allowed}"
+
+
+def _range(model: Any, name: str) -> str | None:
+    try:
+        return allowed_range(model, name)
+    except (TypeError, AttributeError):  # a constraint that is not numeric (max_length...)
+        return None
+
+
+async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+    errors = list(exc.errors())
+    detail = []
+    for err in errors:
+        item = {k: v for k, v in err.items() if k in ("type", "loc", "msg", "input", "ctx")}
+        item["message"] = describe(err)
+        detail.append(item)
+    return JSONResponse(status_code=422, content=jsonable_encoder({
+        "message": "\n".join(d["message"] for d in detail), "detail": detail},
+        custom_encoder={BaseException: str, bytes: lambda b: b.decode(errors="replace")}))
+
+
+async def _loop_unavailable(request: Request, exc: LoopUnavailable) -> JSONResponse:
+    return JSONResponse(status_code=503, content={"detail": str(exc), "message": str(exc)})
+
+
+async def _conflict(request: Request, exc: Exception) -> JSONResponse:
+    return JSONResponse(status_code=409, content={"detail": str(exc), "message": str(exc)})
+
+
+async def _protocol(request: Request, exc: ProtocolError) -> JSONResponse:
+    detail = [{"type": "protocol", "loc": ["body", "yaml"], "msg": e, "message": e}
+              for e in exc.errors]
+    return JSONResponse(status_code=422, content={"message": str(exc), "detail": detail})
+
+
+def install(app: FastAPI) -> None:
+    app.add_exception_handler(RequestValidationError, _validation)  # type: ignore[arg-type]
+    app.add_exception_handler(LoopUnavailable, _loop_unavailable)  # type: ignore[arg-type]
+    app.add_exception_handler(LoopRefused, _conflict)
+    app.add_exception_handler(TrialConflict, _conflict)
+    app.add_exception_handler(ProtocolError, _protocol)  # type: ignore[arg-type]

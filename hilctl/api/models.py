@@ -1,0 +1,226 @@
+"""Request and response models; parameter fields carry the CLI's names and the model's ranges."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from fastapi.exceptions import RequestValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
+
+from hilctl.loop import LIVE_LIMIT_FIELDS, LIVE_MODEL_FIELDS
+from hilctl.safety import SafetyLimits
+from virtual_env.params import ModelParams, Trial
+
+TrialStatus = Literal["queued", "running", "done", "failed", "aborted"]
+LoopState = Literal["unconfigured", "inactive", "active", "fault", "unavailable"]
+#: Trial ids are generated hex; the pattern keeps any path built from one inside the data dir.
+TRIAL_ID_PATTERN = r"^[0-9a-f]{32}$"
+PROTOCOL_NAME_PATTERN = r"^[a-z0-9][a-z0-9_\-]*$"
+ProtocolName = Annotated[str, Field(pattern=PROTOCOL_NAME_PATTERN, max_length=80)]
+
+_TRIAL_FIELDS = ("gain", "offset", "delay_ms", "t_ext_s")  # the CLI's model knobs
+_START_FIELDS = ("initial_height_m", "duration_s")
+
+
+def _optional(model: type[BaseModel], name: str) -> tuple[Any, Any]:
+    """``model.name`` as an optional field with the same type, range and description."""
+    info = model.model_fields[name]
+    kind = info.annotation | None
+    return (Annotated[kind, *info.metadata] if info.metadata else kind,
+            Field(None, description=info.description))
+
+
+class _Closed(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+#: A live change: the model fields and safety limits the loop accepts during a trial.
+ParamsPatch = create_model(
+    "ParamsPatch", __base__=_Closed,
+    **{name: _optional(ModelParams, name) for name in LIVE_MODEL_FIELDS},
+    **{name: _optional(SafetyLimits, name) for name in LIVE_LIMIT_FIELDS},
+)
+
+_TrialFields = create_model(
+    "_TrialFields", __base__=_Closed,
+    **{name: _optional(ModelParams, name) for name in _TRIAL_FIELDS},
+    **{name: _optional(Trial, name) for name in _START_FIELDS},
+)
+
+
+class TrialRequest(_TrialFields):  # type: ignore[misc, valid-type]
+    """An ad-hoc trial (CLI names plus ``overrides`` for any other model field), or a protocol."""
+
+    overrides: dict[str, Any] = Field(
+        default_factory=dict, max_length=64,
+        description="any other ModelParams field by name (e.g. f_max_n)")
+    protocol: ProtocolName | None = Field(
+        None, description="run this protocol's trials in order instead of one ad-hoc trial")
+
+    def trial_fields(self) -> dict[str, Any]:
+        return self.model_dump(exclude_none=True, exclude={"overrides", "protocol"})
+
+
+def trial_from_request(req: TrialRequest, base: ModelParams) -> Trial:
+    """The validated trial, the model's cross-field checks included; 422 at the offending field.
+
+    Fields not given keep ``base`` (the loop's current parameters), so a trial started without
+    arguments runs what the operator last applied.
+    """
+    fields = req.trial_fields()
+    if req.protocol is not None and (fields or req.overrides):
+        raise RequestValidationError([{
+            "type": "value_error", "loc": ("body", "protocol"), "input": req.protocol,
+            "msg": "give either a protocol or trial fields, not both"}])
+    model = {k: v for k, v in fields.items() if k not in _START_FIELDS}
+    overlap = sorted(set(model) & set(req.overrides))
+    if overlap:
+        raise RequestValidationError([{
+            "type": "value_error", "loc": ("body", "overrides", overlap[0]),
+            "input": req.overrides[overlap[0]],
+            "msg": f"{overlap[0]} is a field of its own: give it once"}])
+    start = {k: v for k, v in fields.items() if k in _START_FIELDS}
+    try:
+        params = ModelParams.model_validate({**base.model_dump(), **req.overrides, **model})
+        return Trial(params=params, **start)
+    except ValidationError as exc:
+        raise RequestValidationError(_relocate(exc, set(req.overrides))) from exc
+
+
+def params_from_patch(patch: BaseModel, params: ModelParams, limits: SafetyLimits
+                      ) -> tuple[dict[str, Any], ModelParams, SafetyLimits]:
+    """The changes and the validated parameters and limits they give (cross-field checks too)."""
+    changes = patch.model_dump(exclude_unset=True, mode="json")
+    model = {k: v for k, v in changes.items() if k in LIVE_MODEL_FIELDS}
+    limit = {k: v for k, v in changes.items() if k in LIVE_LIMIT_FIELDS}
+    try:
+        return (changes, ModelParams.model_validate({**params.model_dump(), **model}),
+                SafetyLimits.model_validate({**limits.model_dump(), **limit}))
+    except ValidationError as exc:
+        raise RequestValidationError(_relocate(exc, set())) from exc
+
+
+def _relocate(exc: ValidationError, overrides: set[str]) -> list[dict[str, Any]]:
+    """Model errors at the request location where the operator wrote the value."""
+    out = []
+    for err in exc.errors(include_url=False):
+        loc = tuple(p for p in err["loc"] if p != "params")
+        prefix = ("body", "overrides") if loc and loc[0] in overrides else ("body",)
+        out.append({**err, "loc": prefix + loc})
+    return out
+
+
+# -- responses -------------------------------------------------------------------------------------
+
+
+class Health(BaseModel):
+    ok: bool
+    version: str
+    loop: Literal["connected", "unavailable"]
+
+
+class Timing(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    lateness_us: dict[str, float | None] = {}
+    tet_us: dict[str, float | None] = {}
+    overruns: int = 0
+    ring_drops: int = 0
+
+
+class TrialOut(BaseModel):
+    id: str
+    status: TrialStatus
+    created_at: str
+    started_at: str | None
+    finished_at: str | None
+    params: dict[str, Any] = Field(description="the full Trial: params, initial_height_m, ...")
+    protocol_run_id: str | None
+    protocol_step: int | None
+    protocol_name: str | None
+    protocol_hash: str | None
+    metrics: dict[str, Any] | None
+    events: list[Any] | None
+    start_tick: int | None
+    error: str | None
+    mcap_url: str | None = None
+
+
+class Status(BaseModel):
+    state: LoopState
+    loop_error: str | None = Field(None, description="why the loop is unavailable")
+    tick: int | None = None
+    phase: str | None = None
+    faults: list[Any] = []
+    timing: Timing | None = None
+    guarantees: dict[str, Any] | None = Field(
+        None, description="real-time guarantees the loop obtained (SCHED_FIFO, mlockall...)")
+    loop_trial: dict[str, Any] | None = Field(None, description="the loop's own view")
+    last_trial: dict[str, Any] | None = None
+    active_trial: TrialOut | None = None
+    status_age_s: float | None = Field(None, description="age of the loop status shown")
+
+
+class TrialCreated(BaseModel):
+    id: str = Field(description="the (first) trial's id")
+    status: TrialStatus
+    tick: int | None = Field(None, description="the loop tick the trial started at")
+    protocol_run_id: str | None = None
+    trial_ids: list[str] = Field(description="every trial created (one unless a protocol)")
+
+
+class TrialList(BaseModel):
+    trials: list[TrialOut]
+    total: int
+    limit: int
+    offset: int
+
+
+class ParamsOut(BaseModel):
+    params: dict[str, Any]
+    limits: dict[str, Any] | None = Field(None, description="the loop's safety limits")
+    tick: int | None = Field(None, description="for a change: the first tick it applies to")
+
+
+class CommandResult(BaseModel):
+    ok: bool = True
+    tick: int | None = None
+
+
+class ProtocolUpload(_Closed):
+    yaml: str = Field(max_length=256 * 1024, description="the protocol file's text")
+
+
+class ProtocolSummary(BaseModel):
+    name: str
+    version: str
+    description: str
+    source: Literal["library", "user"]
+    sha256: str
+    trials: int
+    total_duration_s: float
+
+
+class ProtocolDetail(ProtocolSummary):
+    yaml: str
+    protocol: dict[str, Any]
+    steps: list[str] = Field(description="the expanded schedule, one line per step")
+
+
+class Problem(BaseModel):
+    """Every refusal: ``message`` is readable; ``detail`` keeps FastAPI's shape."""
+
+    message: str | None = None
+    detail: Any = None
+
+
+#: The refusals any route may give, documented once for the OpenAPI schema.
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    401: {"model": Problem, "description": "missing or wrong bearer token (nothing changed)"},
+    404: {"model": Problem, "description": "no such trial, protocol or file"},
+    409: {"model": Problem, "description": "conflicts with the loop's state"},
+    413: {"model": Problem, "description": "request body too large"},
+    422: {"model": Problem, "description": "invalid input: field, value and allowed range"},
+    429: {"model": Problem, "description": "too many mutating calls (never for e-stop)"},
+    503: {"model": Problem, "description": "the loop is not running or not answering"},
+}

@@ -1,0 +1,54 @@
+"""Service configuration from the environment (``HILCTL_*``), validated once at start."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Everything the api process needs; closed by default (loopback, no CORS, small bodies)."""
+
+    model_config = SettingsConfigDict(env_prefix="HILCTL_", extra="ignore")
+
+    api_token: SecretStr | None = Field(
+        None, description="bearer token for mutating calls; generated into the data dir if unset")
+    data_dir: Path = Field(Path("data"), description="registry, trials, protocols and token")
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    cors_origins: list[str] = Field(default_factory=list, description="empty: CORS closed")
+    max_body_bytes: int = Field(1 << 20, ge=1024, le=64 << 20)
+    loop_socket: Path | None = Field(None, description="default: <data_dir>/loop.sock")
+    loop_command: list[str] | None = Field(
+        None, description="start this loop process under the service (else attach or none)")
+    loop_timeout_s: float = Field(2.0, gt=0.0, le=60.0)
+    status_period_s: float = Field(0.1, gt=0.0, le=10.0,
+                                   description="how often the service polls the loop's status")
+    api_nice: int = Field(
+        5, ge=0, le=19, description="niceness the api process takes once the loop is started: "
+                                    "under load it yields the CPU to the rig's processes")
+    rate_limit_per_s: float = Field(
+        20.0, gt=0.0, description="mutating calls per second per client (e-stop exempt)")
+    rate_limit_burst: int = Field(40, ge=1)
+
+    @property
+    def socket_path(self) -> Path:
+        return self.loop_socket or self.data_dir / "loop.sock"
+
+    @property
+    def trials_dir(self) -> Path:
+        return self.data_dir / "trials"
+
+    @property
+    def protocols_dir(self) -> Path:
+        return self.data_dir / "protocols"
+
+    @property
+    def registry_path(self) -> Path:
+        return self.data_dir / "registry.sqlite"
+
+    @property
+    def token_path(self) -> Path:
+        return self.data_dir / "api_token"

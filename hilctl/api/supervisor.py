@@ -1,0 +1,388 @@
+"""The service's view of the loop: cached status, trial bookkeeping and protocol runs.
+
+Routes never talk to the loop directly for reads: one task polls the loop's status a few times a
+second and every ``GET /status`` is served from that cache, so fifty clients cost the loop the
+same as one. Commands (start, stop, params, e-stop) go straight through the :class:`LoopClient`.
+The supervisor notices a trial's end from the loop's status, records it in the registry and then
+computes the trial's metrics from its MCAP file off the event loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hilctl.api.loop_client import LoopClient, LoopRefused, LoopUnavailable
+from hilctl.api.settings import Settings
+from hilctl.registry import Registry, default_recovery
+from hilctl.trial_log import read_trial_log
+from protocols.plan import PlannedIsometric, PlannedTrial, Schedule
+from protocols.runner import ProtocolRunner, Provenance, TrialOutcome
+from virtual_env.controller import Phase
+from virtual_env.metrics import trial_metrics
+from virtual_env.params import Trial
+
+log = logging.getLogger("hilctl.api")
+
+#: How long the recorder may take to finish a trial's file after the loop reports its end.
+_RESULTS_WAIT_S = 30.0
+_MAX_EVENTS = 2000
+#: The loop's trial outcomes; a collapse ends a valid trial (its metrics say ``collapsed``).
+_LOOP_STATUSES = {"done": "done", "collapsed": "done", "failed": "failed", "aborted": "aborted"}
+#: A started trial the loop has not reported running by then is marked failed.
+_START_GUARD_S = 30.0
+#: A running trial whose loop has not answered for this long is marked failed.
+_LOOP_LOST_S = 10.0
+
+
+class TrialConflict(Exception):
+    """The request cannot start now (a trial or protocol run is already going)."""
+
+
+class RunCancelled(Exception):
+    """A protocol run was stopped by the operator."""
+
+
+def new_id() -> str:
+    return uuid.uuid4().hex
+
+
+class Supervisor:
+    def __init__(self, settings: Settings, registry: Registry, client: LoopClient | None) -> None:
+        self.settings = settings
+        self.registry = registry
+        self.client = client
+        self.status: dict[str, Any] | None = None
+        self.status_error: str | None = "loop not started" if client is None else None
+        self.status_at = 0.0
+        self._active: str | None = None  # the trial this service started and the loop runs
+        self._active_seen = False  # the loop has reported it running (it starts asynchronously)
+        self._active_since = 0.0
+        self._ended: dict[str, asyncio.Event] = {}
+        self._runs: dict[str, threading.Event] = {}  # protocol run id -> cancel flag
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._poller: asyncio.Task[None] | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._closing = False
+
+    # -- life cycle --------------------------------------------------------------------------------
+
+    async def start(self) -> list[str]:
+        """Attach, mark trials a crash interrupted, and start polling. Returns those trials."""
+        self._loop = asyncio.get_running_loop()
+        await self.refresh()
+        loop_trial = (self.status or {}).get("trial") or {}
+        keep = frozenset({loop_trial["id"]}) if loop_trial.get("id") else frozenset()
+        interrupted = await asyncio.to_thread(self.registry.recover_interrupted, None, keep)
+        running = self.registry.running()
+        if running is not None and running["id"] in keep:
+            self._activate(running["id"], seen=True)
+        if self.client is not None:
+            self._poller = asyncio.create_task(self._poll())
+        return interrupted
+
+    async def close(self) -> None:
+        self._closing = True
+        for cancel in self._runs.values():
+            cancel.set()
+        tasks = [t for t in (self._poller, *self._tasks) if t is not None]
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+
+    def _spawn(self, coro: Any) -> None:
+        task = asyncio.create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    # -- status ------------------------------------------------------------------------------------
+
+    async def _poll(self) -> None:
+        while not self._closing:
+            await asyncio.sleep(self.settings.status_period_s)
+            await self.refresh()
+
+    async def refresh(self) -> dict[str, Any] | None:
+        if self.client is None:
+            return None
+        try:
+            status = await self.client.request("status")
+        except (LoopUnavailable, LoopRefused) as exc:
+            self.status, self.status_error = None, str(exc)
+            self._check_loop_lost(str(exc))
+            return None
+        self.status, self.status_error, self.status_at = status, None, time.monotonic()
+        self._check_trial_end(status)
+        return status
+
+    def _activate(self, trial_id: str | None, seen: bool = False) -> None:
+        self._active, self._active_seen, self._active_since = trial_id, seen, time.monotonic()
+
+    def _check_trial_end(self, status: dict[str, Any]) -> None:
+        """The loop answers ``start_trial`` before the trial begins, so a trial has ended only
+        once the loop reported it running and no longer does (or names it as its last trial)."""
+        trial_id = self._active
+        if trial_id is None:
+            return
+        last = status.get("last_trial") or {}
+        if (status.get("trial") or {}).get("id") == trial_id:
+            self._active_seen = True
+            return
+        if last.get("id") == trial_id:
+            outcome = _LOOP_STATUSES.get(last.get("status"), "failed")
+            faults = last.get("faults") or []
+            error = ("; ".join(map(_fault_text, faults)) or f"the loop reported "
+                     f"{last.get('status')!r}") if outcome != "done" else None
+            self._end(trial_id, outcome, error)
+        elif self._active_seen:
+            self._end(trial_id, "failed", "the loop stopped reporting the trial")
+        elif time.monotonic() - self._active_since > _START_GUARD_S:
+            self._end(trial_id, "failed", f"the loop did not start it within "
+                                          f"{_START_GUARD_S:g} s")
+
+    def _check_loop_lost(self, why: str) -> None:
+        """A trial whose loop stopped answering for a while has ended: its process is gone."""
+        if self._active is None:
+            return
+        silent_s = time.monotonic() - max(self.status_at, self._active_since)
+        if silent_s > _LOOP_LOST_S:
+            self._end(self._active, "failed", f"the loop stopped answering during the trial "
+                                              f"({why})")
+
+    def _end(self, trial_id: str, outcome: str, error: str | None) -> None:
+        self._activate(None)
+        self.registry.finish(trial_id, outcome, error=error)
+        self._spawn(self._collect_results(trial_id))
+
+    async def _collect_results(self, trial_id: str) -> None:
+        try:
+            await asyncio.to_thread(self._results, trial_id)
+        finally:
+            self._signal_end(trial_id)
+
+    def _signal_end(self, trial_id: str) -> None:
+        self._ended.setdefault(trial_id, asyncio.Event()).set()
+
+    def _results(self, trial_id: str) -> None:
+        """Metrics and events from the trial's MCAP, once the recorder has finished it."""
+        row = self.registry.get(trial_id)
+        if row is None or not row["mcap_path"]:
+            return
+        path = Path(row["mcap_path"])
+        if row["status"] == "failed" and path.exists() and (recover := default_recovery()):
+            with contextlib.suppress(Exception):  # a file the recorder finished is left alone
+                recover(path)
+        deadline = time.monotonic() + _RESULTS_WAIT_S
+        delay = 0.05
+        while True:
+            try:
+                trial_log = read_trial_log(path)
+                break
+            except Exception as exc:  # absent or unfinished: the recorder is still closing it
+                if time.monotonic() > deadline:
+                    self.registry.set_results(trial_id, {"unavailable": f"{path.name}: {exc}"},
+                                              None)
+                    return
+                time.sleep(delay)
+                delay = min(delay * 2, 1.0)
+        self.registry.set_results(trial_id, trial_results(trial_log, row["params"]),
+                                  json_safe(trial_log.events[:_MAX_EVENTS]))
+
+    # -- trials ------------------------------------------------------------------------------------
+
+    def _require_client(self) -> LoopClient:
+        if self.client is None:
+            raise LoopUnavailable(self.status_error or "loop not started")
+        return self.client
+
+    async def start_trial(self, trial: Trial, trial_id: str | None = None,
+                          out: Path | None = None, **protocol: Any) -> tuple[str, int | None]:
+        """Create the trial (unless a protocol run pre-created it) and start it on the loop."""
+        client = self._require_client()
+        if self.status is None:  # known down: refuse before anything is recorded
+            raise LoopUnavailable(self.status_error or "loop not answering")
+        if self._active is not None:
+            raise TrialConflict(f"trial {self._active} is running; stop it first")
+        if trial_id is None:
+            trial_id = new_id()
+            self.registry.create_trial(trial_id, trial.model_dump(mode="json"), **protocol)
+        out = (out or self.settings.trials_dir / f"{trial_id}.mcap").resolve()
+        out.parent.mkdir(parents=True, exist_ok=True)
+        self._ended.setdefault(trial_id, asyncio.Event())
+        self._activate(trial_id)
+        self.registry.mark_running(trial_id, str(out), None)  # before the poller can see its end
+        try:
+            answer = await client.request("start_trial", trial_id=trial_id,
+                                          trial=trial.model_dump(mode="json"), out=str(out))
+        except (LoopUnavailable, LoopRefused) as exc:
+            self._activate(None)
+            self.registry.finish(trial_id, "failed", error=f"the loop refused to start: {exc}")
+            self._signal_end(trial_id)
+            raise
+        tick = answer.get("tick")
+        self.registry.set_start_tick(trial_id, tick)
+        return trial_id, tick
+
+    async def wait_trial(self, trial_id: str) -> None:
+        await self._ended.setdefault(trial_id, asyncio.Event()).wait()
+
+    async def stop_trial(self, trial_id: str) -> int | None:
+        """Stop a running trial, or drop a queued one (and the rest of its protocol run)."""
+        row = self.registry.get(trial_id)
+        if row is None:
+            raise KeyError(trial_id)
+        if row["protocol_run_id"] in self._runs:
+            self._runs[row["protocol_run_id"]].set()
+        if row["status"] == "queued":
+            self.registry.finish(trial_id, "aborted", error="stopped before it started")
+            self._signal_end(trial_id)
+            return None
+        if row["status"] != "running" or trial_id != self._active:
+            raise TrialConflict(f"trial {trial_id} is {row['status']}, not running")
+        answer = await self._require_client().request("stop_trial")
+        await self.refresh()
+        return answer.get("tick")
+
+    async def command(self, op: str, **fields: Any) -> dict[str, Any]:
+        answer = await self._require_client().request(op, **fields)
+        await self.refresh()
+        return answer
+
+    # -- protocol runs -----------------------------------------------------------------------------
+
+    def start_protocol(self, schedule: Schedule) -> tuple[str, list[str]]:
+        """Queue every trial of ``schedule`` and run it in a worker thread; returns ids."""
+        self._require_client()
+        if self._active is not None or self._runs:
+            raise TrialConflict("a trial or protocol run is going; stop it first")
+        loaded = schedule.loaded
+        name = loaded.protocol.metadata.name
+        run_id = new_id()
+        self.registry.create_protocol_run(run_id, name, loaded.sha256)
+        trial_ids: dict[int, str] = {}
+        for step in schedule.steps:
+            if isinstance(step, PlannedTrial):
+                trial_ids[step.index] = new_id()
+                self.registry.create_trial(
+                    trial_ids[step.index], step.trial.model_dump(mode="json"),
+                    protocol_run_id=run_id, protocol_step=step.index, protocol_name=name,
+                    protocol_hash=loaded.sha256)
+        cancel = threading.Event()
+        self._runs[run_id] = cancel
+        executor = LoopExecutor(self, trial_ids, cancel)
+        runner = ProtocolRunner(schedule, executor, self.settings.data_dir / "protocol_runs")
+        self._spawn(self._run_protocol(run_id, runner, trial_ids))
+        return run_id, list(trial_ids.values())
+
+    async def _run_protocol(self, run_id: str, runner: ProtocolRunner,
+                            trial_ids: dict[int, str]) -> None:
+        self.registry.set_protocol_run(run_id, "running")
+        status, error = "done", None
+        try:
+            result = await asyncio.to_thread(runner.run)
+            if result.status == "aborted":
+                status, error = "aborted", result.reason
+        except RunCancelled:
+            status, error = "aborted", "stopped by the operator"
+        except Exception as exc:
+            status, error = "failed", f"{type(exc).__name__}: {exc}"
+        finally:
+            self._runs.pop(run_id, None)
+        for trial_id in trial_ids.values():
+            self.registry.finish(trial_id, "aborted", error=f"protocol run {status}: {error}")
+            if trial_id != self._active:
+                self._signal_end(trial_id)
+        self.registry.set_protocol_run(run_id, status, error)
+
+    def call(self, coro: Any) -> Any:
+        """Run ``coro`` on the service's event loop from a worker thread and wait for it."""
+        assert self._loop is not None
+        return asyncio.run_coroutine_threadsafe(coro, self._loop).result()
+
+
+class LoopExecutor:
+    """:class:`protocols.runner.TrialExecutor` that runs each planned trial on the live loop.
+
+    Isometric steps (twitch, tetanus) need a loop command LOOP_PROTOCOL does not have yet; they
+    are recorded as skipped, without a peak force, so the fatigue rule cannot fire on them.
+    """
+
+    simulated = False  # rests are never shortened through the service
+
+    def __init__(self, supervisor: Supervisor, trial_ids: dict[int, str],
+                 cancel: threading.Event) -> None:
+        self.supervisor = supervisor
+        self.trial_ids = trial_ids
+        self.cancel = cancel
+
+    def run_trial(self, step: PlannedTrial, out_path: Path, provenance: Provenance
+                  ) -> TrialOutcome:
+        if self.cancel.is_set():
+            raise RunCancelled
+        trial_id = self.trial_ids[step.index]
+        sup = self.supervisor
+        sup.call(sup.start_trial(step.trial, trial_id=trial_id, out=out_path))
+        sup.call(sup.wait_trial(trial_id))
+        row = sup.registry.get(trial_id) or {}
+        if row.get("status") == "aborted" and self.cancel.is_set():
+            raise RunCancelled
+        metrics = row.get("metrics") or {}
+        status = ("fault" if row.get("status") != "done"
+                  else "collapsed" if metrics.get("collapsed") else "completed")
+        if status == "fault":
+            metrics = {**metrics, "fault": row.get("error")}
+        return TrialOutcome(status=status, metrics=metrics, mcap_path=out_path)
+
+    def run_isometric(self, step: PlannedIsometric, out_path: Path, provenance: Provenance
+                      ) -> TrialOutcome:
+        if self.cancel.is_set():
+            raise RunCancelled
+        return TrialOutcome(status="completed",
+                            metrics={"skipped": "the loop has no isometric command yet"})
+
+    def rest(self, duration_s: float) -> None:
+        if self.cancel.wait(duration_s):
+            raise RunCancelled
+
+
+def _fault_text(fault: Any) -> str:
+    if isinstance(fault, dict):
+        reason = fault.get("reason", "fault")
+        return f"{reason} at tick {fault['tick']}" if "tick" in fault else str(reason)
+    return str(fault)
+
+
+def trial_results(trial_log: Any, trial_json: dict[str, Any]) -> dict[str, Any]:
+    """The §9 metrics of a recorded trial plus its peak force (for the protocol abort rules)."""
+    columns = trial_log.columns
+    if len(columns.get("tick", ())) == 0:
+        return {"ticks": 0}
+    trial = Trial.model_validate(trial_json)
+    collapsed = bool(np.any(columns["phase"] == Phase.COLLAPSED))
+    if "model_time_s" not in columns:
+        columns = {**columns, "model_time_s": columns["time_s"]}
+    metrics = trial_metrics(columns, trial.params, collapsed)
+    metrics["peak_force_n"] = float(np.max(columns["force_n"]))
+    return json_safe(metrics)
+
+
+def json_safe(value: Any) -> Any:
+    """NaN and infinities (undefined metrics) become null, as JSON has neither."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value

@@ -1,0 +1,138 @@
+"""Decimated tick data for WebSocket clients, read losslessly-or-not from the loop's ring.
+
+One reader task drains the shared-memory ring (a lossy :class:`~hilctl.ring.RingReader`, so the
+loop is never held back) and hands each subscriber the ticks its rate asks for. Every subscriber
+has a bounded queue of batches: when a client is too slow, its oldest batch is dropped and the
+samples lost are counted and sent with its next batch. Nobody waits for a slow client.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from hilctl.ring import TICK_RECORD_FIELDS, RecordKind, RingReader, TickRing
+
+log = logging.getLogger("hilctl.api")
+
+TICK_HZ = 2000
+DEFAULT_HZ = 100
+MAX_HZ = 500
+#: The fields sent to the page: traces and enough to place them in time.
+STREAM_FIELDS = ("tick", "time_s", "phase", "y_m", "force_n", "stim", "l_ce_m", "lateness_us",
+                 "tet_us")
+_INDEX = [TICK_RECORD_FIELDS.index(n) for n in STREAM_FIELDS]
+_QUEUE_BATCHES = 8
+_READ_PERIOD_S = 0.02  # batches at ≈ 50 per second
+_MAX_READ = 4096
+
+
+@dataclass(eq=False)
+class Subscriber:
+    every: int  # send one tick in ``every``
+    queue: asyncio.Queue[dict[str, Any]] = field(
+        default_factory=lambda: asyncio.Queue(_QUEUE_BATCHES))
+    dropped: int = 0  # samples this client lost because it was slow
+    ring_lost: int = 0  # samples the ring reader lost (lapped by the loop)
+    countdown: int = 0
+
+    def offer(self, batch: dict[str, Any]) -> None:
+        """Queue ``batch``; a full queue loses its oldest batch, counted in ``dropped``."""
+        if self.queue.full():
+            old = self.queue.get_nowait()
+            self.dropped += len(old["ticks"])
+        batch["dropped"] = self.dropped
+        self.queue.put_nowait(batch)
+
+
+def decimation(rate_hz: int) -> int:
+    return max(1, round(TICK_HZ / rate_hz))
+
+
+class TelemetryHub:
+    """Owns the ring reader; ``ring_name`` is asked of the loop status each time it attaches."""
+
+    def __init__(self, ring_name: Callable[[], str | None]) -> None:
+        self._ring_name = ring_name
+        self._subscribers: set[Subscriber] = set()
+        self._task: asyncio.Task[None] | None = None
+        self._ring: TickRing | None = None
+        self._reader: RingReader | None = None
+        self._attached: str | None = None
+
+    def subscribe(self, rate_hz: int) -> Subscriber:
+        sub = Subscriber(every=decimation(rate_hz))
+        self._subscribers.add(sub)
+        if self._task is None or self._task.done():
+            self._task = asyncio.create_task(self._run())
+        return sub
+
+    def unsubscribe(self, sub: Subscriber) -> None:
+        self._subscribers.discard(sub)
+
+    async def close(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+        self._detach()
+
+    def _attach(self) -> bool:
+        name = self._ring_name()
+        if name is None:
+            self._detach()
+            return False
+        if name != self._attached:
+            self._detach()
+            try:
+                self._ring = TickRing.attach(name)
+            except (FileNotFoundError, ValueError) as exc:
+                log.warning("telemetry: cannot attach ring %r: %s", name, exc)
+                return False
+            self._reader = RingReader(self._ring)
+            self._reader.read_new(self._ring.capacity)  # start at now, not 8 s back
+            self._attached = name
+        return True
+
+    def _detach(self) -> None:
+        if self._ring is not None:
+            self._ring.close()
+        self._ring = self._reader = self._attached = None
+
+    async def _run(self) -> None:
+        while self._subscribers:
+            await asyncio.sleep(_READ_PERIOD_S)
+            if not self._attach():
+                continue
+            assert self._reader is not None
+            records, lost = self._reader.read_new(_MAX_READ)
+            ticks = [values for kind, values in records if kind == RecordKind.TICK]
+            others = [{"kind": kind.name.lower(), **values} for kind, values in records
+                      if kind != RecordKind.TICK]
+            for sub in list(self._subscribers):
+                self._deliver(sub, ticks, others, lost)
+
+    @staticmethod
+    def _deliver(sub: Subscriber, ticks: list[tuple], others: list[dict], lost: int) -> None:
+        sub.ring_lost += lost // sub.every
+        rows = []
+        for values in ticks:
+            if sub.countdown == 0:
+                rows.append([_finite(values[i]) for i in _INDEX])
+                sub.countdown = sub.every
+            sub.countdown -= 1
+        if rows or others:
+            sub.offer({"type": "batch", "fields": STREAM_FIELDS, "ticks": rows,
+                       "records": others, "ring_lost": sub.ring_lost})
+
+
+def _finite(value: float) -> float | None:
+    """JSON (and the browser's parser) has no NaN."""
+    return value if value == value and value not in (_INF, -_INF) else None
+
+
+_INF = float("inf")

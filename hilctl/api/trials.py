@@ -1,0 +1,135 @@
+"""Trials: start (ad hoc or a protocol), stop, list, inspect and download."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
+from fastapi import Path as PathParam
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse
+
+from hilctl.api.deps import MUTATING, protocol_store, registry, supervisor
+from hilctl.api.models import (
+    TRIAL_ID_PATTERN,
+    CommandResult,
+    TrialCreated,
+    TrialList,
+    TrialOut,
+    TrialRequest,
+    TrialStatus,
+    trial_from_request,
+)
+from hilctl.api.params import known_params
+from hilctl.api.protocol_store import ProtocolNotFound, ProtocolStore
+from hilctl.api.supervisor import Supervisor
+from hilctl.registry import Registry
+
+router = APIRouter(tags=["trials"])
+Sup = Annotated[Supervisor, Depends(supervisor)]
+Reg = Annotated[Registry, Depends(registry)]
+TrialId = Annotated[str, PathParam(pattern=TRIAL_ID_PATTERN, description="32 hex digits")]
+
+
+def trial_out(row: dict[str, Any]) -> TrialOut:
+    url = f"/api/v1/trials/{row['id']}/mcap" if row.get("mcap_path") else None
+    return TrialOut(**{k: v for k, v in row.items() if k in TrialOut.model_fields},
+                    mcap_url=url)
+
+
+def _row(reg: Registry, trial_id: str) -> dict[str, Any]:
+    row = reg.get(trial_id)
+    if row is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no trial {trial_id}")
+    return row
+
+
+@router.post("/trials", status_code=201, response_model=TrialCreated, dependencies=MUTATING)
+async def create_trial(req: TrialRequest, sup: Sup,
+                       store: Annotated[ProtocolStore, Depends(protocol_store)]) -> TrialCreated:
+    """Start a trial now (fields not given keep the loop's current parameters), or queue a
+    protocol's trials and run them in order."""
+    if req.protocol is not None:
+        trial_from_request(req, known_params(sup))  # refuses protocol mixed with fields
+        try:
+            stored = store.get(req.protocol)
+        except ProtocolNotFound as exc:
+            raise RequestValidationError([{
+                "type": "value_error", "loc": ("body", "protocol"), "input": req.protocol,
+                "msg": f"no protocol {req.protocol!r}; known: {', '.join(store.names())}"}]
+            ) from exc
+        if stored.schedule.count("trial") == 0:
+            raise RequestValidationError([{
+                "type": "value_error", "loc": ("body", "protocol"), "input": req.protocol,
+                "msg": "the protocol has no hopping trial to run"}])
+        run_id, ids = sup.start_protocol(stored.schedule)
+        return TrialCreated(id=ids[0], status="queued", protocol_run_id=run_id, trial_ids=ids)
+    trial = trial_from_request(req, known_params(sup))
+    trial_id, tick = await sup.start_trial(trial)
+    return TrialCreated(id=trial_id, status="running", tick=tick, trial_ids=[trial_id])
+
+
+@router.post("/trials/{trial_id}/stop", response_model=CommandResult, dependencies=MUTATING)
+async def stop_trial(trial_id: TrialId, sup: Sup, reg: Reg) -> CommandResult:
+    """Stop a running trial (it ends ``aborted``) or drop a queued one; stops its protocol run."""
+    _row(reg, trial_id)
+    return CommandResult(tick=await sup.stop_trial(trial_id))
+
+
+@router.get("/trials", response_model=TrialList)
+async def list_trials(
+    reg: Reg,
+    status_: Annotated[TrialStatus | None, Query(alias="status")] = None,
+    protocol: Annotated[str | None, Query(max_length=80)] = None,
+    protocol_run_id: Annotated[str | None, Query(pattern=TRIAL_ID_PATTERN)] = None,
+    since: Annotated[datetime | None, Query(description="created at or after (ISO 8601)")] = None,
+    until: Annotated[datetime | None, Query(description="created before (ISO 8601)")] = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
+) -> TrialList:
+    """Newest first."""
+    page = reg.list(status=status_, protocol_name=protocol, protocol_run_id=protocol_run_id,
+                    since=_iso(since), until=_iso(until), limit=limit, offset=offset)
+    return TrialList(trials=[trial_out(r) for r in page.trials], total=page.total, limit=limit,
+                     offset=offset)
+
+
+def _iso(value: datetime | None) -> str | None:
+    if value is None:
+        return None
+    if value.tzinfo is None:
+        return value.isoformat(timespec="milliseconds") + "+00:00"
+    return value.astimezone(UTC).isoformat(timespec="milliseconds")
+
+
+@router.get("/trials/{trial_id}", response_model=TrialOut)
+async def get_trial(
+    trial_id: TrialId, reg: Reg, sup: Sup,
+    wait_s: Annotated[float, Query(ge=0.0, le=300.0, description=(
+        "wait up to this long for a queued or running trial to finish (and its metrics)"))] = 0.0,
+) -> TrialOut:
+    """Parameters, metrics, events and status of one trial."""
+    row = _row(reg, trial_id)
+    if wait_s > 0 and row["status"] in ("queued", "running"):
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(wait_s):
+                await sup.wait_trial(trial_id)
+        row = _row(reg, trial_id)
+    return trial_out(row)
+
+
+@router.get("/trials/{trial_id}/mcap", response_class=FileResponse,
+            responses={200: {"content": {"application/octet-stream": {}}}})
+def get_mcap(trial_id: TrialId, reg: Reg, request: Request) -> FileResponse:
+    """The trial's MCAP file (only files inside the data directory are ever served)."""
+    row = _row(reg, trial_id)
+    data_dir = Path(request.app.state.settings.data_dir).resolve()
+    path = Path(row["mcap_path"] or "").resolve() if row["mcap_path"] else None
+    if path is None or not path.is_relative_to(data_dir) or not path.is_file():
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"trial {trial_id} has no MCAP file")
+    return FileResponse(path, media_type="application/octet-stream",
+                        filename=f"{trial_id}.mcap")

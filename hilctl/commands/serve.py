@@ -1,0 +1,71 @@
+"""``hilctl serve``: the operator service (API + web page) with the loop running under it."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from hilctl.errors import UserError
+from hilctl.safety import OverrunMode
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "serve", help="run the operator service (API, web page) with the loop under it",
+        description="Start the API process and, under it, the real-time loop (which starts its "
+                    "recorder, and rig-sim with --sim). Binds loopback unless told otherwise. "
+                    "Without --sim or --rig no loop is started: the service attaches to a loop "
+                    "already listening on the data dir's socket, or serves the registry alone.")
+    rig = p.add_mutually_exclusive_group()
+    rig.add_argument("--sim", action="store_true",
+                     help="simulated rig: rig-sim on pseudo-terminals, same wire protocols")
+    rig.add_argument("--rig", metavar="CONFIG.toml", help="bench rig configuration")
+    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="port (default 8000)")
+    p.add_argument("--data-dir", default=None, metavar="DIR",
+                   help="registry, trial files, protocols and the token (default ./data)")
+    p.add_argument("--overrun-policy", choices=[m.value for m in OverrunMode],
+                   help="the loop's policy for missed deadlines (default: the loop's)")
+    p.add_argument("--access-log", action="store_true",
+                   help="log every request (off by default: it costs CPU the loop may need)")
+    p.set_defaults(run=run)
+
+
+def loop_command(rig: str, data_dir: Path, socket: Path, overrun_policy: str | None = None
+                 ) -> list[str]:
+    """``hilctl loop`` for this service (it starts its recorder, and rig-sim for ``sim``)."""
+    extra = ["--overrun-policy", overrun_policy] if overrun_policy else []
+    return [sys.executable, "-m", "hilctl.cli", "loop", "--socket", str(socket),
+            "--data-dir", str(data_dir), "--rig", rig, *extra]
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from hilctl.api.app import create_app
+    from hilctl.api.auth import ensure_token
+    from hilctl.api.settings import Settings
+
+    overrides = {k: v for k, v in (("host", args.host), ("port", args.port),
+                                   ("data_dir", args.data_dir)) if v is not None}
+    settings = Settings(**overrides)
+    settings = settings.model_copy(update={"data_dir": settings.data_dir.resolve()})
+    if args.rig is not None and not Path(args.rig).is_file():
+        raise UserError(f"--rig {args.rig}: no such file")
+    rig = "sim" if args.sim else str(Path(args.rig).resolve()) if args.rig else None
+    if rig is not None:
+        settings = settings.model_copy(update={
+            "loop_command": loop_command(rig, settings.data_dir, settings.socket_path,
+                                         args.overrun_policy)})
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    token, generated = ensure_token(settings)
+    if generated:
+        print(f"hilctl serve: API token (shown once; stored in {settings.token_path}, mode "
+              f"0600):\n  {token}", flush=True)
+    print(f"hilctl serve: http://{settings.host}:{settings.port}/  (API /api/v1, docs /docs)",
+          flush=True)
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
+                log_level="info", access_log=args.access_log, ws="websockets-sansio",
+                timeout_graceful_shutdown=5)
+    return 0
