@@ -23,7 +23,6 @@ import re
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal
 
 from hilctl.errors import UserError
 
@@ -38,6 +37,8 @@ def r_filtfilt(x: np.ndarray, order: int = 2, critical_freq: float = 0.05) -> np
     zero, which is why workloopR's first cycle is ill-defined; we keep that behaviour rather than
     "improve" it, because the cycle boundaries (and hence work per cycle) depend on it.
     """
+    from scipy import signal  # imported here: it costs the whole CLI 0.9 s at start-up
+
     b, a = signal.butter(order, critical_freq)
     padded = np.concatenate([x, np.zeros(2 * max(len(a), len(b)))])
     forward = signal.lfilter(b, a, padded)

@@ -1,0 +1,80 @@
+"""The thesis's HIL split on the rig emulator: apex and force chatter per coupling and cell.
+
+Runs the real loop (drivers, codecs, safety) against the in-process rig emulator in lock-step on
+a virtual clock, for G_n ∈ {1, 2, 4} × offset ∈ {0.05, 0.1}, with the tendon on the rig
+(physical) and in software (virtual, the thesis's split) with and without the force low-pass,
+and prints the steady apex against ``hilctl simulate``'s and the largest tick-to-tick
+alternating force (Nyquist chatter). Figures only.
+
+    python bench/bench_hil_split.py [--duration-s 15]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from loop_helpers import ListRecorder
+
+from drivers.sim.inprocess import InProcessRig, LockstepRig
+from drivers.sim.plant import PlantConfig
+from hilctl.loop import LoopRuntime
+from hilctl.offline import run_offline
+from hilctl.rt import VirtualClock
+from hilctl.safety import SafetyLimits
+from virtual_env.hil import CouplingParams
+from virtual_env.metrics import trial_metrics
+from virtual_env.params import ModelParams, Trial
+
+COUPLINGS = {
+    "physical": CouplingParams(series_elastic="physical"),
+    "virtual": CouplingParams(series_elastic="virtual"),
+    "virtual+lp50": CouplingParams(series_elastic="virtual", force_lowpass_hz=50.0),
+}
+
+
+def run_cell(trial: Trial, coupling: CouplingParams) -> tuple[dict, float, str]:
+    plant = PlantConfig(series_elastic=coupling.series_elastic.value, vcm_zero_m=coupling.zero_m)
+    rig = LockstepRig(InProcessRig(0, plant=plant))
+    runtime = LoopRuntime(rig, coupling, SafetyLimits(overrun_mode="skip"), realtime=False,
+                          clock=VirtualClock())
+    runtime.configure()
+    rec = ListRecorder()
+    try:
+        summary = runtime.run_trial(trial, rec)
+    finally:
+        runtime.close()
+    ticks = np.array(rec.ticks)
+    cols = {"phase": ticks[:, 2].astype(np.int8), "y_m": ticks[:, 3], "ydot_m_per_s": ticks[:, 4],
+            "force_n": ticks[:, 5], "model_time_s": ticks[:, 10]}
+    f = cols["force_n"]
+    chatter = float(np.max(np.abs(f[2:] - 2.0 * f[1:-1] + f[:-2])) / 4.0)
+    return (trial_metrics(cols, trial.params, summary.status == "collapsed"), chatter,
+            summary.status)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration-s", type=float, default=15.0)
+    args = parser.parse_args()
+    print(f"{'coupling':<14} {'G_n':>4} {'offset':>6} {'simulate mm':>11} {'HIL mm':>8} "
+          f"{'ratio':>6} {'chatter N':>9}  status")
+    for name, coupling in COUPLINGS.items():
+        for gain in (1.0, 2.0, 4.0):
+            for offset in (0.05, 0.1):
+                trial = Trial(params=ModelParams(gain=gain, offset=offset),
+                              duration_s=args.duration_s)
+                ref = run_offline(trial).metrics["steady_apex_m"]
+                metrics, chatter, status = run_cell(trial, coupling)
+                apex = metrics["steady_apex_m"]
+                print(f"{name:<14} {gain:>4g} {offset:>6g} {ref * 1e3:>11.1f} {apex * 1e3:>8.1f} "
+                      f"{apex / ref:>6.2f} {chatter:>9.3f}  {status}")
+
+
+if __name__ == "__main__":
+    main()
