@@ -47,7 +47,7 @@ class SafetyLimits(BaseModel):
     slew_m_per_s: float = Field(0.5, gt=0.0, le=10.0, description="VCM command rate limit")
     force_max_n: float = Field(4.5, gt=0.0, le=1000.0, description="load-cell over-range")
     overrun_mode: OverrunMode = OverrunMode.ALLOW
-    allowed_overruns: int = Field(20, ge=0, le=1_000_000, description="per window (allow)")
+    allowed_overruns: int = Field(100, ge=0, le=1_000_000, description="per window (allow)")
     window_ticks: int = Field(2000, ge=1, le=10_000_000, description="overrun window")
     drive_fault_ticks: int = Field(10, ge=1, le=10_000, description="drive fault persistence")
 

@@ -118,7 +118,8 @@ def test_estop_faults_the_loop_until_recovered(c):
     r = c.post("/estop")
     assert r.status_code == 200 and isinstance(r.json()["tick"], int)
     trial = _finished(c, trial_id)
-    assert trial["status"] in ("failed", "aborted")
+    assert trial["status"] == "failed"
+    assert "estop at tick" in trial["error"]
     assert c.get("/status").json()["state"] == "fault"
     assert c.post("/trials", json={"duration_s": 1.0}).status_code == 409
     assert c.post("/recover").status_code == 200

@@ -28,6 +28,9 @@ BITRATE = 1_000_000
 _REPHASE_TICKS = 20
 
 
+_PARENT_CHECK_TICKS = 2000  # once a second
+
+
 def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.stdout) -> int:
     check_link_budget(STIM_BAUDRATE, plant.f_max_pps)
     stopping = []
@@ -47,8 +50,11 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
     period_ns = round(TICK_S * 1e9)
     deadline = time.monotonic_ns()
     rephased = 0
+    parent = os.getppid()
     try:
         while not stopping:
+            if runner.emulator.ticks % _PARENT_CHECK_TICKS == 0 and os.getppid() != parent:
+                break  # whoever started us is gone (killed): a rig nobody drives stops too
             deadline += period_ns
             now = time.monotonic_ns()
             if now < deadline:

@@ -32,6 +32,7 @@ from hilctl.api.settings import Settings
 from hilctl.api.supervisor import Supervisor
 from hilctl.api.telemetry_hub import TelemetryHub
 from hilctl.registry import Registry
+from virtual_env.params import Trial
 
 
 def _lower_priority(nice: int) -> None:
@@ -68,6 +69,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 await child.start(client)  # spawned before nice(): it keeps normal priority
             _lower_priority(settings.api_nice)
             await supervisor.start()
+            if settings.start_trial_s is not None and child is not None:
+                await supervisor.start_trial(Trial(duration_s=settings.start_trial_s))
             yield
         finally:
             await app.state.telemetry.close()

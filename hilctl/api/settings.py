@@ -23,6 +23,9 @@ class Settings(BaseSettings):
     loop_socket: Path | None = Field(None, description="default: <data_dir>/loop.sock")
     loop_command: list[str] | None = Field(
         None, description="start this loop process under the service (else attach or none)")
+    start_trial_s: float | None = Field(None, gt=0.0, le=3600.0,
+                                        description="run one default trial of this length once "
+                                                    "the loop is up (the demo / smoke run)")
     loop_timeout_s: float = Field(2.0, gt=0.0, le=60.0)
     status_period_s: float = Field(0.1, gt=0.0, le=10.0,
                                    description="how often the service polls the loop's status")

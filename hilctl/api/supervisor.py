@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import logging
 import math
 import threading
 import time
@@ -30,8 +29,6 @@ from protocols.runner import ProtocolRunner, Provenance, TrialOutcome
 from virtual_env.controller import Phase
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import Trial
-
-log = logging.getLogger("hilctl.api")
 
 #: How long the recorder may take to finish a trial's file after the loop reports its end.
 _RESULTS_WAIT_S = 30.0
@@ -142,8 +139,9 @@ class Supervisor:
         if last.get("id") == trial_id:
             outcome = _LOOP_STATUSES.get(last.get("status"), "failed")
             faults = last.get("faults") or []
-            error = ("; ".join(map(_fault_text, faults)) or f"the loop reported "
-                     f"{last.get('status')!r}") if outcome != "done" else None
+            error = "; ".join(map(_fault_text, faults)) or None
+            if error is None and outcome == "failed":
+                error = f"the loop reported {last.get('status')!r}"
             self._end(trial_id, outcome, error)
         elif self._active_seen:
             self._end(trial_id, "failed", "the loop stopped reporting the trial")

@@ -106,15 +106,19 @@ class TelemetryHub:
     async def _run(self) -> None:
         while self._subscribers:
             await asyncio.sleep(_READ_PERIOD_S)
-            if not self._attach():
-                continue
-            assert self._reader is not None
-            records, lost = self._reader.read_new(_MAX_READ)
-            ticks = [values for kind, values in records if kind == RecordKind.TICK]
-            others = [{"kind": kind.name.lower(), **values} for kind, values in records
-                      if kind != RecordKind.TICK]
-            for sub in list(self._subscribers):
-                self._deliver(sub, ticks, others, lost)
+            self.pump()
+
+    def pump(self) -> None:
+        """Read what the loop published since the last call and hand it to every subscriber."""
+        if not self._attach():
+            return
+        assert self._reader is not None
+        records, lost = self._reader.read_new(_MAX_READ)
+        ticks = [values for kind, values in records if kind == RecordKind.TICK]
+        others = [{"kind": kind.name.lower(), **values} for kind, values in records
+                  if kind != RecordKind.TICK]
+        for sub in list(self._subscribers):
+            self._deliver(sub, ticks, others, lost)
 
     @staticmethod
     def _deliver(sub: Subscriber, ticks: list[tuple], others: list[dict], lost: int) -> None:

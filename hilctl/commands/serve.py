@@ -27,6 +27,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="registry, trial files, protocols and the token (default ./data)")
     p.add_argument("--overrun-policy", choices=[m.value for m in OverrunMode],
                    help="the loop's policy for missed deadlines (default: the loop's)")
+    p.add_argument("--start-trial", type=float, default=None, metavar="DURATION_S",
+                   help="once the loop is up, run one trial of the default parameters this "
+                        "long (see it on the page and in GET /api/v1/trials)")
     p.add_argument("--access-log", action="store_true",
                    help="log every request (off by default: it costs CPU the loop may need)")
     p.set_defaults(run=run)
@@ -48,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
     from hilctl.api.settings import Settings
 
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port),
-                                   ("data_dir", args.data_dir)) if v is not None}
+                                   ("data_dir", args.data_dir),
+                                   ("start_trial_s", args.start_trial)) if v is not None}
     settings = Settings(**overrides)
     settings = settings.model_copy(update={"data_dir": settings.data_dir.resolve()})
     if args.rig is not None and not Path(args.rig).is_file():
