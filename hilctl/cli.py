@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 from pydantic import ValidationError
 
+import hilctl
 from hilctl import __version__
 from hilctl.errors import UserError
 from virtual_env.params import describe_validation_error
@@ -22,23 +23,23 @@ from virtual_env.params import describe_validation_error
 COMMANDS = [
     "hilctl.commands.simulate",
     "hilctl.commands.run",
-    "hilctl.commands.replay",
-    "hilctl.commands.bench",
-    "hilctl.commands.loop",
-    "hilctl.commands.ddf",
-    "hilctl.commands.workloop",
-    "hilctl.commands.rig_sim",
-    "hilctl.commands.protocol",
-    "hilctl.commands.recover",
     "hilctl.commands.serve",
+    "hilctl.commands.protocol",
     "hilctl.commands.analyze",
     "hilctl.commands.report",
     "hilctl.commands.sweep",
+    "hilctl.commands.replay",
+    "hilctl.commands.recover",
+    "hilctl.commands.ddf",
+    "hilctl.commands.workloop",
+    "hilctl.commands.rig_sim",
+    "hilctl.commands.loop",
+    "hilctl.commands.bench",
 ]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="hilctl", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="hilctl", description=hilctl.__doc__)
     parser.add_argument("--version", action="version", version=f"hilctl {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:

@@ -64,7 +64,7 @@ def test_start_a_trial_see_it_move_and_finish(page, tmp_path):
         page.goto(server.url + "/")
         page.wait_for_selector("#state[data-state='inactive']", timeout=GUARD_MS)
         page.fill("#token", server.token)
-        page.fill("#duration_s", "3")
+        page.fill("#duration_s", "12")  # long enough to see the trace move under load
         page.click("#start")
         # CSS selectors only: the page's CSP (rightly) forbids the eval behind wait_for_function
         page.wait_for_selector("#plot-height[data-samples]", timeout=GUARD_MS)
