@@ -8,8 +8,6 @@ shared-memory ring and recorder process, so a crashed trial never corrupts the n
 
 from __future__ import annotations
 
-import subprocess
-import time
 from pathlib import Path
 
 from pydantic import ValidationError
@@ -17,9 +15,8 @@ from pydantic import ValidationError
 from drivers.rig import open_rig
 from hilctl.control import CommandServer
 from hilctl.loop import LoopRuntime, LoopState
-from hilctl.recorder import start_recorder_process
+from hilctl.recorder import recording
 from hilctl.rigs import rig_configuration
-from hilctl.ring import TickRing
 from hilctl.safety import SafetyLimits
 from virtual_env.hil import CouplingParams
 from virtual_env.params import Trial, describe_validation_error
@@ -87,21 +84,14 @@ class LoopDaemon:
         out.parent.mkdir(parents=True, exist_ok=True)
         self.trial = {"id": pending["id"], "out": str(out), "started_tick": 0}
         self.pending = None
-        with TickRing.create() as ring:
+        metadata = self.runtime.trial_metadata(trial, self.rig_meta, "realtime")
+        metadata["hilctl.trial"]["trial_id"] = pending["id"]
+        with recording(out, metadata, trial.params.dt_s) as ring:
             self.ring_name = ring.name
-            metadata = self.runtime.trial_metadata(trial, self.rig_meta, "realtime")
-            metadata["hilctl.trial"]["trial_id"] = pending["id"]
-            recorder = start_recorder_process(ring.name, out, metadata, trial.params.dt_s,
-                                              time.time_ns())
             try:
                 summary = self.runtime.run_trial(trial, ring)
             finally:
-                try:
-                    recorder.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    recorder.terminate()
-                    recorder.wait(timeout=30)
-            self.ring_name = None
+                self.ring_name = None
         self.last_trial = {"id": pending["id"], "out": str(out), **summary.as_json(str(out))}
         self.trial = None
 

@@ -10,7 +10,6 @@ its own ring and recorder process, and so its own MCAP file with the run's prove
 from __future__ import annotations
 
 import contextlib
-import subprocess
 import time
 from pathlib import Path
 
@@ -18,7 +17,7 @@ from drivers.rig import open_rig
 from drivers.sim.inprocess import InProcessRig, LockstepRig
 from drivers.sim.plant import PlantConfig
 from hilctl.loop import LoopRuntime, TrialSummary
-from hilctl.recorder import start_recorder_process
+from hilctl.recorder import recording
 from hilctl.rigs import rig_configuration
 from hilctl.ring import TickRing
 from hilctl.rt import VirtualClock
@@ -76,17 +75,8 @@ class RealtimeExecutor:
         runtime = self._loop()
         metadata = runtime.trial_metadata(trial, self._rig_meta, "protocol-realtime")
         metadata["hilctl.protocol"] = provenance.model_dump(mode="json")
-        with TickRing.create() as ring:
-            recorder = start_recorder_process(ring.name, out, metadata, trial.params.dt_s,
-                                              time.time_ns())
-            try:
-                return run(runtime, _WaitingRing(ring) if self._rig == LOCKSTEP else ring)
-            finally:
-                try:
-                    recorder.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    recorder.terminate()
-                    recorder.wait(timeout=30)
+        with recording(out, metadata, trial.params.dt_s) as ring:
+            return run(runtime, _WaitingRing(ring) if self._rig == LOCKSTEP else ring)
 
     def run_trial(self, step: PlannedTrial, out_path: Path, provenance: Provenance
                   ) -> TrialOutcome:

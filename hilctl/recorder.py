@@ -18,6 +18,7 @@ or when its parent (the loop) dies — the last two leave a ``recorder_stopped``
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -25,7 +26,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +39,7 @@ FLUSH_EVERY_TICKS = 500
 FLUSH_EVERY_S = 0.25
 IDLE_SLEEP_S = 0.003
 SUMMARY_METADATA = "hilctl.summary"
+_FINISH_TIMEOUT_S = 30.0
 
 
 class Recorder:
@@ -160,6 +162,30 @@ def start_recorder_process(ring_name: str, out_path: str | Path,
     proc.stdin.write(json.dumps(metadata, allow_nan=False).encode())
     proc.stdin.close()
     return proc
+
+
+@contextlib.contextmanager
+def recording(out_path: str | Path, metadata: Mapping[str, Mapping[str, Any]],
+              dt_s: float = DEFAULT_DT_S) -> Iterator[TickRing]:
+    """A fresh ring with a recorder process draining it into ``out_path``, for one trial.
+
+    On exit the recorder is given the time to drain the ring and finish the file (it stops at
+    the END record the loop pushes); if END never came it is stopped with SIGTERM, which also
+    finishes the file.
+    """
+    with TickRing.create() as ring:
+        proc = start_recorder_process(ring.name, out_path, metadata, dt_s, time.time_ns())
+        try:
+            yield ring
+        finally:
+            try:
+                proc.wait(timeout=_FINISH_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                proc.terminate()
+                proc.wait(timeout=_FINISH_TIMEOUT_S)
+            if proc.returncode != 0:
+                print(f"recorder: exited with status {proc.returncode} ({out_path})",
+                      file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:

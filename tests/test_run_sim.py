@@ -56,10 +56,11 @@ def test_five_second_trial_logs_10000_contiguous_ticks_and_replays_exactly(tmp_p
                          text=True, timeout=60, check=False)
     assert cli.returncode == 0 and json.loads(cli.stdout)["mismatched_ticks"] == 0
 
-    # replay can fail: one changed force sample changes what follows it
-    log.columns["force_n"][4000] += 1e-3
+    # replay can fail: one changed force sample in stance changes the leg from then on
+    k = int(np.flatnonzero(log.columns["phase"][4000:] == 1)[0]) + 4000
+    log.columns["force_n"][k] += 1e-3
     tampered = replay_log(log)
-    assert tampered.first_mismatch_tick is not None and tampered.first_mismatch_tick >= 4000
+    assert tampered.first_mismatch_tick == k and tampered.mismatched_ticks > 0  # l_cmd = l(y_k+1)
 
 
 def test_live_commands_over_the_socket_and_estop(tmp_path):

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -15,9 +13,8 @@ from hilctl.commands.simulate import add_trial_arguments, trial_from_args
 from hilctl.control import CommandServer
 from hilctl.errors import UserError
 from hilctl.loop import LoopRuntime, TrialSummary
-from hilctl.recorder import start_recorder_process
+from hilctl.recorder import recording
 from hilctl.rigs import rig_configuration
-from hilctl.ring import TickRing
 from hilctl.safety import OverrunMode, SafetyLimits
 from virtual_env.hil import CouplingParams, SeriesElastic
 from virtual_env.params import Trial
@@ -94,30 +91,14 @@ def run_realtime_trial(trial: Trial, args: argparse.Namespace, out: Path | None
                 runtime.idle_hook = server.poll
             if out is None:
                 return runtime.run_trial(trial, None)
-            with TickRing.create() as ring:
-                metadata = runtime.trial_metadata(trial, rig_meta, "realtime")
-                recorder = start_recorder_process(ring.name, out, metadata, trial.params.dt_s,
-                                                  time.time_ns())
-                try:
-                    summary = runtime.run_trial(trial, ring)
-                finally:
-                    _finish_recorder(recorder)
+            metadata = runtime.trial_metadata(trial, rig_meta, "realtime")
+            with recording(out, metadata, trial.params.dt_s) as ring:
+                summary = runtime.run_trial(trial, ring)
         finally:
             if server is not None:
                 server.close()
             runtime.close()
     return summary
-
-
-def _finish_recorder(recorder: subprocess.Popen) -> None:
-    """Wait for the recorder to drain the ring; if the END record never came, stop it."""
-    try:
-        recorder.wait(timeout=30)
-    except subprocess.TimeoutExpired:
-        recorder.terminate()  # SIGTERM: it drains what is left and finishes the file
-        recorder.wait(timeout=30)
-    if recorder.returncode != 0:
-        print(f"hilctl run: recorder exited with status {recorder.returncode}", file=sys.stderr)
 
 
 def run(args: argparse.Namespace) -> int:
