@@ -28,9 +28,9 @@ from pydantic import ValidationError
 from tqdm import tqdm
 
 from hilctl import plots
-from hilctl.commands.simulate import _json_safe
 from hilctl.errors import UserError
 from hilctl.sweep_engine import batch_metrics, simulate_batch
+from hilctl.trial_log import json_safe
 from virtual_env.params import ModelParams, Trial, describe_validation_error
 
 #: The swept axes, in grid order (the last one varies fastest), as the CLI flags name them.
@@ -138,7 +138,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, jobs: int = 1,
     with tqdm(total=len(todo), unit="cell", file=sys.stderr, disable=disable) as bar:
         for chunk, metrics in runner([[trials[c] for c in ch] for ch in chunks], chunks):
             for cell, m in zip(chunk, metrics, strict=True):
-                _write_json(cell_dir / f"{cell.key}.json", {**asdict(cell), **_json_safe(m)})
+                _write_json(cell_dir / f"{cell.key}.json", {**asdict(cell), **json_safe(m)})
             bar.update(len(chunk))
     rows = [json.loads((cell_dir / f"{c.key}.json").read_text()) for c in cells]
     _write_tables(out, rows)

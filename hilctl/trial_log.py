@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import struct
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -243,3 +244,14 @@ def _columns(records: Iterable[dict]) -> dict[str, np.ndarray]:
         order = np.argsort(columns["tick"], kind="stable")
         columns = {n: c[order] for n, c in columns.items()}
     return columns
+
+
+def json_safe(value: Any) -> Any:
+    """NaN and infinities (undefined metrics) become null, as JSON has neither."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value

@@ -8,9 +8,8 @@ import pytest
 
 from hilctl.analysis import analyze_file, hop_table, return_map, timing_summary
 from hilctl.cli import main
-from hilctl.commands.simulate import _json_safe
 from hilctl.offline import run_offline, write_offline_log
-from hilctl.trial_log import EVENTS_TOPIC, TICK_TOPIC, TrialLogWriter, read_trial_log
+from hilctl.trial_log import EVENTS_TOPIC, TICK_TOPIC, TrialLogWriter, json_safe, read_trial_log
 from virtual_env.controller import Phase
 from virtual_env.params import ModelParams, Trial
 
@@ -38,7 +37,7 @@ def _trial_file(tmp_path, name="trial.mcap", duration_s=4.0, initial_height_m=1.
 def test_metrics_from_the_mcap_equal_the_simulation_that_wrote_it(tmp_path, params):
     path, result = _trial_file(tmp_path, **params)
     _, analysis = analyze_file(path)
-    assert _json_safe(analysis.metrics) == _json_safe(result.metrics)  # exactly
+    assert json_safe(analysis.metrics) == json_safe(result.metrics)  # exactly
     assert analysis.metrics["collapsed"] == result.series.collapsed
 
 

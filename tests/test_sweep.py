@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from hilctl.cli import main
-from hilctl.commands.simulate import _json_safe
 from hilctl.errors import UserError
 from hilctl.offline import run_offline
 from hilctl.sweep import AXES, SweepSpec, parse_values, run_sweep
 from hilctl.sweep_engine import simulate_batch
+from hilctl.trial_log import json_safe
 from virtual_env.params import ModelParams, Trial
 from virtual_env.simulation import simulate
 
@@ -118,7 +118,7 @@ def test_sweep_cells_equal_single_simulations(tmp_path):
     assert any(r["collapsed"] for r in result.rows) and not all(r["collapsed"]
                                                                 for r in result.rows)
     for cell, row in zip(spec.cells(), result.rows, strict=True):
-        single = _json_safe(run_offline(spec.trial(cell)).metrics)
+        single = json_safe(run_offline(spec.trial(cell)).metrics)
         _close({k: v for k, v in row.items() if k not in AXES}, single, where=cell.key)
     on_disk = json.loads((tmp_path / "cells.json").read_text())
     assert on_disk == result.rows

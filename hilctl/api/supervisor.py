@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import math
 import threading
 import time
 import uuid
@@ -23,7 +22,7 @@ import numpy as np
 from hilctl.api.loop_client import LoopClient, LoopRefused, LoopUnavailable
 from hilctl.api.settings import Settings
 from hilctl.registry import Registry, default_recovery
-from hilctl.trial_log import read_trial_log
+from hilctl.trial_log import json_safe, read_trial_log
 from protocols.plan import PlannedIsometric, PlannedTrial, Schedule
 from protocols.runner import ProtocolRunner, Provenance, TrialOutcome
 from virtual_env.controller import Phase
@@ -373,14 +372,3 @@ def trial_results(trial_log: Any, trial_json: dict[str, Any]) -> dict[str, Any]:
     metrics = trial_metrics(columns, trial.params, collapsed)
     metrics["peak_force_n"] = float(np.max(columns["force_n"]))
     return json_safe(metrics)
-
-
-def json_safe(value: Any) -> Any:
-    """NaN and infinities (undefined metrics) become null, as JSON has neither."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_safe(v) for v in value]
-    return value

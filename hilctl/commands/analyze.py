@@ -8,9 +8,8 @@ import time
 from pathlib import Path
 
 from hilctl.analysis import TrialAnalysis, analyze_file
-from hilctl.commands.simulate import _json_safe
 from hilctl.errors import UserError
-from hilctl.trial_log import TrialLog
+from hilctl.trial_log import TrialLog, json_safe
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -51,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
         written = [str(plots.save(fig, out / f"{name}.png"))
                    for name, fig in trial_figures(log, a).items()]
     if args.json:
-        print(json.dumps(_json_safe({**a.summary(), "wall_s": wall_s, "plots": written})))
+        print(json.dumps(json_safe({**a.summary(), "wall_s": wall_s, "plots": written})))
     else:
         print(human_summary(a, args.trial, wall_s))
         if written:

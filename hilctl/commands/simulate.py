@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 
 from hilctl.errors import UserError
 from hilctl.offline import run_offline, write_offline_log
+from hilctl.trial_log import json_safe
 from virtual_env.params import ModelParams, Trial
 
 
@@ -79,21 +79,12 @@ def run(args: argparse.Namespace) -> int:
         write_offline_log(args.out, trial, result.series, mode, n_sub=args.n_sub)
     summary = {**result.metrics, "wall_s": result.wall_s}
     if args.json:
-        print(json.dumps(_json_safe(summary)))
+        print(json.dumps(json_safe(summary)))
     else:
         print(_human_summary(summary, trial, args.out))
     return 0
 
 
-def _json_safe(value):
-    """NaN (an undefined metric) becomes null, as JSON has no NaN."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_json_safe(v) for v in value]
-    return value
 
 
 def _human_summary(m: dict, trial: Trial, out: str | None) -> str:

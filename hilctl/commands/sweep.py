@@ -9,8 +9,9 @@ import sys
 from importlib.util import find_spec
 from pathlib import Path
 
-from hilctl.commands.simulate import _json_safe, parse_overrides
+from hilctl.commands.simulate import parse_overrides
 from hilctl.errors import UserError
+from hilctl.trial_log import json_safe
 from virtual_env.params import ModelParams, Trial
 
 _ENGINE = "compiled (numba)" if find_spec("numba") else "interpreted (numba not installed)"
@@ -69,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
               f"already in {args.out} and were skipped", file=sys.stderr)
     figures = [] if args.no_plots else _write_figures(Path(args.out), result.rows, spec)
     if args.json:
-        print(json.dumps(_json_safe({"cells": result.rows, "wall_s": result.wall_s})))
+        print(json.dumps(json_safe({"cells": result.rows, "wall_s": result.wall_s})))
     else:
         ran = len(result.rows) - result.skipped
         print(f"{len(result.rows)} cells ({ran} run, {result.skipped} skipped) in "
