@@ -67,8 +67,14 @@ class LoopDaemon:
             answer({"ok": False, "error": f"out = {str(out)!r}: must be an .mcap file inside "
                                           f"the data directory {str(self.data_dir)!r}"})
             return
+        pulses = request.get("pulse_ticks")
+        if pulses is not None and not (isinstance(pulses, list) and all(
+                isinstance(k, int) and 0 <= k < trial.ticks for k in pulses)):
+            answer({"ok": False, "error": f"pulse_ticks: must be a list of ticks in "
+                                          f"[0, {trial.ticks}) (an isometric contraction)"})
+            return
         self.pending = {"id": str(request.get("trial_id") or out.stem), "trial": trial,
-                        "out": out}
+                        "out": out, "pulses": None if pulses is None else frozenset(pulses)}
         answer({"ok": True, "tick": 0})
 
     def serve(self, server: CommandServer) -> None:
@@ -89,7 +95,10 @@ class LoopDaemon:
         with recording(out, metadata, trial.params.dt_s) as ring:
             self.ring_name = ring.name
             try:
-                summary = self.runtime.run_trial(trial, ring)
+                if pending["pulses"] is None:
+                    summary = self.runtime.run_trial(trial, ring)
+                else:  # isometric: VCM held, pulses on the given ticks
+                    summary = self.runtime.run_isometric(trial, pending["pulses"], ring)
             finally:
                 self.ring_name = None
         self.last_trial = {"id": pending["id"], "out": str(out), **summary.as_json(str(out))}

@@ -23,8 +23,7 @@ from hilctl.ring import TickRing
 from hilctl.rt import VirtualClock
 from hilctl.safety import SafetyLimits
 from hilctl.trial_log import read_trial_log
-from protocols.isometric import contraction_metrics
-from protocols.offline import PRE_STIMULUS_S, pulse_times
+from protocols.isometric import isometric_recording, isometric_results
 from protocols.plan import PlannedIsometric, PlannedTrial
 from protocols.runner import Provenance, TrialOutcome
 from virtual_env.hil import CouplingParams
@@ -90,15 +89,13 @@ class RealtimeExecutor:
 
     def run_isometric(self, step: PlannedIsometric, out_path: Path, provenance: Provenance
                       ) -> TrialOutcome:
-        dt = Trial().params.dt_s
-        record = Trial(duration_s=PRE_STIMULUS_S + step.duration_s)
-        times = pulse_times(step.rate_pps, step.train_s)
-        pulses = frozenset(round((PRE_STIMULUS_S + t) / dt) for t in times)
+        record_s, pulses, last_pulse_s = isometric_recording(
+            step.rate_pps, step.train_s, step.duration_s, Trial().params.dt_s)
+        record = Trial(duration_s=record_s)
         summary = self._recorded(record, out_path, provenance,
                                  lambda rt, ring: rt.run_isometric(record, pulses, ring))
         cols = read_trial_log(out_path).columns
-        metrics = contraction_metrics(cols["time_s"], cols["force_n"], PRE_STIMULUS_S,
-                                      PRE_STIMULUS_S + times[-1])
+        metrics = isometric_results(cols["time_s"], cols["force_n"], last_pulse_s)
         return TrialOutcome(status=_outcome(summary), metrics=metrics, mcap_path=out_path)
 
     def rest(self, duration_s: float) -> None:

@@ -32,6 +32,9 @@ ISOMETRIC_SCHEMA = {
     "required": ["tick", "time_s", "force_n", "pulses"],
 }
 
+#: Quiet recording before the first pulse, for the force baseline.
+PRE_STIMULUS_S = 0.02
+
 
 def contraction_metrics(time_s: np.ndarray, force_n: np.ndarray, onset_s: float,
                         last_pulse_s: float | None = None) -> dict[str, float]:
@@ -110,3 +113,26 @@ def write_isometric_log(path: str | Path, dt_s: float, force_n: np.ndarray, puls
             writer.add_message(channel, log_time=k * dt_ns, publish_time=k * dt_ns, sequence=k,
                                data=json.dumps(record, allow_nan=False).encode())
         writer.finish()
+
+
+def isometric_recording(rate_pps: float | None, train_s: float | None, duration_s: float,
+                        dt_s: float) -> tuple[float, frozenset[int], float]:
+    """(record length, pulse ticks, last pulse time) of a contraction run through the loop:
+    ``PRE_STIMULUS_S`` of baseline, then the pulse train on ticks, recorded for ``duration_s``."""
+    times = pulse_times(rate_pps, train_s)
+    ticks = frozenset(round((PRE_STIMULUS_S + t) / dt_s) for t in times)
+    return PRE_STIMULUS_S + duration_s, ticks, PRE_STIMULUS_S + times[-1]
+
+
+def isometric_results(time_s: np.ndarray, force_n: np.ndarray, last_pulse_s: float
+                      ) -> dict[str, float]:
+    """Twitch/tetanus metrics of a contraction recorded by :func:`isometric_recording`."""
+    return contraction_metrics(time_s, force_n, PRE_STIMULUS_S, last_pulse_s)
+
+
+def pulse_times(rate_pps: float | None, train_s: float | None) -> list[float]:
+    """Pulse times from the first pulse: one for a twitch, ``rate·train`` for a tetanus."""
+    if not rate_pps:
+        return [0.0]
+    count = max(1, math.floor((train_s or 0.0) * rate_pps + 1e-9))
+    return [i / rate_pps for i in range(count)]

@@ -10,7 +10,6 @@ Rests are waited out in wall-clock time (the runner has already applied ``--time
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -19,15 +18,17 @@ import numpy as np
 
 from drivers.sim.plant import Plant, PlantConfig
 from hilctl.offline import write_offline_log
-from protocols.isometric import contraction_metrics, write_isometric_log
+from protocols.isometric import (
+    PRE_STIMULUS_S,
+    contraction_metrics,
+    pulse_times,
+    write_isometric_log,
+)
 from protocols.plan import PlannedIsometric, PlannedTrial
 from protocols.runner import Provenance, TrialOutcome
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import ModelParams
 from virtual_env.simulation import TrialSeries, simulate
-
-#: Quiet recording before the first pulse, for the force baseline.
-PRE_STIMULUS_S = 0.02
 
 
 class OfflineExecutor:
@@ -84,14 +85,6 @@ class OfflineExecutor:
 
     def rest(self, duration_s: float) -> None:
         self.sleep(duration_s)
-
-
-def pulse_times(rate_pps: float | None, train_s: float | None) -> list[float]:
-    """Pulse times from the first pulse: one for a twitch, ``rate·train`` for a tetanus."""
-    if not rate_pps:
-        return [0.0]
-    count = max(1, math.floor((train_s or 0.0) * rate_pps + 1e-9))
-    return [i / rate_pps for i in range(count)]
 
 
 def first_hops(series: TrialSeries, n_hops: int) -> TrialSeries:

@@ -139,6 +139,32 @@ def test_protocol_runs_its_trials_in_order(c):
     assert trials[0]["finished_at"] <= trials[1]["started_at"]
 
 
+ISOMETRIC = """
+metadata: {name: twitch_then_trial, version: "1.0", description: calibration probe}
+defaults: {offset: 0.1, duration_s: 0.5}
+steps:
+  - {kind: twitch, reference: true}
+  - {kind: tetanus, rate_pps: 50, train_s: 0.1}
+  - {kind: trial}
+"""
+
+
+def test_a_protocol_runs_its_isometric_steps_on_the_loop(c, tmp_path):
+    assert c.post("/protocols", json={"yaml": ISOMETRIC}).status_code == 201
+    created = c.post("/trials", json={"protocol": "twitch_then_trial"}).json()
+    twitch, tetanus, trial = (_finished(c, t) for t in created["trial_ids"])
+    assert [twitch["status"], tetanus["status"], trial["status"]] == ["done"] * 3
+    assert twitch["params"]["isometric"]["kind"] == "twitch"
+    assert 0.2 < twitch["metrics"]["peak_force_n"] < 1.0
+    assert twitch["metrics"]["time_to_peak_s"] > 0.0
+    assert tetanus["metrics"]["peak_force_n"] > twitch["metrics"]["peak_force_n"]
+    path = tmp_path / "twitch.mcap"
+    path.write_bytes(c.get(f"/trials/{twitch['id']}/mcap").content)
+    log = read_trial_log(path)
+    assert log.columns["pulse"].sum() == 1  # one pulse, the VCM held
+    assert len(set(log.columns["l_cmd_m"].tolist())) == 1
+
+
 def test_restart_keeps_the_registry(server):
     with server.client() as c:
         before = c.get("/trials", params={"limit": 500}).json()

@@ -23,6 +23,7 @@ from hilctl.api.loop_client import LoopClient, LoopRefused, LoopUnavailable
 from hilctl.api.settings import Settings
 from hilctl.registry import Registry, default_recovery
 from hilctl.trial_log import json_safe, read_trial_log
+from protocols.isometric import isometric_recording, isometric_results
 from protocols.plan import PlannedIsometric, PlannedTrial, Schedule
 from protocols.runner import ProtocolRunner, Provenance, TrialOutcome
 from virtual_env.controller import Phase
@@ -204,7 +205,8 @@ class Supervisor:
         return self.client
 
     async def start_trial(self, trial: Trial, trial_id: str | None = None,
-                          out: Path | None = None, **protocol: Any) -> tuple[str, int | None]:
+                          out: Path | None = None, pulse_ticks: list[int] | None = None,
+                          **protocol: Any) -> tuple[str, int | None]:
         """Create the trial (unless a protocol run pre-created it) and start it on the loop."""
         client = self._require_client()
         if self.status is None:  # known down: refuse before anything is recorded
@@ -220,8 +222,10 @@ class Supervisor:
         self._activate(trial_id)
         self.registry.mark_running(trial_id, str(out), None)  # before the poller can see its end
         try:
+            extra = {} if pulse_ticks is None else {"pulse_ticks": pulse_ticks}
             answer = await client.request("start_trial", trial_id=trial_id,
-                                          trial=trial.model_dump(mode="json"), out=str(out))
+                                          trial=trial.model_dump(mode="json"), out=str(out),
+                                          **extra)
         except (LoopUnavailable, LoopRefused) as exc:
             self._activate(None)
             self.registry.finish(trial_id, "failed", error=f"the loop refused to start: {exc}")
@@ -269,10 +273,10 @@ class Supervisor:
         self.registry.create_protocol_run(run_id, name, loaded.sha256)
         trial_ids: dict[int, str] = {}
         for step in schedule.steps:
-            if isinstance(step, PlannedTrial):
+            if isinstance(step, PlannedTrial | PlannedIsometric):
                 trial_ids[step.index] = new_id()
                 self.registry.create_trial(
-                    trial_ids[step.index], step.trial.model_dump(mode="json"),
+                    trial_ids[step.index], step_params(step),
                     protocol_run_id=run_id, protocol_step=step.index, protocol_name=name,
                     protocol_hash=loaded.sha256)
         cancel = threading.Event()
@@ -311,8 +315,8 @@ class Supervisor:
 class LoopExecutor:
     """:class:`protocols.runner.TrialExecutor` that runs each planned trial on the live loop.
 
-    Isometric steps (twitch, tetanus) need a loop command LOOP_PROTOCOL does not have yet; they
-    are recorded as skipped, without a peak force, so the fatigue rule cannot fire on them.
+    Isometric steps (twitch, tetanus, sweeps) run on the loop too: ``start_trial`` with the
+    pulse ticks holds the VCM and stimulates on them; their metrics feed the fatigue rule.
     """
 
     simulated = False  # rests are never shortened through the service
@@ -345,8 +349,19 @@ class LoopExecutor:
                       ) -> TrialOutcome:
         if self.cancel.is_set():
             raise RunCancelled
-        return TrialOutcome(status="completed",
-                            metrics={"skipped": "the loop has no isometric command yet"})
+        record_s, pulses, _ = isometric_recording(step.rate_pps, step.train_s, step.duration_s,
+                                                  Trial().params.dt_s)
+        trial_id = self.trial_ids[step.index]
+        sup = self.supervisor
+        sup.call(sup.start_trial(Trial(duration_s=record_s), trial_id=trial_id, out=out_path,
+                                 pulse_ticks=sorted(pulses)))
+        sup.call(sup.wait_trial(trial_id))
+        row = sup.registry.get(trial_id) or {}
+        if row.get("status") == "aborted" and self.cancel.is_set():
+            raise RunCancelled
+        metrics = row.get("metrics") or {}
+        return TrialOutcome(status="completed" if row.get("status") == "done" else "fault",
+                            metrics=metrics, mcap_path=out_path)
 
     def rest(self, duration_s: float) -> None:
         if self.cancel.wait(duration_s):
@@ -360,11 +375,24 @@ def _fault_text(fault: Any) -> str:
     return str(fault)
 
 
+def step_params(step: PlannedTrial | PlannedIsometric) -> dict[str, Any]:
+    """A protocol step's registry parameters: the trial, or the isometric contraction."""
+    if isinstance(step, PlannedTrial):
+        return step.trial.model_dump(mode="json")
+    return {"isometric": step.model_dump(mode="json", exclude={"field_sources"})}
+
+
 def trial_results(trial_log: Any, trial_json: dict[str, Any]) -> dict[str, Any]:
-    """The §9 metrics of a recorded trial plus its peak force (for the protocol abort rules)."""
+    """The §9 metrics of a recorded trial plus its peak force (for the protocol abort rules);
+    for an isometric contraction, its twitch/tetanus metrics."""
     columns = trial_log.columns
     if len(columns.get("tick", ())) == 0:
         return {"ticks": 0}
+    if "isometric" in trial_json:
+        step = trial_json["isometric"]
+        *_, last_pulse_s = isometric_recording(step.get("rate_pps"), step.get("train_s"),
+                                               step["duration_s"], Trial().params.dt_s)
+        return json_safe(isometric_results(columns["time_s"], columns["force_n"], last_pulse_s))
     trial = Trial.model_validate(trial_json)
     collapsed = bool(np.any(columns["phase"] == Phase.COLLAPSED))
     if "model_time_s" not in columns:
