@@ -61,7 +61,8 @@ class Server:
         cmd = [sys.executable, "-m", "hilctl.cli", "serve", "--port", str(self.port),
                "--data-dir", str(self.data_dir),
                # tests check behaviour, not timing: a noisy shared machine must not fault trials
-               *(["--sim", "--overrun-policy", "skip"] if self.sim else [])]
+               *(["--sim", "--overrun-policy", "skip", "--sample-timeout-ticks", "4000"]
+                 if self.sim else [])]
         self.process = subprocess.Popen(cmd, env=self.env, stdout=subprocess.PIPE,
                                         stderr=subprocess.PIPE, text=True)
         ready: queue.Queue[bool] = queue.Queue()

@@ -13,7 +13,9 @@ from hilctl.trial_log import read_trial_log
 def daemon(tmp_path):
     sock, data = tmp_path / "loop.sock", tmp_path / "data"
     proc = subprocess.Popen([sys.executable, "-m", "hilctl.cli", "loop", "--socket", str(sock),
-                             "--data-dir", str(data), "--overrun-policy", "skip"],
+                             "--data-dir", str(data), "--overrun-policy", "skip",
+                             # about commands, not fault detection: stalls must not fault it
+                             "--sample-timeout-ticks", "4000"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
     def ask(op, **fields):

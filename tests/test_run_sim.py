@@ -67,8 +67,8 @@ def test_live_commands_over_the_socket_and_estop(tmp_path):
     out, sock = tmp_path / "live.mcap", tmp_path / "loop.sock"
     proc = subprocess.Popen(_hilctl("run", "--rig", "sim", "--duration-s", "20", "--out", str(out),
                                     "--overrun-policy", "skip", "--control-socket", str(sock),
-                                    "--json"), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                                    "--sample-timeout-ticks", "4000", "--json"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         _wait_for_ticks(sock, proc, 1000)
         bad = request(sock, {"id": 1, "op": "set_params", "changes": {"gain": -1}})
@@ -78,7 +78,7 @@ def test_live_commands_over_the_socket_and_estop(tmp_path):
         assert request(sock, {"id": 2, "op": "set_params", "changes": {"mass_kg": 1}})[
             "ok"] is False
         assert "unknown op" in request(sock, {"id": 3, "op": "launch"})["error"]
-        good = request(sock, {"id": 4, "op": "set_params", "changes": {"offset": 1.0}})
+        good = request(sock, {"id": 4, "op": "set_params", "changes": {"offset": 1.0, "gain": 0.0}})
         assert good["ok"] and good["id"] == 4
         changed_at = good["tick"]
         _wait_for_ticks(sock, proc, changed_at + 2000)
@@ -92,7 +92,7 @@ def test_live_commands_over_the_socket_and_estop(tmp_path):
     summary = json.loads(stdout)
     assert summary["faults"][0]["reason"] == "estop"
     log = read_trial_log(out)
-    assert log.param_changes == [{"tick": changed_at, "changes": {"offset": 1.0},
+    assert log.param_changes == [{"tick": changed_at, "changes": {"offset": 1.0, "gain": 0.0},
                                   "source": "live"}]
     cols = log.columns
     last = int(cols["tick"][-1])
@@ -109,7 +109,8 @@ def test_live_commands_over_the_socket_and_estop(tmp_path):
 def test_sigkill_of_loop_and_recorder_leaves_a_recoverable_file(tmp_path):
     out, sock = tmp_path / "killed.mcap", tmp_path / "loop.sock"
     proc = subprocess.Popen(_hilctl("run", "--rig", "sim", "--duration-s", "30", "--out", str(out),
-                                    "--overrun-policy", "skip", "--control-socket", str(sock)),
+                                    "--overrun-policy", "skip", "--control-socket", str(sock),
+                                    "--sample-timeout-ticks", "4000"),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     try:

@@ -27,6 +27,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="registry, trial files, protocols and the token (default ./data)")
     p.add_argument("--overrun-policy", choices=[m.value for m in OverrunMode],
                    help="the loop's policy for missed deadlines (default: the loop's)")
+    p.add_argument("--sample-timeout-ticks", type=int, default=None, metavar="N",
+                   help="the loop's sensor-timeout budget (default: the rig configuration's; "
+                        "100 on the simulated rig)")
     p.add_argument("--start-trial", type=float, default=None, metavar="DURATION_S",
                    help="once the loop is up, run one trial of the default parameters this "
                         "long (see it on the page and in GET /api/v1/trials)")
@@ -35,10 +38,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-def loop_command(rig: str, data_dir: Path, socket: Path, overrun_policy: str | None = None
-                 ) -> list[str]:
+def loop_command(rig: str, data_dir: Path, socket: Path, overrun_policy: str | None = None,
+                 sample_timeout_ticks: int | None = None) -> list[str]:
     """``hilctl loop`` for this service (it starts its recorder, and rig-sim for ``sim``)."""
     extra = ["--overrun-policy", overrun_policy] if overrun_policy else []
+    if sample_timeout_ticks is not None:
+        extra += ["--sample-timeout-ticks", str(sample_timeout_ticks)]
     return [sys.executable, "-m", "hilctl.cli", "loop", "--socket", str(socket),
             "--data-dir", str(data_dir), "--rig", rig, *extra]
 
@@ -61,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     if rig is not None:
         settings = settings.model_copy(update={
             "loop_command": loop_command(rig, settings.data_dir, settings.socket_path,
-                                         args.overrun_policy)})
+                                         args.overrun_policy, args.sample_timeout_ticks)})
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     token, generated = ensure_token(settings)
     if generated:
