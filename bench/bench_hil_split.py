@@ -6,7 +6,7 @@ a virtual clock, for G_n ∈ {1, 2, 4} × offset ∈ {0.05, 0.1}, with the tendo
 and prints the steady apex against ``hilctl simulate``'s and the largest tick-to-tick
 alternating force (Nyquist chatter). Figures only.
 
-    python bench/bench_hil_split.py [--duration-s 15]
+    python bench/bench_hil_split.py [--duration-s 15] [--f-max-pps 120]
 """
 
 from __future__ import annotations
@@ -32,15 +32,19 @@ from virtual_env.metrics import trial_metrics
 from virtual_env.params import ModelParams, Trial
 
 COUPLINGS = {
-    "physical": CouplingParams(series_elastic="physical"),
-    "virtual": CouplingParams(series_elastic="virtual"),
-    "virtual+lp50": CouplingParams(series_elastic="virtual", force_lowpass_hz=50.0),
+    "physical": {"series_elastic": "physical"},
+    "virtual": {"series_elastic": "virtual"},
+    "virtual+lp50": {"series_elastic": "virtual", "force_lowpass_hz": 50.0},
+    "virtual+lp100": {"series_elastic": "virtual", "force_lowpass_hz": 100.0},
 }
 
 
 def run_cell(trial: Trial, coupling: CouplingParams) -> tuple[dict, float, str]:
-    plant = PlantConfig(series_elastic=coupling.series_elastic.value, vcm_zero_m=coupling.zero_m)
-    rig = LockstepRig(InProcessRig(0, plant=plant))
+    plant = PlantConfig(series_elastic=coupling.series_elastic.value, vcm_zero_m=coupling.zero_m,
+                        f_max_pps=coupling.f_max_pps)
+    # in-process the serial link has no real baud rate: size it for the pulse rate
+    rig = LockstepRig(InProcessRig(0, plant=plant), stimulator={
+        "max_pulse_rate_pps": coupling.f_max_pps, "baudrate": 2_000_000})
     runtime = LoopRuntime(rig, coupling, SafetyLimits(overrun_mode="skip"), realtime=False,
                           clock=VirtualClock())
     runtime.configure()
@@ -61,10 +65,13 @@ def run_cell(trial: Trial, coupling: CouplingParams) -> tuple[dict, float, str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration-s", type=float, default=15.0)
+    parser.add_argument("--f-max-pps", type=float, default=120.0,
+                        help="pulse rate at u = 1 (DESIGN.md's default 120; up to 1000)")
     args = parser.parse_args()
     print(f"{'coupling':<14} {'G_n':>4} {'offset':>6} {'simulate mm':>11} {'HIL mm':>8} "
           f"{'ratio':>6} {'chatter N':>9}  status")
-    for name, coupling in COUPLINGS.items():
+    for name, fields in COUPLINGS.items():
+        coupling = CouplingParams(**fields, f_max_pps=args.f_max_pps)
         for gain in (1.0, 2.0, 4.0):
             for offset in (0.05, 0.1):
                 trial = Trial(params=ModelParams(gain=gain, offset=offset),
