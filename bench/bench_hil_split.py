@@ -21,10 +21,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from loop_helpers import ListRecorder
 
-from drivers.sim.inprocess import InProcessRig, LockstepRig
-from drivers.sim.plant import PlantConfig
 from hilctl.loop import LoopRuntime
 from hilctl.offline import run_offline
+from hilctl.rigs import lockstep_rig
 from hilctl.rt import VirtualClock
 from hilctl.safety import SafetyLimits
 from virtual_env.hil import CouplingParams
@@ -40,11 +39,7 @@ COUPLINGS = {
 
 
 def run_cell(trial: Trial, coupling: CouplingParams) -> tuple[dict, float, str]:
-    plant = PlantConfig(series_elastic=coupling.series_elastic.value, vcm_zero_m=coupling.zero_m,
-                        f_max_pps=coupling.f_max_pps)
-    # in-process the serial link has no real baud rate: size it for the pulse rate
-    rig = LockstepRig(InProcessRig(0, plant=plant), stimulator={
-        "max_pulse_rate_pps": coupling.f_max_pps, "baudrate": 2_000_000})
+    rig, _ = lockstep_rig(coupling)
     runtime = LoopRuntime(rig, coupling, SafetyLimits(overrun_mode="skip"), realtime=False,
                           clock=VirtualClock())
     runtime.configure()

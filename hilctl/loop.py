@@ -318,13 +318,9 @@ class LoopRuntime:
                     if self._stop_requested:
                         summary.status = "aborted"
                         break
-                    deadline += self.period_ns
-                    now = now_ns()
-                    if now >= deadline:
-                        deadline += ((now - deadline) // self.period_ns + 1) * self.period_ns
-                        summary.overruns += 1
-                    elif self.idle_hook is not None:
-                        self.idle_hook(deadline - now)
+                    deadline = self._next_deadline(deadline, k, sample, recorder, summary)
+                    if deadline is None:
+                        break
         finally:
             self._make_safe()
         return self._finish(summary, times, recorder)
@@ -433,19 +429,28 @@ class LoopRuntime:
                 return
             if on_tick_boundary is not None:
                 on_tick_boundary(k)
-            deadline += period
-            now = now_ns()
-            if now >= deadline:
-                missed = (now - deadline) // period + 1
-                deadline += missed * period
-                summary.overruns += 1
-                self._event(recorder, k, "overrun", f"{missed} period(s) missed")
-                over = monitor.on_overrun(k)
-                if over:
-                    self._enter_fault(over, k, sample, recorder, summary)
-                    return
-            elif self.idle_hook is not None:
+            deadline = self._next_deadline(deadline, k, sample, recorder, summary)
+            if deadline is None:
+                return
+
+    def _next_deadline(self, deadline: int, k: int, sample, recorder: Recorder | None,
+                       summary: TrialSummary) -> int | None:
+        """The next tick's deadline, re-phased past any missed periods (never a burst to catch
+        up); a miss is an overrun, logged and judged by the overrun policy. None: it faulted."""
+        deadline += self.period_ns
+        now = self.waiter()
+        if now < deadline:
+            if self.idle_hook is not None:
                 self.idle_hook(deadline - now)
+            return deadline
+        missed = (now - deadline) // self.period_ns + 1
+        summary.overruns += 1
+        self._event(recorder, k, "overrun", f"{missed} period(s) missed")
+        over = self._monitor.on_overrun(k)
+        if over:
+            self._enter_fault(over, k, sample, recorder, summary)
+            return None
+        return deadline + missed * self.period_ns
 
     @staticmethod
     def _record(k, dt, out: HilOutput | None, sample, model_time, since_start_ns, late_us,

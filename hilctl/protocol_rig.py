@@ -14,11 +14,9 @@ import time
 from pathlib import Path
 
 from drivers.rig import open_rig
-from drivers.sim.inprocess import InProcessRig, LockstepRig
-from drivers.sim.plant import PlantConfig
 from hilctl.loop import LoopRuntime, TrialSummary
 from hilctl.recorder import recording
-from hilctl.rigs import rig_configuration
+from hilctl.rigs import lockstep_rig, rig_configuration
 from hilctl.ring import TickRing
 from hilctl.rt import VirtualClock
 from hilctl.safety import SafetyLimits
@@ -61,12 +59,7 @@ class RealtimeExecutor:
         return self._runtime
 
     def _lockstep_runtime(self) -> LoopRuntime:
-        """The emulator in this process, one rig tick per loop tick, on a virtual clock."""
-        plant = PlantConfig(series_elastic=self._coupling.series_elastic.value,
-                            vcm_zero_m=self._coupling.zero_m)
-        rig = LockstepRig(InProcessRig(self._seed, plant=plant))
-        self._rig_meta = {"kind": LOCKSTEP, "seed": self._seed,
-                          **plant.model_dump(mode="json")}
+        rig, self._rig_meta = lockstep_rig(self._coupling, self._seed)
         return LoopRuntime(rig, self._coupling, self._limits, realtime=False,
                            clock=VirtualClock())
 

@@ -18,6 +18,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from drivers.config import RigConfig, load_rig_config, rig_config
+from drivers.sim.faults import FaultSpec
+from drivers.sim.inprocess import InProcessRig, LockstepRig
 from drivers.sim.plant import PlantConfig
 from hilctl.errors import UserError
 from virtual_env.hil import CouplingParams
@@ -96,3 +98,15 @@ def _ready_line(proc: subprocess.Popen) -> dict:
         raise UserError(f"rig-sim exited with status {proc.returncode}: "
                         f"{proc.stderr.read().strip()}")
     return json.loads(line)
+
+
+def lockstep_rig(coupling: CouplingParams, seed: int = 0, faults: FaultSpec | None = None,
+                 rig_cls: type[LockstepRig] = LockstepRig) -> tuple[LockstepRig, dict]:
+    """The rig emulator in this process, one rig tick per loop tick (run the loop on a
+    :class:`~hilctl.rt.VirtualClock`), its plant matching ``coupling``; and its description."""
+    plant = PlantConfig(series_elastic=coupling.series_elastic.value, vcm_zero_m=coupling.zero_m,
+                        f_max_pps=coupling.f_max_pps)
+    # in-process the serial link has no real baud rate: size it for the pulse rate
+    rig = rig_cls(InProcessRig(seed, faults, plant), stimulator={
+        "max_pulse_rate_pps": coupling.f_max_pps, "baudrate": 2_000_000})
+    return rig, {"kind": "lockstep", "seed": seed, **plant.model_dump(mode="json")}

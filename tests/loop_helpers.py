@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from drivers.sim.faults import FaultSpec
-from drivers.sim.inprocess import InProcessRig, LockstepRig
-from drivers.sim.plant import PlantConfig
+from drivers.sim.inprocess import LockstepRig
 from hilctl.loop import LoopRuntime
+from hilctl.rigs import lockstep_rig
 from hilctl.rt import VirtualClock
 from hilctl.safety import SafetyLimits
 from virtual_env.hil import CouplingParams
@@ -52,8 +52,7 @@ class ListRecorder:
 def make_runtime(limits: SafetyLimits | None = None, faults: str = "", seed: int = 0
                  ) -> tuple[LoopRuntime, SteppedRig]:
     coupling = CouplingParams()
-    sim = InProcessRig(seed, FaultSpec.parse(faults), PlantConfig(vcm_zero_m=coupling.zero_m))
-    rig = SteppedRig(sim)
+    rig, _ = lockstep_rig(coupling, seed, FaultSpec.parse(faults), SteppedRig)
     runtime = LoopRuntime(rig, coupling, limits or SafetyLimits(overrun_mode="skip"),
                           realtime=False, clock=VirtualClock())
     runtime.configure()
