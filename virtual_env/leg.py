@@ -41,12 +41,9 @@ class Leg:
         self.g = p.g_m_per_s2
         self.y_max = self.two_ls
 
-    def knee_angle(self, y_m: float) -> float:
-        """θ = 2 asin(y / 2L_s), π for a straight leg."""
-        return 2.0 * math.asin(y_m * self.half_inv_ls)
-
     def mtc_length(self, y_m: float) -> float:
-        """l_mtc(y) = l_ref − r (θ(y) − θ_ref): flexing the knee lengthens the extensor."""
+        """l_mtc(y) = l_ref − r (θ − θ_ref), θ = 2 asin(y / 2L_s): flexing the knee (θ falls,
+        π for a straight leg) lengthens the extensor."""
         return self.l_at_theta0 - self.r * 2.0 * math.asin(y_m * self.half_inv_ls)
 
     def leg_force(self, force_n: float, y_m: float) -> float:
