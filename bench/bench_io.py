@@ -4,7 +4,8 @@ One tick's I/O is what the loop spends in the drivers: ``RigIO.read()`` (drain t
 load-cell frames, poll the stimulator) plus ``RigIO.write()`` (setpoint out, one stimulator
 trigger). Over the pty it runs against ``hilctl rig-sim`` in its own process, paced at 2 kHz with
 absolute deadlines; the trigger is sent every tick (worst case for the serial link; the simulated
-muscle is over-driven, which does not matter here). Prints figures; never pass/fail.
+muscle is over-driven, which does not matter here), and stimulator replies are read every
+``timing.reply_read_ticks`` ticks as in the loop. Prints figures; never pass/fail.
 
     .venv/bin/python bench/bench_io.py [--seconds 5] [--stock] [--fifo]
 """
@@ -28,6 +29,7 @@ from drivers.can.codec import DEFAULT_DBC, default_codecs
 from drivers.config import rig_config
 from drivers.rig import RigIO, open_rig
 from drivers.sim.inprocess import InProcessRig
+from hilctl.rt import acquire_guarantees
 
 PERIOD_NS = 500_000
 
@@ -82,15 +84,17 @@ def _tick_loop(io: RigIO, ticks: int, step=None, paced: bool = True) -> tuple[li
     return io_ns, fresh
 
 
-def _normal_priority() -> None:
-    """The rig emulator runs at normal priority even when the loop side is SCHED_FIFO."""
+def _unpinned() -> None:
+    """The rig emulator starts unpinned at normal priority whatever the loop side holds; it
+    then takes the first CPU and its own real-time priority, as it does under the loop."""
     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    os.sched_setaffinity(0, range(os.cpu_count() or 1))
 
 
 def bench_pty(seconds: float, slcan_impl: str) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "hilctl.cli", "rig-sim", "--seed", "1"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=_normal_priority)
+                            preexec_fn=_unpinned)
     try:
         ready = json.loads(proc.stdout.readline())
         ready["can"]["slcan_impl"] = slcan_impl
@@ -125,10 +129,11 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=5.0, help="pty run length")
     parser.add_argument("--stock", action="store_true", help="also python-can's own slcan")
     parser.add_argument("--fifo", action="store_true",
-                        help="run the loop side SCHED_FIFO with GC frozen, as the loop will")
+                        help="take the loop's guarantees (SCHED_FIFO, last CPU, mlockall, GC "
+                             "frozen)")
     args = parser.parse_args()
     if args.fifo:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+        print(f"guarantees: {acquire_guarantees().as_dict()}")
         gc.collect()
         gc.freeze()
         gc.disable()

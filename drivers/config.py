@@ -99,6 +99,17 @@ class TimingConfig(BaseModel):
     max_lag_ticks: int = Field(3, ge=1, le=255, description="setpoint echo older → late")
     stale_after_samples: int = Field(10, ge=2, le=10_000, description="frozen counts → stale")
     ack_timeout_ticks: int = Field(40, ge=1, le=100_000, description="stimulator reply budget")
+    reply_read_ticks: int = Field(8, ge=1, le=1000,
+                                  description="read stimulator replies every this many ticks")
+
+    @model_validator(mode="after")
+    def _replies_read_in_time(self) -> TimingConfig:
+        if self.reply_read_ticks >= self.ack_timeout_ticks:
+            raise ValueError(
+                f"timing.reply_read_ticks = {self.reply_read_ticks}: must be below "
+                f"timing.ack_timeout_ticks = {self.ack_timeout_ticks}, or every reply expires "
+                "before it is read")
+        return self
 
 
 class RigConfig(BaseModel):

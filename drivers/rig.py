@@ -149,8 +149,9 @@ def open_rig(config: RigConfig, stimulator_port: Any = None,
     """
     if stimulator_port is None:
         stimulator_port = open_serial(config.stimulator.port, config.stimulator.baudrate)
-    stim = SerialStimulator(stimulator_port, config.stimulator, config.timing.ack_timeout_ticks,
-                            pump)
+    timing = config.timing
+    stim = SerialStimulator(stimulator_port, config.stimulator, timing.ack_timeout_ticks,
+                            timing.reply_read_ticks, pump)
     return RigIO(config, CanRig(config), stim)
 
 

@@ -44,6 +44,12 @@ def test_slow_stimulator_link() -> None:
         rig_config({"stimulator": {"baudrate": 9600}})
 
 
+def test_replies_read_less_often_than_they_expire() -> None:
+    with pytest.raises(ConfigurationError, match=r"timing.reply_read_ticks = 40: must be below "
+                                                 r"timing.ack_timeout_ticks = 40"):
+        rig_config({"timing": {"reply_read_ticks": 40}})
+
+
 def test_missing_stimulator_port(tmp_path: Path) -> None:
     config = rig_config({"stimulator": {"port": str(tmp_path / "ttyNOPE")}})
     with pytest.raises(ConfigurationError, match=r"stimulator.port = '.*ttyNOPE': no such device"):

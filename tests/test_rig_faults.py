@@ -112,11 +112,12 @@ def test_stimulator_nacks_are_counted_with_reason(make) -> None:
 def test_disconnect_shows_as_timeouts_on_both_links(make) -> None:
     rig, io = make("disconnect_after_s=0.05")  # 100 ticks
     samples = _run(rig, io, 200, pulse_every=10)
-    timeout_ticks = io.config.timing.sample_timeout_ticks
+    timing = io.config.timing
     first = _first(samples, Fault.TIMEOUT)
-    assert first is not None and 100 <= first <= 100 + timeout_ticks + 2
+    assert first is not None and 100 <= first <= 100 + timing.sample_timeout_ticks + 2
     first_stim = _first(samples, Fault.STIM_TIMEOUT)
-    assert first_stim is not None and first_stim <= 100 + io.config.timing.ack_timeout_ticks + 12
+    stim_bound = 100 + timing.ack_timeout_ticks + timing.reply_read_ticks + 12
+    assert first_stim is not None and first_stim <= stim_bound
     assert isinstance(error_for(Fault.TIMEOUT), SensorTimeout)
 
 

@@ -1,8 +1,10 @@
 """The serial stimulator driver: write and go in the tick, replies matched up later by sequence.
 
 pyserial on a pty has ≈ 5 ms tails (DESIGN.md), so the tick never waits for the stimulator: a
-trigger is written and remembered by sequence number; :meth:`SerialStimulator.poll` (once per tick)
-parses whatever replies arrived, matches them, and expires those unanswered for too many ticks.
+trigger is written and remembered by sequence number; :meth:`SerialStimulator.poll` (called every
+tick) reads the port every ``reply_read_ticks`` ticks, matches the replies that arrived, and expires
+those unanswered for too many ticks. Reading replies in batches keeps the tick to one system call on
+this link: a pty read on a trigger tick costs ≈ 10 µs at p50 and 50–100 µs at p99 here.
 Only the lifecycle calls (configure, activate) wait for an answer, because a stimulator that does
 not answer must stop the trial before it starts.
 """
@@ -58,11 +60,12 @@ class SerialStimulator(Lifecycle):
     """
 
     def __init__(self, port: Any, config: StimulatorConfig, ack_timeout_ticks: int,
-                 pump: Callable[[], None] | None = None) -> None:
+                 reply_read_ticks: int, pump: Callable[[], None] | None = None) -> None:
         self._port = port
         self._read, self._write = _byte_io(port)
         self.config = config
         self._ack_timeout_ticks = ack_timeout_ticks
+        self._reply_read_ticks = reply_read_ticks
         self._pump = pump
         self.parser = FrameParser()
         self._seq = 0
@@ -123,14 +126,16 @@ class SerialStimulator(Lifecycle):
         return len(self._pending)
 
     def poll(self, tick: int) -> None:
-        """Parse replies that arrived and expire unanswered commands; never blocks.
-
-        The port is read only while a reply is awaited (and every ``IDLE_READ_TICKS`` to drain
-        late or unsolicited bytes): an idle stimulator costs the tick no system call.
-        """
+        """Take in replies, every ``reply_read_ticks`` while some are awaited and every
+        ``IDLE_READ_TICKS`` otherwise (late or unsolicited bytes); never blocks."""
         self._tick = tick
-        if not self._pending and tick % IDLE_READ_TICKS:
-            return
+        if not tick % (self._reply_read_ticks if self._pending else IDLE_READ_TICKS):
+            self._receive()
+
+    # -- internals ---------------------------------------------------------------------------------
+
+    def _receive(self) -> None:
+        """Parse what arrived, match replies to what was sent, expire the unanswered."""
         data = self._read(4096)
         if data:
             for frame in self.parser.feed(data):
@@ -146,12 +151,10 @@ class SerialStimulator(Lifecycle):
                 elif sent is not None:
                     self._pending[frame.seq] = sent  # not a reply to it after all
         if self._pending:
-            limit = tick - self._ack_timeout_ticks
+            limit = self._tick - self._ack_timeout_ticks
             for seq in [s for s, (_, t) in self._pending.items() if t < limit]:
                 del self._pending[seq]
                 self.ack_timeouts += 1
-
-    # -- internals ---------------------------------------------------------------------------------
 
     def _send(self, cmd: Command, payload: bytes = b"") -> int:
         self._seq = seq = (self._seq + 1) & 0xFF
@@ -173,7 +176,7 @@ class SerialStimulator(Lifecycle):
                     self._pump()
                 else:
                     select.select([self._port.fileno()], [], [], 0.01)
-                self.poll(self._tick)
+                self._receive()
             if self.nacks != nacks:
                 raise StimulatorNack(f"stimulator refused {cmd.name}: {self.last_nack_reason!r}")
             if seq not in self._pending:
