@@ -42,6 +42,8 @@ class FastSlcanBus(BusABC):
             self._fd = os.open(channel, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         except OSError as exc:
             raise CanInitializationError(f"can.channel = {channel!r}: {exc.strerror}") from None
+        self._ready = select.poll()
+        self._ready.register(self._fd, select.POLLIN)
         self._buf = bytearray()
         self._rx: deque[tuple[int, bytes, bool]] = deque()  # (id, data, extended)
         self.adapter_errors = 0  # BELL replies: the adapter refused a command or a frame
@@ -170,9 +172,13 @@ class FastSlcanBus(BusABC):
                        dlc=len(data), data=data, channel=self.channel_info, check=False), False
 
     def recv_frames(self) -> list[tuple[int, bytes, bool]]:
-        """Everything that has arrived as (id, data, extended), in order, from one read; never
-        waits. The hot path's alternative to ``recv``: no Message objects, one syscall."""
-        if self._fill():
+        """Everything that has arrived as (id, data, extended), in order; never waits. The hot
+        path's alternative to ``recv``: no Message objects.
+
+        It asks ``poll`` first and reads only what the line discipline already holds: a tty
+        ``read`` that finds nothing there waits, even non-blocking, for the kernel worker still
+        moving the adapter's newest bytes (hundreds of µs here). Those bytes come next tick."""
+        if self._ready.poll(0) and self._fill():
             self._drain_lines()
         frames = list(self._rx)
         self._rx.clear()
