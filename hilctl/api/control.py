@@ -9,7 +9,7 @@ from fastapi import APIRouter, Depends
 
 from hilctl import __version__
 from hilctl.api.deps import ESTOP, MUTATING, registry, supervisor
-from hilctl.api.models import CommandResult, Health, Status
+from hilctl.api.models import CommandResult, EStopResult, Health, LoopInfo, Status
 from hilctl.api.supervisor import Supervisor
 from hilctl.api.trials import trial_out
 from hilctl.registry import Registry
@@ -27,27 +27,34 @@ async def health(sup: Sup) -> Health:
 
 @router.get("/status", response_model=Status)
 async def status(sup: Sup, reg: Annotated[Registry, Depends(registry)]) -> Status:
-    """Lifecycle state, phase, tick, timing statistics, faults and the active trial.
+    """Lifecycle state, phase, tick, timing statistics, faults, the active trial, and the loop
+    process (``loop``: up, restarting or down, restarts, last exit, the service's loop events).
 
     Served from the status the service polls from the loop (``status_age_s`` old).
     """
     running = reg.running()
     active = trial_out(running) if running else None
+    loop = LoopInfo.model_validate(sup.loop_info())
     s = sup.status
     if s is None:
-        return Status(state="unavailable", loop_error=sup.status_error, active_trial=active)
-    return Status(state=s.get("state", "unavailable"), tick=s.get("tick"), phase=s.get("phase"),
+        return Status(state="unavailable", loop=loop, loop_error=sup.status_error,
+                      active_trial=active)
+    return Status(state=s.get("state", "unavailable"), loop=loop, tick=s.get("tick"),
+                  phase=s.get("phase"),
                   faults=s.get("faults") or [], timing=s.get("timing"),
                   guarantees=s.get("guarantees"),
                   loop_trial=s.get("trial"), last_trial=s.get("last_trial"),
                   active_trial=active, status_age_s=time.monotonic() - sup.status_at)
 
 
-@router.post("/estop", response_model=CommandResult, dependencies=ESTOP)
-async def estop(sup: Sup) -> CommandResult:
-    """Stimulation off and VCM held within one tick; the loop enters ``fault``."""
-    answer = await sup.command("estop")
-    return CommandResult(tick=answer.get("tick"))
+@router.post("/estop", response_model=EStopResult, dependencies=ESTOP)
+async def estop(sup: Sup) -> EStopResult:
+    """Stimulation off and VCM held within one tick; the loop enters ``fault``.
+
+    While the loop process is down or restarting the answer is still 200, ``delivered: false``,
+    with a ``message`` saying why the rig is safe without it.
+    """
+    return EStopResult(**await sup.estop())
 
 
 @router.post("/recover", response_model=CommandResult, dependencies=MUTATING)

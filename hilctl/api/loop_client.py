@@ -12,7 +12,10 @@ import contextlib
 import itertools
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from hilctl.api.loop_process import LoopProcess
 
 _LINE_LIMIT = 1 << 20
 
@@ -34,6 +37,9 @@ class LoopClient:
         self._writer: asyncio.StreamWriter | None = None
         self._reader_task: asyncio.Task[None] | None = None
         self._connect_lock = asyncio.Lock()
+        #: The loop process behind the socket when this service started it (set by
+        #: :meth:`LoopProcess.start`); None when the service attached to a loop it does not own.
+        self.process: LoopProcess | None = None
 
     @property
     def connected(self) -> bool:

@@ -146,8 +146,31 @@ class TrialOut(BaseModel):
     mcap_url: str | None = None
 
 
+class ServiceEvent(BaseModel):
+    time: str = Field(description="ISO 8601, UTC")
+    event: Literal["loop_exited", "loop_restarting", "loop_restarted", "loop_restart_failed",
+                   "loop_down"]
+    detail: str
+
+
+class LoopInfo(BaseModel):
+    """The loop process as the service sees it (``state`` above is the loop's own lifecycle)."""
+
+    state: Literal["up", "restarting", "down"] = Field(
+        description="up: it answers; restarting: it exited and is being started again; down: "
+                    "not answering and no restart pending")
+    managed: bool = Field(description="the service started this loop and restarts it if it exits")
+    pid: int | None = None
+    restarts: int = Field(0, description="times the service started the loop again")
+    last_exit: str | None = Field(None, description="how the loop last ended, e.g. "
+                                                    "'killed by SIGKILL', 'exit status 1'")
+    events: list[ServiceEvent] = Field(
+        default_factory=list, description="the service's loop events, oldest first (bounded)")
+
+
 class Status(BaseModel):
     state: LoopState
+    loop: LoopInfo
     loop_error: str | None = Field(None, description="why the loop is unavailable")
     tick: int | None = None
     phase: str | None = None
@@ -185,6 +208,12 @@ class ParamsOut(BaseModel):
 class CommandResult(BaseModel):
     ok: bool = True
     tick: int | None = None
+
+
+class EStopResult(CommandResult):
+    delivered: bool = Field(True, description="the loop received it; false: no loop process "
+                                              "is running, see message")
+    message: str | None = Field(None, description="when not delivered: why the rig is safe")
 
 
 class ProtocolUpload(_Closed):

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Self
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -35,6 +36,24 @@ class Settings(BaseSettings):
     rate_limit_per_s: float = Field(
         20.0, gt=0.0, description="mutating calls per second per client (e-stop exempt)")
     rate_limit_burst: int = Field(40, ge=1)
+    loop_restart_max: int = Field(
+        5, ge=0, le=100, description="restarts of a loop that exited within any "
+                                     "loop_restart_window_s; past it the loop stays down "
+                                     "(0: never restart)")
+    loop_restart_window_s: float = Field(600.0, gt=0.0, le=86400.0)
+    loop_restart_backoff_s: float = Field(
+        0.5, gt=0.0, le=600.0, description="wait before the first restart; doubled for each "
+                                           "further restart within the window")
+    loop_restart_backoff_max_s: float = Field(30.0, gt=0.0, le=600.0,
+                                              description="the longest wait before a restart")
+
+    @model_validator(mode="after")
+    def _backoff_bounded(self) -> Self:
+        if self.loop_restart_backoff_max_s < self.loop_restart_backoff_s:
+            raise ValueError(
+                f"loop_restart_backoff_max_s = {self.loop_restart_backoff_max_s:g}: must be at "
+                f"least loop_restart_backoff_s = {self.loop_restart_backoff_s:g}")
+        return self
 
     @property
     def socket_path(self) -> Path:

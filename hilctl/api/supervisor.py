@@ -5,22 +5,32 @@ second and every ``GET /status`` is served from that cache, so fifty clients cos
 same as one. Commands (start, stop, params, e-stop) go straight through the :class:`LoopClient`.
 The supervisor notices a trial's end from the loop's status, records it in the registry and then
 computes the trial's metrics from its MCAP file off the event loop.
+
+A loop the service started and that exits (a crash, SIGKILL) is started again: its trial is marked
+failed and its file recovered first, then the loop is restarted with the same command under the
+:class:`~hilctl.api.loop_process.RestartPolicy` (backoff, a limit per window). Until it answers,
+new trials are refused with 503 and an e-stop is answered with why the rig is safe without it.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import threading
 import time
 import uuid
+from collections import deque
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from hilctl.api.loop_client import LoopClient, LoopRefused, LoopUnavailable
+from hilctl.api.loop_process import LoopProcess, RestartPolicy
 from hilctl.api.settings import Settings
+from hilctl.errors import UserError
 from hilctl.registry import Registry, default_recovery
 from hilctl.trial_log import json_safe, read_trial_log
 from protocols.isometric import isometric_recording, isometric_results
@@ -39,6 +49,14 @@ _LOOP_STATUSES = {"done": "done", "collapsed": "done", "failed": "failed", "abor
 _START_GUARD_S = 30.0
 #: A running trial whose loop has not answered for this long is marked failed.
 _LOOP_LOST_S = 10.0
+_MAX_LOOP_EVENTS = 50
+#: Why an e-stop needs no loop: the rig's own fail-safes once nothing commands it.
+RIG_SAFE_WITHOUT_LOOP = (
+    "the rig is safe without it: no stimulation pulse is triggered without the loop, and the "
+    "VCM drive holds its position once setpoints stop (its setpoint timeout); a loop that "
+    "starts comes up inactive, outputs safe")
+
+log = logging.getLogger("hilctl.api")
 
 
 class TrialConflict(Exception):
@@ -70,6 +88,13 @@ class Supervisor:
         self._poller: asyncio.Task[None] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._closing = False
+        self._restart_policy = RestartPolicy(
+            settings.loop_restart_max, settings.loop_restart_window_s,
+            settings.loop_restart_backoff_s, settings.loop_restart_backoff_max_s)
+        self._lost: str | None = None  # "restarting" or "down" once a loop we started exited
+        self.restarts = 0
+        self.last_exit: str | None = None
+        self.events: deque[dict[str, str]] = deque(maxlen=_MAX_LOOP_EVENTS)
 
     # -- life cycle --------------------------------------------------------------------------------
 
@@ -116,8 +141,13 @@ class Supervisor:
         try:
             status = await self.client.request("status")
         except (LoopUnavailable, LoopRefused) as exc:
-            self.status, self.status_error = None, str(exc)
-            self._check_loop_lost(str(exc))
+            process = self.process
+            if self._lost is None and process is not None and process.exited and \
+                    not self._closing:
+                self._loop_exited(process)
+            elif self._lost is None:
+                self._check_loop_lost(str(exc))
+            self.status, self.status_error = None, self._unavailable(str(exc))
             return None
         self.status, self.status_error, self.status_at = status, None, time.monotonic()
         self._check_trial_end(status)
@@ -197,6 +227,103 @@ class Supervisor:
         self.registry.set_results(trial_id, trial_results(trial_log, row["params"]),
                                   json_safe(trial_log.events[:_MAX_EVENTS]))
 
+    # -- the loop process --------------------------------------------------------------------------
+
+    @property
+    def process(self) -> LoopProcess | None:
+        """The loop process this service started, if it did (else it attached, or none runs)."""
+        return None if self.client is None else self.client.process
+
+    def loop_info(self) -> dict[str, Any]:
+        """``GET /status``'s ``loop``: is it up, restarting or down, and how it last ended."""
+        process = self.process
+        state = ("restarting" if self._lost == "restarting"  # up once it answered the restart
+                 else "up" if self.status is not None else "down")
+        return {"state": state, "managed": process is not None,
+                "pid": process.pid if process is not None and process.alive else None,
+                "restarts": self.restarts, "last_exit": self.last_exit,
+                "events": list(self.events)}
+
+    def _event(self, event: str, detail: str) -> None:
+        self.events.append({"time": datetime.now(UTC).isoformat(timespec="milliseconds"),
+                            "event": event, "detail": detail})
+        log.warning("loop: %s: %s", event, detail)
+
+    def _unavailable(self, why: str) -> str:
+        """Why the loop does not answer, with what the service is doing about it."""
+        if self._lost == "restarting":
+            return f"the loop is restarting after it exited ({self.last_exit}): {why}"
+        if self._lost == "down":
+            return self._down_text()
+        return why
+
+    def _down_text(self) -> str:
+        policy = self._restart_policy
+        return (f"the loop is down: it exited ({self.last_exit}) and the limit of "
+                f"{policy.max_restarts} restarts within {policy.window_s:g} s is reached "
+                f"(HILCTL_LOOP_RESTART_MAX, HILCTL_LOOP_RESTART_WINDOW_S); restart the service")
+
+    def _loop_exited(self, process: LoopProcess) -> None:
+        self._lost, self.last_exit = "restarting", process.exit_reason
+        self._event("loop_exited", f"pid {process.pid}: {self.last_exit}")
+        self._spawn(self._restart(process))
+
+    async def _restart(self, process: LoopProcess) -> None:
+        """Fail the exited loop's trial (its file recovered once its recorder is gone), then
+        start the loop again with the same command, waiting out the policy's backoff."""
+        await process.reap()  # before its trial's file is touched: the recorder finishes it
+        if self._active is not None:
+            self._end(self._active, "failed",
+                      f"the loop process exited during the trial ({self.last_exit})")
+        while not self._closing:
+            delay_s = self._restart_policy.next_delay()
+            if delay_s is None:
+                self._lost = "down"
+                self.status_error = self._down_text()
+                self._event("loop_down", self.status_error)
+                return
+            self._event("loop_restarting", f"restart {self.restarts + 1} in {delay_s:g} s")
+            await asyncio.sleep(delay_s)  # the backoff itself
+            self.restarts += 1
+            try:
+                await process.start(self._require_client())
+            except (UserError, OSError) as exc:  # it exited again, did not answer, or no exec
+                self.last_exit = process.exit_reason or "did not start"
+                self._event("loop_restart_failed", str(exc))
+                continue
+            self._lost = None
+            self._event("loop_restarted", f"pid {process.pid} (restart {self.restarts})")
+            await self.refresh()
+            return
+
+    def _require_loop_up(self, what: str) -> None:
+        """Refuse (503) to begin anything on a loop that is being restarted or stays down."""
+        if self._lost == "restarting":
+            raise LoopUnavailable(f"{what}: the loop is restarting after it exited "
+                                  f"({self.last_exit}); try again once GET /status says "
+                                  f"loop.state 'up'")
+        if self._lost == "down":
+            raise LoopUnavailable(f"{what}: {self._down_text()}")
+
+    async def estop(self) -> dict[str, Any]:
+        """E-stop the loop; with no loop process running, say so and why the rig is safe.
+
+        Never refused for a restart: only a loop that may still run and does not answer (one
+        the service did not start, or a hung one) gets the 503 of an undelivered command.
+        """
+        try:
+            answer = await self.command("estop")
+        except LoopUnavailable as exc:
+            process = self.process
+            if self._lost is None and (process is None or process.alive):
+                raise
+            why = {"down": "the loop is down", "restarting": "the loop is restarting"}.get(
+                self._lost or "", "the loop process has exited")
+            return {"ok": True, "tick": None, "delivered": False,
+                    "message": f"e-stop not delivered: {why} (last exit: {self.last_exit}; "
+                               f"{exc}); {RIG_SAFE_WITHOUT_LOOP}"}
+        return {"ok": True, "tick": answer.get("tick"), "delivered": True, "message": None}
+
     # -- trials ------------------------------------------------------------------------------------
 
     def _require_client(self) -> LoopClient:
@@ -209,6 +336,7 @@ class Supervisor:
                           **protocol: Any) -> tuple[str, int | None]:
         """Create the trial (unless a protocol run pre-created it) and start it on the loop."""
         client = self._require_client()
+        self._require_loop_up("start_trial")
         if self.status is None:  # known down: refuse before anything is recorded
             raise LoopUnavailable(self.status_error or "loop not answering")
         if self._active is not None:
@@ -265,6 +393,7 @@ class Supervisor:
     def start_protocol(self, schedule: Schedule) -> tuple[str, list[str]]:
         """Queue every trial of ``schedule`` and run it in a worker thread; returns ids."""
         self._require_client()
+        self._require_loop_up("a protocol run")
         if self._active is not None or self._runs:
             raise TrialConflict("a trial or protocol run is going; stop it first")
         loaded = schedule.loaded

@@ -1,0 +1,147 @@
+"""A loop that dies under ``hilctl serve --sim`` is started again: its trial is failed with a
+readable file, nothing of the dead loop is left running, and the next trial runs.
+
+The loop is SIGKILLed for real. Waiting is on conditions: ``GET /trials/{id}?wait_s=`` returns at
+the trial's end, and ``GET /status`` is polled until the loop says what is awaited; the guard
+times only fail a test that would otherwise hang.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import pytest
+from api_harness import Server, loop_available
+from pydantic import ValidationError
+
+from hilctl.api.loop_process import RestartPolicy, group_members
+from hilctl.api.settings import Settings
+from hilctl.trial_log import read_trial_log
+
+GUARD_S = 120.0
+#: Only paces the polling: /status is a cache the service refreshes every 0.1 s, and a busy poll
+#: would take the CPU from the loop and rig-sim. Pass or fail never depends on it.
+_POLL_PACE_S = 0.1
+needs_loop = pytest.mark.skipif(not loop_available(),
+                                reason="needs the real loop: `hilctl loop` is not available yet")
+
+
+def _status_until(c, condition, what: str) -> dict:
+    deadline = time.monotonic() + GUARD_S
+    while time.monotonic() < deadline:
+        status = c.get("/status").json()
+        if condition(status):
+            return status
+        time.sleep(_POLL_PACE_S)
+    raise AssertionError(f"no {what} within {GUARD_S:g} s; last status: {status}")
+
+
+def _kill_loop(c) -> tuple[int, list[int]]:
+    """SIGKILL the loop process; returns its pid and the processes of its group (rig-sim...)."""
+    pid = c.get("/status").json()["loop"]["pid"]
+    members = group_members(pid)
+    assert pid in members and len(members) >= 2, members  # the loop and its rig-sim at least
+    os.kill(pid, signal.SIGKILL)
+    return pid, members
+
+
+@needs_loop
+def test_a_killed_loop_fails_its_trial_and_comes_back(tmp_path):
+    with Server(tmp_path, sim=True) as server, \
+            server.client(headers=server.auth, timeout=GUARD_S + 10) as c:
+        before = c.get("/status").json()["loop"]
+        assert before | {"pid": None, "events": []} == {
+            "state": "up", "managed": True, "pid": None, "restarts": 0, "last_exit": None,
+            "events": []}
+
+        trial_id = c.post("/trials", json={"duration_s": 60.0}).json()["id"]
+        _status_until(c, lambda s: (s["loop_trial"] or {}).get("id") == trial_id
+                      and s["tick"] >= 2000, "second of the trial recorded")
+        old_pid, old_members = _kill_loop(c)
+
+        trial = c.get(f"/trials/{trial_id}", params={"wait_s": GUARD_S}).json()
+        assert trial["status"] == "failed", trial
+        assert "loop process exited during the trial (killed by SIGKILL)" in trial["error"]
+        path = tmp_path / "killed.mcap"
+        path.write_bytes(c.get(f"/trials/{trial_id}/mcap").content)
+        ticks = len(read_trial_log(path).columns["tick"])
+        assert ticks >= 2000 and trial["metrics"]["ticks"] == ticks
+
+        status = _status_until(c, lambda s: s["loop"]["state"] == "up", "loop back up")
+        assert status["state"] == "inactive"
+        loop = status["loop"]
+        assert (loop["restarts"], loop["last_exit"]) == (1, "killed by SIGKILL")
+        assert loop["pid"] not in (None, old_pid)
+        assert [e["event"] for e in loop["events"]] == [
+            "loop_exited", "loop_restarting", "loop_restarted"]
+        assert f"pid {old_pid}: killed by SIGKILL" in loop["events"][0]["detail"]
+        assert [p for p in old_members if p in group_members(old_pid)] == []  # nothing leaked
+
+        r = c.post("/trials", json={"duration_s": 1.0})
+        assert r.status_code == 201, r.text
+        again = c.get(f"/trials/{r.json()['id']}", params={"wait_s": GUARD_S}).json()
+        assert again["status"] == "done", again
+        assert again["metrics"]["ticks"] == 2000
+        assert c.get("/status").json()["loop"]["restarts"] == 1
+    assert any("loop: loop_restarted" in line for line in server.stderr)  # the service's log
+
+
+@needs_loop
+@pytest.mark.parametrize(("env", "state"), [
+    ({"HILCTL_LOOP_RESTART_BACKOFF_S": "600", "HILCTL_LOOP_RESTART_BACKOFF_MAX_S": "600"},
+     "restarting"),
+    ({"HILCTL_LOOP_RESTART_MAX": "0"}, "down"),
+])
+def test_without_a_loop_trials_are_refused_and_estop_still_answers(tmp_path, env, state):
+    with Server(tmp_path, sim=True, env=env) as server, \
+            server.client(headers=server.auth, timeout=GUARD_S + 10) as c:
+        old_pid, old_members = _kill_loop(c)
+        status = _status_until(c, lambda s: s["loop"]["state"] == state, f"loop {state}")
+        assert status["state"] == "unavailable" and status["loop"]["pid"] is None
+        assert f"the loop is {state}" in status["loop_error"]
+
+        r = c.post("/trials", json={"duration_s": 1.0})
+        assert r.status_code == 503, r.text
+        assert f"start_trial: the loop is {state}" in r.json()["message"]
+        assert c.get("/trials").json()["total"] == 0  # refused before anything was recorded
+
+        r = c.post("/estop")
+        assert r.status_code == 200, r.text
+        estop = r.json()
+        assert (estop["delivered"], estop["tick"]) == (False, None)
+        assert f"the loop is {state}" in estop["message"]
+        assert "setpoint timeout" in estop["message"]
+        assert c.get("/health").json()["loop"] == "unavailable"
+    assert server.process.returncode == 0  # a pending restart does not hold up the shutdown
+    assert [p for p in old_members if p in group_members(old_pid)] == []
+
+
+def test_restart_policy_backs_off_and_stops_at_the_limit():
+    now = [0.0]
+    policy = RestartPolicy(max_restarts=4, window_s=60.0, backoff_s=0.5, backoff_max_s=2.0,
+                           clock=lambda: now[0])
+    delays = []
+    for _ in range(5):
+        delays.append(policy.next_delay())
+        now[0] += delays[-1] or 0.0
+    assert delays == [0.5, 1.0, 2.0, 2.0, None]  # doubled, capped, then refused
+    assert policy.next_delay() is None  # refused stays refused within the window
+    now[0] = 0.5 + 60.0  # the first restart has left the window: one more is allowed
+    assert policy.next_delay() == 2.0
+    assert policy.next_delay() is None
+    now[0] += 1000.0  # stable for a whole window: back to the first backoff
+    assert [policy.next_delay() for _ in range(2)] == [0.5, 1.0]
+
+
+def test_restart_policy_zero_never_restarts():
+    assert RestartPolicy(0, 60.0, 0.5, 2.0, clock=lambda: 0.0).next_delay() is None
+
+
+def test_restart_settings_are_validated():
+    with pytest.raises(ValidationError, match="loop_restart_backoff_max_s = 1: must be at least "
+                                              "loop_restart_backoff_s = 5"):
+        Settings(loop_restart_backoff_s=5.0, loop_restart_backoff_max_s=1.0)
+    with pytest.raises(ValidationError, match="loop_restart_max"):
+        Settings(loop_restart_max=-1)
