@@ -41,6 +41,11 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
         if not path.is_file():
             raise UserError(f"--rig {rig!r}: not 'sim' and no such configuration file")
         config = load_rig_config(path)
+        if config.stimulator.max_pulse_rate_pps < coupling.f_max_pps:
+            raise UserError(
+                f"f_max_pps = {coupling.f_max_pps:g}: above the stimulator's "
+                f"stimulator.max_pulse_rate_pps = {config.stimulator.max_pulse_rate_pps:g} in "
+                f"{rig} (lower --f-max-pps, or raise the limit if the link carries it)")
         if sample_timeout_ticks is not None:
             config = rig_config({**config.model_dump(), "timing": {
                 **config.timing.model_dump(), "sample_timeout_ticks": sample_timeout_ticks}})
@@ -52,7 +57,8 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
             "can": {"interface": ready["can"]["interface"], "channel": ready["can"]["channel"],
                     "bitrate": ready["can"]["bitrate"]},
             "stimulator": {"port": ready["stimulator"]["port"],
-                           "baudrate": ready["stimulator"]["baudrate"]},
+                           "baudrate": ready["stimulator"]["baudrate"],
+                           "max_pulse_rate_pps": coupling.f_max_pps},
             "load_cell": {"offset_counts": plant.loadcell_offset_counts,
                           "n_per_count": plant.loadcell_n_per_count},
             # a pty's tty worker runs at normal priority, with tails of ≈ 5 ms (DESIGN.md)
@@ -60,7 +66,8 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
         })
         yield config, {"kind": "sim", "seed": seed, "faults": faults,
                        "series_elastic": coupling.series_elastic.value,
-                       "vcm_zero_m": coupling.zero_m, **config.model_dump(mode="json")}
+                       "vcm_zero_m": coupling.zero_m, "f_max_pps": coupling.f_max_pps,
+                       **config.model_dump(mode="json")}
 
 
 @contextlib.contextmanager
@@ -69,7 +76,7 @@ def sim_rig_process(coupling: CouplingParams, seed: int = 0, faults: str = ""
     """Start ``hilctl rig-sim``, yield its ready line, stop it with SIGTERM."""
     cmd = [sys.executable, "-m", "hilctl.cli", "rig-sim", "--seed", str(seed),
            "--series-elastic", coupling.series_elastic.value,
-           "--vcm-zero-mm", repr(coupling.zero_m * 1e3)]
+           "--vcm-zero-mm", repr(coupling.zero_m * 1e3), "--f-max-pps", repr(coupling.f_max_pps)]
     if faults:
         cmd += ["--faults", faults]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

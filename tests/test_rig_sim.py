@@ -75,6 +75,14 @@ def test_ready_line_names_the_endpoints() -> None:
         assert isinstance(ready["stimulator"]["baudrate"], int)
 
 
+def test_the_stimulator_link_is_sized_for_the_pulse_rate() -> None:
+    with rig_sim("--f-max-pps", "1000") as ready:
+        assert ready["stimulator"]["baudrate"] == 460_800
+        config = rig_config({"can": ready["can"], "stimulator": {
+            **ready["stimulator"], "max_pulse_rate_pps": 1000.0}})
+    assert config.stimulator.max_pulse_rate_pps == 1000.0
+
+
 def test_closed_loop_2s_at_2khz_over_ptys() -> None:
     with rig_sim() as ready:
         # replies are late, never lost, on a pty: a budget of seconds keeps timing out of the test

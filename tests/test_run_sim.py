@@ -132,8 +132,15 @@ def test_sigkill_of_loop_and_recorder_leaves_a_recoverable_file(tmp_path):
     (["--offset", "3"], "offset = 3.0"),
     (["--out", "/no/such/dir/x.mcap"], "no such directory"),
     (["--faults", "explode=1"], "unknown fault"),
+    (["--f-max-pps", "5000"], "f_max_pps = 5000.0: Input should be less than or equal to 1000"),
+    (["--rig", "{bench}", "--f-max-pps", "1000"],
+     "f_max_pps = 1000: above the stimulator's stimulator.max_pulse_rate_pps = 120"),
 ])
-def test_bad_run_arguments_are_refused_clearly(args, needle):
+def test_bad_run_arguments_are_refused_clearly(args, needle, tmp_path):
+    bench = tmp_path / "bench.toml"
+    bench.write_text('[can]\ninterface = "virtual"\nchannel = "bench"\n'
+                     '[stimulator]\nport = "/dev/null"\n')
+    args = [a.format(bench=bench) for a in args]
     result = subprocess.run(_hilctl("run", "--duration-s", "1", *args), capture_output=True,
                             text=True, timeout=60, check=False)
     assert result.returncode == 2 and needle in result.stderr and "Traceback" not in result.stderr

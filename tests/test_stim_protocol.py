@@ -18,6 +18,7 @@ from drivers.stimulator.protocol import (
     crc16,
     encode_frame,
     frame_len,
+    slowest_baudrate,
 )
 
 FUZZ = settings(max_examples=300, derandomize=True, deadline=None)
@@ -83,3 +84,11 @@ def test_link_budget_refuses_slow_baud() -> None:
     check_link_budget(115200, 120.0)
     with pytest.raises(ValueError, match=r"stimulator.baudrate = 9600: too slow for 120 pulses/s"):
         check_link_budget(9600, 120.0)
+
+
+def test_the_slowest_standard_rate_that_carries_the_pulse_rate() -> None:
+    assert slowest_baudrate(120.0) == 115_200
+    assert slowest_baudrate(1000.0) == 460_800  # 13 bytes per pulse at 50 % line use
+    check_link_budget(slowest_baudrate(1000.0), 1000.0)
+    with pytest.raises(ValueError, match=r"need ≥ 2600000 baud"):
+        slowest_baudrate(10_000.0)

@@ -20,9 +20,8 @@ from drivers.sim.faults import FaultSpec
 from drivers.sim.plant import PlantConfig
 from drivers.sim.ports import RigRunner, SlcanPtyPort
 from drivers.sim.pty import Pty
-from drivers.stimulator.protocol import check_link_budget
+from drivers.stimulator.protocol import slowest_baudrate
 
-STIM_BAUDRATE = 115_200
 BITRATE = 1_000_000
 #: Lateness (in ticks) after which the clock re-phases rather than catching up.
 _REPHASE_TICKS = 20
@@ -32,7 +31,7 @@ _PARENT_CHECK_TICKS = 2000  # once a second
 
 
 def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.stdout) -> int:
-    check_link_budget(STIM_BAUDRATE, plant.f_max_pps)
+    stim_baudrate = slowest_baudrate(plant.f_max_pps)
     stopping = []
 
     def _stop(signum: int, _frame: object) -> None:
@@ -43,7 +42,7 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
     can_port, stim_port = SlcanPtyPort(), Pty()
     runner = RigRunner(RigEmulator(seed, plant, faults), can_port, stim_port)
     ready = {"can": {"interface": "slcan", "channel": can_port.pty.path, "bitrate": BITRATE},
-             "stimulator": {"port": stim_port.path, "baudrate": STIM_BAUDRATE}}
+             "stimulator": {"port": stim_port.path, "baudrate": stim_baudrate}}
     out.write(json.dumps(ready) + "\n")
     out.flush()
     _like_hardware()

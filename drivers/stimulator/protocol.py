@@ -153,16 +153,33 @@ class FrameParser:
             del buf[:total]
 
 
-def check_link_budget(baudrate: int, max_pulse_rate_pps: float, utilisation: float = 0.5) -> None:
-    """Refuse a baud rate that cannot carry one TRIGGER and its ACK per pulse at the top rate.
+#: Serial rates a USB-serial stimulator link offers, slowest first.
+STANDARD_BAUDRATES = (115_200, 230_400, 460_800, 921_600)
 
-    Only ``utilisation`` of the line is planned for, leaving room for status polls and retries.
-    """
+
+def needed_baudrate(max_pulse_rate_pps: float, utilisation: float = 0.5) -> float:
+    """Baud that carries one TRIGGER and its ACK per pulse at the top rate, using only
+    ``utilisation`` of the line (the rest is room for status polls and retries)."""
     per_pulse_bits = (frame_len(0) + frame_len(1)) * BITS_PER_BYTE
-    needed_bps = max_pulse_rate_pps * per_pulse_bits / utilisation
+    return max_pulse_rate_pps * per_pulse_bits / utilisation
+
+
+def slowest_baudrate(max_pulse_rate_pps: float) -> int:
+    """The slowest standard rate that carries this pulse rate."""
+    needed = needed_baudrate(max_pulse_rate_pps)
+    for baudrate in STANDARD_BAUDRATES:
+        if baudrate >= needed:
+            return baudrate
+    raise ValueError(f"{max_pulse_rate_pps:g} pulses/s need ≥ {needed:.0f} baud; the fastest "
+                     f"standard rate is {STANDARD_BAUDRATES[-1]}")
+
+
+def check_link_budget(baudrate: int, max_pulse_rate_pps: float) -> None:
+    """Refuse a baud rate that cannot carry the top pulse rate (see :func:`needed_baudrate`)."""
+    needed_bps = needed_baudrate(max_pulse_rate_pps)
     if baudrate < needed_bps:
         raise ValueError(
             f"stimulator.baudrate = {baudrate}: too slow for {max_pulse_rate_pps:g} pulses/s "
             f"(each needs a {frame_len(0)}-byte trigger and a {frame_len(1)}-byte ack); "
-            f"need ≥ {needed_bps:.0f} baud at {utilisation:.0%} line use"
+            f"need ≥ {needed_bps:.0f} baud at 50% line use"
         )

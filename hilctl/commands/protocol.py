@@ -14,6 +14,7 @@ import yaml
 from pydantic import ValidationError
 
 import protocols
+from hilctl.commands.run import add_coupling_arguments
 from hilctl.errors import UserError
 from hilctl.registry import Registry
 from protocols.plan import (
@@ -39,12 +40,12 @@ def _offline(args: argparse.Namespace) -> TrialExecutor:
 
 
 def _realtime(args: argparse.Namespace) -> TrialExecutor:
+    from hilctl.commands.run import coupling_from_args
     from hilctl.protocol_rig import RealtimeExecutor
     from hilctl.safety import SafetyLimits
-    from virtual_env.hil import CouplingParams
 
-    return RealtimeExecutor(args.rig, CouplingParams(), SafetyLimits(overrun_mode="skip"),
-                            args.seed)
+    return RealtimeExecutor(args.rig, coupling_from_args(args),
+                            SafetyLimits(overrun_mode="skip"), args.seed)
 
 
 def _executor(args: argparse.Namespace) -> TrialExecutor:
@@ -87,6 +88,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                      help="run directories go to DIR/protocol_runs, registry rows to "
                           "DIR/registry.sqlite (default %(default)s)")
     run.add_argument("--seed", type=int, default=0, help="simulation noise seed (default 0)")
+    add_coupling_arguments(run)
     _add_limits(run)
     run.set_defaults(run=run_run)
 

@@ -25,6 +25,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="tendon in the plant (physical) or left to the controller (virtual)")
     p.add_argument("--vcm-zero-mm", type=float, default=None,
                    help="muscle length at VCM position 0 (default 33.5 physical, 26.5 virtual)")
+    p.add_argument("--f-max-pps", type=float, default=PlantConfig().f_max_pps, metavar="PPS",
+                   help="pulse rate that means full activation (default %(default)g); the "
+                        "stimulator link's baud rate is sized for it")
     p.set_defaults(run=run)
 
 
@@ -34,5 +37,6 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UserError(str(exc)) from None
     zero_m = None if args.vcm_zero_mm is None else args.vcm_zero_mm * 1e-3
-    plant = PlantConfig(series_elastic=SeriesElastic(args.series_elastic), vcm_zero_m=zero_m)
+    plant = PlantConfig(series_elastic=SeriesElastic(args.series_elastic), vcm_zero_m=zero_m,
+                        f_max_pps=args.f_max_pps)
     return serve(args.seed, faults, plant)

@@ -35,11 +35,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-def add_rig_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rig", default="sim", metavar="sim|CONFIG.toml",
-                   help="'sim' starts the simulated rig; otherwise a bench configuration file")
-    p.add_argument("--seed", type=int, default=0, help="simulated rig's seed (default 0)")
-    p.add_argument("--faults", default="", metavar="SPEC", help="simulated rig's fault injection")
+def add_coupling_arguments(p: argparse.ArgumentParser) -> None:
+    """How controller outputs become rig commands (:class:`CouplingParams`)."""
     p.add_argument("--series-elastic", choices=[m.value for m in SeriesElastic],
                    default=SeriesElastic.PHYSICAL.value,
                    help="tendon on the rig (physical) or in software (virtual, the thesis split)")
@@ -47,6 +44,23 @@ def add_rig_arguments(p: argparse.ArgumentParser) -> None:
                    help="low-pass on the force feeding the virtual tendon (0 = off)")
     p.add_argument("--vcm-zero-mm", type=float, default=None, metavar="MM",
                    help="muscle length at VCM position 0 (default 33.5 physical, 26.5 virtual)")
+    p.add_argument("--f-max-pps", type=float, default=CouplingParams().f_max_pps, metavar="PPS",
+                   help="stimulation pulse rate at u = 1 (default %(default)g; up to 1000)")
+
+
+def coupling_argv(coupling: CouplingParams) -> list[str]:
+    """The command-line form of ``coupling``, for the processes a command starts."""
+    return ["--series-elastic", coupling.series_elastic.value,
+            "--force-lowpass-hz", repr(coupling.force_lowpass_hz),
+            "--vcm-zero-mm", repr(coupling.zero_m * 1e3), "--f-max-pps", repr(coupling.f_max_pps)]
+
+
+def add_rig_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rig", default="sim", metavar="sim|CONFIG.toml",
+                   help="'sim' starts the simulated rig; otherwise a bench configuration file")
+    p.add_argument("--seed", type=int, default=0, help="simulated rig's seed (default 0)")
+    p.add_argument("--faults", default="", metavar="SPEC", help="simulated rig's fault injection")
+    add_coupling_arguments(p)
     p.add_argument("--overrun-policy", choices=[m.value for m in OverrunMode],
                    default=OverrunMode.ALLOW.value, help="what a missed deadline does")
     p.add_argument("--allowed-overruns", type=int, default=SafetyLimits().allowed_overruns,
@@ -61,7 +75,8 @@ def add_rig_arguments(p: argparse.ArgumentParser) -> None:
 def coupling_from_args(args: argparse.Namespace) -> CouplingParams:
     return CouplingParams(
         series_elastic=args.series_elastic, force_lowpass_hz=args.force_lowpass_hz,
-        vcm_zero_m=None if args.vcm_zero_mm is None else args.vcm_zero_mm * 1e-3)
+        vcm_zero_m=None if args.vcm_zero_mm is None else args.vcm_zero_mm * 1e-3,
+        f_max_pps=args.f_max_pps)
 
 
 def limits_from_args(args: argparse.Namespace) -> SafetyLimits:

@@ -6,8 +6,10 @@ import argparse
 import sys
 from pathlib import Path
 
+from hilctl.commands.run import add_coupling_arguments, coupling_argv, coupling_from_args
 from hilctl.errors import UserError
 from hilctl.safety import OverrunMode
+from virtual_env.hil import CouplingParams
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -33,15 +35,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--start-trial", type=float, default=None, metavar="DURATION_S",
                    help="once the loop is up, run one trial of the default parameters this "
                         "long (see it on the page and in GET /api/v1/trials)")
+    add_coupling_arguments(p)
     p.add_argument("--access-log", action="store_true",
                    help="log every request (off by default: it costs CPU the loop may need)")
     p.set_defaults(run=run)
 
 
 def loop_command(rig: str, data_dir: Path, socket: Path, overrun_policy: str | None = None,
-                 sample_timeout_ticks: int | None = None) -> list[str]:
+                 sample_timeout_ticks: int | None = None,
+                 coupling: CouplingParams | None = None) -> list[str]:
     """``hilctl loop`` for this service (it starts its recorder, and rig-sim for ``sim``)."""
     extra = ["--overrun-policy", overrun_policy] if overrun_policy else []
+    if coupling is not None:
+        extra += coupling_argv(coupling)
     if sample_timeout_ticks is not None:
         extra += ["--sample-timeout-ticks", str(sample_timeout_ticks)]
     return [sys.executable, "-m", "hilctl.cli", "loop", "--socket", str(socket),
@@ -66,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
     if rig is not None:
         settings = settings.model_copy(update={
             "loop_command": loop_command(rig, settings.data_dir, settings.socket_path,
-                                         args.overrun_policy, args.sample_timeout_ticks)})
+                                         args.overrun_policy, args.sample_timeout_ticks,
+                                         coupling_from_args(args))})
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     token, generated = ensure_token(settings)
     if generated:
