@@ -2,9 +2,11 @@
 
 Runs the real loop (drivers, codecs, safety) against the in-process rig emulator in lock-step on
 a virtual clock, for G_n ∈ {1, 2, 4} × offset ∈ {0.05, 0.1}, with the tendon on the rig
-(physical) and in software (virtual, the thesis's split) with and without the force low-pass,
-and prints the steady apex against ``hilctl simulate``'s and the largest tick-to-tick
-alternating force (Nyquist chatter). Figures only.
+(physical) and in software (virtual, the thesis's split): raw, with the force low-pass, and with
+the implicit coupling. It prints the steady apex against ``hilctl simulate``'s and against the
+physical-tendon rig's (the same rig, pulses and servo: what the coupling alone changes), and the
+alternating force in stance (the Nyquist chatter: the RMS of the period-2 amplitude
+(F_k − 2F_k−1 + F_k−2)/4 over stance ticks, as tests/test_hil_split.py measures it). Figures only.
 
     python bench/bench_hil_split.py [--duration-s 15] [--f-max-pps 120]
 """
@@ -35,6 +37,7 @@ COUPLINGS = {
     "virtual": {"series_elastic": "virtual"},
     "virtual+lp50": {"series_elastic": "virtual", "force_lowpass_hz": 50.0},
     "virtual+lp100": {"series_elastic": "virtual", "force_lowpass_hz": 100.0},
+    "virtual+implicit": {"series_elastic": "virtual", "virtual_coupling": "implicit"},
 }
 
 
@@ -51,8 +54,10 @@ def run_cell(trial: Trial, coupling: CouplingParams) -> tuple[dict, float, str]:
     ticks = np.array(rec.ticks)
     cols = {"phase": ticks[:, 2].astype(np.int8), "y_m": ticks[:, 3], "ydot_m_per_s": ticks[:, 4],
             "force_n": ticks[:, 5], "model_time_s": ticks[:, 10]}
-    f = cols["force_n"]
-    chatter = float(np.max(np.abs(f[2:] - 2.0 * f[1:-1] + f[:-2])) / 4.0)
+    f, phase = cols["force_n"], cols["phase"]
+    alternating = (f[2:] - 2.0 * f[1:-1] + f[:-2]) / 4.0
+    stance = (phase[2:] == 1) & (phase[1:-1] == 1) & (phase[:-2] == 1)
+    chatter = float(np.sqrt(np.mean(alternating[stance] ** 2))) if stance.any() else 0.0
     return (trial_metrics(cols, trial.params, summary.status == "collapsed"), chatter,
             summary.status)
 
@@ -63,19 +68,22 @@ def main() -> None:
     parser.add_argument("--f-max-pps", type=float, default=120.0,
                         help="pulse rate at u = 1 (DESIGN.md's default 120; up to 1000)")
     args = parser.parse_args()
-    print(f"{'coupling':<14} {'G_n':>4} {'offset':>6} {'simulate mm':>11} {'HIL mm':>8} "
-          f"{'ratio':>6} {'chatter N':>9}  status")
+    print(f"{'coupling':<16} {'G_n':>4} {'offset':>6} {'simulate mm':>11} {'HIL mm':>8} "
+          f"{'/simulate':>9} {'/physical':>9} {'chatter N':>9}  status")
+    cells = [(gain, offset) for gain in (1.0, 2.0, 4.0) for offset in (0.05, 0.1)]
+    physical: dict[tuple[float, float], float] = {}
     for name, fields in COUPLINGS.items():
         coupling = CouplingParams(**fields, f_max_pps=args.f_max_pps)
-        for gain in (1.0, 2.0, 4.0):
-            for offset in (0.05, 0.1):
-                trial = Trial(params=ModelParams(gain=gain, offset=offset),
-                              duration_s=args.duration_s)
-                ref = run_offline(trial).metrics["steady_apex_m"]
-                metrics, chatter, status = run_cell(trial, coupling)
-                apex = metrics["steady_apex_m"]
-                print(f"{name:<14} {gain:>4g} {offset:>6g} {ref * 1e3:>11.1f} {apex * 1e3:>8.1f} "
-                      f"{apex / ref:>6.2f} {chatter:>9.3f}  {status}")
+        for gain, offset in cells:
+            trial = Trial(params=ModelParams(gain=gain, offset=offset),
+                          duration_s=args.duration_s)
+            ref = run_offline(trial).metrics["steady_apex_m"]
+            metrics, chatter, status = run_cell(trial, coupling)
+            apex = metrics["steady_apex_m"]
+            physical.setdefault((gain, offset), apex)
+            print(f"{name:<16} {gain:>4g} {offset:>6g} {ref * 1e3:>11.1f} {apex * 1e3:>8.1f} "
+                  f"{apex / ref:>9.2f} {apex / physical[gain, offset]:>9.2f} {chatter:>9.3f}  "
+                  f"{status}", flush=True)
 
 
 if __name__ == "__main__":

@@ -393,7 +393,7 @@ class LoopRuntime:
             if reason:
                 out = None
             else:
-                hs, out = hil.update(hs, force)
+                hs, out = hil.update(hs, force, sample.position_um)
                 reason = monitor.check_command(out.setpoint_um, last_setpoint, out.tick.y_m)
             if reason:
                 rig.write(last_setpoint, True, False)  # hold; no pulse

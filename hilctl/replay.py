@@ -56,6 +56,7 @@ def replay_log(log: TrialLog, name: str = "trial") -> ReplayReport:
     state = hil.initial_state(trial)
     cols = log.columns
     force = cols["force_n"].tolist()
+    position_um = cols["encoder_um"].tolist()
     ticks = cols["tick"].tolist()
     faults = cols["fault_bits"].tolist()
     logged = {name: cols[name].tolist() for name in COMPARED}
@@ -77,7 +78,7 @@ def replay_log(log: TrialLog, name: str = "trial") -> ReplayReport:
                                    ("pulse", logged["pulse"][i] == 0),
                                    ("l_cmd_m", logged["l_cmd_m"][i] == held)) if not ok]
         else:
-            state, out = hil.update(state, force[i])
+            state, out = hil.update(state, force[i], position_um[i])
             actual = {"phase": int(out.tick.phase), "y_m": out.tick.y_m,
                       "ydot_m_per_s": out.tick.ydot_m_per_s, "stim": out.tick.stim,
                       "pulse": int(out.pulse), "l_cmd_m": hil.zero_m + out.setpoint_um * 1e-6}

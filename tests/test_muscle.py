@@ -29,6 +29,13 @@ def test_force_velocity_identities():
     assert M.force_velocity(-0.01) < 1.0 < M.force_velocity(0.01)
 
 
+@given(st.one_of(st.floats(-0.13, -1e-4), st.floats(1e-4, 5.0)))
+def test_force_velocity_slope_is_its_derivative(v):
+    h = 1e-7
+    numeric = (M.force_velocity(v + h) - M.force_velocity(v - h)) / (2 * h)
+    assert M.force_velocity_slope(v) == pytest.approx(numeric, rel=1e-5)
+
+
 @given(st.floats(-0.14, 0.0))
 def test_force_velocity_inverse_round_trip_concentric(v):
     assert M.inverse_force_velocity(M.force_velocity(v)) == pytest.approx(v, abs=1e-12)

@@ -63,6 +63,28 @@ def test_five_second_trial_logs_10000_contiguous_ticks_and_replays_exactly(tmp_p
     assert tampered.first_mismatch_tick == k and tampered.mismatched_ticks > 0  # l_cmd = l(y_k+1)
 
 
+def test_the_thesis_split_with_the_implicit_coupling_over_ptys(tmp_path):
+    """The virtual tendon on rig-sim over pseudo-terminals: no Nyquist oscillation (0.13 N of
+    1 kHz in stance unremedied, 0.016 N with the implicit coupling, measured), and the trial
+    replays exactly: the implicit coupling reads the logged encoder position too."""
+    out = tmp_path / "split.mcap"
+    result = subprocess.run(_hilctl("run", "--rig", "sim", "--duration-s", "4", "--out", str(out),
+                                    "--series-elastic", "virtual", "--virtual-coupling",
+                                    "implicit", "--f-max-pps", "1000", "--overrun-policy", "skip",
+                                    "--sample-timeout-ticks", "4000", "--json"),
+                            capture_output=True, text=True, timeout=120, check=False)
+    assert result.returncode == 0, (result.stdout, result.stderr)
+    log = read_trial_log(out)
+    assert log.metadata["hilctl.loop"]["coupling"]["virtual_coupling"] == "implicit"
+    assert log.metadata["hilctl.rig"]["stimulator"]["baudrate"] == 460_800
+    force, phase = log.columns["force_n"], log.columns["phase"]
+    alternating = (force[2:] - 2.0 * force[1:-1] + force[:-2]) / 4.0
+    stance = (phase[2:] == 1) & (phase[1:-1] == 1) & (phase[:-2] == 1)
+    assert stance.sum() > 1000 and np.sqrt(np.mean(alternating[stance] ** 2)) < 0.06
+    report = replay(out)
+    assert (report.ticks, report.mismatched_ticks) == (8000, 0)
+
+
 def test_live_commands_over_the_socket_and_estop(tmp_path):
     out, sock = tmp_path / "live.mcap", tmp_path / "loop.sock"
     proc = subprocess.Popen(_hilctl("run", "--rig", "sim", "--duration-s", "20", "--out", str(out),

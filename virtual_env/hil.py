@@ -6,10 +6,16 @@ the rig obeys: a VCM length command and stimulus pulses. Where the tendon sits d
 (MODEL.md §8):
 
 * ``physical`` — the tendon is on the rig: command the MTC length l_mtc(y_{k+1}).
-* ``virtual`` — the thesis's split, the SE in software: command the fibre length
-  ``l_mtc(y_{k+1}) − l_se(F)``. Fed with the raw force this explicit coupling oscillates at the
-  Nyquist rate; ``force_lowpass_hz`` (a first-order low-pass on the force feeding l_se) is the
-  remedy offered as configuration.
+* ``virtual`` — the thesis's split, the SE in software: command the fibre length. Two couplings:
+
+  - ``explicit``: ``l_mtc(y_{k+1}) − l_se(F)``. Fed with the raw force it oscillates at the
+    Nyquist rate; ``force_lowpass_hz`` (a first-order low-pass on the force feeding l_se) is one
+    remedy.
+  - ``implicit`` (MODEL.md §8): solve for the fibre velocity v that makes the tendon's force at
+    the end of the tick equal the fibre's, the fibre's force predicted from the measured one by
+    its force–velocity slope, ``F + c (v − v_last) = F_se(l_mtc⁺ − x_enc − v dt)``, in closed
+    form; park the fibre at slack when no stretched solution exists; and command
+    ``x_enc + v (dt + servo_lead)`` to make up for the servo's lag.
 
 Stimulation u is rate-coded (DESIGN.md): pulses at u·f_max per second, each on a tick, from a
 phase accumulator that fires at the train's start, so the pulses are a deterministic function
@@ -35,6 +41,11 @@ class SeriesElastic(StrEnum):
     VIRTUAL = "virtual"
 
 
+class VirtualCoupling(StrEnum):
+    EXPLICIT = "explicit"
+    IMPLICIT = "implicit"
+
+
 #: Centre of the ±3 mm VCM travel: the MTC spans ≈ 31.4–36 mm in the hopping cells (physical
 #: tendon), the fibre ≈ 24.1–29.0 mm (virtual tendon, MODEL.md §8).
 DEFAULT_VCM_ZERO_M = {SeriesElastic.PHYSICAL: 0.0335, SeriesElastic.VIRTUAL: 0.0265}
@@ -53,6 +64,12 @@ class CouplingParams(BaseModel):
                                     description="low-pass on the force feeding the virtual SE "
                                                 "(0 = off)")
     f_max_pps: float = Field(120.0, gt=0.0, le=1000.0, description="pulse rate at u = 1")
+    virtual_coupling: VirtualCoupling = Field(
+        VirtualCoupling.EXPLICIT, description="how the virtual SE turns force into a fibre "
+                                              "command (virtual series_elastic only)")
+    servo_lead_ms: float = Field(0.0, ge=0.0, le=20.0,
+                                 description="implicit coupling's lead for the servo lag, "
+                                             "2ζ/ω_n of the drive (1.5 ms: 150 Hz, ζ = 0.7)")
 
     @property
     def zero_m(self) -> float:
@@ -63,17 +80,21 @@ class CouplingParams(BaseModel):
 class HilState:
     """Controller state plus the coupling's own memory."""
 
-    __slots__ = ("controller", "force_filtered_n", "pulse_phase")
+    __slots__ = ("activation_est", "ce_velocity_m_per_s", "controller", "force_filtered_n",
+                 "pulse_phase")
 
     def __init__(self, controller: ControllerState) -> None:
         self.controller = controller
         self.force_filtered_n = 0.0
         self.pulse_phase = -1.0  # negative: no train running
+        self.activation_est = 0.0  # the implicit coupling's estimate, from the pulses sent
+        self.ce_velocity_m_per_s = 0.0  # the implicit coupling's last solution
 
     def copy(self) -> HilState:
         other = HilState(self.controller.copy())
-        other.force_filtered_n = self.force_filtered_n
-        other.pulse_phase = self.pulse_phase
+        other.force_filtered_n, other.pulse_phase = self.force_filtered_n, self.pulse_phase
+        other.activation_est = self.activation_est
+        other.ce_velocity_m_per_s = self.ce_velocity_m_per_s
         return other
 
 
@@ -87,16 +108,19 @@ class HilOutput(NamedTuple):
 class HilController:
     """One validated parameter set compiled for the real-time tick."""
 
-    __slots__ = ("controller", "coupling", "lp_alpha", "muscle", "pulses_per_tick", "virtual",
-                 "zero_m")
+    __slots__ = ("controller", "coupling", "implicit", "lead_s", "lp_alpha", "muscle",
+                 "pulse_jump", "pulses_per_tick", "virtual", "zero_m")
 
     def __init__(self, params: ModelParams, coupling: CouplingParams) -> None:
         self.controller = HopperController(params)
         self.coupling = coupling
         self.muscle = HillMuscle(params)
         self.virtual = coupling.series_elastic == SeriesElastic.VIRTUAL
+        self.implicit = self.virtual and coupling.virtual_coupling == VirtualCoupling.IMPLICIT
         self.zero_m = coupling.zero_m
         self.pulses_per_tick = coupling.f_max_pps * params.dt_s
+        self.pulse_jump = 1.0 / (coupling.f_max_pps * params.tau_act_s)  # DESIGN.md's mapping
+        self.lead_s = params.dt_s + coupling.servo_lead_ms * 1e-3
         fc = coupling.force_lowpass_hz
         self.lp_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * params.dt_s) if fc > 0.0 else 1.0
 
@@ -107,7 +131,9 @@ class HilController:
     def initial_state(self, trial: Trial) -> HilState:
         return HilState(self.controller.initial_state(trial))
 
-    def update(self, s: HilState, force_n: float) -> tuple[HilState, HilOutput]:
+    def update(self, s: HilState, force_n: float, position_um: float
+               ) -> tuple[HilState, HilOutput]:
+        """One tick from the load-cell force and the encoder's VCM position."""
         _, out = self.controller.update(s.controller, force_n)
         if out.stim > 0.0 and s.pulse_phase < 0.0:
             s.pulse_phase = 1.0  # a train starts with a pulse, not a wait of one interval
@@ -118,12 +144,41 @@ class HilController:
         pulse = s.pulse_phase >= 1.0
         if pulse:
             s.pulse_phase -= 1.0
-        if self.virtual:
+        if self.implicit:
+            l_cmd = self._implicit_command(s, force_n, self.zero_m + position_um * 1e-6,
+                                           out.l_mtc_cmd_m, pulse)
+        elif self.virtual:
             s.force_filtered_n += self.lp_alpha * (force_n - s.force_filtered_n)
             l_cmd = out.l_mtc_cmd_m - self.muscle.se_length(s.force_filtered_n)
         else:
             l_cmd = out.l_mtc_cmd_m
         return s, HilOutput(out, pulse, l_cmd, (l_cmd - self.zero_m) * 1e6)
+
+    def _implicit_command(self, s: HilState, force_n: float, l_ce_m: float, l_mtc_next_m: float,
+                          pulse: bool) -> float:
+        """The fibre command of the implicit coupling (see the module docstring).
+
+        With stretch σ = l_mtc⁺ − x_enc − l_slack − v dt and F_se = κ σ², the balance is the
+        quadratic κ σ² + (c/dt) σ − q = 0, q = F + c ((l_mtc⁺ − x_enc − l_slack)/dt − v_last);
+        its positive root is taken in the form that does not cancel when c is large.
+        """
+        m = self.muscle
+        dt = m.dt_s
+        s.activation_est = (s.activation_est + (self.pulse_jump if pulse else 0.0)) * m.tau_decay
+        v_last = s.ce_velocity_m_per_s
+        c = (max(s.activation_est, m.a_min) * m.f_max_n * m.force_length(l_ce_m)
+             * m.force_velocity_slope(v_last))
+        slack_v = (l_mtc_next_m - l_ce_m - m.l_slack_m) / dt  # v that leaves the tendon slack
+        q = force_n + c * (slack_v - v_last)
+        if q > 0.0:
+            kappa = m.k_se / (m.l_slack_m * m.l_slack_m)
+            b = c / dt
+            stretch = 2.0 * q / (b + math.sqrt(b * b + 4.0 * kappa * q))
+            v = slack_v - stretch / dt
+        else:  # no stretched solution: park the fibre with the tendon just slack
+            v = slack_v
+        s.ce_velocity_m_per_s = v
+        return l_ce_m + v * self.lead_s
 
     def with_params(self, params: ModelParams) -> HilController:
         return HilController(params, self.coupling)

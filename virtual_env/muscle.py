@@ -83,6 +83,14 @@ class HillMuscle:
             return (v_max + v) / (v_max - self.k * v)
         return self.n + (self.n - 1.0) * (v - v_max) / (_ECC_SLOPE * self.k * v + v_max)
 
+    def force_velocity_slope(self, v: float) -> float:
+        """df_v/dv, the fibre's damping per unit of A·F_max·f_l (the implicit coupling's c)."""
+        v_max = self.v_max
+        if v < 0.0:
+            return v_max * (1.0 + self.k) / (v_max - self.k * v) ** 2
+        return ((self.n - 1.0) * v_max * (1.0 + _ECC_SLOPE * self.k)
+                / (_ECC_SLOPE * self.k * v + v_max) ** 2)
+
     def inverse_force_velocity(self, f_v: float) -> float:
         """v such that f_v(v) = f_v; defined on [0, the eccentric asymptote)."""
         v_max = self.v_max

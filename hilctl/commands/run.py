@@ -16,7 +16,7 @@ from hilctl.loop import LoopRuntime, TrialSummary
 from hilctl.recorder import recording
 from hilctl.rigs import rig_configuration
 from hilctl.safety import OverrunMode, SafetyLimits
-from virtual_env.hil import CouplingParams, SeriesElastic
+from virtual_env.hil import CouplingParams, SeriesElastic, VirtualCoupling
 from virtual_env.params import Trial
 
 
@@ -40,8 +40,15 @@ def add_coupling_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--series-elastic", choices=[m.value for m in SeriesElastic],
                    default=SeriesElastic.PHYSICAL.value,
                    help="tendon on the rig (physical) or in software (virtual, the thesis split)")
+    p.add_argument("--virtual-coupling", choices=[m.value for m in VirtualCoupling],
+                   default=VirtualCoupling.EXPLICIT.value,
+                   help="virtual tendon: l_se of the force (explicit) or MODEL.md §8's implicit "
+                        "solve (default %(default)s)")
     p.add_argument("--force-lowpass-hz", type=float, default=0.0, metavar="HZ",
-                   help="low-pass on the force feeding the virtual tendon (0 = off)")
+                   help="low-pass on the force feeding the explicit virtual tendon (0 = off)")
+    p.add_argument("--servo-lead-ms", type=float, default=CouplingParams().servo_lead_ms,
+                   metavar="MS", help="implicit coupling's lead for the servo lag "
+                                      "(default %(default)g)")
     p.add_argument("--vcm-zero-mm", type=float, default=None, metavar="MM",
                    help="muscle length at VCM position 0 (default 33.5 physical, 26.5 virtual)")
     p.add_argument("--f-max-pps", type=float, default=CouplingParams().f_max_pps, metavar="PPS",
@@ -51,7 +58,9 @@ def add_coupling_arguments(p: argparse.ArgumentParser) -> None:
 def coupling_argv(coupling: CouplingParams) -> list[str]:
     """The command-line form of ``coupling``, for the processes a command starts."""
     return ["--series-elastic", coupling.series_elastic.value,
+            "--virtual-coupling", coupling.virtual_coupling.value,
             "--force-lowpass-hz", repr(coupling.force_lowpass_hz),
+            "--servo-lead-ms", repr(coupling.servo_lead_ms),
             "--vcm-zero-mm", repr(coupling.zero_m * 1e3), "--f-max-pps", repr(coupling.f_max_pps)]
 
 
@@ -74,7 +83,8 @@ def add_rig_arguments(p: argparse.ArgumentParser) -> None:
 
 def coupling_from_args(args: argparse.Namespace) -> CouplingParams:
     return CouplingParams(
-        series_elastic=args.series_elastic, force_lowpass_hz=args.force_lowpass_hz,
+        series_elastic=args.series_elastic, virtual_coupling=args.virtual_coupling,
+        force_lowpass_hz=args.force_lowpass_hz, servo_lead_ms=args.servo_lead_ms,
         vcm_zero_m=None if args.vcm_zero_mm is None else args.vcm_zero_mm * 1e-3,
         f_max_pps=args.f_max_pps)
 

@@ -1,0 +1,90 @@
+"""The thesis's HIL split (MODEL.md §8) on the rig emulator: the instability, and its remedies.
+
+The tendon lives in software and the rig's fibre is commanded to ``l_mtc − l_se(F)``. Fed with the
+raw load-cell force this explicit coupling oscillates at the Nyquist rate (1 kHz); the force
+low-pass and the implicit coupling must stop that and hop like the physical-tendon rig and like
+``hilctl simulate``. Deterministic: the loop runs in lock-step with the emulator on a virtual clock.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from loop_helpers import ListRecorder
+
+from hilctl.loop import LoopRuntime
+from hilctl.offline import run_offline
+from hilctl.rigs import lockstep_rig
+from hilctl.rt import VirtualClock
+from hilctl.safety import SafetyLimits
+from virtual_env.hil import CouplingParams, HilController
+from virtual_env.metrics import trial_metrics
+from virtual_env.params import ModelParams, Trial
+
+# a fine pulse code, so that the rig's stimulation is close to the model's continuous u
+F_MAX_PPS = 1000.0
+TRIAL = Trial(params=ModelParams(gain=1.0, offset=0.05), duration_s=6.0)
+
+
+def run_split(**coupling_fields) -> tuple[str, float, float]:
+    """(status, 1 kHz force in stance as an RMS in N, steady apex in m)."""
+    coupling = CouplingParams(f_max_pps=F_MAX_PPS, **coupling_fields)
+    rig, _ = lockstep_rig(coupling)
+    runtime = LoopRuntime(rig, coupling, SafetyLimits(overrun_mode="skip"), realtime=False,
+                          clock=VirtualClock())
+    runtime.configure()
+    rec = ListRecorder()
+    try:
+        summary = runtime.run_trial(TRIAL, rec)
+    finally:
+        runtime.close()
+    ticks = np.array(rec.ticks)
+    phase, force = ticks[:, 2].astype(np.int8), ticks[:, 5]
+    alternating = (force[2:] - 2.0 * force[1:-1] + force[:-2]) / 4.0  # period-2 amplitude
+    stance = (phase[2:] == 1) & (phase[1:-1] == 1) & (phase[:-2] == 1)
+    columns = {"phase": phase, "y_m": ticks[:, 3], "ydot_m_per_s": ticks[:, 4],
+               "force_n": force, "model_time_s": ticks[:, 10]}
+    metrics = trial_metrics(columns, TRIAL.params, summary.status == "collapsed")
+    return (summary.status, float(np.sqrt(np.mean(alternating[stance] ** 2))),
+            metrics["steady_apex_m"])
+
+
+@pytest.fixture(scope="module")
+def physical() -> tuple[str, float, float]:
+    return run_split(series_elastic="physical")
+
+
+def test_the_explicit_split_oscillates_at_the_nyquist_rate(physical) -> None:
+    _, chatter_n, _ = run_split(series_elastic="virtual")
+    assert chatter_n > 0.1  # measured 0.15 N
+    assert chatter_n > 20 * physical[1]
+
+
+@pytest.mark.parametrize("remedy", [{"force_lowpass_hz": 100.0},
+                                    {"virtual_coupling": "implicit"}], ids=["lowpass", "implicit"])
+def test_a_remedy_hops_like_the_physical_tendon_and_the_model(remedy, physical) -> None:
+    status, chatter_n, apex_m = run_split(series_elastic="virtual", **remedy)
+    assert status == "done"
+    assert chatter_n < 0.05  # measured 0.017 N for both; 0.15 N unremedied
+    assert apex_m == pytest.approx(physical[2], rel=0.10)
+    assert apex_m == pytest.approx(run_offline(TRIAL).metrics["steady_apex_m"], rel=0.10)
+
+
+def test_the_implicit_command_balances_fibre_and_tendon() -> None:
+    """Each tick's v solves F + c (v − v_last) = F_se(l_mtc⁺ − x_enc − v dt); with no stretched
+    solution the fibre is parked with the tendon just slack."""
+    coupling = CouplingParams(series_elastic="virtual", virtual_coupling="implicit",
+                              f_max_pps=F_MAX_PPS)
+    hil = HilController(TRIAL.params, coupling)
+    m, s = hil.muscle, hil.initial_state(TRIAL)
+    for force_n, position_um in [(0.3, -1500.0), (0.8, -1400.0), (0.5, -1300.0), (1.1, -1600.0)]:
+        v_last = s.ce_velocity_m_per_s
+        s, out = hil.update(s, force_n, position_um)
+        x_m, v = coupling.zero_m + position_um * 1e-6, s.ce_velocity_m_per_s
+        c = (max(s.activation_est, m.a_min) * m.f_max_n * m.force_length(x_m)
+             * m.force_velocity_slope(v_last))
+        assert force_n + c * (v - v_last) == pytest.approx(
+            m.se_force(out.tick.l_mtc_cmd_m - x_m - v * m.dt_s), rel=1e-9)
+        assert out.l_cmd_m == x_m + v * m.dt_s  # no servo lead by default
+    s, out = hil.update(s, 0.0, 2500.0)  # fibre far beyond the tendon's slack length, no force
+    assert out.l_cmd_m == pytest.approx(out.tick.l_mtc_cmd_m - m.l_slack_m, abs=1e-15)
