@@ -13,6 +13,7 @@ or when its parent (the loop) dies — the last two leave a ``recorder_stopped``
 
     python -m hilctl.recorder --ring NAME --out TRIAL.mcap --metadata-json FILE|-
                               [--dt-s DT] [--start-time-ns NS] [--parent-pid PID]
+                              [--leave-cpu CPU]
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from hilctl.ring import TICK_RECORD_FIELDS, RecordKind, TickRing
+from hilctl.rt import leave_cpu, pinned_cpu
 from hilctl.trial_log import EVENTS_TOPIC, PARAMS_TOPIC, TICK_TOPIC, TrialLogWriter
 
 DEFAULT_DT_S = 0.0005
@@ -154,10 +156,12 @@ def start_recorder_process(ring_name: str, out_path: str | Path,
     The ring keeps every record from its creation, so the loop can start ticking at once.
     Stop it early with ``terminate()`` (SIGTERM: it drains the ring and finishes the file).
     """
+    loop_cpu = pinned_cpu()
     proc = subprocess.Popen(
         [sys.executable, "-m", "hilctl.recorder", "--ring", ring_name, "--out", str(out_path),
          "--metadata-json", "-", "--dt-s", repr(dt_s), "--start-time-ns", str(start_time_ns),
-         "--parent-pid", str(os.getpid())],
+         "--parent-pid", str(os.getpid()),
+         *([] if loop_cpu is None else ["--leave-cpu", str(loop_cpu)])],
         stdin=subprocess.PIPE)
     proc.stdin.write(json.dumps(metadata, allow_nan=False).encode())
     proc.stdin.close()
@@ -200,7 +204,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="log time of tick 0 (ns since the epoch, or 0)")
     parser.add_argument("--parent-pid", type=int, default=os.getppid(),
                         help="the loop's pid: finish the file when it is no longer our parent")
+    parser.add_argument("--leave-cpu", type=int, default=None, metavar="CPU",
+                        help="the loop's CPU, to run elsewhere")
     args = parser.parse_args(argv)
+    if args.leave_cpu is not None:
+        leave_cpu(args.leave_cpu)
     metadata = _read_metadata(args.metadata_json)
     try:
         ring = TickRing.attach(args.ring)

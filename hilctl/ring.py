@@ -22,10 +22,12 @@ Slot ``seq % capacity`` holds record ``seq``. A TICK payload is :data:`TICK_STRU
 :data:`TICK_RECORD_FIELDS` in order); PARAMS, EVENT and END payloads are UTF-8 JSON.
 
 Memory ordering. There is one producer. It writes a slot completely, then stores ``write_seq``;
-a reader loads ``write_seq``, then the slots below it. Counters are aligned native u64s written
-with one ``pack_into`` (an 8-byte memcpy, a single store on x86-64 and AArch64), so they are never
-torn. On x86-64 (TSO) stores become visible in program order and loads are not reordered with
-loads, so this publish order is enough. On ARM (weakly ordered) it is NOT guaranteed: a reader
+a reader loads ``write_seq``, then the slots below it. Counters are aligned native u64s, read and
+written as items of a ``memoryview`` cast to ``'Q'``: one 8-byte load or store, never torn.
+(``struct.pack_into``/``unpack_from`` are not single accesses: a reader on the other core saw
+such a counter go backwards 360,000 times in 5 s here, and the producer took the torn value for
+a full ring.) On x86-64 (TSO) stores become visible in program order and loads are not reordered
+with loads, so this publish order is enough. On ARM (weakly ordered) it is NOT guaranteed: a reader
 could see the new ``write_seq`` before the slot bytes. Python has no fence primitive; running the
 loop on ARM needs a release/acquire pair around ``write_seq`` (a small C extension or atomics
 library) — the lossy reader's overwrite check below has the same requirement.
@@ -49,10 +51,8 @@ DEFAULT_CAPACITY = 2**14  # ≈ 8 s of ticks at 2 kHz
 DEFAULT_SLOT_BYTES = 256
 
 _CONFIG = struct.Struct("=IIII")
-_U64 = struct.Struct("=Q")
-_WRITE_SEQ_OFFSET = 64
-_DROPS_OFFSET = 72
-_READ_SEQ_OFFSET = 128
+# the counters, as indices of the header viewed as u64s (offsets 64, 72 and 128)
+_WRITE_SEQ, _DROPS, _READ_SEQ = 8, 9, 16
 _HEADER_BYTES = 192
 _SLOT_HEADER = struct.Struct("<BxxxI")
 
@@ -93,6 +93,7 @@ class TickRing:
             raise ValueError(f"shared memory {shm.name!r} is not a hilctl tick ring "
                              f"(magic {magic:#x}, version {version}; expected {MAGIC:#x}, "
                              f"{VERSION})")
+        self._counters = shm.buf[:_HEADER_BYTES].cast("Q")
         self.capacity = capacity
         self.slot_bytes = slot_bytes
         self.max_payload_bytes = slot_bytes - _SLOT_HEADER.size
@@ -127,15 +128,15 @@ class TickRing:
 
     @property
     def write_seq(self) -> int:
-        return _U64.unpack_from(self._buf, _WRITE_SEQ_OFFSET)[0]
+        return self._counters[_WRITE_SEQ]
 
     @property
     def recorder_read_seq(self) -> int:
-        return _U64.unpack_from(self._buf, _READ_SEQ_OFFSET)[0]
+        return self._counters[_READ_SEQ]
 
     @property
     def drops(self) -> int:
-        return _U64.unpack_from(self._buf, _DROPS_OFFSET)[0]
+        return self._counters[_DROPS]
 
     @property
     def backlog(self) -> int:
@@ -150,14 +151,15 @@ class TickRing:
         Never blocks: a full ring costs one counter increment.
         """
         seq = self._write_seq
-        if seq - _U64.unpack_from(self._buf, _READ_SEQ_OFFSET)[0] >= self.capacity:
+        counters = self._counters
+        if seq - counters[_READ_SEQ] >= self.capacity:
             self._drops += 1
-            _U64.pack_into(self._buf, _DROPS_OFFSET, self._drops)
+            counters[_DROPS] = self._drops
             return False
         _TICK_SLOT.pack_into(self._buf, _HEADER_BYTES + (seq & self._mask) * self.slot_bytes,
                              RecordKind.TICK, TICK_STRUCT.size, *values)
         self._write_seq = seq + 1
-        _U64.pack_into(self._buf, _WRITE_SEQ_OFFSET, seq + 1)
+        counters[_WRITE_SEQ] = seq + 1
         return True
 
     def push_params(self, change: Mapping[str, Any]) -> bool:
@@ -190,14 +192,14 @@ class TickRing:
         seq = self._write_seq
         if seq - self.recorder_read_seq >= self.capacity:
             self._drops += 1
-            _U64.pack_into(self._buf, _DROPS_OFFSET, self._drops)
+            self._counters[_DROPS] = self._drops
             return False
         offset = _HEADER_BYTES + (seq & self._mask) * self.slot_bytes
         _SLOT_HEADER.pack_into(self._buf, offset, kind, len(payload))
         start = offset + _SLOT_HEADER.size
         self._buf[start:start + len(payload)] = payload
         self._write_seq = seq + 1
-        _U64.pack_into(self._buf, _WRITE_SEQ_OFFSET, seq + 1)
+        self._counters[_WRITE_SEQ] = seq + 1
         return True
 
     # --- readers -------------------------------------------------------------------------------
@@ -224,12 +226,13 @@ class TickRing:
         end = min(self.write_seq, read_seq + max_n)
         records = [self.read_slot(seq) for seq in range(read_seq, end)]
         if records:
-            _U64.pack_into(self._buf, _READ_SEQ_OFFSET, end)
+            self._counters[_READ_SEQ] = end
         return records
 
     def close(self) -> None:
         """Unmap the ring; the creator also removes it from the system."""
-        self._buf = None
+        self._counters.release()
+        self._counters = self._buf = None
         self._shm.close()
         if self._owner:
             self._shm.unlink()

@@ -7,7 +7,8 @@ the last ``spin_ns`` keeps the loop far below the kernel's 95 % real-time thrott
 
 Guarantees (SCHED_FIFO, CPU affinity, ``mlockall``, a frozen and disabled garbage collector) are
 requested, never assumed: each one that the system refuses is reported, so a trial's metadata says
-what it actually ran with.
+what it actually ran with. The processes the loop starts (a recorder per trial) must not share
+them: real-time priority is reset on fork, and :func:`leave_cpu` moves a child off the loop's CPU.
 """
 
 from __future__ import annotations
@@ -125,8 +126,9 @@ def acquire_guarantees(priority: int = 80, cpu: int | None = None, realtime: boo
             g.cpu = target
         except (OSError, AttributeError) as exc:
             g.warnings.append(f"CPU affinity refused: {exc}")
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        try:  # children start at normal priority, not as a second FIFO task beside the loop
+            os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
+                                  os.sched_param(priority))
             g.sched_fifo, g.priority = True, priority
         except (OSError, AttributeError) as exc:
             g.warnings.append(f"SCHED_FIFO priority {priority} refused: {exc}")
@@ -137,6 +139,21 @@ def acquire_guarantees(priority: int = 80, cpu: int | None = None, realtime: boo
     else:
         g.warnings.append("real-time scheduling not requested")
     return g
+
+
+def pinned_cpu() -> int | None:
+    """The one CPU this process is pinned to (the loop's, after :func:`acquire_guarantees`), or
+    None when it may run on several."""
+    allowed = os.sched_getaffinity(0)
+    return next(iter(allowed)) if len(allowed) == 1 else None
+
+
+def leave_cpu(cpu: int) -> None:
+    """Run on every CPU but ``cpu``, if there is another: a child of the loop inherits its
+    pinning, and a recorder's writes on the loop's CPU delay the loop's wake-ups."""
+    others = set(range(os.cpu_count() or 1)) - {cpu}
+    with contextlib.suppress(OSError):  # none of the others is in our cpuset: stay
+        os.sched_setaffinity(0, others)
 
 
 def release_guarantees(g: Guarantees) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import multiprocessing
 from multiprocessing import shared_memory
 
 import pytest
@@ -111,3 +112,33 @@ def test_bad_geometry_and_foreign_memory_are_rejected():
     finally:
         foreign.close()
         foreign.unlink()
+
+
+def _drain(name: str, ticks: int) -> None:
+    """The recorder's side, in its own process: pop until every tick has arrived."""
+    ring = TickRing.attach(name)
+    seen = 0
+    while seen < ticks:
+        seen += sum(kind is RecordKind.TICK for kind, _ in ring.pop_batch(4))
+    ring.close()
+
+
+def test_counters_are_never_torn_across_processes():
+    """The producer reads the recorder's cursor while the recorder moves it on another core: it
+    must only ever see it grow (a torn 8-byte read goes backwards and looks like a full ring)."""
+    ticks = 200_000
+    with TickRing.create(capacity=2**12) as ring:
+        consumer = multiprocessing.get_context("spawn").Process(target=_drain,
+                                                               args=(ring.name, ticks))
+        consumer.start()
+        backwards, advances, last, k = 0, 0, 0, 0
+        while ring.recorder_read_seq < ticks and consumer.exitcode is None:
+            k += ring.push_tick(tick_values(k)) if k < ticks else 0
+            cursor = ring.recorder_read_seq
+            backwards += cursor < last
+            advances += cursor > last
+            last = max(last, cursor)
+        consumer.join(timeout=60)
+        assert consumer.exitcode == 0
+        assert advances > 1000, "the two processes did run side by side"
+        assert backwards == 0
