@@ -101,13 +101,16 @@ class Guarantees:
     mlockall: bool = False
     gc_frozen: bool = False
     warnings: list[str] = field(default_factory=list)
+    previous_cpus: list[int] | None = field(default=None, repr=False)  # restored on release
 
     @property
     def full(self) -> bool:
         return self.sched_fifo and self.mlockall and self.gc_frozen and self.cpu is not None
 
     def as_dict(self) -> dict:
-        return {**asdict(self), "full": self.full}
+        d = asdict(self)
+        del d["previous_cpus"]
+        return {**d, "full": self.full}
 
 
 def acquire_guarantees(priority: int = 80, cpu: int | None = None, realtime: bool = True
@@ -123,7 +126,7 @@ def acquire_guarantees(priority: int = 80, cpu: int | None = None, realtime: boo
             allowed = sorted(os.sched_getaffinity(0))
             target = allowed[-1] if cpu is None else cpu
             os.sched_setaffinity(0, {target})
-            g.cpu = target
+            g.cpu, g.previous_cpus = target, allowed
         except (OSError, AttributeError) as exc:
             g.warnings.append(f"CPU affinity refused: {exc}")
         try:  # children start at normal priority, not as a second FIFO task beside the loop
@@ -157,7 +160,11 @@ def leave_cpu(cpu: int) -> None:
 
 
 def release_guarantees(g: Guarantees) -> None:
-    """Back to normal scheduling when the loop process stops being real-time."""
+    """Back to normal scheduling and the CPUs it had, when the process stops being real-time."""
+    if g.previous_cpus is not None:
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(0, g.previous_cpus)
+        g.cpu = g.previous_cpus = None
     if g.sched_fifo:
         with contextlib.suppress(OSError):
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing
+import os
 from multiprocessing import shared_memory
 
 import pytest
@@ -126,6 +127,8 @@ def _drain(name: str, ticks: int) -> None:
 def test_counters_are_never_torn_across_processes():
     """The producer reads the recorder's cursor while the recorder moves it on another core: it
     must only ever see it grow (a torn 8-byte read goes backwards and looks like a full ring)."""
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("needs two CPUs: on one, the processes never run side by side")
     ticks = 200_000
     with TickRing.create(capacity=2**12) as ring:
         consumer = multiprocessing.get_context("spawn").Process(target=_drain,
