@@ -90,13 +90,6 @@ class HilState:
         self.activation_est = 0.0  # the implicit coupling's estimate, from the pulses sent
         self.ce_velocity_m_per_s = 0.0  # the implicit coupling's last solution
 
-    def copy(self) -> HilState:
-        other = HilState(self.controller.copy())
-        other.force_filtered_n, other.pulse_phase = self.force_filtered_n, self.pulse_phase
-        other.activation_est = self.activation_est
-        other.ce_velocity_m_per_s = self.ce_velocity_m_per_s
-        return other
-
 
 class HilOutput(NamedTuple):
     tick: TickOutput
