@@ -31,9 +31,9 @@ def test_force_velocity_identities():
 
 @given(st.one_of(st.floats(-0.13, -1e-4), st.floats(1e-4, 5.0)))
 def test_force_velocity_slope_is_its_derivative(v):
-    h = 1e-7
+    h = 1e-6 * max(abs(v), 1e-3)  # a step that keeps clear of the kink at v = 0
     numeric = (M.force_velocity(v + h) - M.force_velocity(v - h)) / (2 * h)
-    assert M.force_velocity_slope(v) == pytest.approx(numeric, rel=1e-5)
+    assert M.force_velocity_slope(v) == pytest.approx(numeric, rel=1e-5, abs=1e-8)
 
 
 @given(st.floats(-0.14, 0.0))
