@@ -67,6 +67,19 @@ def test_missing_can_channel(tmp_path: Path) -> None:
         rig.close()
 
 
+def test_socketcan_is_python_cans_and_its_refusal_names_the_channel() -> None:
+    """No CAN interface of that name (or no CAN in the kernel): refused, naming the field."""
+    rig = InProcessRig()
+    try:
+        config = rig_config({"can": {"interface": "socketcan", "channel": "hilctl-none0"}})
+        io = open_rig(config, stimulator_port=rig.host_serial, pump=rig.tick)
+        with pytest.raises(ConfigurationError,
+                           match=r"can.channel = 'hilctl-none0' \(interface socketcan\): "):
+            io.configure()
+    finally:
+        rig.close()
+
+
 def test_silent_tty_is_not_an_slcan_adapter() -> None:
     master, slave = os.openpty()
     try:
