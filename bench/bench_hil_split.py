@@ -6,7 +6,7 @@ a virtual clock, for G_n ∈ {1, 2, 4} × offset ∈ {0.05, 0.1}, with the tendo
 the implicit coupling. It prints the steady apex against ``hilctl simulate``'s and against the
 physical-tendon rig's (the same rig, pulses and servo: what the coupling alone changes), and the
 alternating force in stance (the Nyquist chatter: the RMS of the period-2 amplitude
-(F_k − 2F_k−1 + F_k−2)/4 over stance ticks, as tests/test_hil_split.py measures it). Figures only.
+(F_k − 2F_k−1 + F_k−2)/4 over stance ticks, ``loop_helpers.stance_alternation_n``). Figures only.
 
     python bench/bench_hil_split.py [--duration-s 15] [--f-max-pps 120]
 """
@@ -17,19 +17,12 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from loop_helpers import ListRecorder
+from loop_helpers import run_split_trial
 
-from hilctl.loop import LoopRuntime
 from hilctl.offline import run_offline
-from hilctl.rigs import lockstep_rig
-from hilctl.rt import VirtualClock
-from hilctl.safety import SafetyLimits
 from virtual_env.hil import CouplingParams
-from virtual_env.metrics import trial_metrics
 from virtual_env.params import ModelParams, Trial
 
 COUPLINGS = {
@@ -39,27 +32,6 @@ COUPLINGS = {
     "virtual+lp100": {"series_elastic": "virtual", "force_lowpass_hz": 100.0},
     "virtual+implicit": {"series_elastic": "virtual", "virtual_coupling": "implicit"},
 }
-
-
-def run_cell(trial: Trial, coupling: CouplingParams) -> tuple[dict, float, str]:
-    rig, _ = lockstep_rig(coupling)
-    runtime = LoopRuntime(rig, coupling, SafetyLimits(overrun_mode="skip"), realtime=False,
-                          clock=VirtualClock())
-    runtime.configure()
-    rec = ListRecorder()
-    try:
-        summary = runtime.run_trial(trial, rec)
-    finally:
-        runtime.close()
-    ticks = np.array(rec.ticks)
-    cols = {"phase": ticks[:, 2].astype(np.int8), "y_m": ticks[:, 3], "ydot_m_per_s": ticks[:, 4],
-            "force_n": ticks[:, 5], "model_time_s": ticks[:, 10]}
-    f, phase = cols["force_n"], cols["phase"]
-    alternating = (f[2:] - 2.0 * f[1:-1] + f[:-2]) / 4.0
-    stance = (phase[2:] == 1) & (phase[1:-1] == 1) & (phase[:-2] == 1)
-    chatter = float(np.sqrt(np.mean(alternating[stance] ** 2))) if stance.any() else 0.0
-    return (trial_metrics(cols, trial.params, summary.status == "collapsed"), chatter,
-            summary.status)
 
 
 def main() -> None:
@@ -78,7 +50,7 @@ def main() -> None:
             trial = Trial(params=ModelParams(gain=gain, offset=offset),
                           duration_s=args.duration_s)
             ref = run_offline(trial).metrics["steady_apex_m"]
-            metrics, chatter, status = run_cell(trial, coupling)
+            status, chatter, metrics = run_split_trial(trial, coupling)
             apex = metrics["steady_apex_m"]
             physical.setdefault((gain, offset), apex)
             print(f"{name:<16} {gain:>4g} {offset:>6g} {ref * 1e3:>11.1f} {apex * 1e3:>8.1f} "

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from drivers.sim.faults import FaultSpec
 from drivers.sim.inprocess import LockstepRig
 from hilctl.loop import LoopRuntime
@@ -9,6 +11,8 @@ from hilctl.rigs import lockstep_rig
 from hilctl.rt import VirtualClock
 from hilctl.safety import SafetyLimits
 from virtual_env.hil import CouplingParams
+from virtual_env.metrics import trial_metrics
+from virtual_env.params import Trial
 
 
 class SteppedRig(LockstepRig):
@@ -57,3 +61,32 @@ def make_runtime(limits: SafetyLimits | None = None, faults: str = "", seed: int
                           realtime=False, clock=VirtualClock())
     runtime.configure()
     return runtime, rig
+
+
+def stance_alternation_n(phase: np.ndarray, force_n: np.ndarray) -> np.ndarray:
+    """The period-2 (Nyquist) force amplitude (F_k − 2F_k−1 + F_k−2)/4 at every tick that ends
+    three ticks of stance: what the explicit virtual-tendon coupling's oscillation shows in."""
+    alternating = (force_n[2:] - 2.0 * force_n[1:-1] + force_n[:-2]) / 4.0
+    stance = (phase[2:] == 1) & (phase[1:-1] == 1) & (phase[:-2] == 1)
+    return alternating[stance]
+
+
+def run_split_trial(trial: Trial, coupling: CouplingParams) -> tuple[str, float, dict]:
+    """One trial on the lock-step rig with ``coupling``: (status, RMS of the stance Nyquist
+    force in N, MODEL.md §9 metrics)."""
+    rig, _ = lockstep_rig(coupling)
+    runtime = LoopRuntime(rig, coupling, SafetyLimits(overrun_mode="skip"), realtime=False,
+                          clock=VirtualClock())
+    runtime.configure()
+    rec = ListRecorder()
+    try:
+        summary = runtime.run_trial(trial, rec)
+    finally:
+        runtime.close()
+    ticks = np.array(rec.ticks)
+    columns = {"phase": ticks[:, 2].astype(np.int8), "y_m": ticks[:, 3],
+               "ydot_m_per_s": ticks[:, 4], "force_n": ticks[:, 5], "model_time_s": ticks[:, 10]}
+    alternation = stance_alternation_n(columns["phase"], columns["force_n"])
+    chatter_n = float(np.sqrt(np.mean(alternation ** 2))) if alternation.size else 0.0
+    return (summary.status, chatter_n,
+            trial_metrics(columns, trial.params, summary.status == "collapsed"))

@@ -8,17 +8,11 @@ low-pass and the implicit coupling must stop that and hop like the physical-tend
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
-from loop_helpers import ListRecorder
+from loop_helpers import run_split_trial
 
-from hilctl.loop import LoopRuntime
 from hilctl.offline import run_offline
-from hilctl.rigs import lockstep_rig
-from hilctl.rt import VirtualClock
-from hilctl.safety import SafetyLimits
 from virtual_env.hil import CouplingParams, HilController
-from virtual_env.metrics import trial_metrics
 from virtual_env.params import ModelParams, Trial
 
 # a fine pulse code, so that the rig's stimulation is close to the model's continuous u
@@ -28,25 +22,9 @@ TRIAL = Trial(params=ModelParams(gain=1.0, offset=0.05), duration_s=6.0)
 
 def run_split(**coupling_fields) -> tuple[str, float, float]:
     """(status, 1 kHz force in stance as an RMS in N, steady apex in m)."""
-    coupling = CouplingParams(f_max_pps=F_MAX_PPS, **coupling_fields)
-    rig, _ = lockstep_rig(coupling)
-    runtime = LoopRuntime(rig, coupling, SafetyLimits(overrun_mode="skip"), realtime=False,
-                          clock=VirtualClock())
-    runtime.configure()
-    rec = ListRecorder()
-    try:
-        summary = runtime.run_trial(TRIAL, rec)
-    finally:
-        runtime.close()
-    ticks = np.array(rec.ticks)
-    phase, force = ticks[:, 2].astype(np.int8), ticks[:, 5]
-    alternating = (force[2:] - 2.0 * force[1:-1] + force[:-2]) / 4.0  # period-2 amplitude
-    stance = (phase[2:] == 1) & (phase[1:-1] == 1) & (phase[:-2] == 1)
-    columns = {"phase": phase, "y_m": ticks[:, 3], "ydot_m_per_s": ticks[:, 4],
-               "force_n": force, "model_time_s": ticks[:, 10]}
-    metrics = trial_metrics(columns, TRIAL.params, summary.status == "collapsed")
-    return (summary.status, float(np.sqrt(np.mean(alternating[stance] ** 2))),
-            metrics["steady_apex_m"])
+    status, chatter_n, metrics = run_split_trial(
+        TRIAL, CouplingParams(f_max_pps=F_MAX_PPS, **coupling_fields))
+    return status, chatter_n, metrics["steady_apex_m"]
 
 
 @pytest.fixture(scope="module")

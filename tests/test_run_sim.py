@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+from loop_helpers import stance_alternation_n
 
 from hilctl.control import request
 from hilctl.recovery import recover_trial_log
@@ -77,10 +78,8 @@ def test_the_thesis_split_with_the_implicit_coupling_over_ptys(tmp_path):
     log = read_trial_log(out)
     assert log.metadata["hilctl.loop"]["coupling"]["virtual_coupling"] == "implicit"
     assert log.metadata["hilctl.rig"]["stimulator"]["baudrate"] == 460_800
-    force, phase = log.columns["force_n"], log.columns["phase"]
-    alternating = (force[2:] - 2.0 * force[1:-1] + force[:-2]) / 4.0
-    stance = (phase[2:] == 1) & (phase[1:-1] == 1) & (phase[:-2] == 1)
-    assert stance.sum() > 1000 and np.sqrt(np.mean(alternating[stance] ** 2)) < 0.06
+    alternation = stance_alternation_n(log.columns["phase"], log.columns["force_n"])
+    assert alternation.size > 1000 and np.sqrt(np.mean(alternation ** 2)) < 0.06
     report = replay(out)
     assert (report.ticks, report.mismatched_ticks) == (8000, 0)
 
