@@ -101,7 +101,7 @@ class HilOutput(NamedTuple):
 class HilController:
     """One validated parameter set compiled for the real-time tick."""
 
-    __slots__ = ("controller", "coupling", "implicit", "lead_s", "lp_alpha", "muscle",
+    __slots__ = ("controller", "coupling", "implicit", "kappa", "lead_s", "lp_alpha", "muscle",
                  "pulse_jump", "pulses_per_tick", "virtual", "zero_m")
 
     def __init__(self, params: ModelParams, coupling: CouplingParams) -> None:
@@ -114,6 +114,7 @@ class HilController:
         self.pulses_per_tick = coupling.f_max_pps * params.dt_s
         self.pulse_jump = 1.0 / (coupling.f_max_pps * params.tau_act_s)  # DESIGN.md's mapping
         self.lead_s = params.dt_s + coupling.servo_lead_ms * 1e-3
+        self.kappa = self.muscle.k_se / (params.l_slack_m * params.l_slack_m)  # F_se = κ σ²
         fc = coupling.force_lowpass_hz
         self.lp_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * params.dt_s) if fc > 0.0 else 1.0
 
@@ -164,9 +165,8 @@ class HilController:
         slack_v = (l_mtc_next_m - l_ce_m - m.l_slack_m) / dt  # v that leaves the tendon slack
         q = force_n + c * (slack_v - v_last)
         if q > 0.0:
-            kappa = m.k_se / (m.l_slack_m * m.l_slack_m)
             b = c / dt
-            stretch = 2.0 * q / (b + math.sqrt(b * b + 4.0 * kappa * q))
+            stretch = 2.0 * q / (b + math.sqrt(b * b + 4.0 * self.kappa * q))
             v = slack_v - stretch / dt
         else:  # no stretched solution: park the fibre with the tendon just slack
             v = slack_v

@@ -14,7 +14,7 @@ import yaml
 from pydantic import ValidationError
 
 import protocols
-from hilctl.commands.run import add_coupling_arguments
+from hilctl.commands.run import add_coupling_arguments, coupling_from_args
 from hilctl.errors import UserError
 from hilctl.registry import Registry
 from protocols.plan import (
@@ -40,7 +40,6 @@ def _offline(args: argparse.Namespace) -> TrialExecutor:
 
 
 def _realtime(args: argparse.Namespace) -> TrialExecutor:
-    from hilctl.commands.run import coupling_from_args
     from hilctl.protocol_rig import RealtimeExecutor
     from hilctl.safety import SafetyLimits
 
