@@ -41,13 +41,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-def loop_command(rig: str, data_dir: Path, socket: Path, overrun_policy: str | None = None,
-                 sample_timeout_ticks: int | None = None,
-                 coupling: CouplingParams | None = None) -> list[str]:
+def loop_command(rig: str, data_dir: Path, socket: Path, coupling: CouplingParams,
+                 overrun_policy: str | None = None, sample_timeout_ticks: int | None = None
+                 ) -> list[str]:
     """``hilctl loop`` for this service (it starts its recorder, and rig-sim for ``sim``)."""
-    extra = ["--overrun-policy", overrun_policy] if overrun_policy else []
-    if coupling is not None:
-        extra += coupling_argv(coupling)
+    extra = coupling_argv(coupling)
+    if overrun_policy:
+        extra += ["--overrun-policy", overrun_policy]
     if sample_timeout_ticks is not None:
         extra += ["--sample-timeout-ticks", str(sample_timeout_ticks)]
     return [sys.executable, "-m", "hilctl.cli", "loop", "--socket", str(socket),
@@ -72,8 +72,8 @@ def run(args: argparse.Namespace) -> int:
     if rig is not None:
         settings = settings.model_copy(update={
             "loop_command": loop_command(rig, settings.data_dir, settings.socket_path,
-                                         args.overrun_policy, args.sample_timeout_ticks,
-                                         coupling_from_args(args))})
+                                         coupling_from_args(args), args.overrun_policy,
+                                         args.sample_timeout_ticks)})
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     token, generated = ensure_token(settings)
     if generated:
