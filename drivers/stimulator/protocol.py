@@ -155,13 +155,15 @@ class FrameParser:
 
 #: Serial rates a USB-serial stimulator link offers, slowest first.
 STANDARD_BAUDRATES = (115_200, 230_400, 460_800, 921_600)
+#: The share of the line pulses may use; the rest is room for status polls and retries.
+LINK_UTILISATION = 0.5
 
 
-def needed_baudrate(max_pulse_rate_pps: float, utilisation: float = 0.5) -> float:
+def needed_baudrate(max_pulse_rate_pps: float) -> float:
     """Baud that carries one TRIGGER and its ACK per pulse at the top rate, using only
-    ``utilisation`` of the line (the rest is room for status polls and retries)."""
+    :data:`LINK_UTILISATION` of the line."""
     per_pulse_bits = (frame_len(0) + frame_len(1)) * BITS_PER_BYTE
-    return max_pulse_rate_pps * per_pulse_bits / utilisation
+    return max_pulse_rate_pps * per_pulse_bits / LINK_UTILISATION
 
 
 def slowest_baudrate(max_pulse_rate_pps: float) -> int:
@@ -181,5 +183,5 @@ def check_link_budget(baudrate: int, max_pulse_rate_pps: float) -> None:
         raise ValueError(
             f"stimulator.baudrate = {baudrate}: too slow for {max_pulse_rate_pps:g} pulses/s "
             f"(each needs a {frame_len(0)}-byte trigger and a {frame_len(1)}-byte ack); "
-            f"need ≥ {needed_bps:.0f} baud at 50% line use"
+            f"need ≥ {needed_bps:.0f} baud at {LINK_UTILISATION:.0%} line use"
         )
