@@ -23,6 +23,7 @@ import contextlib
 import json
 import math
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -42,6 +43,9 @@ FLUSH_EVERY_S = 0.25
 IDLE_SLEEP_S = 0.003
 SUMMARY_METADATA = "hilctl.summary"
 _FINISH_TIMEOUT_S = 30.0
+_READY_TIMEOUT_S = 30.0
+#: What the recorder prints on stdout once it can no longer lose a record.
+READY_LINE = b"recording\n"
 
 
 class Recorder:
@@ -153,8 +157,9 @@ def start_recorder_process(ring_name: str, out_path: str | Path,
                            dt_s: float = DEFAULT_DT_S, start_time_ns: int = 0) -> subprocess.Popen:
     """Start ``python -m hilctl.recorder`` for one trial; the metadata goes through its stdin.
 
-    The ring keeps every record from its creation, so the loop can start ticking at once.
-    Stop it early with ``terminate()`` (SIGTERM: it drains the ring and finishes the file).
+    Returns once the recorder is ready (about 0.25 s), so the loop's first tick is safe from a
+    stop that comes at once. Stop it early with ``terminate()`` (SIGTERM: it drains the ring and
+    finishes the file).
     """
     loop_cpu = pinned_cpu()
     proc = subprocess.Popen(
@@ -162,10 +167,28 @@ def start_recorder_process(ring_name: str, out_path: str | Path,
          "--metadata-json", "-", "--dt-s", repr(dt_s), "--start-time-ns", str(start_time_ns),
          "--parent-pid", str(os.getpid()),
          *([] if loop_cpu is None else ["--leave-cpu", str(loop_cpu)])],
-        stdin=subprocess.PIPE)
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE)
     proc.stdin.write(json.dumps(metadata, allow_nan=False).encode())
     proc.stdin.close()
+    _wait_ready(proc, out_path)
     return proc
+
+
+def _wait_ready(proc: subprocess.Popen, out_path: str | Path) -> None:
+    """Block until the recorder has attached the ring, opened the file and taken its signals.
+
+    Before that a SIGTERM (the service stopping a dead loop's group) would kill it with nothing
+    written, and a killed loop's resource tracker could unlink the ring before it is attached:
+    the ticks of a trial that died in its first fraction of a second would be lost.
+    """
+    ready, _, _ = select.select([proc.stdout], [], [], _READY_TIMEOUT_S)
+    line = proc.stdout.readline() if ready else b""
+    proc.stdout.close()
+    if line != READY_LINE:
+        proc.kill()
+        status = proc.wait()
+        raise RuntimeError(f"recorder for {out_path}: did not start within {_READY_TIMEOUT_S:g} s "
+                           f"(exit status {status}; its message is on stderr above)")
 
 
 @contextlib.contextmanager
@@ -223,6 +246,8 @@ def main(argv: list[str] | None = None) -> int:
         return "producer exited without END" if os.getppid() != args.parent_pid else None
 
     recorder = Recorder(ring, args.out, metadata, args.dt_s, args.start_time_ns)
+    sys.stdout.buffer.write(READY_LINE)
+    sys.stdout.buffer.flush()
     recorder.run(should_stop)
     print(f"recorder: {recorder.ticks_written} ticks to {args.out}, ring drops {ring.drops}",
           file=sys.stderr)

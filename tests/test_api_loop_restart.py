@@ -24,6 +24,7 @@ GUARD_S = 120.0
 #: Only paces the polling: /status is a cache the service refreshes every 0.1 s, and a busy poll
 #: would take the CPU from the loop and rig-sim. Pass or fail never depends on it.
 _POLL_PACE_S = 0.1
+IN_FLIGHT_TICKS = 200  # 0.1 s: the default drop from 1.2 m lands at tick ≈ 414
 needs_loop = pytest.mark.skipif(not loop_available(),
                                 reason="needs the real loop: `hilctl loop` is not available yet")
 
@@ -56,9 +57,11 @@ def test_a_killed_loop_fails_its_trial_and_comes_back(tmp_path):
             "state": "up", "managed": True, "pid": None, "restarts": 0, "last_exit": None,
             "events": []}
 
+        # Killed and run again within the first flight (touchdown is at tick ≈ 414): on a badly
+        # loaded machine a stance can end in a real safety fault (vcm_range) before the kill.
         trial_id = c.post("/trials", json={"duration_s": 60.0}).json()["id"]
         _status_until(c, lambda s: (s["loop_trial"] or {}).get("id") == trial_id
-                      and s["tick"] >= 2000, "second of the trial recorded")
+                      and s["tick"] >= IN_FLIGHT_TICKS, "first 0.1 s of the trial recorded")
         old_pid, old_members = _kill_loop(c)
 
         trial = c.get(f"/trials/{trial_id}", params={"wait_s": GUARD_S}).json()
@@ -67,7 +70,7 @@ def test_a_killed_loop_fails_its_trial_and_comes_back(tmp_path):
         path = tmp_path / "killed.mcap"
         path.write_bytes(c.get(f"/trials/{trial_id}/mcap").content)
         ticks = len(read_trial_log(path).columns["tick"])
-        assert ticks >= 2000 and trial["metrics"]["ticks"] == ticks
+        assert ticks >= IN_FLIGHT_TICKS and trial["metrics"]["ticks"] == ticks
 
         status = _status_until(c, lambda s: s["loop"]["state"] == "up", "loop back up")
         assert status["state"] == "inactive"
@@ -79,11 +82,11 @@ def test_a_killed_loop_fails_its_trial_and_comes_back(tmp_path):
         assert f"pid {old_pid}: killed by SIGKILL" in loop["events"][0]["detail"]
         assert [p for p in old_members if p in group_members(old_pid)] == []  # nothing leaked
 
-        r = c.post("/trials", json={"duration_s": 1.0})
+        r = c.post("/trials", json={"duration_s": 0.1})
         assert r.status_code == 201, r.text
         again = c.get(f"/trials/{r.json()['id']}", params={"wait_s": GUARD_S}).json()
         assert again["status"] == "done", again
-        assert again["metrics"]["ticks"] == 2000
+        assert again["metrics"]["ticks"] == IN_FLIGHT_TICKS
         assert c.get("/status").json()["loop"]["restarts"] == 1
     assert any("loop: loop_restarted" in line for line in server.stderr)  # the service's log
 

@@ -165,6 +165,23 @@ def test_sigterm_drains_the_ring_and_finishes_cleanly(tmp_path):
     assert log.events == [{"tick": 3_000, "kind": "recorder_stopped", "detail": "SIGTERM"}]
 
 
+def test_a_stop_right_after_the_start_loses_no_tick(tmp_path):
+    """What a loop killed in its first 0.1 s leaves: the service SIGTERMs its group at once."""
+    out = tmp_path / "trial.mcap"
+    with TickRing.create() as ring:
+        recorder = start_recorder_process(ring.name, out, METADATA)
+        _push_all(ring, range(200))
+        recorder.terminate()
+        assert recorder.wait(timeout=30) == 0
+    assert read_trial_log(out).columns["tick"].tolist() == list(range(200))
+
+
+def test_a_recorder_that_cannot_start_is_an_error(tmp_path, capfd):
+    with pytest.raises(RuntimeError, match=r"recorder for .*bad\.mcap: did not start"):
+        start_recorder_process("hilctl-no-such-ring", tmp_path / "bad.mcap", METADATA)
+    assert "--ring 'hilctl-no-such-ring': no such shared-memory ring" in capfd.readouterr().err
+
+
 _ORPHANING_PARENT = """
 import json, sys
 from hilctl.recorder import start_recorder_process
