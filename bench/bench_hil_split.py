@@ -8,7 +8,7 @@ physical-tendon rig's (the same rig, pulses and servo: what the coupling alone c
 alternating force in stance (the Nyquist chatter: the RMS of the period-2 amplitude
 (F_k − 2F_k−1 + F_k−2)/4 over stance ticks, ``loop_helpers.stance_alternation_n``). Figures only.
 
-    python bench/bench_hil_split.py [--duration-s 15] [--f-max-pps 120]
+    python bench/bench_hil_split.py [--duration-s 15] [--f-max-pps 120] [--train-start-phase 1]
 """
 
 from __future__ import annotations
@@ -39,13 +39,17 @@ def main() -> None:
     parser.add_argument("--duration-s", type=float, default=15.0)
     parser.add_argument("--f-max-pps", type=float, default=120.0,
                         help="pulse rate at u = 1 (DESIGN.md's default 120; up to 1000)")
+    parser.add_argument("--train-start-phase", type=float, default=1.0,
+                        help="rate code's phase at a train's first tick (1: first pulse at "
+                             "once; 0.5: count rounded)")
     args = parser.parse_args()
     print(f"{'coupling':<16} {'G_n':>4} {'offset':>6} {'simulate mm':>11} {'HIL mm':>8} "
           f"{'/simulate':>9} {'/physical':>9} {'chatter N':>9}  status")
     cells = [(gain, offset) for gain in (1.0, 2.0, 4.0) for offset in (0.05, 0.1)]
     physical: dict[tuple[float, float], float] = {}
     for name, fields in COUPLINGS.items():
-        coupling = CouplingParams(**fields, f_max_pps=args.f_max_pps)
+        coupling = CouplingParams(**fields, f_max_pps=args.f_max_pps,
+                                  train_start_phase=args.train_start_phase)
         for gain, offset in cells:
             trial = Trial(params=ModelParams(gain=gain, offset=offset),
                           duration_s=args.duration_s)

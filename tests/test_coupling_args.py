@@ -12,7 +12,8 @@ from virtual_env.hil import CouplingParams
 
 def test_serve_hands_its_coupling_to_the_loop(tmp_path: Path) -> None:
     coupling = CouplingParams(series_elastic="virtual", virtual_coupling="implicit",
-                              force_lowpass_hz=75.0, servo_lead_ms=0.5, f_max_pps=1000.0)
+                              force_lowpass_hz=75.0, servo_lead_ms=0.5, f_max_pps=1000.0,
+                              train_start_phase=0.5)
     argv = loop_command("sim", tmp_path, tmp_path / "loop.sock", coupling)
     loop_args = build_parser().parse_args(argv[argv.index("loop"):])
     assert coupling_from_args(loop_args) == coupling.model_copy(

@@ -8,6 +8,8 @@ low-pass and the implicit coupling must stop that and hop like the physical-tend
 
 from __future__ import annotations
 
+import math
+
 import pytest
 from loop_helpers import run_split_trial
 
@@ -46,6 +48,44 @@ def test_a_remedy_hops_like_the_physical_tendon_and_the_model(remedy, physical) 
     assert chatter_n < 0.05  # measured 0.017 N for both; 0.15 N unremedied
     assert apex_m == pytest.approx(physical[2], rel=0.10)
     assert apex_m == pytest.approx(run_offline(TRIAL).metrics["steady_apex_m"], rel=0.10)
+
+
+@pytest.mark.parametrize("coupling", [{"force_lowpass_hz": 50.0}, {"virtual_coupling": "implicit"}],
+                         ids=["lowpass", "implicit"])
+def test_with_the_rounded_rate_code_the_worst_cell_hops_like_the_model(coupling) -> None:
+    """G_n = 4, offset 0.05 at 500 pps: 0.78–0.79× ``simulate`` with the first pulse at once,
+    1.04–1.05× with the pulse count rounded (README, "The thesis's HIL split")."""
+    trial = Trial(params=ModelParams(gain=4.0, offset=0.05), duration_s=6.0)
+    status, chatter_n, metrics = run_split_trial(trial, CouplingParams(
+        series_elastic="virtual", f_max_pps=500.0, train_start_phase=0.5, **coupling))
+    assert status == "done"
+    assert chatter_n < 0.05
+    assert metrics["steady_apex_m"] == pytest.approx(
+        run_offline(trial).metrics["steady_apex_m"], rel=0.10)
+
+
+@pytest.mark.parametrize("start_phase", [1.0, 0.5])
+def test_a_train_delivers_its_start_phase_plus_the_integrated_rate(start_phase) -> None:
+    """Within a train (a stance, u > 0) the pulses sent by tick k number
+    ⌊φ + Σ u_j f_max dt⌋, the sum over the train's ticks after its first."""
+    coupling = CouplingParams(f_max_pps=500.0, train_start_phase=start_phase)
+    hil = HilController(TRIAL.params, coupling)
+    s = hil.initial_state(TRIAL)
+    per_tick = coupling.f_max_pps * TRIAL.params.dt_s
+    trains = 0
+    integral = count = None
+    for _ in range(4000):
+        s, out = hil.update(s, 0.45, 0.0)
+        if out.tick.stim == 0.0:
+            integral = None
+            continue
+        if integral is None:
+            trains, integral, count = trains + 1, start_phase, 0
+        else:
+            integral += out.tick.stim * per_tick
+        count += out.pulse
+        assert count == math.floor(integral + 1e-12)
+    assert trains >= 2
 
 
 def test_the_implicit_command_balances_fibre_and_tendon() -> None:

@@ -67,16 +67,19 @@ def test_five_second_trial_logs_10000_contiguous_ticks_and_replays_exactly(tmp_p
 def test_the_thesis_split_with_the_implicit_coupling_over_ptys(tmp_path):
     """The virtual tendon on rig-sim over pseudo-terminals: no Nyquist oscillation (0.13 N of
     1 kHz in stance unremedied, 0.016 N with the implicit coupling, measured), and the trial
-    replays exactly: the implicit coupling reads the logged encoder position too."""
+    replays exactly: the implicit coupling reads the logged encoder position too, and the rate
+    code's start phase comes back from the log."""
     out = tmp_path / "split.mcap"
     result = subprocess.run(_hilctl("run", "--rig", "sim", "--duration-s", "4", "--out", str(out),
                                     "--series-elastic", "virtual", "--virtual-coupling",
-                                    "implicit", "--f-max-pps", "1000", "--overrun-policy", "skip",
+                                    "implicit", "--f-max-pps", "1000", "--train-start-phase",
+                                    "0.5", "--overrun-policy", "skip",
                                     "--sample-timeout-ticks", "4000", "--json"),
                             capture_output=True, text=True, timeout=120, check=False)
     assert result.returncode == 0, (result.stdout, result.stderr)
     log = read_trial_log(out)
-    assert log.metadata["hilctl.loop"]["coupling"]["virtual_coupling"] == "implicit"
+    coupling = log.metadata["hilctl.loop"]["coupling"]
+    assert (coupling["virtual_coupling"], coupling["train_start_phase"]) == ("implicit", 0.5)
     assert log.metadata["hilctl.rig"]["stimulator"]["baudrate"] == 460_800
     alternation = stance_alternation_n(log.columns["phase"], log.columns["force_n"])
     assert alternation.size > 1000 and np.sqrt(np.mean(alternation ** 2)) < 0.06

@@ -18,8 +18,11 @@ the rig obeys: a VCM length command and stimulus pulses. Where the tendon sits d
     ``x_enc + v (dt + servo_lead)`` to make up for the servo's lag.
 
 Stimulation u is rate-coded (DESIGN.md): pulses at u·f_max per second, each on a tick, from a
-phase accumulator that fires at the train's start, so the pulses are a deterministic function
-of the logged u.
+phase accumulator (in pulses) that fires when it reaches 1, so the pulses are a deterministic
+function of the logged u. A train (a stance: u > 0) starts the accumulator at
+``train_start_phase``: 1 fires its first pulse at once, and so delivers half a pulse more than
+the continuous count u·f_max·t on average; 0.5 rounds the count to the nearest, the unbiased
+code, which the HIL split needs to hop like ``simulate`` (README, "The thesis's HIL split").
 Like the controller, :meth:`HilController.update` is pure: same state and sample, same outputs.
 """
 
@@ -67,6 +70,9 @@ class CouplingParams(BaseModel):
     virtual_coupling: VirtualCoupling = Field(
         VirtualCoupling.EXPLICIT, description="how the virtual SE turns force into a fibre "
                                               "command (virtual series_elastic only)")
+    train_start_phase: float = Field(
+        1.0, gt=0.0, le=1.0, description="rate code's phase at a train's first tick, in pulses: "
+                                         "1 = first pulse at once, 0.5 = count rounded")
     servo_lead_ms: float = Field(0.0, ge=0.0, le=20.0,
                                  description="implicit coupling's lead for the servo lag, "
                                              "2ζ/ω_n of the drive (1.5 ms: 150 Hz, ζ = 0.7)")
@@ -130,7 +136,7 @@ class HilController:
         """One tick from the load-cell force and the encoder's VCM position."""
         _, out = self.controller.update(s.controller, force_n)
         if out.stim > 0.0 and s.pulse_phase < 0.0:
-            s.pulse_phase = 1.0  # a train starts with a pulse, not a wait of one interval
+            s.pulse_phase = self.coupling.train_start_phase
         elif out.stim == 0.0:
             s.pulse_phase = -1.0
         else:

@@ -53,6 +53,10 @@ def add_coupling_arguments(p: argparse.ArgumentParser) -> None:
                    help="muscle length at VCM position 0 (default 33.5 physical, 26.5 virtual)")
     p.add_argument("--f-max-pps", type=float, default=CouplingParams().f_max_pps, metavar="PPS",
                    help="stimulation pulse rate at u = 1 (default %(default)g; up to 1000)")
+    p.add_argument("--train-start-phase", type=float, default=CouplingParams().train_start_phase,
+                   metavar="PULSES", help="rate code's phase at a train's first tick: 1 fires "
+                                          "at once, 0.5 rounds the pulse count (default "
+                                          "%(default)g)")
 
 
 def coupling_argv(coupling: CouplingParams) -> list[str]:
@@ -61,7 +65,8 @@ def coupling_argv(coupling: CouplingParams) -> list[str]:
             "--virtual-coupling", coupling.virtual_coupling.value,
             "--force-lowpass-hz", repr(coupling.force_lowpass_hz),
             "--servo-lead-ms", repr(coupling.servo_lead_ms),
-            "--vcm-zero-mm", repr(coupling.zero_m * 1e3), "--f-max-pps", repr(coupling.f_max_pps)]
+            "--vcm-zero-mm", repr(coupling.zero_m * 1e3), "--f-max-pps", repr(coupling.f_max_pps),
+            "--train-start-phase", repr(coupling.train_start_phase)]
 
 
 def add_rig_arguments(p: argparse.ArgumentParser) -> None:
@@ -86,7 +91,7 @@ def coupling_from_args(args: argparse.Namespace) -> CouplingParams:
         series_elastic=args.series_elastic, virtual_coupling=args.virtual_coupling,
         force_lowpass_hz=args.force_lowpass_hz, servo_lead_ms=args.servo_lead_ms,
         vcm_zero_m=None if args.vcm_zero_mm is None else args.vcm_zero_mm * 1e-3,
-        f_max_pps=args.f_max_pps)
+        f_max_pps=args.f_max_pps, train_start_phase=args.train_start_phase)
 
 
 def limits_from_args(args: argparse.Namespace) -> SafetyLimits:
