@@ -245,17 +245,41 @@ class LoopRuntime:
         first_cmd_um = (self._first_length(hs) - self._hil.zero_m) * 1e6
         summary = TrialSummary()
         times = TickTimes(trial.ticks)
+
+        def body() -> None:
+            self._event(recorder, 0, "start", json.dumps({"guarantees": self.guarantees.as_dict()}))
+            self._ticks(hs, trial.ticks, recorder, summary, times, on_tick_boundary)
+
+        return self._run_active(first_cmd_um, body, summary, times, recorder)
+
+    def _run_active(self, setpoint_um: float, body, summary: TrialSummary, times: TickTimes,
+                    recorder: Recorder | None) -> TrialSummary:
+        """Activate the rig, approach ``setpoint_um``, run ``body``; however it ends, make the
+        rig safe and finish the trial (its END goes to the recorder).
+
+        A signal (KeyboardInterrupt: Ctrl-C, or SIGTERM through the CLI) is logged as an
+        ``interrupted`` event and finishes the trial file like any other end, then is raised
+        again so the process still stops.
+        """
+        interrupted = False
         try:
             self.rig.activate()
             self.state = LoopState.ACTIVE
-            self._approach(first_cmd_um)
+            self._approach(setpoint_um)
             with collector_paused(self.guarantees):
-                self._event(recorder, 0, "start",
-                            json.dumps({"guarantees": self.guarantees.as_dict()}))
-                self._ticks(hs, trial.ticks, recorder, summary, times, on_tick_boundary)
+                body()
+        except KeyboardInterrupt:
+            interrupted = True
         finally:
             self._make_safe()
-        return self._finish(summary, times, recorder)
+        if interrupted:
+            summary.status = "interrupted"
+            self._event(recorder, summary.ticks, "interrupted",
+                        "a signal stopped the trial (SIGINT or SIGTERM)")
+        summary = self._finish(summary, times, recorder)
+        if interrupted:
+            raise KeyboardInterrupt
+        return summary
 
     def _finish(self, summary: TrialSummary, times: TickTimes, recorder: Recorder | None
                 ) -> TrialSummary:
@@ -287,43 +311,39 @@ class LoopRuntime:
         c = hs.controller
         setpoint = (self._first_length(hs) - self._hil.zero_m) * 1e6
         summary, times = TrialSummary(), TickTimes(trial.ticks)
-        try:
-            self.rig.activate()
-            self.state = LoopState.ACTIVE
-            self._approach(setpoint)
-            with collector_paused(self.guarantees):
-                now_ns = self.waiter
-                t0 = deadline = now_ns() + self.period_ns
-                for k in range(trial.ticks):
-                    wake = self.waiter.wait_until(deadline)
-                    sample = self.rig.read()
-                    reason = FaultReason.ESTOP if self._estop_requested else (
-                        monitor.check_sample(sample.force_n, sample.faults))
-                    pulse = not reason and k in pulse_ticks
-                    self.rig.write(setpoint, True, pulse)
-                    late_us = (wake - deadline) * 1e-3
-                    tet_us = (now_ns() - wake) * 1e-3
-                    times.lateness_us[k], times.tet_us[k] = late_us, tet_us
-                    if recorder is not None:
-                        recorder.push_tick((
-                            k, k * self.dt_s, int(c.phase), c.y_m, 0.0, sample.force_n,
-                            c.l_mtc_frozen_m, 0.0, 0.0, 0.0, 0.0, (wake - t0) * 1e-9, late_us,
-                            tet_us, sample.raw_counts, sample.position_um,
-                            self._hil.zero_m + setpoint * 1e-6, int(pulse),
-                            int(sample.faults) | int(reason)))
-                    summary.ticks = self.tick = k + 1
-                    if reason:
-                        self._enter_fault(reason, k, sample, recorder, summary)
-                        break
-                    if self._stop_requested:
-                        summary.status = "aborted"
-                        break
-                    deadline = self._next_deadline(deadline, k, sample, recorder, summary)
-                    if deadline is None:
-                        break
-        finally:
-            self._make_safe()
-        return self._finish(summary, times, recorder)
+
+        def body() -> None:
+            now_ns = self.waiter
+            t0 = deadline = now_ns() + self.period_ns
+            for k in range(trial.ticks):
+                wake = self.waiter.wait_until(deadline)
+                sample = self.rig.read()
+                reason = FaultReason.ESTOP if self._estop_requested else (
+                    monitor.check_sample(sample.force_n, sample.faults))
+                pulse = not reason and k in pulse_ticks
+                self.rig.write(setpoint, True, pulse)
+                late_us = (wake - deadline) * 1e-3
+                tet_us = (now_ns() - wake) * 1e-3
+                times.lateness_us[k], times.tet_us[k] = late_us, tet_us
+                if recorder is not None:
+                    recorder.push_tick((
+                        k, k * self.dt_s, int(c.phase), c.y_m, 0.0, sample.force_n,
+                        c.l_mtc_frozen_m, 0.0, 0.0, 0.0, 0.0, (wake - t0) * 1e-9, late_us,
+                        tet_us, sample.raw_counts, sample.position_um,
+                        self._hil.zero_m + setpoint * 1e-6, int(pulse),
+                        int(sample.faults) | int(reason)))
+                summary.ticks = self.tick = k + 1
+                if reason:
+                    self._enter_fault(reason, k, sample, recorder, summary)
+                    break
+                if self._stop_requested:
+                    summary.status = "aborted"
+                    break
+                deadline = self._next_deadline(deadline, k, sample, recorder, summary)
+                if deadline is None:
+                    break
+
+        return self._run_active(setpoint, body, summary, times, recorder)
 
     def trial_metadata(self, trial: Trial, rig_config: dict | None, mode: str) -> dict:
         from hilctl.offline import trial_metadata

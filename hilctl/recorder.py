@@ -198,12 +198,15 @@ def recording(out_path: str | Path, metadata: Mapping[str, Mapping[str, Any]],
 
     On exit the recorder is given the time to drain the ring and finish the file (it stops at
     the END record the loop pushes); if END never came it is stopped with SIGTERM, which also
-    finishes the file.
+    finishes the file: at once when the body raised, else after a timeout.
     """
     with TickRing.create() as ring:
         proc = start_recorder_process(ring.name, out_path, metadata, dt_s, time.time_ns())
         try:
             yield ring
+        except BaseException:
+            proc.terminate()  # the trial broke off: no END may come, so finish the file now
+            raise
         finally:
             try:
                 proc.wait(timeout=_FINISH_TIMEOUT_S)

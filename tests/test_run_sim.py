@@ -5,13 +5,15 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 from loop_helpers import stance_alternation_n
 
+from hilctl.api.loop_process import group_members
 from hilctl.control import request
-from hilctl.recovery import recover_trial_log
+from hilctl.recovery import is_complete, recover_trial_log
 from hilctl.replay import replay, replay_log
 from hilctl.trial_log import read_trial_log
 
@@ -149,6 +151,40 @@ def test_sigkill_of_loop_and_recorder_leaves_a_recoverable_file(tmp_path):
     assert ticks.tolist() == list(range(len(ticks)))
     assert len(ticks) >= status["tick"] - 2000, "at most the last second is lost"
     assert replay(out).mismatched_ticks == 0
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_signal_mid_trial_makes_the_rig_safe_and_finishes_the_file(tmp_path, signum):
+    """docker stop / systemd (SIGTERM) and Ctrl-C (SIGINT) end a trial like its last tick does:
+    outputs safe, an ``interrupted`` event, the END record (the recorder did not have to be
+    stopped), a complete file with every tick, rig-sim gone."""
+    out, sock = tmp_path / "stopped.mcap", tmp_path / "loop.sock"
+    proc = subprocess.Popen(_hilctl("run", "--rig", "sim", "--duration-s", "60", "--out", str(out),
+                                    "--overrun-policy", "skip", "--control-socket", str(sock),
+                                    "--sample-timeout-ticks", "4000"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        _wait_for_ticks(sock, proc, 1000)
+        proc.send_signal(signum)
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130 and "hilctl run: interrupted" in stderr, stderr
+    assert is_complete(out)
+    log = read_trial_log(out)
+    ticks = log.columns["tick"].tolist()
+    assert len(ticks) >= 1000 and ticks == list(range(len(ticks)))
+    assert log.events[-1]["kind"] == "interrupted" and log.events[-1]["tick"] == len(ticks)
+    assert all(e["kind"] != "recorder_stopped" for e in log.events)
+    assert replay(out).mismatched_ticks == 0
+    # nothing of the run's session is left (rig-sim, recorder); multiprocessing's resource
+    # tracker ends on its own once its pipe closes, so this waits on the condition, guarded
+    deadline = time.monotonic() + 60.0
+    while group_members(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert group_members(proc.pid) == []
 
 
 @pytest.mark.parametrize(("args", "needle"), [

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import signal
 from pathlib import Path
 
 from hilctl.commands.run import add_rig_arguments, coupling_from_args, limits_from_args
@@ -24,7 +23,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    signal.signal(signal.SIGTERM, signal.default_int_handler)  # finally-blocks make the rig safe
     return run_daemon(Path(args.socket), Path(args.data_dir), args.rig, coupling_from_args(args),
                       limits_from_args(args), args.seed, args.faults, not args.no_realtime,
                       args.sample_timeout_ticks)
