@@ -60,6 +60,10 @@ class StimulatorTimeout(DriverError):
     """A stimulator command was not answered in time."""
 
 
+class LinkDown(DriverError):
+    """A link raised an I/O error: adapter unplugged, port gone, transmit buffer full."""
+
+
 class Fault(IntFlag):
     """Per-sample fault flags raised by the drivers; each maps to one error class."""
 
@@ -72,6 +76,7 @@ class Fault(IntFlag):
     NACK = 32  # StimulatorNack
     STIM_TIMEOUT = 64  # StimulatorTimeout
     DRIVE_FAULT = 128  # the VCM drive reports fault bits
+    LINK_DOWN = 1 << 16  # LinkDown (above the loop's own bits 8–15 of a logged fault_bits)
 
 
 FAULT_ERRORS: dict[Fault, type[DriverError]] = {
@@ -83,6 +88,7 @@ FAULT_ERRORS: dict[Fault, type[DriverError]] = {
     Fault.NACK: StimulatorNack,
     Fault.STIM_TIMEOUT: StimulatorTimeout,
     Fault.DRIVE_FAULT: DriverError,
+    Fault.LINK_DOWN: LinkDown,
 }
 
 

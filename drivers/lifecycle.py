@@ -43,10 +43,12 @@ class Lifecycle:
     def close(self) -> None:
         if self._state is LifecycleState.FINALIZED:
             return
-        if self._state is LifecycleState.ACTIVE:
-            self.deactivate()
-        self._on_close()
-        self._state = LifecycleState.FINALIZED
+        try:
+            if self._state is LifecycleState.ACTIVE:
+                self.deactivate()
+        finally:  # a device that failed to make its outputs safe still lets go of its port
+            self._on_close()
+            self._state = LifecycleState.FINALIZED
 
     def _on_configure(self) -> None: ...
     def _on_activate(self) -> None: ...

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import serial
+from can import CanError
 
 from drivers.can.devices import CanRig
 from drivers.config import RigConfig
@@ -51,6 +52,7 @@ class RigCounters:
     crc_errors: int = 0
     nacks: int = 0
     ack_timeouts: int = 0
+    link_errors: int = 0
 
 
 class RigIO(Lifecycle):
@@ -67,6 +69,9 @@ class RigIO(Lifecycle):
         self._crc = 0
         self._nacks = 0
         self._ack_timeouts = 0
+        #: The I/O error that took a link down; from then on every read flags LINK_DOWN and
+        #: nothing is sent (a port that raised once is gone until the rig is opened again).
+        self.link_error: str | None = None
 
     def _on_configure(self) -> None:
         self.can.configure()
@@ -82,20 +87,39 @@ class RigIO(Lifecycle):
         self._last_fresh_tick = self.tick
 
     def _on_deactivate(self) -> None:
-        self.can.deactivate()
-        self.stimulator.deactivate()
+        self._on_each_link(self.can.deactivate, self.stimulator.deactivate)
 
     def _on_close(self) -> None:
-        self.can.close()
-        self.stimulator.close()
+        self._on_each_link(self.can.close, self.stimulator.close)
+
+    def _on_each_link(self, *steps: Callable[[], None]) -> None:
+        """Every link's step, even after one failed; once a link is down, the I/O errors of
+        stepping it are that known fault, not news."""
+        for step in steps:
+            try:
+                step()
+            except (CanError, OSError) as exc:
+                if self.link_error is None:
+                    self._link_down(exc)
+                    raise
+
+    def _link_down(self, exc: Exception) -> None:
+        self.link_error = f"{type(exc).__name__}: {exc}"
+        self.counters.link_errors += 1
 
     def read(self) -> RigSample:
         """Drain both links; the newest sample, with the faults detected this tick."""
         self.tick = tick = self.tick + 1
         can_rig, stim, c, timing = self.can, self.stimulator, self.counters, self._timing
-        can_rig.poll()
-        stim.poll(tick)
         faults = Fault.NONE
+        if self.link_error is None:
+            try:
+                can_rig.poll()
+                stim.poll(tick)
+            except (CanError, OSError) as exc:
+                self._link_down(exc)
+        if self.link_error is not None:
+            faults |= Fault.LINK_DOWN
         fresh = can_rig.loadcell_frames != self._lc_frames
         self._lc_frames = can_rig.loadcell_frames
         if fresh:
@@ -134,10 +158,16 @@ class RigIO(Lifecycle):
                          can_rig.servo_state, can_rig.fault_bits, lag, fresh, faults)
 
     def write(self, setpoint_um: float, enable: bool, pulse: bool) -> None:
-        """Setpoint out and, if ``pulse``, one stimulator trigger; neither waits for a reply."""
-        self.can.write_setpoint(setpoint_um, enable)
-        if pulse:
-            self.stimulator.trigger()
+        """Setpoint out and, if ``pulse``, one stimulator trigger; neither waits for a reply.
+        An I/O error takes the link down (the next ``read`` flags it) instead of raising."""
+        if self.link_error is not None:
+            return
+        try:
+            self.can.write_setpoint(setpoint_um, enable)
+            if pulse:
+                self.stimulator.trigger()
+        except (CanError, OSError) as exc:
+            self._link_down(exc)
 
 
 def open_rig(config: RigConfig, stimulator_port: Any = None,

@@ -516,6 +516,9 @@ class LoopRuntime:
         names = [r.name.lower() for r in FaultReason if r and r & reason]
         fault = {"tick": tick, "reason": names[0] if names else "unknown",
                  "driver_faults": int(sample.faults)}
+        link_error = getattr(self.rig, "link_error", None)
+        if link_error is not None:
+            fault["detail"] = link_error
         self.faults.append(fault)
         summary.faults.append(fault)
         summary.status = "failed"
@@ -526,9 +529,6 @@ class LoopRuntime:
         """Stimulation off and the VCM held where it is."""
         try:
             self.rig.write(self.setpoint_um, True, False)
-            stop = getattr(self.rig, "stop_stimulation", None)
-            if stop is not None:
-                stop()
         except Exception as exc:  # a dead link must not hide the fault that caused it
             self.faults.append({"tick": self.tick, "reason": "safe_state_write_failed",
                                 "detail": str(exc)})

@@ -8,6 +8,7 @@ shared-memory ring and recorder process, so a crashed trial never corrupts the n
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from pydantic import ValidationError
@@ -34,6 +35,7 @@ class LoopDaemon:
         self.last_trial: dict | None = None
         self.ring_name: str | None = None
         self.stopping = False
+        self.exit_reason: str | None = None
 
     def handle(self, request: dict, answer) -> None:
         op = request.get("op")
@@ -103,6 +105,10 @@ class LoopDaemon:
                 self.ring_name = None
         self.last_trial = {"id": pending["id"], "out": str(out), **summary.as_json(str(out))}
         self.trial = None
+        link_error = getattr(self.runtime.rig, "link_error", None)
+        if link_error is not None:  # that port is gone: a fresh loop opens the rig again
+            self.exit_reason = f"rig link down ({link_error})"
+            self.stopping = True
 
 
 def run_daemon(socket_path: Path, data_dir: Path, rig: str, coupling: CouplingParams,
@@ -121,4 +127,7 @@ def run_daemon(socket_path: Path, data_dir: Path, rig: str, coupling: CouplingPa
         finally:
             server.close()
             runtime.close()
+    if daemon.exit_reason is not None:
+        print(f"hilctl loop: exiting: {daemon.exit_reason}", file=sys.stderr)
+        return 1
     return 0

@@ -31,7 +31,7 @@ class FaultReason(IntFlag):
 #: Driver faults that stop a trial; the others (CRC, nack, sequence gap, late) are counted.
 #: The drivers debounce timeouts and stuck sensors themselves; a drive fault (the drive holding
 #: after missing setpoints) stops the trial once it persists for ``drive_fault_ticks``.
-FATAL_DRIVER_FAULTS = Fault.TIMEOUT | Fault.STALE
+FATAL_DRIVER_FAULTS = Fault.TIMEOUT | Fault.STALE | Fault.LINK_DOWN
 
 
 class OverrunMode(StrEnum):

@@ -8,14 +8,17 @@ times only fail a test that would otherwise hang.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import time
+from pathlib import Path
 
 import pytest
 from api_harness import Server, loop_available
 from pydantic import ValidationError
 
+from drivers.interfaces import Fault
 from hilctl.api.loop_process import RestartPolicy, group_members
 from hilctl.api.settings import Settings
 from hilctl.trial_log import read_trial_log
@@ -148,3 +151,34 @@ def test_restart_settings_are_validated():
         Settings(loop_restart_backoff_s=5.0, loop_restart_backoff_max_s=1.0)
     with pytest.raises(ValidationError, match="loop_restart_max"):
         Settings(loop_restart_max=-1)
+
+
+@needs_loop
+def test_an_unplugged_rig_fails_its_trial_and_a_fresh_loop_reopens_it(tmp_path):
+    """rig-sim SIGKILLed mid-trial (a USB-CAN adapter pulled): the trial fails on a link-down
+    fault with every tick kept, the loop exits, and the service's new loop opens a new rig on
+    which the next trial runs."""
+    with Server(tmp_path, sim=True) as server, \
+            server.client(headers=server.auth, timeout=GUARD_S + 10) as c:
+        trial_id = c.post("/trials", json={"duration_s": 60.0}).json()["id"]
+        _status_until(c, lambda s: (s["loop_trial"] or {}).get("id") == trial_id
+                      and s["tick"] >= IN_FLIGHT_TICKS, "first 0.1 s of the trial recorded")
+        loop_pid = c.get("/status").json()["loop"]["pid"]
+        rig_sim = [p for p in group_members(loop_pid)
+                   if b"rig-sim" in Path(f"/proc/{p}/cmdline").read_bytes()]
+        assert len(rig_sim) == 1
+        os.kill(rig_sim[0], signal.SIGKILL)
+
+        trial = c.get(f"/trials/{trial_id}", params={"wait_s": GUARD_S}).json()
+        assert trial["status"] == "failed", trial
+        fault = json.loads(trial["events"][-1]["detail"])
+        assert trial["events"][-1]["kind"] == "fault" and fault["driver_faults"] & Fault.LINK_DOWN
+        assert "adapter disconnected" in fault["detail"]
+        assert trial["metrics"]["ticks"] == fault["tick"] + 1  # every tick up to the fault
+        status = _status_until(c, lambda s: s["loop"]["state"] == "up"
+                               and s["loop"]["restarts"] == 1, "a fresh loop")
+        assert status["loop"]["last_exit"] == "exit status 1"  # the loop left: its link was down
+        r = c.post("/trials", json={"duration_s": 0.1})
+        assert r.status_code == 201, r.text
+        again = c.get(f"/trials/{r.json()['id']}", params={"wait_s": GUARD_S}).json()
+        assert again["status"] == "done", again

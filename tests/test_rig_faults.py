@@ -10,6 +10,8 @@ import pytest
 
 from drivers.interfaces import (
     Fault,
+    LifecycleState,
+    LinkDown,
     SensorTimeout,
     SequenceGap,
     StaleSample,
@@ -134,3 +136,18 @@ def test_setpoint_timeout_holds_position_and_keeps_streaming(make) -> None:
     assert all(s.fresh for s in quiet)  # still streaming
     resumed = _run(rig, io, 5)
     assert resumed[-1].servo_state == ServoState.TRACKING
+
+
+def test_a_link_that_raises_is_down_from_that_tick_and_closes_cleanly(make) -> None:
+    """The bus going away under the driver (python-can raises on a shut-down bus, as on an
+    unplugged adapter): LINK_DOWN on that read and every one after, nothing more is sent, and
+    deactivate and close still finish instead of raising the known error again."""
+    rig, io = make("")
+    assert not any(s.faults for s in _run(rig, io, 50))
+    io.can.bus.shutdown()
+    samples = _run(rig, io, 5)
+    assert all(s.faults & Fault.LINK_DOWN for s in samples)
+    assert isinstance(error_for(samples[0].faults), LinkDown)
+    assert io.counters.link_errors == 1 and "CanOperationError" in io.link_error
+    io.close()
+    assert io.state is LifecycleState.FINALIZED

@@ -6,11 +6,13 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 from loop_helpers import stance_alternation_n
 
+from drivers.interfaces import Fault
 from hilctl.api.loop_process import group_members
 from hilctl.control import request
 from hilctl.recovery import is_complete, recover_trial_log
@@ -185,6 +187,38 @@ def test_a_signal_mid_trial_makes_the_rig_safe_and_finishes_the_file(tmp_path, s
     while group_members(proc.pid) and time.monotonic() < deadline:
         time.sleep(0.01)
     assert group_members(proc.pid) == []
+
+
+def test_an_adapter_that_vanishes_mid_trial_is_a_fault_and_loses_no_tick(tmp_path):
+    """rig-sim SIGKILLed (a USB-CAN adapter unplugged): the pty reads fail with EIO, and the
+    loop faults on that tick with the link named, instead of a traceback; every tick up to the
+    fault is in a complete file."""
+    out, sock = tmp_path / "unplugged.mcap", tmp_path / "loop.sock"
+    proc = subprocess.Popen(_hilctl("run", "--rig", "sim", "--duration-s", "60", "--out", str(out),
+                                    "--overrun-policy", "skip", "--control-socket", str(sock),
+                                    "--sample-timeout-ticks", "4000", "--json"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        _wait_for_ticks(sock, proc, 1000)
+        rig_sim = [p for p in group_members(proc.pid)
+                   if b"rig-sim" in Path(f"/proc/{p}/cmdline").read_bytes()]
+        assert len(rig_sim) == 1
+        os.kill(rig_sim[0], signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert "Traceback" not in stderr, stderr
+    result = json.loads(stdout)
+    assert result["status"] == "failed" and len(result["faults"]) == 1, result
+    fault = result["faults"][0]
+    assert fault["reason"] == "sensor" and fault["driver_faults"] & Fault.LINK_DOWN
+    assert "adapter disconnected" in fault["detail"]
+    assert is_complete(out)
+    log = read_trial_log(out)
+    assert log.columns["tick"].tolist() == list(range(fault["tick"] + 1))
+    assert log.events[-1]["kind"] == "fault"
 
 
 @pytest.mark.parametrize(("args", "needle"), [
