@@ -21,6 +21,8 @@ from pydantic import ValidationError
 from drivers.interfaces import Fault
 from hilctl.api.loop_process import RestartPolicy, group_members
 from hilctl.api.settings import Settings
+from hilctl.api.supervisor import SHUTDOWN_ERROR
+from hilctl.registry import Registry
 from hilctl.trial_log import read_trial_log
 
 GUARD_S = 120.0
@@ -182,3 +184,24 @@ def test_an_unplugged_rig_fails_its_trial_and_a_fresh_loop_reopens_it(tmp_path):
         assert r.status_code == 201, r.text
         again = c.get(f"/trials/{r.json()['id']}", params={"wait_s": GUARD_S}).json()
         assert again["status"] == "done", again
+
+
+@needs_loop
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_stopping_the_service_mid_trial_ends_that_trial_aborted_with_its_file(tmp_path, signum):
+    """docker stop or Ctrl-C on the service: the loop stops the trial and finishes its file,
+    and the registry says so at once (not ``running`` until the next start calls it a crash)."""
+    with Server(tmp_path, sim=True) as server, \
+            server.client(headers=server.auth, timeout=GUARD_S + 10) as c:
+        trial_id = c.post("/trials", json={"duration_s": 60.0}).json()["id"]
+        _status_until(c, lambda s: (s["loop_trial"] or {}).get("id") == trial_id
+                      and s["tick"] >= IN_FLIGHT_TICKS, "first 0.1 s of the trial recorded")
+        server.process.send_signal(signum)
+        assert server.process.wait(GUARD_S) == 0
+    registry = Registry(tmp_path / "registry.sqlite")
+    row = registry.get(trial_id)
+    registry.close()
+    assert (row["status"], row["error"]) == ("aborted", SHUTDOWN_ERROR)
+    log = read_trial_log(row["mcap_path"])
+    assert row["metrics"]["ticks"] == len(log.columns["tick"]) >= IN_FLIGHT_TICKS
+    assert log.events[-1]["kind"] == "stop"

@@ -77,6 +77,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             await supervisor.close()
             if child is not None:
                 await child.stop(client)
+                supervisor.end_trial_at_shutdown()
             await client.close()
             registry.close()
 

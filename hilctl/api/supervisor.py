@@ -41,6 +41,7 @@ from virtual_env.metrics import trial_metrics
 from virtual_env.params import Trial
 
 #: How long the recorder may take to finish a trial's file after the loop reports its end.
+SHUTDOWN_ERROR = "the service stopped during the trial"
 _RESULTS_WAIT_S = 30.0
 _MAX_EVENTS = 2000
 #: The loop's trial outcomes; a collapse ends a valid trial (its metrics say ``collapsed``).
@@ -122,6 +123,17 @@ class Supervisor:
         for task in tasks:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await task
+
+    def end_trial_at_shutdown(self) -> None:
+        """Once the loop the service owns has stopped (and finished the trial's file): the
+        trial it ran ends ``aborted`` with its results, instead of staying ``running`` until
+        the next start calls it a crash."""
+        trial_id = self._active
+        if trial_id is None:
+            return
+        self._activate(None)
+        self.registry.finish(trial_id, "aborted", error=SHUTDOWN_ERROR)
+        self._results(trial_id)
 
     def _spawn(self, coro: Any) -> None:
         task = asyncio.create_task(coro)
