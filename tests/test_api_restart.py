@@ -4,6 +4,9 @@ recovered; only files inside the data directory are ever served."""
 from __future__ import annotations
 
 import shutil
+import socket
+import subprocess
+import sys
 
 from api_harness import Server
 
@@ -65,3 +68,15 @@ def test_restart_keeps_registry_and_recovers_crashed_trial(tmp_path):
     assert len(read_trial_log(tmp_path / "downloaded.mcap").columns["tick"]) > 0
     assert outside.status_code == 404  # registered, but outside the data directory
     assert kept.status_code == 200
+
+
+def test_a_port_in_use_is_one_clear_error_before_any_loop_starts(tmp_path):
+    with socket.create_server(("127.0.0.1", 0)) as taken:
+        port = taken.getsockname()[1]
+        result = subprocess.run(
+            [sys.executable, "-m", "hilctl.cli", "serve", "--sim", "--port", str(port),
+             "--data-dir", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2, result
+    assert (f"hilctl serve: --host 127.0.0.1 --port {port}: cannot listen there "
+            "(Address already in use)") in result.stderr
+    assert not (tmp_path / "loop.sock").exists()  # no loop, no rig-sim was started

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import os
+import socket
 import sys
 from pathlib import Path
 
@@ -74,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
             "loop_command": loop_command(rig, settings.data_dir, settings.socket_path,
                                          coupling_from_args(args), args.overrun_policy,
                                          args.sample_timeout_ticks)})
+    _check_can_listen(settings.host, settings.port)  # before the loop and the rig are started
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     token, generated = ensure_token(settings)
     if generated:
@@ -85,3 +88,13 @@ def run(args: argparse.Namespace) -> int:
                 log_level="info", access_log=args.access_log, ws="websockets-sansio",
                 timeout_graceful_shutdown=5)
     return 0
+
+
+def _check_can_listen(host: str, port: int) -> None:
+    """A port in use is one clear error, not a loop and a rig started and stopped again."""
+    try:
+        family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
+        socket.create_server((host, port), family=family).close()
+    except OSError as exc:
+        reason = os.strerror(exc.errno) if exc.errno else str(exc)
+        raise UserError(f"--host {host} --port {port}: cannot listen there ({reason})") from None
