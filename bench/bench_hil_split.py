@@ -8,21 +8,32 @@ physical-tendon rig's (the same rig, pulses and servo: what the coupling alone c
 alternating force in stance (the Nyquist chatter: the RMS of the period-2 amplitude
 (F_k − 2F_k−1 + F_k−2)/4 over stance ticks, ``loop_helpers.stance_alternation_n``). Figures only.
 
+With ``--realtime`` each cell is one real ``hilctl run --rig sim`` instead: rig-sim in its own
+process over pseudo-terminals, the loop at 2 kHz on the machine's clock (``--overrun-policy
+skip``), so its figures move from run to run with the machine's load.
+
     python bench/bench_hil_split.py [--duration-s 15] [--f-max-pps 120] [--train-start-phase 1]
+                                    [--realtime]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from loop_helpers import run_split_trial
+from loop_helpers import run_split_trial, stance_alternation_n
 
+from hilctl.commands.run import coupling_argv
 from hilctl.offline import run_offline
+from hilctl.trial_log import read_trial_log
 from virtual_env.hil import CouplingParams
+from virtual_env.metrics import trial_metrics
 from virtual_env.params import ModelParams, Trial
 
 COUPLINGS = {
@@ -34,6 +45,25 @@ COUPLINGS = {
 }
 
 
+def run_realtime_split_trial(trial: Trial, coupling: CouplingParams) -> tuple[str, float, dict]:
+    """``run_split_trial``'s figures from a real-time ``hilctl run --rig sim``."""
+    p = trial.params
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "split.mcap"
+        result = subprocess.run(
+            [sys.executable, "-m", "hilctl.cli", "run", "--rig", "sim", "--gain", repr(p.gain),
+             "--offset", repr(p.offset), "--duration-s", repr(trial.duration_s), "--out",
+             str(out), "--overrun-policy", "skip", "--sample-timeout-ticks", "4000", "--json",
+             *coupling_argv(coupling)], capture_output=True, text=True, check=False)
+        if not out.exists():
+            sys.exit(f"hilctl run failed:\n{result.stderr}")
+        log = read_trial_log(out)
+    status = json.loads(result.stdout)["status"]
+    alternation = stance_alternation_n(log.columns["phase"], log.columns["force_n"])
+    chatter_n = float((alternation ** 2).mean() ** 0.5) if alternation.size else 0.0
+    return status, chatter_n, trial_metrics(log.columns, p, status == "collapsed")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration-s", type=float, default=15.0)
@@ -42,7 +72,10 @@ def main() -> None:
     parser.add_argument("--train-start-phase", type=float, default=1.0,
                         help="rate code's phase at a train's first tick (1: first pulse at "
                              "once; 0.5: count rounded)")
+    parser.add_argument("--realtime", action="store_true",
+                        help="each cell one real-time hilctl run --rig sim over ptys")
     args = parser.parse_args()
+    run_cell = run_realtime_split_trial if args.realtime else run_split_trial
     print(f"{'coupling':<16} {'G_n':>4} {'offset':>6} {'simulate mm':>11} {'HIL mm':>8} "
           f"{'/simulate':>9} {'/physical':>9} {'chatter N':>9}  status")
     cells = [(gain, offset) for gain in (1.0, 2.0, 4.0) for offset in (0.05, 0.1)]
@@ -54,7 +87,7 @@ def main() -> None:
             trial = Trial(params=ModelParams(gain=gain, offset=offset),
                           duration_s=args.duration_s)
             ref = run_offline(trial).metrics["steady_apex_m"]
-            status, chatter, metrics = run_split_trial(trial, coupling)
+            status, chatter, metrics = run_cell(trial, coupling)
             apex = metrics["steady_apex_m"]
             physical.setdefault((gain, offset), apex)
             print(f"{name:<16} {gain:>4g} {offset:>6g} {ref * 1e3:>11.1f} {apex * 1e3:>8.1f} "
