@@ -93,15 +93,18 @@ class RigIO(Lifecycle):
         self._on_each_link(self.can.close, self.stimulator.close)
 
     def _on_each_link(self, *steps: Callable[[], None]) -> None:
-        """Every link's step, even after one failed; once a link is down, the I/O errors of
-        stepping it are that known fault, not news."""
+        """Every link's step, even after one failed. An I/O error raises (after the others
+        ran) only if it is news: once a link is down, stepping it fails as already reported."""
+        news: Exception | None = None
         for step in steps:
             try:
                 step()
             except (CanError, OSError) as exc:
                 if self.link_error is None:
                     self._link_down(exc)
-                    raise
+                    news = exc
+        if news is not None:
+            raise news
 
     def _link_down(self, exc: Exception) -> None:
         self.link_error = f"{type(exc).__name__}: {exc}"

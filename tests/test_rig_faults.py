@@ -7,6 +7,7 @@ bound is a number of ticks, not a time.
 from __future__ import annotations
 
 import pytest
+from can import CanOperationError
 
 from drivers.interfaces import (
     Fault,
@@ -151,3 +152,13 @@ def test_a_link_that_raises_is_down_from_that_tick_and_closes_cleanly(make) -> N
     assert io.counters.link_errors == 1 and "CanOperationError" in io.link_error
     io.close()
     assert io.state is LifecycleState.FINALIZED
+
+
+def test_a_link_that_fails_while_closing_raises_but_both_links_are_released(make) -> None:
+    rig, io = make("")
+    _run(rig, io, 10)
+    io.can.bus.shutdown()  # found out only by close(): deactivating sends the disable setpoint
+    with pytest.raises(CanOperationError):
+        io.close()
+    assert (io.state, io.can.state, io.stimulator.state) == (LifecycleState.FINALIZED,) * 3
+    assert io.counters.link_errors == 1
