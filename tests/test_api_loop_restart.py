@@ -176,6 +176,8 @@ def test_an_unplugged_rig_fails_its_trial_and_a_fresh_loop_reopens_it(tmp_path):
         fault = json.loads(trial["events"][-1]["detail"])
         assert trial["events"][-1]["kind"] == "fault" and fault["driver_faults"] & Fault.LINK_DOWN
         assert "adapter disconnected" in fault["detail"]
+        # the same words whether the service saw the trial end or the loop exit first
+        assert trial["error"].startswith(f"sensor at tick {fault['tick']} ({fault['detail']})")
         assert trial["metrics"]["ticks"] == fault["tick"] + 1  # every tick up to the fault
         status = _status_until(c, lambda s: s["loop"]["state"] == "up"
                                and s["loop"]["restarts"] == 1, "a fresh loop")

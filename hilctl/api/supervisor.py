@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import threading
 import time
@@ -286,7 +287,7 @@ class Supervisor:
         await process.reap()  # before its trial's file is touched: the recorder finishes it
         if self._active is not None:
             self._end(self._active, "failed",
-                      f"the loop process exited during the trial ({self.last_exit})")
+                      await asyncio.to_thread(self._exit_error, self._active))
         while not self._closing:
             delay_s = self._restart_policy.next_delay()
             if delay_s is None:
@@ -307,6 +308,18 @@ class Supervisor:
             self._event("loop_restarted", f"pid {process.pid} (restart {self.restarts})")
             await self.refresh()
             return
+
+    def _exit_error(self, trial_id: str) -> str:
+        """Why a trial ended with its loop: the trial's own fault when its file has one (a loop
+        leaves on purpose once its rig link is down), else the exit alone."""
+        exited = f"the loop process exited during the trial ({self.last_exit})"
+        row = self.registry.get(trial_id)
+        with contextlib.suppress(Exception):  # no file yet, or one that recovery must mend
+            faults = [json.loads(e["detail"]) for e in read_trial_log(row["mcap_path"]).events
+                      if e["kind"] == "fault"]
+            if faults:
+                return f"{_fault_text(faults[-1])}; then {exited}"
+        return exited
 
     def _require_loop_up(self, what: str) -> None:
         """Refuse (503) to begin anything on a loop that is being restarted or stays down."""
@@ -511,8 +524,10 @@ class LoopExecutor:
 
 def _fault_text(fault: Any) -> str:
     if isinstance(fault, dict):
-        reason = fault.get("reason", "fault")
-        return f"{reason} at tick {fault['tick']}" if "tick" in fault else str(reason)
+        text = str(fault.get("reason", "fault"))
+        if "tick" in fault:
+            text += f" at tick {fault['tick']}"
+        return text + (f" ({fault['detail']})" if "detail" in fault else "")
     return str(fault)
 
 
