@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import TYPE_CHECKING, Any, Protocol
@@ -66,6 +67,10 @@ class Rig(Protocol):
     def close(self) -> None: ...
     def read(self) -> RigSample: ...
     def write(self, setpoint_um: float, enable: bool, pulse: bool) -> None: ...
+
+    @property
+    def link_error(self) -> str | None:
+        """The I/O error that took a link down (reads then flag ``LINK_DOWN``), or None."""
 
 
 class Recorder(Protocol):
@@ -252,8 +257,8 @@ class LoopRuntime:
 
         return self._run_active(first_cmd_um, body, summary, times, recorder)
 
-    def _run_active(self, setpoint_um: float, body, summary: TrialSummary, times: TickTimes,
-                    recorder: Recorder | None) -> TrialSummary:
+    def _run_active(self, setpoint_um: float, body: Callable[[], None], summary: TrialSummary,
+                    times: TickTimes, recorder: Recorder | None) -> TrialSummary:
         """Activate the rig, approach ``setpoint_um``, run ``body``; however it ends, make the
         rig safe and finish the trial (its END goes to the recorder).
 
@@ -516,9 +521,8 @@ class LoopRuntime:
         names = [r.name.lower() for r in FaultReason if r and r & reason]
         fault = {"tick": tick, "reason": names[0] if names else "unknown",
                  "driver_faults": int(sample.faults)}
-        link_error = getattr(self.rig, "link_error", None)
-        if link_error is not None:
-            fault["detail"] = link_error
+        if self.rig.link_error is not None:
+            fault["detail"] = self.rig.link_error
         self.faults.append(fault)
         summary.faults.append(fault)
         summary.status = "failed"

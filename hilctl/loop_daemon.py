@@ -105,9 +105,8 @@ class LoopDaemon:
                 self.ring_name = None
         self.last_trial = {"id": pending["id"], "out": str(out), **summary.as_json(str(out))}
         self.trial = None
-        link_error = getattr(self.runtime.rig, "link_error", None)
-        if link_error is not None:  # that port is gone: a fresh loop opens the rig again
-            self.exit_reason = f"rig link down ({link_error})"
+        if self.runtime.rig.link_error is not None:  # that port is gone: a fresh loop opens it
+            self.exit_reason = f"rig link down ({self.runtime.rig.link_error})"
             self.stopping = True
 
 

@@ -68,5 +68,9 @@ class LockstepRig:
         self.sim.tick()
         return self.io.read()
 
+    @property
+    def link_error(self) -> str | None:
+        return self.io.link_error
+
     def write(self, setpoint_um: float, enable: bool, pulse: bool) -> None:
         self.io.write(setpoint_um, enable, pulse)

@@ -41,8 +41,8 @@ from virtual_env.controller import Phase
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import Trial
 
-#: How long the recorder may take to finish a trial's file after the loop reports its end.
 SHUTDOWN_ERROR = "the service stopped during the trial"
+#: How long the recorder may take to finish a trial's file after the loop reports its end.
 _RESULTS_WAIT_S = 30.0
 _MAX_EVENTS = 2000
 #: The loop's trial outcomes; a collapse ends a valid trial (its metrics say ``collapsed``).
