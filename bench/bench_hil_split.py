@@ -27,7 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from loop_helpers import run_split_trial, stance_alternation_n
+from loop_helpers import run_split_trial, stance_chatter_n
 
 from hilctl.commands.run import coupling_argv
 from hilctl.offline import run_offline
@@ -59,9 +59,8 @@ def run_realtime_split_trial(trial: Trial, coupling: CouplingParams) -> tuple[st
             sys.exit(f"hilctl run failed:\n{result.stderr}")
         log = read_trial_log(out)
     status = json.loads(result.stdout)["status"]
-    alternation = stance_alternation_n(log.columns["phase"], log.columns["force_n"])
-    chatter_n = float((alternation ** 2).mean() ** 0.5) if alternation.size else 0.0
-    return status, chatter_n, trial_metrics(log.columns, p, status == "collapsed")
+    return (status, stance_chatter_n(log.columns["phase"], log.columns["force_n"]),
+            trial_metrics(log.columns, p, status == "collapsed"))
 
 
 def main() -> None:

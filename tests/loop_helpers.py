@@ -53,9 +53,9 @@ class ListRecorder:
         return True
 
 
-def make_runtime(limits: SafetyLimits | None = None, faults: str = "", seed: int = 0
-                 ) -> tuple[LoopRuntime, SteppedRig]:
-    coupling = CouplingParams()
+def make_runtime(limits: SafetyLimits | None = None, faults: str = "", seed: int = 0,
+                 coupling: CouplingParams | None = None) -> tuple[LoopRuntime, SteppedRig]:
+    coupling = coupling or CouplingParams()
     rig, _ = lockstep_rig(coupling, seed, FaultSpec.parse(faults), SteppedRig)
     runtime = LoopRuntime(rig, coupling, limits or SafetyLimits(overrun_mode="skip"),
                           realtime=False, clock=VirtualClock())
@@ -71,13 +71,16 @@ def stance_alternation_n(phase: np.ndarray, force_n: np.ndarray) -> np.ndarray:
     return alternating[stance]
 
 
+def stance_chatter_n(phase: np.ndarray, force_n: np.ndarray) -> float:
+    """The RMS of :func:`stance_alternation_n` (0 without stance)."""
+    alternation = stance_alternation_n(phase, force_n)
+    return float(np.sqrt(np.mean(alternation ** 2))) if alternation.size else 0.0
+
+
 def run_split_trial(trial: Trial, coupling: CouplingParams) -> tuple[str, float, dict]:
     """One trial on the lock-step rig with ``coupling``: (status, RMS of the stance Nyquist
     force in N, MODEL.md §9 metrics)."""
-    rig, _ = lockstep_rig(coupling)
-    runtime = LoopRuntime(rig, coupling, SafetyLimits(overrun_mode="skip"), realtime=False,
-                          clock=VirtualClock())
-    runtime.configure()
+    runtime, _ = make_runtime(coupling=coupling)
     rec = ListRecorder()
     try:
         summary = runtime.run_trial(trial, rec)
@@ -86,7 +89,6 @@ def run_split_trial(trial: Trial, coupling: CouplingParams) -> tuple[str, float,
     ticks = np.array(rec.ticks)
     columns = {"phase": ticks[:, 2].astype(np.int8), "y_m": ticks[:, 3],
                "ydot_m_per_s": ticks[:, 4], "force_n": ticks[:, 5], "model_time_s": ticks[:, 10]}
-    alternation = stance_alternation_n(columns["phase"], columns["force_n"])
-    chatter_n = float(np.sqrt(np.mean(alternation ** 2))) if alternation.size else 0.0
+    chatter_n = stance_chatter_n(columns["phase"], columns["force_n"])
     return (summary.status, chatter_n,
             trial_metrics(columns, trial.params, summary.status == "collapsed"))

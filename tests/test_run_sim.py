@@ -26,6 +26,17 @@ def _hilctl(*args: str) -> list[str]:
     return [sys.executable, "-m", "hilctl.cli", *args]
 
 
+def _start_live_run(out, sock, duration_s: int, *extra: str) -> subprocess.Popen:
+    """``hilctl run --rig sim`` with its control socket, in a session of its own (so that a test
+    can signal, or clean up, the loop and the rig-sim it starts)."""
+    return subprocess.Popen(_hilctl("run", "--rig", "sim", "--duration-s", str(duration_s),
+                                    "--out", str(out), "--overrun-policy", "skip",
+                                    "--control-socket", str(sock), "--sample-timeout-ticks",
+                                    "4000", *extra),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+
+
 def _wait_for_ticks(sock, proc, ticks: int) -> dict:
     """Ask the loop for its status until it has run ``ticks`` ticks (each answer takes a tick)."""
     while True:
@@ -93,10 +104,7 @@ def test_the_thesis_split_with_the_implicit_coupling_over_ptys(tmp_path):
 
 def test_live_commands_over_the_socket_and_estop(tmp_path):
     out, sock = tmp_path / "live.mcap", tmp_path / "loop.sock"
-    proc = subprocess.Popen(_hilctl("run", "--rig", "sim", "--duration-s", "20", "--out", str(out),
-                                    "--overrun-policy", "skip", "--control-socket", str(sock),
-                                    "--sample-timeout-ticks", "4000", "--json"),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = _start_live_run(out, sock, 20, "--json")
     try:
         _wait_for_ticks(sock, proc, 1000)
         bad = request(sock, {"id": 1, "op": "set_params", "changes": {"gain": -1}})
@@ -136,11 +144,7 @@ def test_live_commands_over_the_socket_and_estop(tmp_path):
 
 def test_sigkill_of_loop_and_recorder_leaves_a_recoverable_file(tmp_path):
     out, sock = tmp_path / "killed.mcap", tmp_path / "loop.sock"
-    proc = subprocess.Popen(_hilctl("run", "--rig", "sim", "--duration-s", "30", "--out", str(out),
-                                    "--overrun-policy", "skip", "--control-socket", str(sock),
-                                    "--sample-timeout-ticks", "4000"),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    proc = _start_live_run(out, sock, 30)
     try:
         status = _wait_for_ticks(sock, proc, 6000)
     finally:
@@ -161,11 +165,7 @@ def test_a_signal_mid_trial_makes_the_rig_safe_and_finishes_the_file(tmp_path, s
     outputs safe, an ``interrupted`` event, the END record (the recorder did not have to be
     stopped), a complete file with every tick, rig-sim gone."""
     out, sock = tmp_path / "stopped.mcap", tmp_path / "loop.sock"
-    proc = subprocess.Popen(_hilctl("run", "--rig", "sim", "--duration-s", "60", "--out", str(out),
-                                    "--overrun-policy", "skip", "--control-socket", str(sock),
-                                    "--sample-timeout-ticks", "4000"),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    proc = _start_live_run(out, sock, 60)
     try:
         _wait_for_ticks(sock, proc, 1000)
         proc.send_signal(signum)
@@ -194,11 +194,7 @@ def test_an_adapter_that_vanishes_mid_trial_is_a_fault_and_loses_no_tick(tmp_pat
     loop faults on that tick with the link named, instead of a traceback; every tick up to the
     fault is in a complete file."""
     out, sock = tmp_path / "unplugged.mcap", tmp_path / "loop.sock"
-    proc = subprocess.Popen(_hilctl("run", "--rig", "sim", "--duration-s", "60", "--out", str(out),
-                                    "--overrun-policy", "skip", "--control-socket", str(sock),
-                                    "--sample-timeout-ticks", "4000", "--json"),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    proc = _start_live_run(out, sock, 60, "--json")
     try:
         _wait_for_ticks(sock, proc, 1000)
         rig_sim = [p for p in group_members(proc.pid)
