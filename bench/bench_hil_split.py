@@ -13,7 +13,7 @@ process over pseudo-terminals, the loop at 2 kHz on the machine's clock (``--ove
 skip``), so its figures move from run to run with the machine's load.
 
     python bench/bench_hil_split.py [--duration-s 15] [--f-max-pps 120] [--train-start-phase 1]
-                                    [--realtime]
+                                    [--realtime [--no-phase-lock]] [--couplings NAME ...]
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from loop_helpers import run_split_trial, stance_chatter_n
+from loop_helpers import outcome, run_split_trial, stance_chatter_n
 
 from hilctl.commands.run import coupling_argv
 from hilctl.offline import run_offline
@@ -45,8 +45,10 @@ COUPLINGS = {
 }
 
 
-def run_realtime_split_trial(trial: Trial, coupling: CouplingParams) -> tuple[str, float, dict]:
-    """``run_split_trial``'s figures from a real-time ``hilctl run --rig sim``."""
+def run_realtime_split_trial(trial: Trial, coupling: CouplingParams, *run_flags: str
+                             ) -> tuple[str, float, dict]:
+    """``run_split_trial``'s figures from a real-time ``hilctl run --rig sim``; the status also
+    gives the share of samples that went round the loop in one period."""
     p = trial.params
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "split.mcap"
@@ -54,13 +56,15 @@ def run_realtime_split_trial(trial: Trial, coupling: CouplingParams) -> tuple[st
             [sys.executable, "-m", "hilctl.cli", "run", "--rig", "sim", "--gain", repr(p.gain),
              "--offset", repr(p.offset), "--duration-s", repr(trial.duration_s), "--out",
              str(out), "--overrun-policy", "skip", "--sample-timeout-ticks", "4000", "--json",
-             *coupling_argv(coupling)], capture_output=True, text=True, check=False)
+             *coupling_argv(coupling), *run_flags], capture_output=True, text=True, check=False)
         if not out.exists():
             sys.exit(f"hilctl run failed:\n{result.stderr}")
         log = read_trial_log(out)
-    status = json.loads(result.stdout)["status"]
+    summary = json.loads(result.stdout)
+    one_period = float((log.columns["lag_ticks"] == 0).mean())
+    status = f"{outcome(summary['status'], summary['faults'], p.dt_s)}, {one_period:.0%} one-period"
     return (status, stance_chatter_n(log.columns["phase"], log.columns["force_n"]),
-            trial_metrics(log.columns, p, status == "collapsed"))
+            trial_metrics(log.columns, p, summary["status"] == "collapsed"))
 
 
 def main() -> None:
@@ -73,13 +77,25 @@ def main() -> None:
                              "once; 0.5: count rounded)")
     parser.add_argument("--realtime", action="store_true",
                         help="each cell one real-time hilctl run --rig sim over ptys")
+    parser.add_argument("--couplings", nargs="+", choices=list(COUPLINGS), default=list(COUPLINGS),
+                        help="the couplings to run (default all; the physical tendon first "
+                             "gives the /physical column)")
+    parser.add_argument("--no-phase-lock", action="store_true",
+                        help="with --realtime: run without locking the tick's phase to rig-sim's")
     args = parser.parse_args()
-    run_cell = run_realtime_split_trial if args.realtime else run_split_trial
+    flags = ("--no-phase-lock",) if args.no_phase_lock else ()
+
+    def run_cell(trial: Trial, coupling: CouplingParams) -> tuple[str, float, dict]:
+        if args.realtime:
+            return run_realtime_split_trial(trial, coupling, *flags)
+        return run_split_trial(trial, coupling)
+
     print(f"{'coupling':<16} {'G_n':>4} {'offset':>6} {'simulate mm':>11} {'HIL mm':>8} "
           f"{'/simulate':>9} {'/physical':>9} {'chatter N':>9}  status")
     cells = [(gain, offset) for gain in (1.0, 2.0, 4.0) for offset in (0.05, 0.1)]
     physical: dict[tuple[float, float], float] = {}
-    for name, fields in COUPLINGS.items():
+    for name in args.couplings:
+        fields = COUPLINGS[name]
         coupling = CouplingParams(**fields, f_max_pps=args.f_max_pps,
                                   train_start_phase=args.train_start_phase)
         for gain, offset in cells:

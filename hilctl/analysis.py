@@ -154,4 +154,7 @@ def timing_summary(log: TrialLog, dt_s: float) -> dict | None:
     summary["ticks_over_budget"] = (int(np.count_nonzero(cols["tet_us"] > budget_us))
                                     if "tet_us" in cols else None)
     summary["overrun_events"] = sum(1 for e in log.events if e.get("kind") == "overrun")
+    # the share of samples that already reflected the previous tick's setpoint (phase_lock.py)
+    summary["one_period_share"] = (float(np.mean(cols["lag_ticks"] == 0))
+                                   if "lag_ticks" in cols and cols["lag_ticks"].size else None)
     return summary

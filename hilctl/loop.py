@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 from pydantic import ValidationError
 
-from hilctl import __version__
+from hilctl import __version__, phase_lock
 from hilctl.rt import (
     DeadlineWaiter,
     Guarantees,
@@ -106,7 +106,8 @@ class LoopRuntime:
 
     def __init__(self, rig: Rig, coupling: CouplingParams, limits: SafetyLimits,
                  dt_s: float = ModelParams().dt_s, realtime: bool = True,
-                 clock: DeadlineWaiter | VirtualClock | None = None) -> None:
+                 clock: DeadlineWaiter | VirtualClock | None = None,
+                 lock_phase: bool | None = None) -> None:
         self.rig = rig
         self.coupling = coupling
         self.limits = limits
@@ -116,6 +117,13 @@ class LoopRuntime:
         self.state = LoopState.UNCONFIGURED
         self.guarantees = Guarantees()
         self.waiter = clock or DeadlineWaiter()  # now() and wait_until(deadline)
+        #: Lock the tick's phase onto the rig's before each trial (phase_lock.py): by default
+        #: on a real clock; a virtual clock has no phase to lock.
+        self.lock_phase = not isinstance(self.waiter, VirtualClock) if lock_phase is None \
+            else lock_phase
+        self.locked_phase: phase_lock.PhaseLock | None = None  # the last search's outcome
+        self._grid_ns = 0
+        self._last_sample: RigSample | None = None
         self.lateness = LiveHistogram()
         self.tet = LiveHistogram()
         self.faults: list[dict] = []
@@ -253,6 +261,8 @@ class LoopRuntime:
 
         def body() -> None:
             self._event(recorder, 0, "start", json.dumps({"guarantees": self.guarantees.as_dict()}))
+            if self.locked_phase is not None:
+                self._event(recorder, 0, "phase_lock", json.dumps(self.locked_phase.as_dict()))
             self._ticks(hs, trial.ticks, recorder, summary, times, on_tick_boundary)
 
         return self._run_active(first_cmd_um, body, summary, times, recorder)
@@ -319,7 +329,7 @@ class LoopRuntime:
 
         def body() -> None:
             now_ns = self.waiter
-            t0 = deadline = now_ns() + self.period_ns
+            t0 = deadline = self._first_deadline()
             for k in range(trial.ticks):
                 wake = self.waiter.wait_until(deadline)
                 sample = self.rig.read()
@@ -336,7 +346,7 @@ class LoopRuntime:
                         c.l_mtc_frozen_m, 0.0, 0.0, 0.0, 0.0, (wake - t0) * 1e-9, late_us,
                         tet_us, sample.raw_counts, sample.position_um,
                         self._hil.zero_m + setpoint * 1e-6, int(pulse),
-                        int(sample.faults) | int(reason)))
+                        int(sample.faults) | int(reason), sample.lag_ticks))
                 summary.ticks = self.tick = k + 1
                 if reason:
                     self._enter_fault(reason, k, sample, recorder, summary)
@@ -373,28 +383,56 @@ class LoopRuntime:
         return l_mtc
 
     def _approach(self, target_um: float) -> None:
-        """Bring the VCM to the first command at a gentle rate, then let the muscle settle."""
+        """Bring the VCM to the first command at a gentle rate, lock the tick's phase onto the
+        rig's (real clock only), then let the muscle settle. The trial continues on the grid."""
         step = _APPROACH_M_PER_S * self.dt_s * 1e6
         deadline = self.waiter() + self.period_ns
-        settle = round(_SETTLE_S / self.dt_s)
-        while True:
-            delta = target_um - self.setpoint_um
-            if abs(delta) <= step:
-                self.setpoint_um = target_um
-                settle -= 1
-                if settle <= 0:
-                    break
-            else:
-                self.setpoint_um += math.copysign(step, delta)
-            self.waiter.wait_until(deadline)
-            self.rig.read()
-            self.rig.write(self.setpoint_um, True, False)
-            deadline += self.period_ns
+        while abs(delta := target_um - self.setpoint_um) > step:
+            self.setpoint_um += math.copysign(step, delta)
+            deadline = self._hold_tick(deadline)
+        self.setpoint_um = target_um
+        self.locked_phase = None
+        if self.lock_phase:
+            deadline = self._lock_phase(deadline)
+        for _ in range(round(_SETTLE_S / self.dt_s) - 1):
+            deadline = self._hold_tick(deadline)
+        self._grid_ns = deadline - self.period_ns
+
+    def _hold_tick(self, deadline: int) -> int:
+        """One tick that reads and sends the current setpoint, no pulse; the next deadline."""
+        self.waiter.wait_until(deadline)
+        self._last_sample = self.rig.read()
+        self.rig.write(self.setpoint_um, True, False)
+        return deadline + self.period_ns
+
+    def _lock_phase(self, deadline: int) -> int:
+        """Try each candidate phase for a few held ticks; shift the grid to the best one."""
+        shift_ns = self.period_ns // phase_lock.CANDIDATES
+        counts = []
+        for _ in range(phase_lock.CANDIDATES):
+            prompt = 0
+            for i in range(phase_lock.TICKS_PER_CANDIDATE):
+                deadline = self._hold_tick(deadline)
+                prompt += i >= phase_lock.SETTLE_TICKS and phase_lock.is_prompt(self._last_sample)
+            counts.append(prompt)
+            deadline += shift_ns
+        # CANDIDATES shifts make one period: the grid is back where the search started
+        shift = round(phase_lock.best_position(counts) * shift_ns)
+        counted = phase_lock.TICKS_PER_CANDIDATE - phase_lock.SETTLE_TICKS
+        self.locked_phase = phase_lock.PhaseLock(shift * 1e-3,
+                                                 tuple(round(100 * c / counted) for c in counts))
+        return deadline + shift
+
+    def _first_deadline(self) -> int:
+        """The trial's first deadline: on the approach's grid (its locked phase), at least half
+        a period from now."""
+        period, grid = self.period_ns, self._grid_ns
+        periods = -(-(self.waiter() + period // 2 - grid) // period)
+        return grid + max(1, periods) * period
 
     def _ticks(self, hs: HilState, n_ticks: int, recorder: Recorder | None,
                summary: TrialSummary, times: TickTimes, on_tick_boundary) -> None:
         rig, hil, monitor, waiter = self.rig, self._hil, self._monitor, self.waiter
-        period = self.period_ns
         dt = self.dt_s
         zero_m = hil.zero_m
         se_length = None if hil.virtual else hil.muscle.se_length
@@ -402,8 +440,7 @@ class LoopRuntime:
         late_hist, tet_hist = self.lateness, self.tet
         lateness_arr, tet_arr = times.lateness_us, times.tet_us
         now_ns = waiter
-        t0 = now_ns() + period
-        deadline = t0
+        t0 = deadline = self._first_deadline()
         last_setpoint = self.setpoint_um
         for k in range(n_ticks):
             if self._pending:
@@ -492,7 +529,8 @@ class LoopRuntime:
         l_ce = measured_m if se_length is None else measured_m - se_length(sample.force_n)
         return (k, k * dt, int(phase), y, ydot, sample.force_n, l_mtc, l_ce, 0.0, stim,
                 model_time, since_start_ns * 1e-9, late_us, tet_us, sample.raw_counts,
-                sample.position_um, zero_m + setpoint_um * 1e-6, int(pulse), fault_bits)
+                sample.position_um, zero_m + setpoint_um * 1e-6, int(pulse), fault_bits,
+                sample.lag_ticks)
 
     def _apply_pending(self, hs: HilState | None, tick: int, recorder: Recorder | None
                        ) -> HilController | None:

@@ -112,11 +112,12 @@ class LoopDaemon:
 
 def run_daemon(socket_path: Path, data_dir: Path, rig: str, coupling: CouplingParams,
                limits: SafetyLimits, seed: int = 0, faults: str = "", realtime: bool = True,
-               sample_timeout_ticks: int | None = None) -> int:
+               sample_timeout_ticks: int | None = None, lock_phase: bool = True) -> int:
     data_dir.mkdir(parents=True, exist_ok=True)
     with rig_configuration(rig, coupling, seed, faults, sample_timeout_ticks) as (
             config, rig_meta):
-        runtime = LoopRuntime(open_rig(config), coupling, limits, realtime=realtime)
+        runtime = LoopRuntime(open_rig(config), coupling, limits, realtime=realtime,
+                              lock_phase=lock_phase)
         runtime.configure()
         daemon = LoopDaemon(runtime, data_dir, rig_meta)
         server = CommandServer(socket_path, daemon.handle)

@@ -52,15 +52,13 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
         yield config, {"kind": "bench", "file": str(path), **config.model_dump(mode="json")}
         return
     with sim_rig_process(coupling, seed, faults) as ready:
-        plant = PlantConfig()
         config = rig_config({
             "can": {"interface": ready["can"]["interface"], "channel": ready["can"]["channel"],
                     "bitrate": ready["can"]["bitrate"]},
             "stimulator": {"port": ready["stimulator"]["port"],
                            "baudrate": ready["stimulator"]["baudrate"],
                            "max_pulse_rate_pps": coupling.f_max_pps},
-            "load_cell": {"offset_counts": plant.loadcell_offset_counts,
-                          "n_per_count": plant.loadcell_n_per_count},
+            "load_cell": PlantConfig().load_cell_section(),
             # a pty's tty worker runs at normal priority, with tails of ≈ 5 ms (DESIGN.md)
             "timing": {"sample_timeout_ticks": sample_timeout_ticks or _SIM_SAMPLE_TIMEOUT_TICKS},
         })

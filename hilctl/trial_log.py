@@ -59,6 +59,8 @@ REALTIME_TICK_FIELDS: dict[str, dict] = {
     "l_cmd_m": {**_NUMBER, "description": "commanded muscle length"},
     "pulse": {**_INTEGER, "description": "1 when a stimulus pulse was triggered this tick"},
     "fault_bits": {**_INTEGER, "description": "drive and sensor fault bits"},
+    "lag_ticks": {**_INTEGER, "description": "setpoints sent since the one the drive last "
+                  "applied (0: the sample went round the loop in one period)"},
 }
 
 TICK_SCHEMA = {

@@ -90,5 +90,12 @@ def run_split_trial(trial: Trial, coupling: CouplingParams) -> tuple[str, float,
     columns = {"phase": ticks[:, 2].astype(np.int8), "y_m": ticks[:, 3],
                "ydot_m_per_s": ticks[:, 4], "force_n": ticks[:, 5], "model_time_s": ticks[:, 10]}
     chatter_n = stance_chatter_n(columns["phase"], columns["force_n"])
-    return (summary.status, chatter_n,
+    return (outcome(summary.status, summary.faults, trial.params.dt_s), chatter_n,
             trial_metrics(columns, trial.params, summary.status == "collapsed"))
+
+
+def outcome(status: str, faults: list[dict], dt_s: float) -> str:
+    """A trial's status, with its first fault and when it struck: 'failed (vcm_range at 9.40 s)'."""
+    if not faults:
+        return status
+    return f"{status} ({faults[0]['reason']} at {faults[0]['tick'] * dt_s:.2f} s)"

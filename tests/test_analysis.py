@@ -109,7 +109,8 @@ def test_timing_summary_of_a_real_time_log(tmp_path):
             log.write(TICK_TOPIC, k, {"tick": k, "time_s": k * 0.0005, "phase": 0, "y_m": 1.2,
                                       "ydot_m_per_s": 0.0, "force_n": 0.0, "l_mtc_m": 0.03,
                                       "l_ce_m": 0.024, "activation": 0.0, "stim": 0.0,
-                                      "lateness_us": lateness[k], "tet_us": tet[k]})
+                                      "lateness_us": lateness[k], "tet_us": tet[k],
+                                      "lag_ticks": int(k % 4 == 0)})
         log.write(EVENTS_TOPIC, 700, {"tick": 700, "kind": "overrun"})
     timing = timing_summary(read_trial_log(path), 0.0005)
     assert timing["tet_us"]["max"] == 599.0
@@ -117,6 +118,7 @@ def test_timing_summary_of_a_real_time_log(tmp_path):
     assert timing["lateness_us"]["p999"] == pytest.approx(np.percentile(lateness, 99.9))
     assert timing["ticks_over_budget"] == int(np.count_nonzero(tet > 500.0))
     assert timing["overrun_events"] == 1
+    assert timing["one_period_share"] == 0.75
 
 
 def test_offline_logs_have_no_timing(tmp_path):

@@ -9,16 +9,16 @@ import pytest
 
 from hilctl.api.telemetry_hub import _QUEUE_BATCHES, STREAM_FIELDS, TelemetryHub
 from hilctl.ring import TICK_RECORD_FIELDS, TickRing
+from hilctl.trial_log import TICK_SCHEMA
 
 TICK = STREAM_FIELDS.index("tick")
 
 
 def _tick(k: int) -> tuple:
-    values = dict.fromkeys(TICK_RECORD_FIELDS, 0.0) | {"tick": k, "phase": 0, "pulse": 0,
-                                                       "force_raw_counts": 0, "fault_bits": 0}
-    values["y_m"] = 1.0 + k * 1e-6
-    return tuple(int(values[n]) if isinstance(values[n], int) else values[n]
-                 for n in TICK_RECORD_FIELDS)
+    values = {n: 0 if TICK_SCHEMA["properties"][n]["type"] == "integer" else 0.0
+              for n in TICK_RECORD_FIELDS}
+    values["tick"], values["y_m"] = k, 1.0 + k * 1e-6
+    return tuple(values[n] for n in TICK_RECORD_FIELDS)
 
 
 @pytest.fixture

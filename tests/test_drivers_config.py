@@ -107,24 +107,43 @@ def test_toml_round_trip_and_errors(tmp_path: Path) -> None:
         load_rig_config(tmp_path / "none.toml")
 
 
+def _held_sample(rig: InProcessRig, io, ticks: int = 20):
+    """Activate ``io`` and hold the VCM at zero for ``ticks``; the last sample."""
+    io.configure()
+    io.activate()
+    for _ in range(ticks):
+        io.write(0.0, True, False)
+        rig.tick()
+        sample = io.read()
+    return sample
+
+
 def test_devices_implement_the_protocols_and_tare() -> None:
     rig = InProcessRig()
-    io = rig.open()
+    io = rig.open(load_cell={"offset_counts": 0})  # not calibrated: it reads the bridge offset
     try:
         assert isinstance(io.can, ForceSensor)
         assert isinstance(io.can, PositionSensor)
         assert isinstance(io.can, PositionActuator)
         assert isinstance(io.stimulator, Stimulator)
-        io.configure()
-        io.activate()
-        for _ in range(20):
-            io.write(0.0, True, False)
-            rig.tick()
-            sample = io.read()
-        assert sample.force_n > 1e-3  # the bridge offset of the simulated load cell
+        sample = _held_sample(rig, io)
+        assert sample.force_n > 5e-3  # 12 345 counts: the simulated bridge's offset
         cal = io.can.tare()
         assert cal.force_n(sample.raw_counts) == 0.0
         assert io.can.read_force()[0] == 0.0
+    finally:
+        io.close()
+        rig.close()
+
+
+def test_the_in_process_rig_reads_its_plants_force() -> None:
+    """Calibrated as rig-sim's load cell is: the bridge offset (12 345 counts, 7.4 mN) is not
+    force. (Read as force, it once moved the lock-step apex at G_n 1, offset 0.05 by 16 %.)"""
+    rig = InProcessRig()
+    io = rig.open()
+    try:
+        sample = _held_sample(rig, io)
+        assert abs(sample.force_n - rig.emulator.plant.force_n) < 3e-3  # noise σ 0.5 mN
     finally:
         io.close()
         rig.close()

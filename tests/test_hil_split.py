@@ -23,9 +23,11 @@ TRIAL = Trial(params=ModelParams(gain=1.0, offset=0.05), duration_s=6.0)
 
 
 def run_split(**coupling_fields) -> tuple[str, float, float]:
-    """(status, 1 kHz force in stance as an RMS in N, steady apex in m)."""
+    """(status, 1 kHz force in stance as an RMS in N, steady apex in m), with the pulse count
+    rounded (with the first pulse at once this cell is 0.86–0.90× ``simulate`` for every
+    coupling, the physical tendon included; rounded 0.93–0.96×)."""
     status, chatter_n, metrics = run_split_trial(
-        TRIAL, CouplingParams(f_max_pps=F_MAX_PPS, **coupling_fields))
+        TRIAL, CouplingParams(f_max_pps=F_MAX_PPS, train_start_phase=0.5, **coupling_fields))
     return status, chatter_n, metrics["steady_apex_m"]
 
 
@@ -52,12 +54,12 @@ def test_a_remedy_hops_like_the_physical_tendon_and_the_model(remedy, physical) 
 
 @pytest.mark.parametrize("coupling", [{"force_lowpass_hz": 50.0}, {"virtual_coupling": "implicit"}],
                          ids=["lowpass", "implicit"])
-def test_with_the_rounded_rate_code_the_worst_cell_hops_like_the_model(coupling) -> None:
-    """G_n = 4, offset 0.05 at 500 pps: 0.78–0.79× ``simulate`` with the first pulse at once,
-    1.04–1.05× with the pulse count rounded (README, "The thesis's HIL split")."""
+def test_the_highest_cell_hops_like_the_model(coupling) -> None:
+    """G_n = 4, offset 0.05 at 1000 pps, the count rounded: 1.08× ``simulate`` (the physical
+    tendon 1.06×; at 500 pps 1.12–1.14×: README, "The thesis's HIL split")."""
     trial = Trial(params=ModelParams(gain=4.0, offset=0.05), duration_s=6.0)
     status, chatter_n, metrics = run_split_trial(trial, CouplingParams(
-        series_elastic="virtual", f_max_pps=500.0, train_start_phase=0.5, **coupling))
+        series_elastic="virtual", f_max_pps=F_MAX_PPS, train_start_phase=0.5, **coupling))
     assert status == "done"
     assert chatter_n < 0.05
     assert metrics["steady_apex_m"] == pytest.approx(

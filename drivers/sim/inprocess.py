@@ -27,7 +27,11 @@ class InProcessRig:
                                 MemoryBytePort(device_serial))
 
     def config(self, **sections: dict) -> RigConfig:
-        return rig_config({"can": {"interface": "virtual", "channel": self.channel}, **sections})
+        """The drivers' configuration for this rig; the load cell calibrated for its plant
+        unless ``load_cell`` is given."""
+        return rig_config({"can": {"interface": "virtual", "channel": self.channel},
+                           "load_cell": self.emulator.plant.config.load_cell_section(),
+                           **sections})
 
     def open(self, **sections: dict) -> RigIO:
         return open_rig(self.config(**sections), stimulator_port=self.host_serial, pump=self.tick)

@@ -50,6 +50,12 @@ class PlantConfig(BaseModel):
     loadcell_noise_n: float = Field(0.5e-3, ge=0.0, description="gaussian σ")
     encoder_um_per_count: float = Field(1.0, gt=0.0)
 
+    def load_cell_section(self) -> dict:
+        """The load cell's calibration as its sheet gives it: a rig configuration's
+        ``load_cell`` section, so the drivers read this plant's force, not its bridge offset."""
+        return {"offset_counts": self.loadcell_offset_counts,
+                "n_per_count": self.loadcell_n_per_count}
+
     @property
     def zero_m(self) -> float:
         if self.vcm_zero_m is None:

@@ -87,5 +87,8 @@ def human_summary(a: TrialAnalysis, path: str, wall_s: float) -> str:
                              f"p99.9 {t['p999']:.1f}  max {t['max']:.1f}")
         lines.append(f"  overruns     {a.timing['ticks_over_budget']} ticks over budget, "
                      f"{a.timing['overrun_events']} overrun events")
+        if a.timing["one_period_share"] is not None:
+            lines.append(f"  round trip   {a.timing['one_period_share']:.1%} of samples saw the "
+                         f"previous tick's setpoint")
     lines.append(f"  read and analysed in {wall_s:.2f} s")
     return "\n".join(lines)

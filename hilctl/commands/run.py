@@ -84,6 +84,8 @@ def add_rig_arguments(p: argparse.ArgumentParser) -> None:
                         "(default: the rig configuration's; 100 on the simulated rig)")
     p.add_argument("--no-realtime", action="store_true",
                    help="do not ask for SCHED_FIFO, affinity and mlockall")
+    p.add_argument("--no-phase-lock", action="store_true",
+                   help="do not lock the tick's phase onto the rig's sample clock before a trial")
 
 
 def coupling_from_args(args: argparse.Namespace) -> CouplingParams:
@@ -112,7 +114,7 @@ def run_realtime_trial(trial: Trial, args: argparse.Namespace, out: Path | None
         except DriverError as exc:
             raise UserError(str(exc)) from None
         runtime = LoopRuntime(rig, coupling, limits, trial.params.dt_s,
-                              realtime=not args.no_realtime)
+                              realtime=not args.no_realtime, lock_phase=not args.no_phase_lock)
         server = None
         try:
             runtime.configure()
