@@ -24,6 +24,8 @@ from typing import Any
 
 from can import BusABC, CanInitializationError, CanOperationError, Message
 
+from drivers.tty_read import TtyReader
+
 #: Lawicel bit-rate commands.
 SLCAN_BITRATES = {10_000: b"S0", 20_000: b"S1", 50_000: b"S2", 100_000: b"S3", 125_000: b"S4",
                   250_000: b"S5", 500_000: b"S6", 800_000: b"S7", 1_000_000: b"S8"}
@@ -42,8 +44,7 @@ class FastSlcanBus(BusABC):
             self._fd = os.open(channel, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         except OSError as exc:
             raise CanInitializationError(f"can.channel = {channel!r}: {exc.strerror}") from None
-        self._ready = select.poll()
-        self._ready.register(self._fd, select.POLLIN)
+        self._reader = TtyReader(self._fd)
         self._buf = bytearray()
         self._rx: deque[tuple[int, bytes, bool]] = deque()  # (id, data, extended)
         self.adapter_errors = 0  # BELL replies: the adapter refused a command or a frame
@@ -103,17 +104,15 @@ class FastSlcanBus(BusABC):
     # -- receive -----------------------------------------------------------------------------------
 
     def _fill(self) -> bool:
-        """Read what the tty has; False if nothing was there."""
+        """Read what the tty has already received (never waits); False if nothing was there."""
         try:
-            chunk = os.read(self._fd, 65536)
-        except BlockingIOError:
-            return False
+            chunk = self._reader.read()
         except OSError as exc:
             if exc.errno == errno.EIO:
                 raise CanOperationError(f"{self.channel_info}: adapter disconnected") from None
             raise CanOperationError(f"{self.channel_info}: {exc.strerror}") from None
         if not chunk:
-            raise CanOperationError(f"{self.channel_info}: adapter disconnected")
+            return False
         self._buf += chunk
         return True
 
@@ -172,13 +171,10 @@ class FastSlcanBus(BusABC):
                        dlc=len(data), data=data, channel=self.channel_info, check=False), False
 
     def recv_frames(self) -> list[tuple[int, bytes, bool]]:
-        """Everything that has arrived as (id, data, extended), in order; never waits. The hot
-        path's alternative to ``recv``: no Message objects.
-
-        It asks ``poll`` first and reads only what the line discipline already holds: a tty
-        ``read`` that finds nothing there waits, even non-blocking, for the kernel worker still
-        moving the adapter's newest bytes (hundreds of µs here). Those bytes come next tick."""
-        if self._ready.poll(0) and self._fill():
+        """Everything that has arrived as (id, data, extended), in order; never waits (bytes
+        still in the kernel's hands come next tick: :mod:`drivers.tty_read`). The hot path's
+        alternative to ``recv``: no Message objects."""
+        if self._fill():
             self._drain_lines()
         frames = list(self._rx)
         self._rx.clear()

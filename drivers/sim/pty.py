@@ -3,16 +3,17 @@
 The slave side is put in raw mode at creation (no echo, no CR→LF translation: SLCAN ends lines
 with CR) and kept open by the emulator, so a client can close and reopen the port without the
 master seeing a hang-up. Writes never block: bytes the pty cannot take are dropped and counted,
-as a USB adapter drops frames when its host stops reading. Reads ask ``poll`` first: a tty read
-that finds nothing delivered yet waits for the kernel's flush worker of the writer's CPU, and the
-writer here is the loop, whose CPU that worker gets only when the loop sleeps.
+as a USB adapter drops frames when its host stops reading. Reads never wait for bytes still in
+flight (:mod:`drivers.tty_read`): the writer here is the loop, and the kernel worker moving its
+bytes gets the loop's CPU only when the loop sleeps.
 """
 
 from __future__ import annotations
 
 import os
-import select
 import tty
+
+from drivers.tty_read import TtyReader
 
 
 class Pty:
@@ -22,15 +23,12 @@ class Pty:
         os.set_blocking(self.master_fd, False)
         self.path = os.ttyname(self._slave_fd)
         self.overruns = 0
-        self._ready = select.poll()
-        self._ready.register(self.master_fd, select.POLLIN)
+        self._reader = TtyReader(self.master_fd)
 
     def read(self) -> bytes:
-        if not self._ready.poll(0):
-            return b""
         try:
-            return os.read(self.master_fd, 65536)
-        except (BlockingIOError, OSError):
+            return self._reader.read()
+        except OSError:
             return b""
 
     def write(self, data: bytes) -> None:
