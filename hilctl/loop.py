@@ -122,8 +122,7 @@ class LoopRuntime:
         self.lock_phase = not isinstance(self.waiter, VirtualClock) if lock_phase is None \
             else lock_phase
         self.locked_phase: phase_lock.PhaseLock | None = None  # the last search's outcome
-        self._grid_ns = 0
-        self._last_sample: RigSample | None = None
+        self._grid_ns = 0  # a deadline of the last approach: the trial's ticks stay on its grid
         self.lateness = LiveHistogram()
         self.tet = LiveHistogram()
         self.faults: list[dict] = []
@@ -389,21 +388,23 @@ class LoopRuntime:
         deadline = self.waiter() + self.period_ns
         while abs(delta := target_um - self.setpoint_um) > step:
             self.setpoint_um += math.copysign(step, delta)
-            deadline = self._hold_tick(deadline)
+            self._hold_tick(deadline)
+            deadline += self.period_ns
         self.setpoint_um = target_um
         self.locked_phase = None
         if self.lock_phase:
             deadline = self._lock_phase(deadline)
         for _ in range(round(_SETTLE_S / self.dt_s) - 1):
-            deadline = self._hold_tick(deadline)
+            self._hold_tick(deadline)
+            deadline += self.period_ns
         self._grid_ns = deadline - self.period_ns
 
-    def _hold_tick(self, deadline: int) -> int:
-        """One tick that reads and sends the current setpoint, no pulse; the next deadline."""
+    def _hold_tick(self, deadline: int) -> RigSample:
+        """One tick at ``deadline`` that reads and sends the current setpoint, no pulse."""
         self.waiter.wait_until(deadline)
-        self._last_sample = self.rig.read()
+        sample = self.rig.read()
         self.rig.write(self.setpoint_um, True, False)
-        return deadline + self.period_ns
+        return sample
 
     def _lock_phase(self, deadline: int) -> int:
         """Try each candidate phase for a few held ticks; shift the grid to the best one."""
@@ -412,8 +413,9 @@ class LoopRuntime:
         for _ in range(phase_lock.CANDIDATES):
             prompt = 0
             for i in range(phase_lock.TICKS_PER_CANDIDATE):
-                deadline = self._hold_tick(deadline)
-                prompt += i >= phase_lock.SETTLE_TICKS and phase_lock.is_prompt(self._last_sample)
+                sample = self._hold_tick(deadline)
+                deadline += self.period_ns
+                prompt += i >= phase_lock.SETTLE_TICKS and phase_lock.is_prompt(sample)
             counts.append(prompt)
             deadline += shift_ns
         # CANDIDATES shifts make one period: the grid is back where the search started
