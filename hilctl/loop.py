@@ -435,6 +435,7 @@ class LoopRuntime:
     def _ticks(self, hs: HilState, n_ticks: int, recorder: Recorder | None,
                summary: TrialSummary, times: TickTimes, on_tick_boundary) -> None:
         rig, hil, monitor, waiter = self.rig, self._hil, self._monitor, self.waiter
+        period = self.period_ns
         dt = self.dt_s
         zero_m = hil.zero_m
         se_length = None if hil.virtual else hil.muscle.se_length
@@ -444,6 +445,8 @@ class LoopRuntime:
         now_ns = waiter
         t0 = deadline = self._first_deadline()
         last_setpoint = self.setpoint_um
+        tracker = (phase_lock.PhaseTracker(period // phase_lock.CANDIDATES)
+                   if self.locked_phase is not None else None)
         for k in range(n_ticks):
             if self._pending:
                 hil = self._apply_pending(hs, k, recorder)
@@ -496,6 +499,13 @@ class LoopRuntime:
             deadline = self._next_deadline(deadline, k, sample, recorder, summary)
             if deadline is None:
                 return
+            if tracker is not None:
+                shift, share = tracker.update(phase_lock.is_prompt(sample))
+                if shift:
+                    deadline += shift
+                    self._event(recorder, k, "phase_step",
+                                f"{shift * 1e-3:+.0f} µs: {share:.0%} of the last "
+                                f"{phase_lock.TRACK_WINDOW_TICKS} samples were prompt")
 
     def _next_deadline(self, deadline: int, k: int, sample, recorder: Recorder | None,
                        summary: TrialSummary) -> int | None:

@@ -9,8 +9,11 @@ assumed: the drive echoes the sequence number of the setpoint it last applied, a
 echo is the previous tick's setpoint (``lag_ticks == 0``) went round the loop in one period.
 
 Before a trial the loop holds the VCM and tries ``CANDIDATES`` evenly spaced phases, counts the
-one-period ("prompt") samples at each, and keeps the centre of the best. The deadlines stay
-absolute: the lock is a one-off shift of the grid, and the trial's ticks then keep that phase.
+one-period ("prompt") samples at each, and keeps the centre of the best. During the trial a
+:class:`PhaseTracker` keeps it: a rig's clock drifts against the host's, and rig-sim re-phases
+its own after a stall, so a lock taken once is lost within minutes (a 10-minute soak fell from
+90 % prompt samples to 3 % after 80 s). The deadlines stay absolute; the grid only ever moves by
+whole candidate steps, at most once per tracking window.
 """
 
 from __future__ import annotations
@@ -24,6 +27,9 @@ CANDIDATES = 10
 #: setpoints sent at the previous phase are still in flight.
 TICKS_PER_CANDIDATE = 24
 SETTLE_TICKS = 4
+#: During a trial: ticks per look at the prompt share, and the share below which the grid moves.
+TRACK_WINDOW_TICKS = 200
+TRACK_MIN_SHARE = 0.5
 
 
 @dataclass(frozen=True)
@@ -70,3 +76,30 @@ def best_position(prompt_counts: Sequence[int]) -> float:
 def is_prompt(sample) -> bool:
     """A new sample that already reflects the previous tick's setpoint."""
     return sample.fresh and sample.lag_ticks == 0
+
+
+class PhaseTracker:
+    """While the prompt share of a window is below ``TRACK_MIN_SHARE``, step the grid one
+    candidate step per window, always the same way: a scan, not a search for the steepest
+    slope, because one window's share is noisy and a good phase is a run of steps wide. A lost
+    lock is found again within one period's worth of windows (≤ 1 s at 2 kHz)."""
+
+    def __init__(self, step_ns: int) -> None:
+        self.step_ns = step_ns
+        self.steps = 0
+        self._prompt = 0
+        self._ticks = 0
+
+    def update(self, prompt: bool) -> tuple[int, float]:
+        """Count one tick; (the shift in ns to add to the next deadline, usually 0; the share
+        of the window that just closed, or -1 while it is open)."""
+        self._prompt += prompt
+        self._ticks += 1
+        if self._ticks < TRACK_WINDOW_TICKS:
+            return 0, -1.0
+        share = self._prompt / self._ticks
+        self._prompt = self._ticks = 0
+        if share >= TRACK_MIN_SHARE:
+            return 0, share
+        self.steps += 1
+        return self.step_ns, share

@@ -9,7 +9,12 @@ import pytest
 from loop_helpers import ListRecorder, SteppedRig
 
 from hilctl.loop import LoopRuntime
-from hilctl.phase_lock import CANDIDATES, best_position
+from hilctl.phase_lock import (
+    CANDIDATES,
+    TRACK_WINDOW_TICKS,
+    PhaseTracker,
+    best_position,
+)
 from hilctl.rigs import lockstep_rig
 from hilctl.rt import VirtualClock
 from hilctl.safety import SafetyLimits
@@ -33,31 +38,57 @@ def test_best_position(counts, position):
     assert best_position(counts) == position
 
 
+def _windows(tracker: PhaseTracker, shares: list[float]) -> list[int]:
+    """Feed whole windows with these prompt shares; the shift each window ended with."""
+    shifts = []
+    for share in shares:
+        prompt = round(share * TRACK_WINDOW_TICKS)
+        out = [tracker.update(i < prompt)[0] for i in range(TRACK_WINDOW_TICKS)]
+        assert not any(out[:-1])  # a shift only when a window closes
+        shifts.append(out[-1])
+    return shifts
+
+
+def test_the_tracker_scans_while_lost_and_stops_once_found():
+    tracker = PhaseTracker(step_ns=STEP_NS)
+    assert _windows(tracker, [0.9, 0.6, 0.3, 0.1, 0.2, 0.7, 0.95, 0.49]) == [
+        0, 0, STEP_NS, STEP_NS, STEP_NS, 0, 0, STEP_NS]
+    assert tracker.steps == 4
+
+
 class PhasedRig(SteppedRig):
     """The lock-step rig, but a sample is prompt (its echo is the previous tick's setpoint)
     only when the loop reads it inside ``window_ns`` of the rig's period, as over a transport
-    where the rig samples on its own clock."""
+    where the rig samples on its own clock. From ``moves_at_tick`` on, the rig's clock is
+    ``moved_ns`` later (rig-sim re-phasing after a stall)."""
 
     window_ns = (200_000, 350_000)
+    moves_at_tick: int | None = None
+    moved_ns = 250_000
     clock: VirtualClock
 
     def read(self):
         sample = super().read()
         lo, hi = self.window_ns
-        prompt = lo <= self.clock() % PERIOD_NS < hi
+        phase = self.clock()
+        if self.moves_at_tick is not None and sample.tick >= self.moves_at_tick:
+            phase -= self.moved_ns
+        prompt = lo <= phase % PERIOD_NS < hi
         return sample._replace(lag_ticks=0 if prompt else 1)
 
 
-def _trial_ticks(lock_phase: bool) -> tuple[ListRecorder, LoopRuntime]:
+def _trial_ticks(lock_phase: bool, duration_s: float = 0.2, moves_at_tick: int | None = None
+                 ) -> tuple[ListRecorder, LoopRuntime]:
     coupling = CouplingParams()
     rig, _ = lockstep_rig(coupling, 0, None, PhasedRig)
     rig.clock = clock = VirtualClock()
+    rig.moves_at_tick = moves_at_tick
     runtime = LoopRuntime(rig, coupling, SafetyLimits(overrun_mode="skip"), realtime=False,
                           clock=clock, lock_phase=lock_phase)
     runtime.configure()
     rec = ListRecorder()
     try:
-        assert runtime.run_trial(Trial(duration_s=0.2), rec).status == "done"
+        assert runtime.run_trial(Trial(duration_s=duration_s), rec).status == "done"
     finally:
         runtime.close()
     return rec, runtime
@@ -87,3 +118,15 @@ def test_a_virtual_clock_has_no_phase_to_lock():
     runtime = LoopRuntime(rig, CouplingParams(), SafetyLimits(), clock=VirtualClock())
     assert runtime.lock_phase is False
     rig.close()
+
+
+def test_a_lock_lost_mid_trial_is_found_again():
+    # rig ticks count the approach too: move the rig's clock 1 s into the trial
+    rec, _ = _trial_ticks(lock_phase=True, duration_s=3.0, moves_at_tick=3000)
+    lag = [values[-1] for values in rec.ticks]
+    assert lag[:1000] == [0] * 1000  # locked before the move
+    assert lag.count(1) > 100  # lost when the rig's clock moved
+    assert lag[-2000:] == [0] * 2000  # and locked again within a second
+    steps = [e for e in rec.events if e["kind"] == "phase_step"]
+    assert 1 <= len(steps) <= CANDIDATES
+    assert "of the last 200 samples were prompt" in steps[0]["detail"]
