@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from loop_helpers import outcome, run_split_trial, stance_chatter_n
 
+from hilctl.analysis import timing_summary
 from hilctl.commands.run import coupling_argv
 from hilctl.offline import run_offline
 from hilctl.trial_log import read_trial_log
@@ -61,7 +62,7 @@ def run_realtime_split_trial(trial: Trial, coupling: CouplingParams, *run_flags:
             sys.exit(f"hilctl run failed:\n{result.stderr}")
         log = read_trial_log(out)
     summary = json.loads(result.stdout)
-    one_period = float((log.columns["lag_ticks"] == 0).mean())
+    one_period = timing_summary(log, p.dt_s)["one_period_share"]
     status = f"{outcome(summary['status'], summary['faults'], p.dt_s)}, {one_period:.0%} one-period"
     return (status, stance_chatter_n(log.columns["phase"], log.columns["force_n"]),
             trial_metrics(log.columns, p, summary["status"] == "collapsed"))

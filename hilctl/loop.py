@@ -408,7 +408,7 @@ class LoopRuntime:
 
     def _lock_phase(self, deadline: int) -> int:
         """Try each candidate phase for a few held ticks; shift the grid to the best one."""
-        shift_ns = self.period_ns // phase_lock.CANDIDATES
+        shift_ns = phase_lock.step_ns(self.period_ns)
         counts = []
         for _ in range(phase_lock.CANDIDATES):
             prompt = 0
@@ -445,8 +445,9 @@ class LoopRuntime:
         now_ns = waiter
         t0 = deadline = self._first_deadline()
         last_setpoint = self.setpoint_um
-        tracker = (phase_lock.PhaseTracker(period // phase_lock.CANDIDATES)
-                   if self.locked_phase is not None else None)
+        track = (phase_lock.PhaseTracker(phase_lock.step_ns(period)).update
+                 if self.locked_phase is not None else None)
+        is_prompt = phase_lock.is_prompt
         for k in range(n_ticks):
             if self._pending:
                 hil = self._apply_pending(hs, k, recorder)
@@ -499,8 +500,8 @@ class LoopRuntime:
             deadline = self._next_deadline(deadline, k, sample, recorder, summary)
             if deadline is None:
                 return
-            if tracker is not None:
-                shift, share = tracker.update(phase_lock.is_prompt(sample))
+            if track is not None:
+                shift, share = track(is_prompt(sample))
                 if shift:
                     deadline += shift
                     self._event(recorder, k, "phase_step",

@@ -32,9 +32,14 @@ TRACK_WINDOW_TICKS = 200
 TRACK_MIN_SHARE = 0.5
 
 
+def step_ns(period_ns: int) -> int:
+    """The distance between candidate phases: the search's step and the tracker's."""
+    return period_ns // CANDIDATES
+
+
 @dataclass(frozen=True)
 class PhaseLock:
-    """The outcome of one search, logged with the trial (``hilctl.loop.phase_lock``)."""
+    """The outcome of one search, logged as the trial's ``phase_lock`` event."""
 
     shift_us: float  # the grid's shift from where the search started
     prompt_pct: tuple[int, ...]  # prompt samples per candidate phase, in order, in per cent
