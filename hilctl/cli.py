@@ -19,6 +19,8 @@ from pydantic import ValidationError
 import hilctl
 from hilctl import __version__
 from hilctl.errors import UserError
+from hilctl.safety import SafetyLimits
+from virtual_env.hil import CouplingParams
 from virtual_env.params import describe_validation_error
 
 #: Command modules, in the order ``hilctl --help`` lists them.
@@ -59,8 +61,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.run(args) or 0)
     except ValidationError as exc:
-        print(f"hilctl {args.command}: invalid parameters:\n{describe_validation_error(exc)}",
-              file=sys.stderr)
+        # the models commands build from flags, so each message gives the allowed range
+        details = describe_validation_error(exc, (CouplingParams, SafetyLimits))
+        print(f"hilctl {args.command}: invalid parameters:\n{details}", file=sys.stderr)
     except UserError as exc:
         print(f"hilctl {args.command}: {exc}", file=sys.stderr)
     except KeyboardInterrupt:

@@ -228,6 +228,10 @@ def test_an_adapter_that_vanishes_mid_trial_is_a_fault_and_loses_no_tick(tmp_pat
     (["--out", "/no/such/dir/x.mcap"], "no such directory"),
     (["--faults", "explode=1"], "unknown fault"),
     (["--f-max-pps", "5000"], "f_max_pps = 5000.0: Input should be less than or equal to 1000"),
+    (["--train-start-phase", "0"],
+     "train_start_phase = 0.0: Input should be greater than 0; allowed (0, 1]"),
+    (["--allowed-overruns", "-1"],
+     "allowed_overruns = -1: Input should be greater than or equal to 0; allowed [0, 1e+06]"),
     (["--rig", "{bench}", "--f-max-pps", "1000"],
      "f_max_pps = 1000: above the stimulator's stimulator.max_pulse_rate_pps = 120"),
 ])
