@@ -82,6 +82,15 @@ class Recorder(Protocol):
     def push_end(self, summary: dict) -> bool: ...
 
 
+class _ApproachEnded(Exception):
+    """The approach was cut short (an e-stop, a bad sample, a stop request): no trial tick ran.
+    ``reason`` is the fault, or NONE for the operator's stop."""
+
+    def __init__(self, reason: FaultReason, sample: RigSample) -> None:
+        super().__init__(reason)
+        self.reason, self.sample = reason, sample
+
+
 class ParamError(ValueError):
     """A live change that was refused; nothing was changed."""
 
@@ -282,6 +291,8 @@ class LoopRuntime:
             self._approach(setpoint_um)
             with collector_paused(self.guarantees):
                 body()
+        except _ApproachEnded as end:
+            self._end_before_first_tick(end, recorder, summary)
         except KeyboardInterrupt:
             interrupted = True
         finally:
@@ -383,28 +394,44 @@ class LoopRuntime:
 
     def _approach(self, target_um: float) -> None:
         """Bring the VCM to the first command at a gentle rate, lock the tick's phase onto the
-        rig's (real clock only), then let the muscle settle. The trial continues on the grid."""
+        rig's (real clock only), then let the muscle settle. The trial continues on the grid.
+
+        Every held tick is watched like a trial's (an e-stop, a bad sample or a stop request
+        ends the approach, :class:`_ApproachEnded`) and commands are served in its slack: the
+        approach lasts up to ≈ 0.4 s, too long to leave the operator unanswered.
+        """
         step = _APPROACH_M_PER_S * self.dt_s * 1e6
         deadline = self.waiter() + self.period_ns
         while abs(delta := target_um - self.setpoint_um) > step:
             self.setpoint_um += math.copysign(step, delta)
-            self._hold_tick(deadline)
-            deadline += self.period_ns
+            _, deadline = self._hold_tick(deadline)
         self.setpoint_um = target_um
         self.locked_phase = None
         if self.lock_phase:
             deadline = self._lock_phase(deadline)
         for _ in range(round(_SETTLE_S / self.dt_s) - 1):
-            self._hold_tick(deadline)
-            deadline += self.period_ns
+            _, deadline = self._hold_tick(deadline)
         self._grid_ns = deadline - self.period_ns
 
-    def _hold_tick(self, deadline: int) -> RigSample:
-        """One tick at ``deadline`` that reads and sends the current setpoint, no pulse."""
+    def _hold_tick(self, deadline: int) -> tuple[RigSample, int]:
+        """One tick at ``deadline`` that reads and sends the current setpoint, no pulse; the
+        sample and the next deadline (re-phased past a stall, never a burst)."""
         self.waiter.wait_until(deadline)
         sample = self.rig.read()
+        reason = FaultReason.ESTOP if self._estop_requested else self._monitor.check_sample(
+            sample.force_n, sample.faults)
+        if reason:  # nothing more is sent: _run_active's safe state holds the last setpoint
+            raise _ApproachEnded(reason, sample)
         self.rig.write(self.setpoint_um, True, False)
-        return sample
+        if self._stop_requested:
+            raise _ApproachEnded(FaultReason.NONE, sample)
+        deadline += self.period_ns
+        now = self.waiter()
+        if now >= deadline:
+            deadline += ((now - deadline) // self.period_ns + 1) * self.period_ns
+        elif self.idle_hook is not None:
+            self.idle_hook(deadline - now)
+        return sample, deadline
 
     def _lock_phase(self, deadline: int) -> int:
         """Try each candidate phase for a few held ticks; shift the grid to the best one."""
@@ -413,8 +440,7 @@ class LoopRuntime:
         for _ in range(phase_lock.CANDIDATES):
             prompt = 0
             for i in range(phase_lock.TICKS_PER_CANDIDATE):
-                sample = self._hold_tick(deadline)
-                deadline += self.period_ns
+                sample, deadline = self._hold_tick(deadline)
                 prompt += i >= phase_lock.SETTLE_TICKS and phase_lock.is_prompt(sample)
             counts.append(prompt)
             deadline += shift_ns
@@ -424,6 +450,17 @@ class LoopRuntime:
         self.locked_phase = phase_lock.PhaseLock(shift * 1e-3,
                                                  tuple(round(100 * c / counted) for c in counts))
         return deadline + shift
+
+    def _end_before_first_tick(self, end: _ApproachEnded, recorder: Recorder | None,
+                               summary: TrialSummary) -> None:
+        """The trial ends with no tick run: a fault (logged at tick 0) or the operator's stop."""
+        if end.reason:
+            self._enter_fault(end.reason, 0, end.sample, recorder, summary,
+                              "during the approach, before the first tick")
+        else:
+            summary.status = "aborted"
+            self._event(recorder, 0, "stop",
+                        "stopped by the operator during the approach, before the first tick")
 
     def _first_deadline(self) -> int:
         """The trial's first deadline: on the approach's grid (its locked phase), at least half
@@ -568,12 +605,14 @@ class LoopRuntime:
         return self._hil
 
     def _enter_fault(self, reason: FaultReason, tick: int, sample, recorder: Recorder | None,
-                     summary: TrialSummary) -> None:
+                     summary: TrialSummary, detail: str | None = None) -> None:
         names = [r.name.lower() for r in FaultReason if r and r & reason]
         fault = {"tick": tick, "reason": names[0] if names else "unknown",
                  "driver_faults": int(sample.faults)}
         if self.rig.link_error is not None:
-            fault["detail"] = self.rig.link_error
+            detail = self.rig.link_error if detail is None else f"{detail}: {self.rig.link_error}"
+        if detail is not None:
+            fault["detail"] = detail
         self.faults.append(fault)
         summary.faults.append(fault)
         summary.status = "failed"

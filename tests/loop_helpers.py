@@ -16,15 +16,24 @@ from virtual_env.params import Trial
 
 
 class SteppedRig(LockstepRig):
-    """The lock-step in-process rig, with a hook to inject bad samples at the hardware edge."""
+    """The lock-step in-process rig, with a hook to inject bad samples at the hardware edge and
+    a log of every command written to it."""
 
     force_override = None  # a callable(tick, force) -> force
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.writes: list[tuple[float, bool]] = []  # (setpoint_um, pulse) per write
 
     def read(self):
         sample = super().read()
         if self.force_override is not None:
             sample = sample._replace(force_n=self.force_override(sample.tick, sample.force_n))
         return sample
+
+    def write(self, setpoint_um: float, enable: bool, pulse: bool) -> None:
+        self.writes.append((setpoint_um, pulse))
+        super().write(setpoint_um, enable, pulse)
 
 
 class ListRecorder:

@@ -1,6 +1,7 @@
 """The loop against the in-process rig: faults made safe within one tick, overrun policies,
 live changes on one tick boundary, refusals, recovery without a restart."""
 
+import itertools
 import math
 
 import pytest
@@ -170,5 +171,78 @@ def test_recover_refused_unless_in_fault():
     try:
         with pytest.raises(ParamError, match="not in fault"):
             runtime.recover()
+    finally:
+        runtime.close()
+
+
+def _approach_from(runtime, setpoint_um: float) -> None:
+    """Start the next trial's approach from a VCM at ``setpoint_um``: a long way to move."""
+    runtime.setpoint_um = setpoint_um
+
+
+@pytest.mark.parametrize(("name", "reason"), [("estop", "estop"), ("over_range", "over_range")])
+def test_a_fault_during_the_approach_holds_the_vcm_and_ends_the_trial_before_its_first_tick(
+        name, reason):
+    runtime, rig = make_runtime()
+    answers, polls = [], []
+    try:
+        def idle_hook(_slack_ns):
+            polls.append(len(rig.writes))
+            if len(polls) == 50:
+                if name == "estop":
+                    runtime.handle_command({"op": "estop"}, answers.append)
+                else:
+                    rig.force_override = lambda _tick, _force: 10.0
+        runtime.idle_hook = idle_hook
+        _approach_from(runtime, -2500.0)
+        summary, rec = _run(runtime)
+        assert summary.status == "failed" and summary.ticks == 0 and rec.ticks == []
+        assert summary.faults[0]["reason"] == reason
+        assert "before the first tick" in summary.faults[0]["detail"]
+        assert [e["kind"] for e in rec.events] == ["fault"] and rec.end["tick"] == 0
+        moving, after = rig.writes[:polls[49]], rig.writes[polls[49]:]
+        assert moving[-1][0] > moving[0][0], "the VCM was on its way"
+        assert after and all(w == moving[-1] for w in after), "held, no pulse, from the fault on"
+        assert answers in ([], [{"ok": True, "tick": 1}])
+        rig.force_override, runtime.idle_hook = None, None
+        _recovers(runtime)
+    finally:
+        runtime.close()
+
+
+def test_a_stop_during_the_approach_aborts_the_trial_with_no_tick():
+    runtime, rig = make_runtime()
+    try:
+        runtime.idle_hook = lambda _slack_ns: runtime.handle_command({"op": "stop_trial"},
+                                                                      lambda _answer: None)
+        _approach_from(runtime, -2500.0)
+        summary, rec = _run(runtime)
+        assert summary.status == "aborted" and rec.ticks == []
+        assert rig.writes == [(-2490.0, False), (-2480.0, False), (-2480.0, False)], (
+            "the stop lands on the next held tick; the VCM stays where that tick sent it")
+        assert rec.events[-1]["kind"] == "stop" and runtime.state == LoopState.INACTIVE
+    finally:
+        runtime.close()
+
+
+def test_a_stall_during_the_approach_re_phases_instead_of_bursting():
+    runtime, rig = make_runtime()
+    read_ns = []
+    try:
+        def force_seen(_tick, force):
+            read_ns.append(runtime.waiter.now_ns)
+            return force
+        rig.force_override = force_seen
+        polls = []
+        runtime.idle_hook = lambda _slack_ns: polls.append(
+            _stall(runtime, 3000) if len(polls) == 20 else None)
+        _approach_from(runtime, -2500.0)
+        summary, _ = _run(runtime)
+        assert summary.status == "done"
+        gaps = [b - a for a, b in itertools.pairwise(read_ns)]
+        assert min(gaps) >= runtime.period_ns, "one read per period, even after the stall"
+        stall = gaps.index(max(gaps))
+        assert gaps[stall] >= 6 * runtime.period_ns, "the stall happened"
+        assert stall < len(read_ns) - TRIAL.ticks, "in the approach"
     finally:
         runtime.close()
