@@ -13,7 +13,8 @@ process over pseudo-terminals, the loop at 2 kHz on the machine's clock (``--ove
 skip``), so its figures move from run to run with the machine's load.
 
     python bench/bench_hil_split.py [--duration-s 15] [--f-max-pps 120] [--train-start-phase 1]
-                                    [--realtime [--no-phase-lock]] [--couplings NAME ...]
+                                    [--realtime [--no-phase-lock] [--keep-cpu-awake]]
+                                    [--couplings NAME ...]
 """
 
 from __future__ import annotations
@@ -83,8 +84,11 @@ def main() -> None:
                              "gives the /physical column)")
     parser.add_argument("--no-phase-lock", action="store_true",
                         help="with --realtime: run without locking the tick's phase to rig-sim's")
+    parser.add_argument("--keep-cpu-awake", action="store_true",
+                        help="with --realtime: the loop's and rig-sim's CPUs kept from idling")
     args = parser.parse_args()
-    flags = ("--no-phase-lock",) if args.no_phase_lock else ()
+    flags = tuple(flag for flag, on in (("--no-phase-lock", args.no_phase_lock),
+                                        ("--keep-cpu-awake", args.keep_cpu_awake)) if on)
 
     def run_cell(trial: Trial, coupling: CouplingParams) -> tuple[str, float, dict]:
         if args.realtime:

@@ -8,12 +8,15 @@ muscle is over-driven, which does not matter here), and stimulator replies are r
 ``timing.reply_read_ticks`` ticks as in the loop. Prints figures; never pass/fail.
 
     .venv/bin/python bench/bench_io.py [--seconds 5] [--stock] [--fifo]
+
+``--fifo`` takes the loop's guarantees and holds them as the loop does during a trial: its CPU
+kept awake (``hilctl.rt.CpuAwake``) and the collector frozen.
 """
 
 from __future__ import annotations
 
 import argparse
-import gc
+import contextlib
 import json
 import os
 import signal
@@ -29,7 +32,7 @@ from drivers.can.codec import DEFAULT_DBC, default_codecs
 from drivers.config import rig_config
 from drivers.rig import RigIO, open_rig
 from drivers.sim.inprocess import InProcessRig
-from hilctl.rt import acquire_guarantees
+from hilctl.rt import acquire_guarantees, collector_paused, cpu_kept_awake
 
 PERIOD_NS = 500_000
 
@@ -132,18 +135,19 @@ def main() -> None:
                         help="take the loop's guarantees (SCHED_FIFO, last CPU, mlockall, GC "
                              "frozen)")
     args = parser.parse_args()
-    if args.fifo:
-        print(f"guarantees: {acquire_guarantees().as_dict()}")
-        gc.collect()
-        gc.freeze()
-        gc.disable()
-    bench_codecs()
-    print("one tick's I/O (read: status + load-cell in, stimulator poll; write: setpoint + "
-          "trigger):")
-    bench_inprocess(20_000)
-    bench_pty(args.seconds, "fast")
-    if args.stock:
-        bench_pty(args.seconds, "python-can")
+    with contextlib.ExitStack() as during_trial:
+        if args.fifo:  # as the loop holds them during a trial
+            g = acquire_guarantees()
+            print(f"guarantees: {g.as_dict()}")
+            during_trial.enter_context(cpu_kept_awake(g))
+            during_trial.enter_context(collector_paused(g))
+        bench_codecs()
+        print("one tick's I/O (read: status + load-cell in, stimulator poll; write: setpoint + "
+              "trigger):")
+        bench_inprocess(20_000)
+        bench_pty(args.seconds, "fast")
+        if args.stock:
+            bench_pty(args.seconds, "python-can")
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ from hilctl.rt import (
     VirtualClock,
     acquire_guarantees,
     collector_paused,
+    cpu_kept_awake,
     release_guarantees,
 )
 from hilctl.safety import FaultReason, SafetyLimits, SafetyMonitor
@@ -116,13 +117,14 @@ class LoopRuntime:
     def __init__(self, rig: Rig, coupling: CouplingParams, limits: SafetyLimits,
                  dt_s: float = ModelParams().dt_s, realtime: bool = True,
                  clock: DeadlineWaiter | VirtualClock | None = None,
-                 lock_phase: bool | None = None) -> None:
+                 lock_phase: bool | None = None, keep_cpu_awake: bool = False) -> None:
         self.rig = rig
         self.coupling = coupling
         self.limits = limits
         self.dt_s = dt_s
         self.period_ns = round(dt_s * 1e9)
         self.realtime = realtime
+        self.keep_cpu_awake = keep_cpu_awake  # during trials (hilctl.rt.CpuAwake)
         self.state = LoopState.UNCONFIGURED
         self.guarantees = Guarantees()
         self.waiter = clock or DeadlineWaiter()  # now() and wait_until(deadline)
@@ -149,7 +151,8 @@ class LoopRuntime:
     def configure(self) -> None:
         """Open the rig and ask for the real-time guarantees (recorded in every trial)."""
         self.rig.configure()
-        self.guarantees = acquire_guarantees(realtime=self.realtime)
+        self.guarantees = acquire_guarantees(realtime=self.realtime,
+                                             keep_cpu_awake=self.keep_cpu_awake)
         for warning in self.guarantees.warnings:
             print(f"hilctl loop: warning: {warning}; running with reduced guarantees",
                   file=sys.stderr)
@@ -288,9 +291,10 @@ class LoopRuntime:
         try:
             self.rig.activate()
             self.state = LoopState.ACTIVE
-            self._approach(setpoint_um)
-            with collector_paused(self.guarantees):
-                body()
+            with cpu_kept_awake(self.guarantees):
+                self._approach(setpoint_um)
+                with collector_paused(self.guarantees):
+                    body()
         except _ApproachEnded as end:
             self._end_before_first_tick(end, recorder, summary)
         except KeyboardInterrupt:

@@ -112,12 +112,13 @@ class LoopDaemon:
 
 def run_daemon(socket_path: Path, data_dir: Path, rig: str, coupling: CouplingParams,
                limits: SafetyLimits, seed: int = 0, faults: str = "", realtime: bool = True,
-               sample_timeout_ticks: int | None = None, lock_phase: bool = True) -> int:
+               sample_timeout_ticks: int | None = None, lock_phase: bool = True,
+               keep_cpu_awake: bool = False) -> int:
     data_dir.mkdir(parents=True, exist_ok=True)
-    with rig_configuration(rig, coupling, seed, faults, sample_timeout_ticks) as (
-            config, rig_meta):
+    with rig_configuration(rig, coupling, seed, faults, sample_timeout_ticks,
+                           keep_cpu_awake) as (config, rig_meta):
         runtime = LoopRuntime(open_rig(config), coupling, limits, realtime=realtime,
-                              lock_phase=lock_phase)
+                              lock_phase=lock_phase, keep_cpu_awake=keep_cpu_awake)
         runtime.configure()
         daemon = LoopDaemon(runtime, data_dir, rig_meta)
         server = CommandServer(socket_path, daemon.handle)

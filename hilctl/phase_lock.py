@@ -91,7 +91,6 @@ class PhaseTracker:
 
     def __init__(self, step_ns: int) -> None:
         self.step_ns = step_ns
-        self.steps = 0
         self._prompt = 0
         self._ticks = 0
 
@@ -106,5 +105,4 @@ class PhaseTracker:
         self._prompt = self._ticks = 0
         if share >= TRACK_MIN_SHARE:
             return 0, share
-        self.steps += 1
         return self.step_ns, share

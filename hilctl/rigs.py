@@ -30,11 +30,13 @@ _SIM_SAMPLE_TIMEOUT_TICKS = 100  # 50 ms: above the VM's throttling stalls (15â€
 
 @contextlib.contextmanager
 def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults: str = "",
-                      sample_timeout_ticks: int | None = None
+                      sample_timeout_ticks: int | None = None, keep_cpu_awake: bool = False
                       ) -> Iterator[tuple[RigConfig, dict]]:
     """Yield (rig configuration, description for the trial metadata) for ``--rig``.
 
-    ``sample_timeout_ticks`` overrides the configuration's sensor-timeout budget.
+    ``sample_timeout_ticks`` overrides the configuration's sensor-timeout budget;
+    ``keep_cpu_awake`` asks the simulated rig to keep its CPU awake while driven (a bench's rig
+    is hardware, with its own clock).
     """
     if rig != "sim":
         path = Path(rig)
@@ -51,7 +53,7 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
                 **config.timing.model_dump(), "sample_timeout_ticks": sample_timeout_ticks}})
         yield config, {"kind": "bench", "file": str(path), **config.model_dump(mode="json")}
         return
-    with sim_rig_process(coupling, seed, faults) as ready:
+    with sim_rig_process(coupling, seed, faults, keep_cpu_awake) as ready:
         config = rig_config({
             "can": {"interface": ready["can"]["interface"], "channel": ready["can"]["channel"],
                     "bitrate": ready["can"]["bitrate"]},
@@ -69,14 +71,16 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
 
 
 @contextlib.contextmanager
-def sim_rig_process(coupling: CouplingParams, seed: int = 0, faults: str = ""
-                    ) -> Iterator[dict]:
+def sim_rig_process(coupling: CouplingParams, seed: int = 0, faults: str = "",
+                    keep_cpu_awake: bool = False) -> Iterator[dict]:
     """Start ``hilctl rig-sim``, yield its ready line, stop it with SIGTERM."""
     cmd = [sys.executable, "-m", "hilctl.cli", "rig-sim", "--seed", str(seed),
            "--series-elastic", coupling.series_elastic.value,
            "--vcm-zero-mm", repr(coupling.zero_m * 1e3), "--f-max-pps", repr(coupling.f_max_pps)]
     if faults:
         cmd += ["--faults", faults]
+    if keep_cpu_awake:
+        cmd.append("--keep-cpu-awake")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         yield _ready_line(proc)

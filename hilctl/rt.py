@@ -9,6 +9,8 @@ Guarantees (SCHED_FIFO, CPU affinity, ``mlockall``, a frozen and disabled garbag
 requested, never assumed: each one that the system refuses is reported, so a trial's metadata says
 what it actually ran with. The processes the loop starts (a recorder per trial) must not share
 them: real-time priority is reset on fork, and :func:`leave_cpu` moves a child off the loop's CPU.
+While a trial runs, :class:`CpuAwake` keeps the loop's CPU from going idle (a VM guest's idle
+vCPU wakes late).
 """
 
 from __future__ import annotations
@@ -18,9 +20,10 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import sys
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
@@ -100,25 +103,28 @@ class Guarantees:
     cpu: int | None = None
     mlockall: bool = False
     gc_frozen: bool = False
+    cpu_awake: bool = False  # the loop's CPU kept from idling while a trial runs (CpuAwake)
     warnings: list[str] = field(default_factory=list)
     previous_cpus: list[int] | None = field(default=None, repr=False)  # restored on release
+    awake: CpuAwake | None = field(default=None, repr=False)
 
     @property
     def full(self) -> bool:
         return self.sched_fifo and self.mlockall and self.gc_frozen and self.cpu is not None
 
     def as_dict(self) -> dict:
-        d = asdict(self)
-        del d["previous_cpus"]
+        d = asdict(replace(self, awake=None))
+        del d["previous_cpus"], d["awake"]
         return {**d, "full": self.full}
 
 
-def acquire_guarantees(priority: int = 80, cpu: int | None = None, realtime: bool = True
-                       ) -> Guarantees:
+def acquire_guarantees(priority: int = 80, cpu: int | None = None, realtime: bool = True,
+                       keep_cpu_awake: bool = False) -> Guarantees:
     """Ask for real-time scheduling, a pinned CPU and locked memory; report what was refused.
 
     ``cpu`` defaults to the last CPU this process may run on (the first is busiest with
     interrupts). ``realtime=False`` asks for nothing (tests, replay) and says so.
+    ``keep_cpu_awake`` readies a :class:`CpuAwake` for the pinned CPU (opt-in: see there).
     """
     g = Guarantees()
     if realtime:
@@ -139,6 +145,12 @@ def acquire_guarantees(priority: int = 80, cpu: int | None = None, realtime: boo
             g.mlockall = True
         else:
             g.warnings.append(f"mlockall refused: {os.strerror(ctypes.get_errno())}")
+        if keep_cpu_awake and g.cpu is not None:
+            try:
+                g.awake = CpuAwake(g.cpu)
+                g.cpu_awake = True
+            except OSError as exc:
+                g.warnings.append(f"cannot keep CPU {g.cpu} awake: {exc}")
     else:
         g.warnings.append("real-time scheduling not requested")
     return g
@@ -161,6 +173,9 @@ def leave_cpu(cpu: int) -> None:
 
 def release_guarantees(g: Guarantees) -> None:
     """Back to normal scheduling and the CPUs it had, when the process stops being real-time."""
+    if g.awake is not None:
+        g.awake.close()
+        g.awake, g.cpu_awake = None, False
     if g.previous_cpus is not None:
         with contextlib.suppress(OSError):
             os.sched_setaffinity(0, g.previous_cpus)
@@ -187,3 +202,79 @@ def collector_paused(g: Guarantees) -> Iterator[None]:
         gc.enable()
         gc.unfreeze()
         g.gc_frozen = False
+
+
+#: The spinner's program: wait for a byte on stdin; b"1" spins until the next byte, b"0" waits
+#: again, end of file (the parent closed the pipe or died) exits.
+_SPINNER = """
+import os, select
+while (cmd := os.read(0, 1)) and cmd != b"q":
+    if cmd == b"1":
+        while not select.select([0], [], [], 0)[0]:
+            pass
+"""
+
+
+class CpuAwake:
+    """Keeps one CPU from going idle while resumed: a SCHED_IDLE process spinning on it.
+
+    An idle vCPU of a VM guest halts and goes back to the host, and the timer that ends the
+    loop's sleep then reaches it late. This guest polls no time before halting
+    (``haltpoll.guest_halt_poll_ns=0``): a bare sleep-and-spin waiter at SCHED_FIFO woke with
+    p99.9 1.8–7.2 ms here; with a SCHED_IDLE task spinning on its CPU, 5–88 µs. Such a task
+    takes time from nothing (every other task pre-empts it); it only keeps the vCPU running:
+    ``idle=poll`` for one CPU, from user space. It costs that CPU's idle time, so it spins only
+    between :meth:`resume` and :meth:`pause` (a trial), and exits with its parent.
+
+    Opt-in (``--keep-cpu-awake``): a CPU that never idles never pulls waiting tasks from the
+    other one, and under heavy load (a browser beside the service, a test suite) the tty's
+    flush worker then waited more than the 50 ms a setpoint may be late, faulting the trial.
+    """
+
+    def __init__(self, cpu: int) -> None:
+        self.cpu = cpu
+        self.returncode: int | None = None
+        read_end, self._commands = os.pipe()  # both close-on-exec; the child's stdin is a dup
+        try:  # a FIFO parent's child would start at FIFO (posix_spawn cannot ask for IDLE)
+            self.pid = os.posix_spawn(
+                sys.executable, [sys.executable, "-S", "-c", _SPINNER], os.environ,
+                file_actions=[(os.POSIX_SPAWN_DUP2, read_end, 0)],
+                scheduler=(os.SCHED_OTHER, os.sched_param(0)))
+        except OSError:
+            os.close(self._commands)
+            raise
+        finally:
+            os.close(read_end)
+        try:
+            os.sched_setscheduler(self.pid, os.SCHED_IDLE, os.sched_param(0))
+            os.sched_setaffinity(self.pid, {cpu})
+        except OSError:
+            self.close()
+            raise
+
+    def resume(self) -> None:
+        os.write(self._commands, b"1")
+
+    def pause(self) -> None:
+        os.write(self._commands, b"0")
+
+    def close(self) -> None:
+        if self.returncode is not None:
+            return
+        with contextlib.suppress(OSError):
+            os.write(self._commands, b"q")
+        os.close(self._commands)
+        self.returncode = os.waitstatus_to_exitcode(os.waitpid(self.pid, 0)[1])
+
+
+@contextlib.contextmanager
+def cpu_kept_awake(g: Guarantees) -> Iterator[None]:
+    """The loop's CPU spun at idle priority for the duration (when :class:`CpuAwake` runs)."""
+    if g.awake is None:
+        yield
+        return
+    g.awake.resume()
+    try:
+        yield
+    finally:
+        g.awake.pause()

@@ -26,3 +26,10 @@ def test_serve_defaults_are_the_loop_defaults(tmp_path: Path) -> None:
     loop_args = build_parser().parse_args(argv[argv.index("loop"):])
     assert coupling_from_args(loop_args).f_max_pps == CouplingParams().f_max_pps == 120.0
     assert coupling_from_args(loop_args).zero_m == CouplingParams().zero_m
+
+
+def test_serve_hands_keep_cpu_awake_to_the_loop(tmp_path: Path) -> None:
+    for keep in (False, True):
+        argv = loop_command("sim", tmp_path, tmp_path / "loop.sock", CouplingParams(),
+                            keep_cpu_awake=keep)
+        assert build_parser().parse_args(argv[argv.index("loop"):]).keep_cpu_awake is keep

@@ -53,7 +53,6 @@ def test_the_tracker_scans_while_lost_and_stops_once_found():
     tracker = PhaseTracker(step_ns=STEP_NS)
     assert _windows(tracker, [0.9, 0.6, 0.3, 0.1, 0.2, 0.7, 0.95, 0.49]) == [
         0, 0, STEP_NS, STEP_NS, STEP_NS, 0, 0, STEP_NS]
-    assert tracker.steps == 4
 
 
 class PhasedRig(SteppedRig):

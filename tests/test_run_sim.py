@@ -107,6 +107,40 @@ def test_the_thesis_split_with_the_implicit_coupling_over_ptys(tmp_path):
     assert (report.ticks, report.mismatched_ticks) == (8000, 0)
 
 
+def _spinners(pgid: int) -> dict[int, str]:
+    """The CPU-awake spinners among the processes of group ``pgid``: pid → scheduler state."""
+    found = {}
+    for pid in group_members(pgid):
+        try:
+            if b"select.select" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                found[pid] = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:  # it ended while we looked
+            continue
+    return found
+
+
+def test_keep_cpu_awake_spins_both_cpus_at_idle_priority_during_the_trial_only(tmp_path):
+    out, sock = tmp_path / "awake.mcap", tmp_path / "loop.sock"
+    proc = _start_live_run(out, sock, 3, "--keep-cpu-awake")
+    try:
+        _wait_for_ticks(sock, proc, 400)
+        spinners = _spinners(proc.pid)
+        assert len(spinners) == 2, "one for the loop's CPU, one for rig-sim's"
+        assert all(os.sched_getscheduler(pid) == os.SCHED_IDLE for pid in spinners)
+        cpus = [os.sched_getaffinity(pid) for pid in spinners]
+        assert all(len(c) == 1 for c in cpus), "each pinned to one CPU"
+        assert len(set.union(*cpus)) == min(2, len(os.sched_getaffinity(0))), "not the same one"
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 0, (stdout, stderr)
+    assert _spinners(proc.pid) == {}, "no spinner outlives the run"
+    guarantees = read_trial_log(out).metadata["hilctl.loop"]["guarantees"]
+    assert guarantees["cpu_awake"] is (guarantees["cpu"] is not None)
+
+
 def test_live_commands_over_the_socket_and_estop(tmp_path):
     out, sock = tmp_path / "live.mcap", tmp_path / "loop.sock"
     proc = _start_live_run(out, sock, 20, "--json")

@@ -55,6 +55,11 @@ class RigCanNode:
         self._state = ServoState.DISABLED
         self._stuck_counts: int | None = None
 
+    @property
+    def driven(self) -> bool:
+        """A master is sending enabled setpoints (none missed for the setpoint timeout)."""
+        return self._state is ServoState.TRACKING
+
     def receive(self, frame_id: int, data: bytes, now_s: float) -> None:
         if frame_id != self.setpoint_id or len(data) != self._setpoint.length:
             return  # not addressed to this node

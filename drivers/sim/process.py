@@ -21,6 +21,7 @@ from drivers.sim.plant import PlantConfig
 from drivers.sim.ports import RigRunner, SlcanPtyPort
 from drivers.sim.pty import Pty
 from drivers.stimulator.protocol import slowest_baudrate
+from hilctl.rt import CpuAwake
 
 BITRATE = 1_000_000
 #: Lateness (in ticks) after which the clock re-phases rather than catching up.
@@ -30,7 +31,8 @@ _REPHASE_TICKS = 20
 _PARENT_CHECK_TICKS = 2000  # once a second
 
 
-def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.stdout) -> int:
+def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.stdout,
+          keep_cpu_awake: bool = False) -> int:
     stim_baudrate = slowest_baudrate(plant.f_max_pps)
     stopping = []
 
@@ -45,10 +47,11 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
              "stimulator": {"port": stim_port.path, "baudrate": stim_baudrate}}
     out.write(json.dumps(ready) + "\n")
     out.flush()
-    _like_hardware()
+    awake = _like_hardware(keep_cpu_awake)
     period_ns = round(TICK_S * 1e9)
     deadline = time.monotonic_ns()
     rephased = 0
+    spinning = False  # the CPU kept awake while a master drives the rig (a trial)
     parent = os.getppid()
     try:
         while not stopping:
@@ -61,8 +64,16 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
             elif now - deadline > _REPHASE_TICKS * period_ns:
                 deadline, rephased = now, rephased + 1
             runner.tick()
+            if awake is not None and runner.emulator.can_node.driven != spinning:
+                spinning = not spinning
+                if spinning:
+                    awake.resume()
+                else:
+                    awake.pause()
     finally:
         runner.close()
+        if awake is not None:
+            awake.close()
     emu = runner.emulator
     print(f"rig-sim: stopped after {emu.ticks} ticks; frames sent {emu.frames_sent}, dropped "
           f"{emu.frames_dropped}; pulses {emu.plant.pulses_seen}; re-phased {rephased}; "
@@ -71,11 +82,24 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
     return 0
 
 
-def _like_hardware(priority: int = 60) -> None:
+def _like_hardware(keep_cpu_awake: bool, priority: int = 60) -> CpuAwake | None:
     """Run like the rig's own controller, not like a background job: real-time priority below
-    the loop's, on the first CPU (the loop takes the last), when the system allows it."""
+    the loop's, on the first CPU (the loop takes the last), when the system allows it; with
+    ``keep_cpu_awake``, that CPU kept from idling while a master drives the rig, so that the
+    rig's clock wakes on time as hardware's does (an idle vCPU wakes late:
+    :class:`hilctl.rt.CpuAwake`). Returns what keeps it awake (paused), to resume and close."""
     try:
-        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+        cpu = min(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cpu})
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (OSError, AttributeError) as exc:
         print(f"rig-sim: running at normal priority ({exc})", file=sys.stderr)
+        return None
+    if not keep_cpu_awake:
+        return None
+    try:
+        awake = CpuAwake(cpu)
+    except OSError as exc:
+        print(f"rig-sim: cannot keep CPU {cpu} awake ({exc})", file=sys.stderr)
+        return None
+    return awake

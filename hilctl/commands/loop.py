@@ -25,4 +25,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     return run_daemon(Path(args.socket), Path(args.data_dir), args.rig, coupling_from_args(args),
                       limits_from_args(args), args.seed, args.faults, not args.no_realtime,
-                      args.sample_timeout_ticks, lock_phase=not args.no_phase_lock)
+                      args.sample_timeout_ticks, lock_phase=not args.no_phase_lock,
+                      keep_cpu_awake=args.keep_cpu_awake)

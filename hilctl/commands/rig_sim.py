@@ -28,6 +28,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--f-max-pps", type=float, default=PlantConfig().f_max_pps, metavar="PPS",
                    help="pulse rate that means full activation (default %(default)g); the "
                         "stimulator link's baud rate is sized for it")
+    p.add_argument("--keep-cpu-awake", action="store_true",
+                   help="keep the rig's CPU from idling while a master drives it (a SCHED_IDLE "
+                        "spinner), so that its clock wakes on time on a VM guest")
     p.set_defaults(run=run)
 
 
@@ -39,4 +42,4 @@ def run(args: argparse.Namespace) -> int:
     zero_m = None if args.vcm_zero_mm is None else args.vcm_zero_mm * 1e-3
     plant = PlantConfig(series_elastic=SeriesElastic(args.series_elastic), vcm_zero_m=zero_m,
                         f_max_pps=args.f_max_pps)
-    return serve(args.seed, faults, plant)
+    return serve(args.seed, faults, plant, keep_cpu_awake=args.keep_cpu_awake)

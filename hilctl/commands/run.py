@@ -86,6 +86,9 @@ def add_rig_arguments(p: argparse.ArgumentParser) -> None:
                    help="do not ask for SCHED_FIFO, affinity and mlockall")
     p.add_argument("--no-phase-lock", action="store_true",
                    help="do not lock the tick's phase onto the rig's sample clock before a trial")
+    p.add_argument("--keep-cpu-awake", action="store_true",
+                   help="during a trial, keep the loop's CPU (and the simulated rig's) from "
+                        "idling: a SCHED_IDLE spinner; for VM guests whose idle vCPUs wake late")
 
 
 def coupling_from_args(args: argparse.Namespace) -> CouplingParams:
@@ -108,13 +111,14 @@ def run_realtime_trial(trial: Trial, args: argparse.Namespace, out: Path | None
     """
     coupling, limits = coupling_from_args(args), limits_from_args(args)
     with rig_configuration(args.rig, coupling, args.seed, args.faults,
-                           args.sample_timeout_ticks) as (config, rig_meta):
+                           args.sample_timeout_ticks, args.keep_cpu_awake) as (config, rig_meta):
         try:
             rig = open_rig(config)
         except DriverError as exc:
             raise UserError(str(exc)) from None
         runtime = LoopRuntime(rig, coupling, limits, trial.params.dt_s,
-                              realtime=not args.no_realtime, lock_phase=not args.no_phase_lock)
+                              realtime=not args.no_realtime, lock_phase=not args.no_phase_lock,
+                              keep_cpu_awake=args.keep_cpu_awake)
         server = None
         try:
             runtime.configure()

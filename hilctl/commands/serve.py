@@ -34,6 +34,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--sample-timeout-ticks", type=int, default=None, metavar="N",
                    help="the loop's sensor-timeout budget (default: the rig configuration's; "
                         "100 on the simulated rig)")
+    p.add_argument("--keep-cpu-awake", action="store_true",
+                   help="the loop keeps its CPU (and the simulated rig's) from idling during "
+                        "trials (see hilctl run --help)")
     p.add_argument("--start-trial", type=float, default=None, metavar="DURATION_S",
                    help="once the loop is up, run one trial of the default parameters this "
                         "long (see it on the page and in GET /api/v1/trials)")
@@ -44,14 +47,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def loop_command(rig: str, data_dir: Path, socket: Path, coupling: CouplingParams,
-                 overrun_policy: str | None = None, sample_timeout_ticks: int | None = None
-                 ) -> list[str]:
+                 overrun_policy: str | None = None, sample_timeout_ticks: int | None = None,
+                 keep_cpu_awake: bool = False) -> list[str]:
     """``hilctl loop`` for this service (it starts its recorder, and rig-sim for ``sim``)."""
     extra = coupling_argv(coupling)
     if overrun_policy:
         extra += ["--overrun-policy", overrun_policy]
     if sample_timeout_ticks is not None:
         extra += ["--sample-timeout-ticks", str(sample_timeout_ticks)]
+    if keep_cpu_awake:
+        extra.append("--keep-cpu-awake")
     return [sys.executable, "-m", "hilctl.cli", "loop", "--socket", str(socket),
             "--data-dir", str(data_dir), "--rig", rig, *extra]
 
@@ -75,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         settings = settings.model_copy(update={
             "loop_command": loop_command(rig, settings.data_dir, settings.socket_path,
                                          coupling_from_args(args), args.overrun_policy,
-                                         args.sample_timeout_ticks)})
+                                         args.sample_timeout_ticks, args.keep_cpu_awake)})
     _check_can_listen(settings.host, settings.port)  # before the loop and the rig are started
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     token, generated = ensure_token(settings)

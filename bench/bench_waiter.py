@@ -1,0 +1,68 @@
+"""The machine's floor for the loop's wake-up: a bare ``DeadlineWaiter`` with no I/O at all.
+
+Each run waits for ``--seconds`` of 2 kHz deadlines under the loop's guarantees (SCHED_FIFO,
+pinned, ``mlockall``, the collector frozen) and prints the lateness; once with the loop's CPU left
+to idle between ticks and once kept awake by :class:`hilctl.rt.CpuAwake`, alternating, so both
+see the same hour of the host. A missed deadline is not re-phased here: what is printed is the
+waiter, not the loop's overrun policy. Prints figures; never fails on time.
+
+    python bench/bench_waiter.py [--seconds 20] [--runs 2] [--spin-us 100]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import platform
+
+import numpy as np
+
+from hilctl.rt import (
+    DeadlineWaiter,
+    acquire_guarantees,
+    collector_paused,
+    cpu_kept_awake,
+    monotonic_ns,
+    release_guarantees,
+)
+
+_PERIOD_NS = 500_000
+
+
+def lateness_us(waiter: DeadlineWaiter, ticks: int) -> np.ndarray:
+    late = np.empty(ticks)
+    first = monotonic_ns() + 2 * _PERIOD_NS
+    for k in range(ticks):
+        deadline = first + k * _PERIOD_NS
+        late[k] = (waiter.wait_until(deadline) - deadline) * 1e-3
+    return late
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=20.0)
+    parser.add_argument("--runs", type=int, default=2)
+    parser.add_argument("--spin-us", type=float, default=100.0)
+    args = parser.parse_args()
+    g = acquire_guarantees()
+    print(f"{platform.node()} {platform.machine()} Python {platform.python_version()}; "
+          f"guarantees {g.as_dict()}")
+    waiter = DeadlineWaiter(round(args.spin_us * 1e3))
+    ticks = round(args.seconds * 1e9 / _PERIOD_NS)
+    try:
+        for run in range(args.runs):
+            for awake in (False, True):
+                keep = cpu_kept_awake(g) if awake else contextlib.nullcontext()
+                with keep, collector_paused(g):
+                    late = lateness_us(waiter, ticks)
+                p50, p99, p999 = np.percentile(late, [50, 99, 99.9])
+                label = "CPU kept awake" if awake else "CPU left idle "
+                print(f"run {run + 1}, {label}: lateness µs p50 {p50:6.2f}  p99 {p99:8.1f}  "
+                      f"p99.9 {p999:8.1f}  max {late.max():8.0f}; "
+                      f"{int((late > 500).sum())} of {ticks} over 500 µs")
+    finally:
+        release_guarantees(g)
+
+
+if __name__ == "__main__":
+    main()
