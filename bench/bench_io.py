@@ -7,10 +7,11 @@ absolute deadlines; the trigger is sent every tick (worst case for the serial li
 muscle is over-driven, which does not matter here), and stimulator replies are read every
 ``timing.reply_read_ticks`` ticks as in the loop. Prints figures; never pass/fail.
 
-    .venv/bin/python bench/bench_io.py [--seconds 5] [--stock] [--fifo]
+    .venv/bin/python bench/bench_io.py [--seconds 5] [--stock] [--fifo [--keep-cpu-awake]]
 
-``--fifo`` takes the loop's guarantees and holds them as the loop does during a trial: its CPU
-kept awake (``hilctl.rt.CpuAwake``) and the collector frozen.
+``--fifo`` takes the loop's guarantees and holds them as the loop does during a trial: the
+collector frozen and, with ``--keep-cpu-awake``, its CPU and rig-sim's kept from idling
+(``hilctl.rt.CpuAwake``).
 """
 
 from __future__ import annotations
@@ -94,8 +95,9 @@ def _unpinned() -> None:
     os.sched_setaffinity(0, range(os.cpu_count() or 1))
 
 
-def bench_pty(seconds: float, slcan_impl: str) -> None:
-    proc = subprocess.Popen([sys.executable, "-m", "hilctl.cli", "rig-sim", "--seed", "1"],
+def bench_pty(seconds: float, slcan_impl: str, keep_cpu_awake: bool) -> None:
+    awake = ["--keep-cpu-awake"] if keep_cpu_awake else []
+    proc = subprocess.Popen([sys.executable, "-m", "hilctl.cli", "rig-sim", "--seed", "1", *awake],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=_unpinned)
     try:
@@ -134,10 +136,13 @@ def main() -> None:
     parser.add_argument("--fifo", action="store_true",
                         help="take the loop's guarantees (SCHED_FIFO, last CPU, mlockall, GC "
                              "frozen)")
+    parser.add_argument("--keep-cpu-awake", action="store_true",
+                        help="with --fifo: this CPU and rig-sim's kept from idling, as the loop "
+                             "does with --keep-cpu-awake")
     args = parser.parse_args()
     with contextlib.ExitStack() as during_trial:
         if args.fifo:  # as the loop holds them during a trial
-            g = acquire_guarantees()
+            g = acquire_guarantees(keep_cpu_awake=args.keep_cpu_awake)
             print(f"guarantees: {g.as_dict()}")
             during_trial.enter_context(cpu_kept_awake(g))
             during_trial.enter_context(collector_paused(g))
@@ -145,9 +150,9 @@ def main() -> None:
         print("one tick's I/O (read: status + load-cell in, stimulator poll; write: setpoint + "
               "trigger):")
         bench_inprocess(20_000)
-        bench_pty(args.seconds, "fast")
+        bench_pty(args.seconds, "fast", args.keep_cpu_awake)
         if args.stock:
-            bench_pty(args.seconds, "python-can")
+            bench_pty(args.seconds, "python-can", args.keep_cpu_awake)
 
 
 if __name__ == "__main__":

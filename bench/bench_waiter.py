@@ -44,7 +44,7 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=2)
     parser.add_argument("--spin-us", type=float, default=100.0)
     args = parser.parse_args()
-    g = acquire_guarantees()
+    g = acquire_guarantees(keep_cpu_awake=True)
     print(f"{platform.node()} {platform.machine()} Python {platform.python_version()}; "
           f"guarantees {g.as_dict()}")
     waiter = DeadlineWaiter(round(args.spin_us * 1e3))

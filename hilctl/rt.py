@@ -226,9 +226,10 @@ class CpuAwake:
     ``idle=poll`` for one CPU, from user space. It costs that CPU's idle time, so it spins only
     between :meth:`resume` and :meth:`pause` (a trial), and exits with its parent.
 
-    Opt-in (``--keep-cpu-awake``): a CPU that never idles never pulls waiting tasks from the
-    other one, and under heavy load (a browser beside the service, a test suite) the tty's
-    flush worker then waited more than the 50 ms a setpoint may be late, faulting the trial.
+    Opt-in (``--keep-cpu-awake``): under heavy load (a browser beside the service, a test
+    suite) the tty's flush worker then waited more than the 50 ms a setpoint may be late,
+    faulting the trial; likely because a CPU that never idles never pulls waiting tasks from
+    the other one.
     """
 
     def __init__(self, cpu: int) -> None:
