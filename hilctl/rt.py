@@ -205,7 +205,7 @@ def collector_paused(g: Guarantees) -> Iterator[None]:
 
 
 #: The spinner's program: wait for a byte on stdin; b"1" spins until the next byte, b"0" waits
-#: again, end of file (the parent closed the pipe or died) exits.
+#: again, b"q" or end of file (the parent closed the pipe, or died) exits.
 _SPINNER = """
 import os, select
 while (cmd := os.read(0, 1)) and cmd != b"q":
@@ -221,7 +221,7 @@ class CpuAwake:
     An idle vCPU of a VM guest halts and goes back to the host, and the timer that ends the
     loop's sleep then reaches it late. This guest polls no time before halting
     (``haltpoll.guest_halt_poll_ns=0``): a bare sleep-and-spin waiter at SCHED_FIFO woke with
-    p99.9 1.8–7.2 ms here; with a SCHED_IDLE task spinning on its CPU, 5–88 µs. Such a task
+    p99.9 0.7–7.2 ms here; with a SCHED_IDLE task spinning on its CPU, 5–189 µs. Such a task
     takes time from nothing (every other task pre-empts it); it only keeps the vCPU running:
     ``idle=poll`` for one CPU, from user space. It costs that CPU's idle time, so it spins only
     between :meth:`resume` and :meth:`pause` (a trial), and exits with its parent.
