@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from loop_helpers import outcome, run_split_trial, stance_chatter_n
 
 from hilctl.analysis import timing_summary
-from hilctl.commands.run import coupling_argv
+from hilctl.commands.run import add_loop_timing_arguments, coupling_argv, loop_timing_argv
 from hilctl.offline import run_offline
 from hilctl.trial_log import read_trial_log
 from virtual_env.hil import CouplingParams
@@ -82,13 +82,9 @@ def main() -> None:
     parser.add_argument("--couplings", nargs="+", choices=list(COUPLINGS), default=list(COUPLINGS),
                         help="the couplings to run (default all; the physical tendon first "
                              "gives the /physical column)")
-    parser.add_argument("--no-phase-lock", action="store_true",
-                        help="with --realtime: run without locking the tick's phase to rig-sim's")
-    parser.add_argument("--keep-cpu-awake", action="store_true",
-                        help="with --realtime: the loop's and rig-sim's CPUs kept from idling")
+    add_loop_timing_arguments(parser)  # with --realtime: passed on to hilctl run
     args = parser.parse_args()
-    flags = tuple(flag for flag, on in (("--no-phase-lock", args.no_phase_lock),
-                                        ("--keep-cpu-awake", args.keep_cpu_awake)) if on)
+    flags = loop_timing_argv(args)
 
     def run_cell(trial: Trial, coupling: CouplingParams) -> tuple[str, float, dict]:
         if args.realtime:

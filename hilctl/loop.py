@@ -429,13 +429,7 @@ class LoopRuntime:
         self.rig.write(self.setpoint_um, True, False)
         if self._stop_requested:
             raise _ApproachEnded(FaultReason.NONE, sample)
-        deadline += self.period_ns
-        now = self.waiter()
-        if now >= deadline:
-            deadline += ((now - deadline) // self.period_ns + 1) * self.period_ns
-        elif self.idle_hook is not None:
-            self.idle_hook(deadline - now)
-        return sample, deadline
+        return sample, self._advance(deadline)[0]
 
     def _lock_phase(self, deadline: int) -> int:
         """Try each candidate phase for a few held ticks; shift the grid to the best one."""
@@ -551,22 +545,30 @@ class LoopRuntime:
 
     def _next_deadline(self, deadline: int, k: int, sample, recorder: Recorder | None,
                        summary: TrialSummary) -> int | None:
-        """The next tick's deadline, re-phased past any missed periods (never a burst to catch
-        up); a miss is an overrun, logged and judged by the overrun policy. None: it faulted."""
-        deadline += self.period_ns
-        now = self.waiter()
-        if now < deadline:
-            if self.idle_hook is not None:
-                self.idle_hook(deadline - now)
+        """The next tick's deadline (:meth:`_advance`); a miss is an overrun, logged and judged
+        by the overrun policy. None: it faulted."""
+        deadline, missed = self._advance(deadline)
+        if not missed:
             return deadline
-        missed = (now - deadline) // self.period_ns + 1
         summary.overruns += 1
         self._event(recorder, k, "overrun", f"{missed} period(s) missed")
         over = self._monitor.on_overrun(k)
         if over:
             self._enter_fault(over, k, sample, recorder, summary)
             return None
-        return deadline + missed * self.period_ns
+        return deadline
+
+    def _advance(self, deadline: int) -> tuple[int, int]:
+        """(The deadline after ``deadline``, the periods missed): past any missed periods the
+        grid re-phases, never a burst to catch up; in the slack, commands are served."""
+        deadline += self.period_ns
+        now = self.waiter()
+        if now < deadline:
+            if self.idle_hook is not None:
+                self.idle_hook(deadline - now)
+            return deadline, 0
+        missed = (now - deadline) // self.period_ns + 1
+        return deadline + missed * self.period_ns, missed
 
     @staticmethod
     def _record(k, dt, out: HilOutput | None, sample, model_time, since_start_ns, late_us,

@@ -103,7 +103,6 @@ class Guarantees:
     cpu: int | None = None
     mlockall: bool = False
     gc_frozen: bool = False
-    cpu_awake: bool = False  # the loop's CPU kept from idling while a trial runs (CpuAwake)
     warnings: list[str] = field(default_factory=list)
     previous_cpus: list[int] | None = field(default=None, repr=False)  # restored on release
     awake: CpuAwake | None = field(default=None, repr=False)
@@ -112,10 +111,15 @@ class Guarantees:
     def full(self) -> bool:
         return self.sched_fifo and self.mlockall and self.gc_frozen and self.cpu is not None
 
+    @property
+    def cpu_awake(self) -> bool:
+        """The loop's CPU is kept from idling while a trial runs (:class:`CpuAwake`)."""
+        return self.awake is not None
+
     def as_dict(self) -> dict:
         d = asdict(replace(self, awake=None))
         del d["previous_cpus"], d["awake"]
-        return {**d, "full": self.full}
+        return {**d, "cpu_awake": self.cpu_awake, "full": self.full}
 
 
 def acquire_guarantees(priority: int = 80, cpu: int | None = None, realtime: bool = True,
@@ -148,7 +152,6 @@ def acquire_guarantees(priority: int = 80, cpu: int | None = None, realtime: boo
         if keep_cpu_awake and g.cpu is not None:
             try:
                 g.awake = CpuAwake(g.cpu)
-                g.cpu_awake = True
             except OSError as exc:
                 g.warnings.append(f"cannot keep CPU {g.cpu} awake: {exc}")
     else:
@@ -175,7 +178,7 @@ def release_guarantees(g: Guarantees) -> None:
     """Back to normal scheduling and the CPUs it had, when the process stops being real-time."""
     if g.awake is not None:
         g.awake.close()
-        g.awake, g.cpu_awake = None, False
+        g.awake = None
     if g.previous_cpus is not None:
         with contextlib.suppress(OSError):
             os.sched_setaffinity(0, g.previous_cpus)

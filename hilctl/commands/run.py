@@ -84,11 +84,27 @@ def add_rig_arguments(p: argparse.ArgumentParser) -> None:
                         "(default: the rig configuration's; 100 on the simulated rig)")
     p.add_argument("--no-realtime", action="store_true",
                    help="do not ask for SCHED_FIFO, affinity and mlockall")
-    p.add_argument("--no-phase-lock", action="store_true",
-                   help="do not lock the tick's phase onto the rig's sample clock before a trial")
-    p.add_argument("--keep-cpu-awake", action="store_true",
-                   help="during a trial, keep the loop's CPU (and the simulated rig's) from "
-                        "idling: a SCHED_IDLE spinner; for VM guests whose idle vCPUs wake late")
+    add_loop_timing_arguments(p)
+
+
+#: The real-time loop's timing switches: (flag, ``args`` attribute, help).
+_LOOP_TIMING_FLAGS = (
+    ("--no-phase-lock", "no_phase_lock",
+     "do not lock the tick's phase onto the rig's sample clock before a trial"),
+    ("--keep-cpu-awake", "keep_cpu_awake",
+     "during a trial, keep the loop's CPU (and the simulated rig's) from idling: a SCHED_IDLE "
+     "spinner; for VM guests whose idle vCPUs wake late"),
+)
+
+
+def add_loop_timing_arguments(p: argparse.ArgumentParser) -> None:
+    for flag, _, help_text in _LOOP_TIMING_FLAGS:
+        p.add_argument(flag, action="store_true", help=help_text)
+
+
+def loop_timing_argv(args: argparse.Namespace) -> list[str]:
+    """The timing switches set in ``args``, for a ``hilctl run`` a command starts."""
+    return [flag for flag, attr, _ in _LOOP_TIMING_FLAGS if getattr(args, attr)]
 
 
 def coupling_from_args(args: argparse.Namespace) -> CouplingParams:
