@@ -16,7 +16,7 @@ from hilctl.aurora import read_ddf
 from hilctl.cli import main
 from hilctl.errors import UserError
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "workloopR"
+DATA = Path(__file__).resolve().parent / "data" / "workloopR"
 
 # Column sums of read_ddf's Time, Position, Force, Stim (workloopR tests/testthat/test-read-ddf.R)
 WORKLOOPR_SUMS = {

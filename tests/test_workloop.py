@@ -14,7 +14,7 @@ from hilctl.aurora import read_ddf
 from hilctl.cli import main
 from hilctl.errors import UserError
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "workloopR"
+DATA = Path(__file__).resolve().parent / "data" / "workloopR"
 
 
 @pytest.fixture(scope="module")
