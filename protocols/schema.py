@@ -17,6 +17,7 @@ Trial-like mappings (``defaults``, ``trial`` steps, the template of a ``set``) a
 from __future__ import annotations
 
 import hashlib
+import math
 import re
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -32,6 +33,12 @@ from virtual_env.params import ModelParams, Trial, with_overrides
 TRIAL_ONLY_FIELDS = ("initial_height_m", "duration_s", "n_hops")
 #: Stimulator settings, meaningful on a rig; they apply to trials and isometric steps alike.
 STIM_FIELDS = ("pulse_width_ms", "amplitude_v")
+#: Bounds that keep a hostile or mistaken file cheap to refuse: checked before anything is built.
+MAX_PROTOCOL_BYTES = 256 * 1024  # the largest shipped protocol is under 4 KiB
+MAX_YAML_DEPTH = 32  # nested YAML collections (a step nested 8 deep uses 17)
+MAX_YAML_NODES = 100_000  # YAML nodes, aliases counted as the nodes they repeat
+MAX_STEP_DEPTH = 8  # levels of steps: the top list is 1, each repeat or set holding steps adds 1
+MAX_EXPANDED_STEPS = 10_000  # planned steps after expansion (a 12 h day has a few hundred)
 #: Keys of a step that are not trial fields.
 _STEP_KEYS = ("kind", "label")
 _SET_KEYS = (*_STEP_KEYS, "mode", "values", "between")
@@ -225,6 +232,57 @@ class Protocol(_Strict):
     abort: AbortConditions = AbortConditions()
     steps: list[Step] = Field(min_length=1)
 
+    @model_validator(mode="after")
+    def _bounded_expansion(self) -> Protocol:
+        """Refuse a schedule too deep or too long from the counts alone, before it is built:
+        expansion costs time and memory per planned step, so a counting bomb must never reach it.
+        """
+        depth = step_depth(self.steps)
+        if depth > MAX_STEP_DEPTH:
+            raise ValueError(f"steps: nested {depth} levels deep (repeat and set steps hold "
+                             f"steps); the limit is {MAX_STEP_DEPTH} levels (MAX_STEP_DEPTH)")
+        count = expanded_step_count(self.steps)
+        if count > MAX_EXPANDED_STEPS:
+            raise ValueError(f"steps: expands to {count} planned steps; the limit is "
+                             f"{MAX_EXPANDED_STEPS} (MAX_EXPANDED_STEPS): lower a repeat count "
+                             "or split the protocol")
+        return self
+
+
+def step_depth(steps: Iterable[Any]) -> int:
+    """How deep steps nest: 1 for a flat list, +1 per repeat or set holding steps."""
+    return max((1 + step_depth(_children(s)) if _children(s) else 1 for s in steps), default=0)
+
+
+def _children(step: Any) -> list[Any]:
+    if isinstance(step, RepeatStep):
+        return [*step.steps, *step.between]
+    if isinstance(step, SetStep):
+        return list(step.between)
+    return []
+
+
+def expanded_step_count(steps: Iterable[Any]) -> int:
+    """The number of planned steps :func:`protocols.plan.expand` makes of ``steps``, counted
+    without making them (exact: a test holds the two equal)."""
+    return sum(_step_count(s) for s in steps)
+
+
+def _step_count(step: Any) -> int:
+    if isinstance(step, RepeatStep):
+        passes = step.count
+        return passes * expanded_step_count(step.steps) + \
+            (passes - 1) * expanded_step_count(step.between)
+    if isinstance(step, SetStep):
+        lengths = [len(v) for v in step.values.values()]
+        trials = lengths[0] if step.mode == "zip" else math.prod(lengths)
+        return trials + (trials - 1) * expanded_step_count(step.between)
+    if isinstance(step, ForceFrequencyStep | AmplitudeStep):
+        contractions = len(step.rates_pps if isinstance(step, ForceFrequencyStep)
+                           else step.amplitudes_v)
+        return contractions + (contractions - 1 if step.rest_s else 0)
+    return 1  # trial, rest, twitch, tetanus
+
 
 class LoadedProtocol(BaseModel):
     """A parsed protocol with the provenance a run records: where it came from and its hash."""
@@ -243,7 +301,8 @@ def load_protocol(path: str | Path) -> LoadedProtocol:
     """Read and structurally validate one YAML file; raise :class:`ProtocolError` listing all."""
     path = Path(path)
     try:
-        raw = path.read_bytes()
+        with path.open("rb") as f:
+            raw = f.read(MAX_PROTOCOL_BYTES + 1)  # never more than the limit, whatever the file
     except OSError as exc:
         raise UserError(f"{path}: cannot read: {exc.strerror}") from exc
     return parse_protocol(raw, source=str(path), path=path)
@@ -252,8 +311,13 @@ def load_protocol(path: str | Path) -> LoadedProtocol:
 def parse_protocol(raw: bytes | str, source: str = "<protocol>", path: Path | None = None
                    ) -> LoadedProtocol:
     data = raw.encode() if isinstance(raw, str) else raw
+    if len(data) > MAX_PROTOCOL_BYTES:
+        raise ProtocolError(source, [f"(file): larger than {MAX_PROTOCOL_BYTES} bytes "
+                                     "(MAX_PROTOCOL_BYTES); a protocol is a few KiB"])
     try:
-        doc = yaml.safe_load(data)
+        doc = yaml.load(data, Loader=_BoundedLoader)  # a SafeLoader: no tags run code
+    except _TooLarge as exc:
+        raise ProtocolError(source, [f"(file): {exc}"]) from None
     except yaml.YAMLError as exc:
         raise ProtocolError(source, [f"not valid YAML: {exc}"]) from exc
     if not isinstance(doc, dict):
@@ -263,6 +327,55 @@ def parse_protocol(raw: bytes | str, source: str = "<protocol>", path: Path | No
     except ValidationError as exc:
         raise ProtocolError(source, describe_errors(exc)) from exc
     return LoadedProtocol(protocol=protocol, path=path, sha256=hashlib.sha256(data).hexdigest())
+
+
+class _TooLarge(Exception):
+    """The YAML document passes a bound of :class:`_BoundedLoader`."""
+
+
+class _BoundedLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a document too deep or with too many nodes as it composes.
+
+    The composer recurses once per nesting level, so a deep file would end in RecursionError; and
+    an alias repeats a whole subtree, so a few lines of aliases can stand for billions of nodes
+    that validation would then walk. Both are counted here, before any Python object is built.
+    """
+
+    def __init__(self, stream: bytes) -> None:
+        super().__init__(stream)
+        self._depth = 0
+        self._nodes = 0  # nodes composed so far, an alias counting as the subtree it names
+        self._sizes: dict[int, int] = {}  # id(node) -> nodes in its subtree, once complete
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        if self.check_event(yaml.AliasEvent):
+            anchored = self.anchors.get(self.peek_event().anchor)
+            if anchored is not None:
+                self._count(self._alias_size(anchored))
+            return super().compose_node(parent, index)
+        self._depth += 1
+        if self._depth > MAX_YAML_DEPTH:
+            raise _TooLarge(f"YAML nested more than {MAX_YAML_DEPTH} deep (MAX_YAML_DEPTH)")
+        before = self._nodes
+        try:
+            node = super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+        self._count(1)
+        self._sizes[id(node)] = self._nodes - before
+        return node
+
+    def _alias_size(self, node: Any) -> int:
+        size = self._sizes.get(id(node))
+        if size is None:  # the anchor's own node is still being composed
+            raise _TooLarge("an alias refers to the collection that contains it (recursive)")
+        return size
+
+    def _count(self, nodes: int) -> None:
+        self._nodes += nodes
+        if self._nodes > MAX_YAML_NODES:
+            raise _TooLarge(f"more than {MAX_YAML_NODES} YAML nodes, aliases expanded "
+                            "(MAX_YAML_NODES)")
 
 
 # -- trial resolution ------------------------------------------------------------------------------
