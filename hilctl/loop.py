@@ -34,7 +34,7 @@ from hilctl.rt import (
     cpu_kept_awake,
     release_guarantees,
 )
-from hilctl.safety import FaultReason, SafetyLimits, SafetyMonitor
+from hilctl.safety import RECORDER_FAULT_DETAIL, FaultReason, SafetyLimits, SafetyMonitor
 from hilctl.timing import LiveHistogram, TickTimes
 from hilctl.trial_log import parameter_hash
 from virtual_env.controller import Phase
@@ -78,6 +78,7 @@ class Recorder(Protocol):
     """Where tick records go (hilctl.ring.TickRing provides it)."""
 
     def push_tick(self, values: tuple) -> bool: ...
+    def push_last_tick(self, values: tuple) -> bool: ...
     def push_params(self, change: dict) -> bool: ...
     def push_event(self, event: dict) -> bool: ...
     def push_end(self, summary: dict) -> bool: ...
@@ -354,13 +355,13 @@ class LoopRuntime:
                 late_us = (wake - deadline) * 1e-3
                 tet_us = (now_ns() - wake) * 1e-3
                 times.lateness_us[k], times.tet_us[k] = late_us, tet_us
-                if recorder is not None:
-                    recorder.push_tick((
+                if recorder is not None and not recorder.push_tick(record := (
                         k, k * self.dt_s, int(c.phase), c.y_m, 0.0, sample.force_n,
                         c.l_mtc_frozen_m, 0.0, 0.0, 0.0, 0.0, (wake - t0) * 1e-9, late_us,
                         tet_us, sample.raw_counts, sample.position_um,
                         self._hil.zero_m + setpoint * 1e-6, int(pulse),
-                        int(sample.faults) | int(reason), sample.lag_ticks))
+                        int(sample.faults) | int(reason), sample.lag_ticks)):
+                    reason |= self._keep_last_tick(recorder, record)
                 summary.ticks = self.tick = k + 1
                 if reason:
                     self._enter_fault(reason, k, sample, recorder, summary)
@@ -512,10 +513,10 @@ class LoopRuntime:
             late_hist.add(late_us)
             tet_hist.add(tet_us)
             self.tick = k
-            if push is not None and not push(self._record(
+            if push is not None and not push(record := self._record(
                     k, dt, out, sample, model_time, wake - t0, late_us, tet_us, setpoint, pulse,
                     stim, int(sample.faults) | int(reason), zero_m, se_length, hs)):
-                summary.ring_drops += 1
+                reason |= self._keep_last_tick(recorder, record)
             summary.ticks = k + 1
             if reason:
                 self._enter_fault(reason, k, sample, recorder, summary)
@@ -610,8 +611,17 @@ class LoopRuntime:
         self._pending.clear()
         return self._hil
 
+    @staticmethod
+    def _keep_last_tick(recorder: Recorder, record: tuple) -> FaultReason:
+        """The ring refused ``record``: the recorder fell behind. Going on would leave a gap, so
+        the tick goes into the ring's end reserve and the trial ends on a ``recorder`` fault."""
+        recorder.push_last_tick(record)
+        return FaultReason.RECORDER
+
     def _enter_fault(self, reason: FaultReason, tick: int, sample, recorder: Recorder | None,
                      summary: TrialSummary, detail: str | None = None) -> None:
+        if detail is None and reason & FaultReason.RECORDER:
+            detail = RECORDER_FAULT_DETAIL
         names = [r.name.lower() for r in FaultReason if r and r & reason]
         fault = {"tick": tick, "reason": names[0] if names else "unknown",
                  "driver_faults": int(sample.faults)}

@@ -5,8 +5,10 @@ slot of a ring in shared memory (one ``struct.pack_into``, ≈ 4 µs) and moves 
 reader take records out of the ring in other processes:
 
 - the recorder (one per ring) reads losslessly: the producer never overwrites a slot the recorder
-  has not consumed. When the recorder is ``capacity`` records behind, the push is refused, counted
-  in ``drops`` and the loop carries on — a full ring is counted, never blocking.
+  has not consumed. A tick is refused (counted in ``drops``, never blocking) once fewer than
+  :func:`end_reserve_slots` slots are free: those are kept for the records that end a trial —
+  the tick that found the ring full (:meth:`TickRing.push_last_tick`), the fault event and END —
+  so a loop whose recorder fell behind can stop with every tick up to the fault kept.
 - lossy readers (the api's decimated telemetry) keep their own cursor and never hold the producer
   back; when the producer laps them they skip ahead and say how many records they lost.
 
@@ -47,7 +49,9 @@ from hilctl.trial_log import REALTIME_TICK_FIELDS, TICK_FIELDS
 
 MAGIC = 0x48494C52  # "HILR"
 VERSION = 1
-DEFAULT_CAPACITY = 2**14  # ≈ 8 s of ticks at 2 kHz
+DEFAULT_CAPACITY = 2**15  # ≈ 16 s of ticks at 2 kHz: a recorder may stall 10 s and lose nothing
+#: Slots a tick may not take, kept for the records that end a trial (at most this many).
+END_RESERVE_SLOTS = 64
 DEFAULT_SLOT_BYTES = 256
 
 _CONFIG = struct.Struct("=IIII")
@@ -98,6 +102,8 @@ class TickRing:
         self.slot_bytes = slot_bytes
         self.max_payload_bytes = slot_bytes - _SLOT_HEADER.size
         self._mask = capacity - 1
+        #: A tick is refused once this many records are unconsumed.
+        self.tick_capacity = capacity - end_reserve_slots(capacity)
         # The producer's own copies: it is the only writer of write_seq and drops.
         self._write_seq = self.write_seq
         self._drops = self.drops
@@ -146,21 +152,35 @@ class TickRing:
     # --- producer (single process, hot path) -------------------------------------------------
 
     def push_tick(self, values: Sequence[float | int]) -> bool:
-        """Publish one tick (values in :data:`TICK_RECORD_FIELDS` order); False if the ring is full.
+        """Publish one tick (values in :data:`TICK_RECORD_FIELDS` order); False if the ring is full
+        (only the end reserve left): the recorder has fallen behind.
 
         Never blocks: a full ring costs one counter increment.
         """
         seq = self._write_seq
         counters = self._counters
-        if seq - counters[_READ_SEQ] >= self.capacity:
+        if seq - counters[_READ_SEQ] >= self.tick_capacity:
             self._drops += 1
             counters[_DROPS] = self._drops
             return False
+        self._write_tick(seq, values)
+        return True
+
+    def push_last_tick(self, values: Sequence[float | int]) -> bool:
+        """Publish the tick :meth:`push_tick` refused, into the end reserve: the loop stops the
+        trial on it, so the file still holds every tick up to the fault. False only if the
+        reserve is gone too."""
+        seq = self._write_seq
+        if seq - self.recorder_read_seq >= self.capacity:
+            return False
+        self._write_tick(seq, values)
+        return True
+
+    def _write_tick(self, seq: int, values: Sequence[float | int]) -> None:
         _TICK_SLOT.pack_into(self._buf, _HEADER_BYTES + (seq & self._mask) * self.slot_bytes,
                              RecordKind.TICK, TICK_STRUCT.size, *values)
         self._write_seq = seq + 1
-        counters[_WRITE_SEQ] = seq + 1
-        return True
+        self._counters[_WRITE_SEQ] = seq + 1
 
     def push_params(self, change: Mapping[str, Any]) -> bool:
         """A parameter change ``{"tick", "changes", "source"}``; ValueError if it cannot fit."""
@@ -173,8 +193,8 @@ class TickRing:
     def push_end(self, summary: Mapping[str, Any]) -> bool:
         """The trial is over; the recorder writes ``summary`` and finishes the file.
 
-        Refused like any push when the ring is full; after the last tick the loop can afford to
-        wait for room and retry — without END the recorder records until SIGTERM.
+        JSON records may use the end reserve, so END fits after the tick that found the ring
+        full; without END the recorder records until SIGTERM.
         """
         return self._push_json(RecordKind.END, summary)
 
@@ -277,6 +297,12 @@ class RingReader:
         self._cursor = end
         records = [r for r in copied[overwritten:] if r is not None]
         return records, lost + len(copied) - len(records)
+
+
+def end_reserve_slots(capacity: int) -> int:
+    """The slots only the records that end a trial may use: :data:`END_RESERVE_SLOTS`, or a
+    quarter of a small ring."""
+    return min(END_RESERVE_SLOTS, capacity // 4)
 
 
 class _TornSlot(Exception):

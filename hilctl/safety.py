@@ -26,6 +26,11 @@ class FaultReason(IntFlag):
     NON_FINITE = 1 << 12
     ESTOP = 1 << 13
     OVERRUNS = 1 << 14
+    RECORDER = 1 << 15  # the recorder fell behind: the trial stops rather than lose a tick
+
+
+#: What a ``recorder`` fault says, for the operator who reads it in the trial's events.
+RECORDER_FAULT_DETAIL = "the recorder fell behind (tick ring full): stopped rather than lose a tick"
 
 
 #: Driver faults that stop a trial; the others (CRC, nack, sequence gap, late) are counted.

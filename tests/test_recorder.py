@@ -42,7 +42,7 @@ def _wait_until(condition, what: str, timeout_s: float = 30.0) -> None:
 def _push_all(ring: TickRing, ticks: range) -> None:
     """Push every tick, waiting for room instead of dropping (the recorder sets the pace)."""
     for k in ticks:
-        _wait_until(lambda: ring.backlog < ring.capacity, "room in the ring")
+        _wait_until(lambda: ring.backlog < ring.tick_capacity, "room in the ring")
         assert ring.push_tick(tick_values(k))
 
 
@@ -89,15 +89,15 @@ def test_a_full_ring_becomes_one_ring_full_event_at_the_gap(tmp_path):
     with TickRing.create(capacity=16) as ring:
         recorder = Recorder(ring, out, METADATA)
         pushed = [ring.push_tick(tick_values(k)) for k in range(20)]
-        assert pushed == [True] * 16 + [False] * 4
+        assert pushed == [True] * 12 + [False] * 8  # 4 of the 16 slots are the end reserve
         recorder.poll()
         for k in range(20, 30):
             ring.push_tick(tick_values(k))
         ring.push_end({"ticks": 26})
         recorder.run()
     log = read_trial_log(out)
-    assert log.columns["tick"].tolist() == [*range(16), *range(20, 30)]
-    assert log.events == [{"tick": 16, "kind": "ring_full", "detail": "4"}]
+    assert log.columns["tick"].tolist() == [*range(12), *range(20, 30)]
+    assert log.events == [{"tick": 12, "kind": "ring_full", "detail": "8"}]
 
 
 def test_a_non_finite_value_is_logged_as_null_not_lost(tmp_path):
@@ -122,7 +122,7 @@ def test_sigkill_mid_trial_then_recover_loses_under_a_second(tmp_path):
         ring.push_event({"tick": 0, "kind": "start", "detail": ""})
         k = 0
         while ring.recorder_read_seq < 8_000:  # ≈ 4 s of trial, pushed as fast as it drains
-            if ring.backlog < ring.capacity:
+            if ring.backlog < ring.tick_capacity:
                 assert ring.push_tick(tick_values(k))
                 k += 1
             else:

@@ -50,16 +50,19 @@ def test_json_records_round_trip_in_order(small_ring):
 
 
 def test_full_ring_refuses_and_counts_without_waiting(small_ring):
-    for k in range(8):
+    for k in range(6):  # 8 slots, 2 of them the end reserve
         assert small_ring.push_tick(tick_values(k))
-    refused = [small_ring.push_tick(tick_values(k)) for k in range(8, 20)]
+    refused = [small_ring.push_tick(tick_values(k)) for k in range(6, 18)]
     assert refused == [False] * 12
-    assert not small_ring.push_event({"tick": 20, "kind": "fault", "detail": ""})
+    assert small_ring.push_last_tick(tick_values(6))
+    assert small_ring.push_event({"tick": 6, "kind": "fault", "detail": ""})
+    assert not small_ring.push_event({"tick": 6, "kind": "fault", "detail": ""})
     assert small_ring.drops == 13
     assert small_ring.write_seq == 8
-    assert [v[0] for _, v in small_ring.pop_batch(3)] == [0, 1, 2]
+    assert [v[0] for _, v in small_ring.pop_batch(5)] == [0, 1, 2, 3, 4]
     assert small_ring.push_tick(tick_values(20))  # room again after the recorder moved on
-    assert [v[0] for _, v in small_ring.pop_batch(10)] == [3, 4, 5, 6, 7, 20]
+    assert [r[0] for r in small_ring.pop_batch(10)] == [RecordKind.TICK] * 2 + [
+        RecordKind.EVENT, RecordKind.TICK]
 
 
 def test_oversized_json_is_refused_before_the_ring_changes(small_ring):
