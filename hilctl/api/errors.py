@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException
 
 from hilctl.api.loop_client import LoopRefused, LoopUnavailable
 from hilctl.api.models import ParamsPatch, TrialRequest
@@ -17,6 +19,8 @@ from protocols.schema import ProtocolError
 from virtual_env.params import ModelParams, Trial, allowed_range
 
 _RANGE_MODELS = (TrialRequest, ParamsPatch, ModelParams, Trial, SafetyLimits)
+#: An echoed value is cut to this many characters: a refusal must stay readable (and small).
+_SHOWN_CHARS = 200
 
 
 def describe(err: dict[str, Any]) -> str:
@@ -31,7 +35,24 @@ def describe(err: dict[str, Any]) -> str:
     name = loc[-1] if loc else ""
     ranges = [r for m in _RANGE_MODELS if (r := _range(m, name))]
     allowed = f"; allowed {ranges[0]}" if ranges and err.get("type") != "extra_forbidden" else ""
-    return f"{where} = {err.get('input')!r}: {msg}{allowed}"
+    return f"{where} = {_shown(err.get('input'))}: {msg}{allowed}"
+
+
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= _SHOWN_CHARS else f"{text[:_SHOWN_CHARS]}… ({len(text)} chars)"
+
+
+def _json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float as its text: JSON has no NaN or Infinity, and the
+    refusal of such a value must still be sent (it was a 500)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value)
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    return value
 
 
 def _range(model: Any, name: str) -> str | None:
@@ -45,12 +66,24 @@ async def _validation(request: Request, exc: RequestValidationError) -> JSONResp
     errors = list(exc.errors())
     detail = []
     for err in errors:
-        item = {k: v for k, v in err.items() if k in ("type", "loc", "msg", "input", "ctx")}
+        item = {k: v for k, v in err.items() if k in ("type", "loc", "msg", "ctx")}
+        if "input" in err:
+            item["input"] = err["input"] if len(repr(err["input"])) <= _SHOWN_CHARS \
+                else _shown(err["input"])
         item["message"] = describe(err)
         detail.append(item)
-    return JSONResponse(status_code=422, content=jsonable_encoder({
-        "message": "\n".join(d["message"] for d in detail), "detail": detail},
-        custom_encoder={BaseException: str, bytes: lambda b: b.decode(errors="replace")}))
+    content = jsonable_encoder(
+        {"message": "\n".join(d["message"] for d in detail), "detail": detail},
+        custom_encoder={BaseException: str, bytes: lambda b: b.decode(errors="replace")})
+    return JSONResponse(status_code=422, content=_json_safe(content))
+
+
+async def _http(request: Request, exc: HTTPException) -> JSONResponse:
+    """401, 404, 429, a body that is not JSON...: FastAPI's ``detail`` and the ``message``
+    every refusal carries."""
+    message = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+    return JSONResponse(status_code=exc.status_code, headers=exc.headers,
+                        content={"detail": exc.detail, "message": message})
 
 
 async def _loop_unavailable(request: Request, exc: LoopUnavailable) -> JSONResponse:
@@ -68,6 +101,7 @@ async def _protocol(request: Request, exc: ProtocolError) -> JSONResponse:
 
 
 def install(app: FastAPI) -> None:
+    app.add_exception_handler(HTTPException, _http)  # type: ignore[arg-type]
     app.add_exception_handler(RequestValidationError, _validation)  # type: ignore[arg-type]
     app.add_exception_handler(LoopUnavailable, _loop_unavailable)  # type: ignore[arg-type]
     app.add_exception_handler(LoopRefused, _conflict)

@@ -26,7 +26,7 @@ from hilctl.api.models import (
 )
 from hilctl.api.params import known_params
 from hilctl.api.protocol_store import ProtocolNotFound, ProtocolStore
-from hilctl.api.supervisor import Supervisor
+from hilctl.api.supervisor import Supervisor, TrialConflict
 from hilctl.registry import Registry
 
 router = APIRouter(tags=["trials"])
@@ -48,6 +48,17 @@ def _row(reg: Registry, trial_id: str) -> dict[str, Any]:
     return row
 
 
+def _refuse_unless_ready(sup: Supervisor) -> None:
+    """409 before anything is recorded when the loop's last status says it would refuse the
+    start (in ``fault``, or running a trial of its own): a refused start leaves no trial row."""
+    status = sup.status or {}
+    state, running = status.get("state"), status.get("trial")
+    if isinstance(running, dict):
+        raise TrialConflict(f"trial {running.get('id')} is running; stop it first")
+    if state is not None and state != "inactive":
+        raise TrialConflict(f"start_trial: the loop is {state}; recover it first")
+
+
 @router.post("/trials", status_code=201, response_model=TrialCreated, dependencies=MUTATING)
 async def create_trial(req: TrialRequest, sup: Sup,
                        store: Annotated[ProtocolStore, Depends(protocol_store)]) -> TrialCreated:
@@ -66,9 +77,11 @@ async def create_trial(req: TrialRequest, sup: Sup,
             raise RequestValidationError([{
                 "type": "value_error", "loc": ("body", "protocol"), "input": req.protocol,
                 "msg": "the protocol has no hopping trial to run"}])
+        _refuse_unless_ready(sup)
         run_id, ids = sup.start_protocol(stored.schedule)
         return TrialCreated(id=ids[0], status="queued", protocol_run_id=run_id, trial_ids=ids)
     trial = trial_from_request(req, known_params(sup))
+    _refuse_unless_ready(sup)
     trial_id, tick = await sup.start_trial(trial)
     return TrialCreated(id=trial_id, status="running", tick=tick, trial_ids=[trial_id])
 
