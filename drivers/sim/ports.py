@@ -61,9 +61,10 @@ class SlcanPtyPort:
         return frames
 
     def send(self, frames: list[tuple[int, bytes]]) -> None:
-        if frames:
-            encode = self.adapter.encode
-            self.pty.write(b"".join(encode(f, d) for f, d in frames))
+        """Each frame its own write: a full pty drops whole frames, never part of a line."""
+        encode, write = self.adapter.encode, self.pty.write
+        for frame_id, data in frames:
+            write(encode(frame_id, data))
 
     def close(self) -> None:
         self.pty.close()

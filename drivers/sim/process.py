@@ -77,7 +77,8 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
     emu = runner.emulator
     print(f"rig-sim: stopped after {emu.ticks} ticks; frames sent {emu.frames_sent}, dropped "
           f"{emu.frames_dropped}; pulses {emu.plant.pulses_seen}; re-phased {rephased}; "
-          f"pty overruns {can_port.pty.overruns + stim_port.overruns}; faults {faults}",
+          f"pty frames dropped {can_port.pty.frames_dropped + stim_port.frames_dropped}; "
+          f"faults {faults}",
           file=sys.stderr)
     return 0
 
