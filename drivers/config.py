@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic.fields import FieldInfo
 
 from drivers.calibration import EncoderCalibration, LoadCellCalibration
 from drivers.can.budget import MAX_BUS_LOAD, bus_load
@@ -26,9 +27,12 @@ from drivers.stimulator.protocol import (
     PULSES_PER_TRIGGER_RANGE,
     check_link_budget,
 )
+from virtual_env.params import allowed_range
 
 CAN_INTERFACES = ("socketcan", "slcan", "virtual")
 SLCAN_IMPLEMENTATIONS = ("fast", "python-can")
+#: A rig file is a few hundred bytes; this bound only keeps a wrong file from being read whole.
+MAX_RIG_FILE_BYTES = 1 << 20
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
@@ -145,24 +149,78 @@ def describe(exc: ValidationError) -> str:
     for err in exc.errors():
         field = ".".join(str(p) for p in err["loc"]) or "rig"
         msg = err["msg"].removeprefix("Value error, ")
-        lines.append(msg if " = " in msg else f"{field} = {err.get('input')!r}: {msg}")
+        if " = " in msg:  # a validator's own message names the field and what is allowed
+            lines.append(msg)
+            continue
+        allowed = _allowed(tuple(str(p) for p in err["loc"]), err["type"])
+        lines.append(f"{field} = {err.get('input')!r}: {msg}" + (f"; allowed {allowed}"
+                                                                  if allowed else ""))
     return "\n".join(lines)
 
 
-def rig_config(data: dict[str, Any]) -> RigConfig:
-    """Validate a mapping; bad input raises ConfigurationError with one line per problem."""
+_TYPE_NAMES = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
+_CHOICES = {("can", "interface"): CAN_INTERFACES, ("can", "slcan_impl"): SLCAN_IMPLEMENTATIONS}
+
+
+def _allowed(loc: tuple[str, ...], kind: str) -> str | None:
+    """What the field at ``loc`` accepts, for a message that must say it (None: unknown)."""
+    model: type[BaseModel] = RigConfig
+    for part in loc[:-1]:
+        inner = _model_of(model.model_fields.get(part))
+        if inner is None:
+            return None
+        model = inner
+    name = loc[-1] if loc else ""
+    info = model.model_fields.get(name)
+    if kind == "extra_forbidden" or info is None:
+        return f"fields: {', '.join(model.model_fields)}"
+    table = _model_of(info)
+    if table is not None:
+        return f"a table [{'.'.join(loc)}] of {', '.join(table.model_fields)}"
+    if loc in _CHOICES:
+        return f"one of {', '.join(_CHOICES[loc])}"
+    kind_name = _TYPE_NAMES.get(info.annotation)  # type: ignore[arg-type]
+    bounds = allowed_range(model, name)
+    if kind_name and bounds:
+        return f"{kind_name} in {bounds}"
+    return kind_name or bounds
+
+
+def _model_of(info: FieldInfo | None) -> type[BaseModel] | None:
+    kind = info.annotation if info is not None else None
+    return kind if isinstance(kind, type) and issubclass(kind, BaseModel) else None
+
+
+def rig_config(data: dict[str, Any], *, strict: bool = False) -> RigConfig:
+    """Validate a mapping; bad input raises ConfigurationError with one line per problem.
+
+    ``strict`` refuses values of the wrong type instead of converting them: TOML values carry
+    their type, so ``bitrate = true`` or ``bitrate = "500000"`` in a file is a mistake to report.
+    """
     try:
-        return RigConfig.model_validate(data)
+        return RigConfig.model_validate(data, strict=strict)
     except ValidationError as exc:
         raise ConfigurationError(describe(exc)) from None
 
 
 def load_rig_config(path: Path) -> RigConfig:
     """Load a TOML rig file (tables ``[can]``, ``[stimulator]``, ``[timing]``, ...)."""
+    where = f"rig config = {str(path)!r}"
     try:
-        data = tomllib.loads(path.read_text())
+        with path.open("rb") as f:
+            raw = f.read(MAX_RIG_FILE_BYTES + 1)
     except OSError as exc:
-        raise ConfigurationError(f"rig config = {str(path)!r}: {exc.strerror}") from None
+        raise ConfigurationError(f"{where}: {exc.strerror}") from None
+    if len(raw) > MAX_RIG_FILE_BYTES:
+        raise ConfigurationError(f"{where}: larger than {MAX_RIG_FILE_BYTES} bytes; allowed a "
+                                 "TOML text file of a few KiB")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigurationError(f"{where}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at "
+                                 f"offset {exc.start}); allowed a TOML text file") from None
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigurationError(f"rig config = {str(path)!r}: not TOML ({exc})") from None
-    return rig_config(data)
+        raise ConfigurationError(f"{where}: not TOML ({exc})") from None
+    return rig_config(data, strict=True)

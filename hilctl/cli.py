@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from pydantic import ValidationError
 
 import hilctl
+from drivers.interfaces import ConfigurationError
 from hilctl import __version__
 from hilctl.errors import UserError
 from hilctl.safety import SafetyLimits
@@ -64,7 +65,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         # the models commands build from flags, so each message gives the allowed range
         details = describe_validation_error(exc, (CouplingParams, SafetyLimits))
         print(f"hilctl {args.command}: invalid parameters:\n{details}", file=sys.stderr)
-    except UserError as exc:
+    except (UserError, ConfigurationError) as exc:  # a rig file's problems, one line each
         print(f"hilctl {args.command}: {exc}", file=sys.stderr)
     except KeyboardInterrupt:
         print(f"hilctl {args.command}: interrupted", file=sys.stderr)
