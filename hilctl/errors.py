@@ -1,5 +1,45 @@
 """Errors a user can act on: the CLI prints them as one message and exits non-zero."""
 
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from typing import Any
+
+from pydantic import BaseModel, ValidationError
+
 
 class UserError(Exception):
     """Bad input or configuration; the message names the field, the value and what is allowed."""
+
+
+#: The project's cross-field messages start with the field they blame: ``delay_ms = 0.3: ...``.
+_BLAMED_FIELD = re.compile(r"^(?:Value error, )?(\w+) = ")
+
+
+def validate_all(model: type[BaseModel], fields: Mapping[str, Any]
+                 ) -> tuple[BaseModel, list[ValidationError]]:
+    """``model`` built from ``fields``, with every error of theirs, field and cross-field alike.
+
+    pydantic runs a model's cross-field validators only once every field is valid, so a bad
+    ``offset`` would hide an inconsistent ``delay_ms``. This validates again without the fields
+    an error blames (its location, or the field a cross-field message starts with) until what
+    remains passes; the model returned is built from that rest (and the defaults), so the checks
+    that depend on it (a trial's start above the landing height) see the values given.
+    """
+    remaining = dict(fields)
+    errors: list[ValidationError] = []
+    while True:
+        try:
+            return model.model_validate(remaining), errors
+        except ValidationError as exc:
+            errors.append(exc)
+            bad = {e["loc"][0] if e["loc"] else _blamed(e["msg"]) for e in exc.errors()}
+            if not bad & remaining.keys():  # blames nothing given: the defaults are at fault
+                return model.model_construct(**remaining), errors
+            remaining = {k: v for k, v in remaining.items() if k not in bad}
+
+
+def _blamed(message: str) -> str | None:
+    match = _BLAMED_FIELD.match(message)
+    return match[1] if match else None

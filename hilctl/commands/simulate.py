@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 
-from hilctl.errors import UserError
+from hilctl.errors import UserError, validate_all
 from hilctl.offline import run_offline, write_offline_log
 from hilctl.trial_log import json_safe
-from virtual_env.params import ModelParams, Trial
+from virtual_env.params import ModelParams, Trial, describe_validation_error
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -44,11 +44,18 @@ def add_trial_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def trial_from_args(args: argparse.Namespace) -> Trial:
+    """The trial the flags describe; every problem of theirs in one :class:`UserError`."""
     changes = {"gain": args.gain, "offset": args.offset, "delay_ms": args.delay_ms,
                "t_ext_s": args.t_ext_s, **parse_overrides(args.set)}
-    params = ModelParams.model_validate(changes)
-    return Trial(params=params, initial_height_m=args.initial_height_m,
-                 duration_s=args.duration_s)
+    params, errors = validate_all(ModelParams, changes)
+    trial, trial_errors = validate_all(Trial, {"params": params,
+                                               "initial_height_m": args.initial_height_m,
+                                               "duration_s": args.duration_s})
+    lines = [line for e in errors + trial_errors
+             for line in describe_validation_error(e).split("\n")]
+    if lines:  # the trial checks its params again: a problem of theirs is said once
+        raise UserError("invalid parameters:\n" + "\n".join(dict.fromkeys(lines)))
+    return trial  # type: ignore[return-value]
 
 
 def parse_overrides(items: list[str]) -> dict[str, object]:
