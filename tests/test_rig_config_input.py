@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 from pydantic import BaseModel
 
+import hilctl.commands.run
 from drivers.config import MAX_RIG_FILE_BYTES, RigConfig, load_rig_config
 from drivers.interfaces import ConfigurationError
 from hilctl.cli import main
@@ -95,7 +96,10 @@ def test_a_huge_file_is_refused_unread(tmp_path):
 
 @pytest.mark.parametrize("text", ['[can]\nbitrate = "fast"\n', b"\x00\xff\xfe binary"],
                          ids=["wrong type", "binary"])
-def test_hilctl_run_exits_2_with_one_line_per_problem(tmp_path, capsys, text):
+def test_hilctl_run_exits_2_with_one_line_per_problem(tmp_path, capsys, monkeypatch, text):
+    # a bench trial first asks for its preparation's calibration; the file is what is tested here
+    monkeypatch.setattr(hilctl.commands.run, "require_calibration", lambda *args: None,
+                        raising=False)
     path = tmp_path / "bad.toml"
     if isinstance(text, bytes):
         path.write_bytes(text)
