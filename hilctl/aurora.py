@@ -171,8 +171,9 @@ class _Lines:
             taken.append(line)
         return taken
 
-    def rest(self) -> list[str]:
-        rest = self._lines[self._next:]
+    def rest(self) -> list[tuple[int, str]]:
+        """The lines left, each with its 1-based line number in the file."""
+        rest = list(enumerate(self._lines[self._next:], start=self._next + 1))
         self._next = len(self._lines)
         return rest
 
@@ -271,8 +272,10 @@ def _parse_calibration(lines: list[str], path: Path) -> tuple[ChannelCalibration
             try:
                 numbers[key] = float(cell(key))
             except ValueError:
+                numbers[key] = math.nan
+            if not math.isfinite(numbers[key]):
                 raise UserError(f"{path}: calibration {key} of channel {name} is "
-                                f"{cell(key)!r}; expected a number") from None
+                                f"{cell(key)!r}; expected a finite number")
         channels.append(ChannelCalibration(name=name, units=cell("units"),
                                            scale_units_per_v=numbers["scale"],
                                            offset_v=numbers["offset"], tads=numbers["tads"]))
@@ -287,6 +290,9 @@ def _parse_protocol_step(line: str, path: Path) -> ProtocolStep:
     except ValueError:
         raise UserError(f"{path}: protocol step {line.strip()!r} is not "
                         f"'wait_s<TAB>action<TAB>port<TAB>n,n,...'") from None
+    if not all(math.isfinite(v) for v in (wait_s, *parameters)):
+        raise UserError(f"{path}: protocol step {line.strip()!r} has a non-finite number; "
+                        f"expected finite wait_s and parameters")
     return ProtocolStep(wait_s=wait_s, action=cells[1].strip(), port=cells[2].strip(),
                         parameters=parameters)
 
@@ -299,23 +305,38 @@ def _experiment(protocol: tuple[ProtocolStep, ...], path: Path) -> str:
     return EXPERIMENT_BY_ACTION[action]
 
 
-def _parse_data(lines: list[str], calibration: tuple[ChannelCalibration, ...],
+def _parse_data(lines: list[tuple[int, str]], calibration: tuple[ChannelCalibration, ...],
                 path: Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """``lines``: (line number, text) of the data section, its column header first."""
     if not lines:
         raise UserError(f"{path}: test data section has no column header")
-    columns = [c.strip() for c in lines[0].split("\t")]
+    columns = [c.strip() for c in lines[0][1].split("\t")]
     required = [c.name for c in calibration] + ["Stim"]
     absent = [name for name in required if name not in columns]
     if absent:
         raise UserError(f"{path}: test data lacks column(s) {', '.join(absent)}; "
                         f"header is {columns}")
-    body = "\n".join(line for line in lines[1:] if line.strip())
+    rows = [(number, line) for number, line in lines[1:] if line.strip()]
     try:
-        table = np.loadtxt(io.StringIO(body), delimiter="\t", ndmin=2,
-                           usecols=[columns.index(name) for name in required])
+        table = np.loadtxt(io.StringIO("\n".join(line for _, line in rows)), delimiter="\t",
+                           ndmin=2, usecols=[columns.index(name) for name in required])
     except ValueError as exc:
         raise UserError(f"{path}: test data is not numeric ({exc})") from None
     if table.shape[0] == 0:
         raise UserError(f"{path}: test data has no samples")
+    _require_finite(table, required, [number for number, _ in rows], path)
     channels = {c.name: c.to_units(table[:, i]) for i, c in enumerate(calibration)}
     return channels, table[:, -1]
+
+
+def _require_finite(table: np.ndarray, names: list[str], line_numbers: list[int],
+                    path: Path) -> None:
+    """NaN and infinities parse as numbers but break every analysis: name the first one."""
+    bad = np.argwhere(~np.isfinite(table))
+    if bad.size == 0:
+        return
+    row, column = bad[0]
+    more = f" (and {len(bad) - 1} more non-finite cells)" if len(bad) > 1 else ""
+    raise UserError(f"{path}: test data line {line_numbers[row]} (sample row {row + 1}), "
+                    f"column {names[column]} is {float(table[row, column])!r}; expected a finite "
+                    f"number of volts{more}")
