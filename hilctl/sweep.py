@@ -38,6 +38,12 @@ AXES = ("gain", "offset", "delay_ms", "initial_height_m")
 _MANIFEST = "sweep.json"
 _CELLS_DIR = "cells"
 _CHUNKS_PER_JOB = 4
+#: Dask schedulers this command can reach by address (``inproc://`` is only in-process).
+_DASK_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx")
+#: How often a Dask sweep looks at its scheduler's workers while no chunk finishes.
+_DASK_POLL_S = 1.0
+#: How long a Dask sweep waits with no worker at all before it gives up (``--worker-timeout-s``).
+DEFAULT_WORKER_TIMEOUT_S = 60.0
 
 
 def parse_values(flag: str, text: str) -> list[float]:
@@ -124,15 +130,24 @@ class SweepResult:
 
 
 def run_sweep(spec: SweepSpec, out_dir: str | Path, jobs: int = 1,
-              scheduler: str | None = None, progress: bool | None = None) -> SweepResult:
-    """Run every cell not already in ``out_dir`` and write cells.csv and cells.json there."""
+              scheduler: str | None = None, progress: bool | None = None,
+              worker_timeout_s: float = DEFAULT_WORKER_TIMEOUT_S) -> SweepResult:
+    """Run every cell not already in ``out_dir`` and write cells.csv and cells.json there.
+
+    On a Dask ``scheduler``, a sweep that finds no worker for ``worker_timeout_s`` stops with
+    an error saying how far it got (finished cells are kept: a rerun resumes).
+    """
     start = time.perf_counter()
     out = Path(out_dir)
+    if scheduler is not None:
+        scheduler = scheduler_address(scheduler)
+    if not worker_timeout_s > 0:
+        raise UserError(f"--worker-timeout-s {worker_timeout_s:g}: must be > 0")
     cells = spec.cells()
     trials = {c: spec.trial(c) for c in cells}  # validate the whole grid before running any
     cell_dir = _prepare(out, spec)
     todo = [c for c in cells if not (cell_dir / f"{c.key}.json").exists()]
-    runner = _dask_runner(scheduler) if scheduler else _pool_runner(jobs)
+    runner = _dask_runner(scheduler, worker_timeout_s) if scheduler else _pool_runner(jobs)
     chunks = _chunks(todo, max(1, jobs) * _CHUNKS_PER_JOB)
     disable = None if progress is None else not progress  # None: a bar only on a terminal
     with tqdm(total=len(todo), unit="cell", file=sys.stderr, disable=disable) as bar:
@@ -196,10 +211,25 @@ def _as_completed(pending: dict) -> Iterator[tuple[list[Cell], list[dict]]]:
             yield pending.pop(future), future.result()
 
 
-def _dask_runner(address: str) -> Runner:
+def scheduler_address(text: str) -> str:
+    """``[tcp://]HOST:PORT`` checked before Dask is asked (it raises a bare ValueError on a bad
+    port), as the URL Dask takes."""
+    scheme, sep, rest = text.strip().rpartition("://")
+    scheme = scheme if sep else "tcp"
+    host, colon, port = rest.rpartition(":")
+    if scheme not in _DASK_SCHEMES:
+        raise UserError(f"--scheduler {text}: unknown protocol {scheme!r}; allowed "
+                        f"{', '.join(_DASK_SCHEMES)} (e.g. tcp://127.0.0.1:8786)")
+    if not (colon and host and port.isdigit() and 1 <= int(port) <= 65535):
+        raise UserError(f"--scheduler {text}: expected [tcp://]HOST:PORT with PORT a whole "
+                        "number in [1, 65535], e.g. tcp://127.0.0.1:8786")
+    return f"{scheme}://{host}:{int(port)}"
+
+
+def _dask_runner(address: str, worker_timeout_s: float) -> Runner:
     """Chunks as Dask tasks; the workers need hilctl installed (and numba for speed)."""
     try:
-        from dask.distributed import Client, as_completed
+        from dask.distributed import Client, KilledWorker
     except ImportError:
         raise UserError(f"--scheduler {address}: needs Dask; install the extra with "
                         "`pip install 'hilctl[dask]'`") from None
@@ -212,10 +242,41 @@ def _dask_runner(address: str) -> Runner:
         with client:
             futures = client.map(batch_metrics, work, pure=False)
             index = {f.key: c for f, c in zip(futures, chunks, strict=True)}
-            for future in as_completed(futures):
-                yield index[future.key], future.result()
+            for future in _dask_completed(client, futures, address, worker_timeout_s):
+                try:
+                    yield index[future.key], future.result()
+                except KilledWorker as exc:
+                    raise UserError(f"--scheduler {address}: workers died running a chunk "
+                                    f"({exc}); finished cells are kept: run the sweep again "
+                                    "to resume") from None
 
     return run
+
+
+def _dask_completed(client, futures: list, address: str, worker_timeout_s: float) -> Iterator:
+    """Futures as they finish; a :class:`UserError` once the cluster has had no worker for
+    ``worker_timeout_s``: Dask would keep the tasks queued, and the sweep waiting, forever."""
+    from dask.distributed import wait
+
+    pending = set(futures)
+    workerless_s = 0.0
+    while pending:
+        try:
+            done = wait(pending, timeout=_DASK_POLL_S, return_when="FIRST_COMPLETED").done
+        except TimeoutError:
+            done = set()
+        if done or client.scheduler_info().get("workers"):
+            workerless_s = 0.0
+        else:
+            workerless_s += _DASK_POLL_S
+            if workerless_s >= worker_timeout_s:
+                finished = len(futures) - len(pending)
+                raise UserError(
+                    f"--scheduler {address}: no Dask worker for {workerless_s:g} s "
+                    f"(--worker-timeout-s); {finished} of {len(futures)} chunks finished and "
+                    "kept; start workers and run the sweep again to resume")
+        pending -= done
+        yield from done
 
 
 def _write_json(path: Path, value: object) -> None:

@@ -43,6 +43,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="local worker processes (default: the CPU count, %(default)s)")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                    help="run the cells on this Dask cluster instead (needs the dask extra)")
+    # the default is hilctl.sweep.DEFAULT_WORKER_TIMEOUT_S, not imported here: it loads numba
+    p.add_argument("--worker-timeout-s", type=float, default=60.0, metavar="S",
+                   help="with --scheduler: give up once the cluster has had no worker for this "
+                        "long (default %(default)g)")
     p.add_argument("--out", required=True, metavar="DIR", help="results directory")
     p.add_argument("--no-plots", action="store_true", help="skip the contour and curve PNGs")
     p.add_argument("--json", action="store_true",
@@ -64,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
             "delay_ms": parse_values("--delay-ms", args.delay_ms),
             "initial_height_m": parse_values("--initial-height-m", args.initial_height_m)}
     spec = SweepSpec(axes, args.duration_s, overrides)
-    result = run_sweep(spec, args.out, jobs=args.jobs, scheduler=args.scheduler)
+    result = run_sweep(spec, args.out, jobs=args.jobs, scheduler=args.scheduler,
+                       worker_timeout_s=args.worker_timeout_s)
     if result.skipped:
         print(f"hilctl sweep: resumed: {result.skipped} of {len(result.rows)} cells were "
               f"already in {args.out} and were skipped", file=sys.stderr)
