@@ -160,15 +160,17 @@ class RigIO(Lifecycle):
                          can_rig.encoder_cal.position_um(can_rig.encoder_counts),
                          can_rig.servo_state, can_rig.fault_bits, lag, fresh, faults)
 
-    def write(self, setpoint_um: float, enable: bool, pulse: bool) -> None:
-        """Setpoint out and, if ``pulse``, one stimulator trigger; neither waits for a reply.
-        An I/O error takes the link down (the next ``read`` flags it) instead of raising."""
+    def write(self, setpoint_um: float, enable: bool, pulse: bool,
+              amplitude_mv: int | None = None) -> None:
+        """Setpoint out and, if ``pulse``, one stimulator trigger (at ``amplitude_mv``, or the
+        configured amplitude when None); neither waits for a reply. An I/O error takes the link
+        down (the next ``read`` flags it) instead of raising."""
         if self.link_error is not None:
             return
         try:
             self.can.write_setpoint(setpoint_um, enable)
             if pulse:
-                self.stimulator.trigger()
+                self.stimulator.trigger(amplitude_mv)
         except (CanError, OSError) as exc:
             self._link_down(exc)
 

@@ -30,6 +30,7 @@ COMMANDS = [
     "hilctl.commands.run",
     "hilctl.commands.serve",
     "hilctl.commands.protocol",
+    "hilctl.commands.calibration",
     "hilctl.commands.analyze",
     "hilctl.commands.report",
     "hilctl.commands.sweep",

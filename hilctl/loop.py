@@ -67,7 +67,8 @@ class Rig(Protocol):
     def deactivate(self) -> None: ...
     def close(self) -> None: ...
     def read(self) -> RigSample: ...
-    def write(self, setpoint_um: float, enable: bool, pulse: bool) -> None: ...
+    def write(self, setpoint_um: float, enable: bool, pulse: bool,
+              amplitude_mv: int | None = None) -> None: ...
 
     @property
     def link_error(self) -> str | None:
@@ -326,9 +327,10 @@ class LoopRuntime:
                                "overruns": summary.overruns, "faults": len(summary.faults)})
         return summary
 
-    def run_isometric(self, trial: Trial, pulse_ticks: frozenset[int], recorder: Recorder | None
-                      ) -> TrialSummary:
-        """An isometric contraction: the VCM held at the landing length, pulses on given ticks.
+    def run_isometric(self, trial: Trial, pulse_ticks: frozenset[int], recorder: Recorder | None,
+                      amplitude_mv: int | None = None) -> TrialSummary:
+        """An isometric contraction: the VCM held at the landing length, pulses on given ticks
+        (at ``amplitude_mv``, or the stimulator's configured amplitude).
 
         The calibration steps of a protocol (twitch, tetanus, force–frequency) run here, through
         the same deadlines, safety checks and recorder as a hopping trial.
@@ -351,7 +353,7 @@ class LoopRuntime:
                 reason = FaultReason.ESTOP if self._estop_requested else (
                     monitor.check_sample(sample.force_n, sample.faults))
                 pulse = not reason and k in pulse_ticks
-                self.rig.write(setpoint, True, pulse)
+                self.rig.write(setpoint, True, pulse, amplitude_mv)
                 late_us = (wake - deadline) * 1e-3
                 tet_us = (now_ns() - wake) * 1e-3
                 times.lateness_us[k], times.tet_us[k] = late_us, tet_us
@@ -360,7 +362,8 @@ class LoopRuntime:
                         c.l_mtc_frozen_m, 0.0, 0.0, 0.0, 0.0, (wake - t0) * 1e-9, late_us,
                         tet_us, sample.raw_counts, sample.position_um,
                         self._hil.zero_m + setpoint * 1e-6, int(pulse),
-                        int(sample.faults) | int(reason), sample.lag_ticks)):
+                        int(sample.faults) | int(reason), sample.lag_ticks,
+                        (amplitude_mv or 0) * 1e-3 if pulse else 0.0)):
                     reason |= self._keep_last_tick(recorder, record)
                 summary.ticks = self.tick = k + 1
                 if reason:
@@ -504,7 +507,7 @@ class LoopRuntime:
                 pulse, stim, setpoint = False, 0.0, last_setpoint
             else:
                 pulse, stim, setpoint = out.pulse, out.tick.stim, out.setpoint_um
-                rig.write(setpoint, True, pulse)
+                rig.write(setpoint, True, pulse, out.amplitude_mv if pulse else None)
             done = now_ns()
             late_us = (wake - deadline) * 1e-3
             tet_us = (done - wake) * 1e-3
@@ -584,10 +587,11 @@ class LoopRuntime:
             phase, y, ydot, l_mtc = t.phase, t.y_m, t.ydot_m_per_s, t.l_mtc_m
         # the fibre length: measured directly (virtual SE) or the MTC minus the tendon's stretch
         l_ce = measured_m if se_length is None else measured_m - se_length(sample.force_n)
+        amplitude_v = out.amplitude_mv * 1e-3 if out is not None and pulse else 0.0
         return (k, k * dt, int(phase), y, ydot, sample.force_n, l_mtc, l_ce, 0.0, stim,
                 model_time, since_start_ns * 1e-9, late_us, tet_us, sample.raw_counts,
                 sample.position_um, zero_m + setpoint_um * 1e-6, int(pulse), fault_bits,
-                sample.lag_ticks)
+                sample.lag_ticks, amplitude_v)
 
     def _apply_pending(self, hs: HilState | None, tick: int, recorder: Recorder | None
                        ) -> HilController | None:

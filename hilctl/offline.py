@@ -8,6 +8,8 @@ from pathlib import Path
 
 from hilctl import __version__
 from hilctl.trial_log import EVENTS_TOPIC, TICK_FIELDS, TICK_TOPIC, TrialLogWriter
+from virtual_env.preparation import PreparationParams
+from virtual_env.stimulation import StimulationMap
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import Trial
 from virtual_env.simulation import TrialSeries, simulate, simulate_reference
@@ -20,10 +22,16 @@ class OfflineResult:
     wall_s: float
 
 
-def run_offline(trial: Trial, n_sub: int | None = None) -> OfflineResult:
-    """Simulate ``trial`` (the default scheme, or the ode5 reference with ``n_sub`` sub-steps)."""
+def run_offline(trial: Trial, n_sub: int | None = None,
+                prediction: tuple[PreparationParams, StimulationMap] | None = None
+                ) -> OfflineResult:
+    """Simulate ``trial`` (the default scheme, or the ode5 reference with ``n_sub`` sub-steps);
+    with ``prediction``, on that fitted preparation through that stimulation map."""
     start = time.perf_counter()
-    series = simulate(trial) if n_sub is None else simulate_reference(trial, n_sub)
+    if prediction is not None:
+        series = simulate(trial, *prediction)
+    else:
+        series = simulate(trial) if n_sub is None else simulate_reference(trial, n_sub)
     wall_s = time.perf_counter() - start
     return OfflineResult(series, trial_metrics(series.columns, trial.params, series.collapsed),
                          wall_s)

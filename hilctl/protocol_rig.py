@@ -21,7 +21,7 @@ from hilctl.ring import TickRing
 from hilctl.rt import VirtualClock
 from hilctl.safety import SafetyLimits
 from hilctl.trial_log import read_trial_log
-from protocols.isometric import isometric_recording, isometric_results
+from protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv
 from protocols.plan import PlannedIsometric, PlannedTrial
 from protocols.runner import Provenance, TrialOutcome
 from virtual_env.hil import CouplingParams
@@ -85,14 +85,20 @@ class RealtimeExecutor:
         record_s, pulses, last_pulse_s = isometric_recording(
             step.rate_pps, step.train_s, step.duration_s, Trial().params.dt_s)
         record = Trial(duration_s=record_s)
+        amplitude_mv = pulse_amplitude_mv(step.amplitude_v)
         summary = self._recorded(record, out_path, provenance,
-                                 lambda rt, ring: rt.run_isometric(record, pulses, ring))
+                                 lambda rt, ring: rt.run_isometric(record, pulses, ring,
+                                                                   amplitude_mv))
         cols = read_trial_log(out_path).columns
-        metrics = isometric_results(cols["time_s"], cols["force_n"], last_pulse_s)
+        metrics = isometric_results(cols["time_s"], cols["force_n"], last_pulse_s, step.rate_pps)
         return TrialOutcome(status=_outcome(summary), metrics=metrics, mcap_path=out_path)
 
     def rest(self, duration_s: float) -> None:
-        time.sleep(duration_s)  # the rig stays configured, outputs safe
+        """The rig stays configured, outputs safe; an in-process rig's preparation rests in
+        model time (rig-sim's and a bench's rest in real time)."""
+        if self._runtime is not None and self._rig == LOCKSTEP:
+            self._runtime.rig.rest(duration_s)  # type: ignore[attr-defined]
+        time.sleep(duration_s)
 
     def close(self) -> None:
         self._stack.close()

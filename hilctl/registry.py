@@ -49,6 +49,11 @@ CREATE TABLE IF NOT EXISTS trials (
     start_tick INTEGER,
     error TEXT
 );
+CREATE TABLE IF NOT EXISTS calibrations (
+    run_id TEXT PRIMARY KEY,
+    created_at TEXT NOT NULL,
+    calibration_json TEXT NOT NULL
+);
 CREATE INDEX IF NOT EXISTS trials_created ON trials (created_at);
 CREATE INDEX IF NOT EXISTS trials_status ON trials (status);
 """
@@ -116,6 +121,25 @@ class Registry:
         return dict(row) if row else None
 
     # -- trials ------------------------------------------------------------------------------------
+
+    def put_calibration(self, run_id: str, created_at: str, calibration: dict[str, Any]) -> None:
+        """Store (or replace) the calibration a protocol run made."""
+        with self._tx() as db:
+            db.execute("INSERT OR REPLACE INTO calibrations VALUES (?, ?, ?)",
+                       (run_id, created_at, json.dumps(calibration)))
+
+    def calibrations(self) -> list[dict[str, Any]]:
+        """Every stored calibration, newest first."""
+        with self._lock:
+            rows = self._db.execute("SELECT calibration_json FROM calibrations "
+                                    "ORDER BY created_at DESC, run_id DESC").fetchall()
+        return [json.loads(r[0]) for r in rows]
+
+    def get_calibration(self, run_id: str) -> dict[str, Any] | None:
+        with self._lock:
+            row = self._db.execute("SELECT calibration_json FROM calibrations WHERE run_id = ?",
+                                   (run_id,)).fetchone()
+        return json.loads(row[0]) if row else None
 
     def create_trial(self, trial_id: str, params: dict[str, Any], *,
                      protocol_run_id: str | None = None, protocol_step: int | None = None,

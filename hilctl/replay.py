@@ -18,7 +18,7 @@ from virtual_env.hil import CouplingParams, HilController
 from virtual_env.params import ModelParams, Trial, with_overrides
 
 #: Outputs compared bit for bit, by their /hil/tick names.
-COMPARED = ("phase", "y_m", "ydot_m_per_s", "stim", "pulse", "l_cmd_m")
+COMPARED = ("phase", "y_m", "ydot_m_per_s", "stim", "pulse", "pulse_amplitude_v", "l_cmd_m")
 _LOOP_FAULTS = int(~FaultReason.NONE & ~0xFF)
 
 
@@ -76,12 +76,15 @@ def replay_log(log: TrialLog, name: str = "trial") -> ReplayReport:
             held = logged["l_cmd_m"][i - 1] if i else logged["l_cmd_m"][i]
             bad = [n for n, ok in (("stim", logged["stim"][i] == 0.0),
                                    ("pulse", logged["pulse"][i] == 0),
+                                   ("pulse_amplitude_v", logged["pulse_amplitude_v"][i] == 0.0),
                                    ("l_cmd_m", logged["l_cmd_m"][i] == held)) if not ok]
         else:
             state, out = hil.update(state, force[i], position_um[i])
             actual = {"phase": int(out.tick.phase), "y_m": out.tick.y_m,
                       "ydot_m_per_s": out.tick.ydot_m_per_s, "stim": out.tick.stim,
-                      "pulse": int(out.pulse), "l_cmd_m": hil.zero_m + out.setpoint_um * 1e-6}
+                      "pulse": int(out.pulse),
+                      "pulse_amplitude_v": out.amplitude_mv * 1e-3 if out.pulse else 0.0,
+                      "l_cmd_m": hil.zero_m + out.setpoint_um * 1e-6}
             bad = [n for n in COMPARED if actual[n] != logged[n][i]]
         if bad:
             mismatched += 1

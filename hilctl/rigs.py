@@ -21,6 +21,7 @@ from drivers.config import RigConfig, load_rig_config, rig_config
 from drivers.sim.faults import FaultSpec
 from drivers.sim.inprocess import InProcessRig, LockstepRig
 from drivers.sim.plant import PlantConfig
+from hilctl.children import child_env, cwd_proof
 from hilctl.errors import UserError
 from virtual_env.hil import CouplingParams
 
@@ -47,7 +48,7 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
             raise UserError(
                 f"f_max_pps = {coupling.f_max_pps:g}: above the stimulator's "
                 f"stimulator.max_pulse_rate_pps = {config.stimulator.max_pulse_rate_pps:g} in "
-                f"{rig} (lower --f-max-pps, or raise the limit if the link carries it)")
+                f"{rig} (the calibration's maximal rate; raise the limit if the link carries it)")
         if sample_timeout_ticks is not None:
             config = rig_config({**config.model_dump(), "timing": {
                 **config.timing.model_dump(), "sample_timeout_ticks": sample_timeout_ticks}})
@@ -81,7 +82,10 @@ def sim_rig_process(coupling: CouplingParams, seed: int = 0, faults: str = "",
         cmd += ["--faults", faults]
     if keep_cpu_awake:
         cmd.append("--keep-cpu-awake")
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # a session of its own: a terminal's Ctrl-C is for the loop, which ends the trial; rig-sim
+    # ends with it (die_with_parent), its port never closed under the loop's last ticks
+    proc = subprocess.Popen(cwd_proof(cmd), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=child_env(), start_new_session=True)
     try:
         yield _ready_line(proc)
     finally:

@@ -61,6 +61,7 @@ REALTIME_TICK_FIELDS: dict[str, dict] = {
     "fault_bits": {**_INTEGER, "description": "drive and sensor fault bits"},
     "lag_ticks": {**_INTEGER, "description": "setpoints sent since the one the drive last "
                   "applied (0: the sample went round the loop in one period)"},
+    "pulse_amplitude_v": {**_NUMBER, "description": "the pulse's amplitude (0 without one)"},
 }
 
 TICK_SCHEMA = {

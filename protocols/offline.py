@@ -3,9 +3,10 @@
 Trials go through :func:`virtual_env.simulation.simulate` and are logged with the same
 ``/hil/tick`` MCAP the rig writes (:mod:`hilctl.offline`). Isometric contractions drive the
 simulated rig's physics (:class:`drivers.sim.plant.Plant`, VCM held, tendon in the plant) with
-the pulse train the stimulator would deliver, read through its noisy load cell. The plant has no
-recruitment model, so an amplitude sweep gives the same force at every amplitude offline.
-Rests are waited out in wall-clock time (the runner has already applied ``--time-scale``).
+the pulse train the stimulator would deliver, read through its noisy load cell. One preparation
+(drawn from ``seed``) serves the whole run, so it fatigues from step to step and recovers during
+the rests, which pass for it in model time while the runner waits them out in wall-clock time
+(it has already applied ``--time-scale``).
 """
 
 from __future__ import annotations
@@ -20,12 +21,13 @@ from drivers.sim.plant import Plant, PlantConfig
 from hilctl.offline import write_offline_log
 from protocols.isometric import (
     PRE_STIMULUS_S,
-    contraction_metrics,
+    isometric_results,
     pulse_times,
     write_isometric_log,
 )
 from protocols.plan import PlannedIsometric, PlannedTrial
 from protocols.runner import Provenance, TrialOutcome
+from virtual_env.leg import Leg
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import ModelParams
 from virtual_env.simulation import TrialSeries, simulate
@@ -41,6 +43,14 @@ class OfflineExecutor:
         self.seed = seed
         self.plant_config = plant or PlantConfig()
         self.sleep = sleep
+        self.plant = Plant(self.plant_config, seed=seed)
+        # the VCM holds the muscle at the leg's landing length, as the loop's contractions do
+        params = ModelParams()
+        landing_m = Leg(params).mtc_length(params.landing_height_m)
+        if self.plant_config.series_elastic == "virtual":
+            landing_m -= params.l_slack_m
+        self.plant.command(landing_m - self.plant_config.zero_m, True)
+        self.plant.advance(0.1)  # ... reached before the first contraction
 
     def run_trial(self, step: PlannedTrial, out_path: Path, provenance: Provenance
                   ) -> TrialOutcome:
@@ -57,9 +67,10 @@ class OfflineExecutor:
 
     def run_isometric(self, step: PlannedIsometric, out_path: Path, provenance: Provenance
                       ) -> TrialOutcome:
-        params = ModelParams()
-        dt = params.dt_s
-        plant = Plant(self.plant_config, seed=self.seed + step.index, params=params)
+        dt = ModelParams().dt_s
+        plant = self.plant
+        amplitude_v = step.amplitude_v if step.amplitude_v is not None else 10.0
+        width_s = (step.pulse_width_ms if step.pulse_width_ms is not None else 0.2) * 1e-3
         n_ticks = round((PRE_STIMULUS_S + step.duration_s) / dt)
         pulses = np.zeros(n_ticks, dtype=np.int64)
         times = pulse_times(step.rate_pps, step.train_s)
@@ -71,10 +82,10 @@ class OfflineExecutor:
             counts, _ = plant.loadcell_counts()
             force[k] = (counts - cfg.loadcell_offset_counts) * cfg.loadcell_n_per_count
             if pulses[k]:
-                plant.pulse(int(pulses[k]))
+                plant.pulse(amplitude_v, width_s, int(pulses[k]))
             plant.advance(dt)
-        metrics = contraction_metrics(np.arange(n_ticks) * dt, force, PRE_STIMULUS_S,
-                                      PRE_STIMULUS_S + times[-1])
+        metrics = isometric_results(np.arange(n_ticks) * dt, force, PRE_STIMULUS_S + times[-1],
+                                    step.rate_pps)
         metadata = {
             "hilctl.isometric": {**step.model_dump(mode="json", exclude={"field_sources"}),
                                  "mode": "protocol-offline", "pre_stimulus_s": PRE_STIMULUS_S},
@@ -84,6 +95,7 @@ class OfflineExecutor:
         return TrialOutcome(status="completed", metrics=metrics, mcap_path=out_path)
 
     def rest(self, duration_s: float) -> None:
+        self.plant.rest(duration_s)
         self.sleep(duration_s)
 
 

@@ -31,9 +31,10 @@ class SteppedRig(LockstepRig):
             sample = sample._replace(force_n=self.force_override(sample.tick, sample.force_n))
         return sample
 
-    def write(self, setpoint_um: float, enable: bool, pulse: bool) -> None:
+    def write(self, setpoint_um: float, enable: bool, pulse: bool,
+              amplitude_mv: int | None = None) -> None:
         self.writes.append((setpoint_um, pulse))
-        super().write(setpoint_um, enable, pulse)
+        super().write(setpoint_um, enable, pulse, amplitude_mv)
 
 
 class ListRecorder:
@@ -86,10 +87,11 @@ def stance_chatter_n(phase: np.ndarray, force_n: np.ndarray) -> float:
     return float(np.sqrt(np.mean(alternation ** 2))) if alternation.size else 0.0
 
 
-def run_split_trial(trial: Trial, coupling: CouplingParams) -> tuple[str, float, dict]:
-    """One trial on the lock-step rig with ``coupling``: (status, RMS of the stance Nyquist
-    force in N, MODEL.md §9 metrics)."""
-    runtime, _ = make_runtime(coupling=coupling)
+def run_split_trial(trial: Trial, coupling: CouplingParams, seed: int = 0
+                    ) -> tuple[str, float, dict]:
+    """One trial on the lock-step rig (preparation ``seed``) with ``coupling``: (status, RMS of
+    the stance Nyquist force in N, MODEL.md §9 metrics)."""
+    runtime, _ = make_runtime(coupling=coupling, seed=seed)
     rec = ListRecorder()
     try:
         summary = runtime.run_trial(trial, rec)

@@ -37,22 +37,6 @@ def test_deterministic_for_a_seed() -> None:
     assert _samples(5) != _samples(6)
 
 
-@pytest.mark.parametrize("u", [0.25, 0.5, 0.75])
-def test_pulse_train_gives_mean_activation_u(u: float) -> None:
-    plant = Plant(PlantConfig(), seed=0)
-    period_ticks = round(1.0 / (u * plant.config.f_max_pps) / TICK_S)
-    activations = []
-    for k in range(4000):
-        if k % period_ticks == 0:
-            plant.pulse()
-        plant.advance(TICK_S)
-        activations.append(plant.activation)
-    rate = 1.0 / (period_ticks * TICK_S)  # the tick-quantised rate actually delivered
-    mean = statistics.fmean(activations[2000:])
-    assert mean == pytest.approx(rate / plant.config.f_max_pps, rel=0.03)
-    assert max(activations[2000:]) - min(activations[2000:]) > 0.05  # unfused ripple
-
-
 def test_servo_tracks_steps_within_travel_and_slew() -> None:
     plant = Plant(PlantConfig(), seed=0)
     plant.command(1e-3, True)
@@ -82,10 +66,10 @@ def test_load_cell_offset_gain_noise_and_range() -> None:
 
 def test_virtual_series_elastic_reads_the_ce_force() -> None:
     plant = Plant(PlantConfig(series_elastic=SeriesElastic.VIRTUAL), seed=0)
-    assert plant.l_ce_m == pytest.approx(0.0265)
+    assert plant.l_ce_m == pytest.approx(PlantConfig(series_elastic="virtual").zero_m)
     plant.command(0.0, True)
-    plant.pulse(1)
-    plant.advance(TICK_S)
+    plant.pulse(10.0, 0.2e-3)
+    plant.advance(0.04)  # past the preparation's latency, near the twitch's peak
     assert 0.0 < plant.activation < 1.0
     m = plant.muscle
     want = plant.activation * m.f_max_n * m.force_length(plant.l_ce_m) * m.force_velocity(0.0)

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from loop_helpers import stance_alternation_n
+from proc_helpers import descendants
 
 from drivers.interfaces import Fault
 from hilctl.api.loop_process import group_members
@@ -87,32 +88,31 @@ def test_five_second_trial_logs_10000_contiguous_ticks_and_replays_exactly(tmp_p
 def test_the_thesis_split_with_the_implicit_coupling_over_ptys(tmp_path):
     """The virtual tendon on rig-sim over pseudo-terminals: no Nyquist oscillation (0.13 N of
     1 kHz in stance unremedied, 0.016 N with the implicit coupling, measured), and the trial
-    replays exactly: the implicit coupling reads the logged encoder position too, and the rate
-    code's start phase comes back from the log."""
+    replays exactly: the implicit coupling reads the logged encoder position too, and the
+    stimulation map (the rate code's here) comes back from the log."""
     out = tmp_path / "split.mcap"
     result = subprocess.run(_hilctl("run", "--rig", "sim", "--duration-s", "4", "--out", str(out),
                                     "--series-elastic", "virtual", "--virtual-coupling",
-                                    "implicit", "--f-max-pps", "1000", "--train-start-phase",
-                                    "0.5", "--overrun-policy", "skip",
+                                    "implicit", "--stim-code", "rate", "--overrun-policy", "skip",
                                     "--sample-timeout-ticks", "4000", "--json"),
                             capture_output=True, text=True, timeout=120, check=False)
     assert result.returncode == 0, (result.stdout, result.stderr)
     log = read_trial_log(out)
     coupling = log.metadata["hilctl.loop"]["coupling"]
-    assert (coupling["virtual_coupling"], coupling["train_start_phase"]) == ("implicit", 0.5)
-    assert log.metadata["hilctl.rig"]["stimulator"]["baudrate"] == 460_800
+    assert (coupling["virtual_coupling"], coupling["stimulation"]["code"]) == ("implicit", "rate")
+    assert log.metadata["hilctl.rig"]["stimulator"]["baudrate"] == 115_200
     alternation = stance_alternation_n(log.columns["phase"], log.columns["force_n"])
     assert alternation.size > 1000 and np.sqrt(np.mean(alternation ** 2)) < 0.06
     report = replay(out)
     assert (report.ticks, report.mismatched_ticks) == (8000, 0)
 
 
-def _spinners(pgid: int) -> dict[int, str]:
-    """The CPU-awake spinners among the processes of group ``pgid``: pid → scheduler state."""
+def _spinners(run_pid: int) -> dict[int, str]:
+    """The CPU-awake spinners among the run's descendants: pid → scheduler state."""
     found = {}
-    for pid in group_members(pgid):
+    for pid, cmdline in descendants(run_pid).items():
         try:
-            if b"select.select" in Path(f"/proc/{pid}/cmdline").read_bytes():
+            if "select.select" in cmdline:
                 found[pid] = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
         except OSError:  # it ended while we looked
             continue
@@ -236,8 +236,7 @@ def test_an_adapter_that_vanishes_mid_trial_is_a_fault_and_loses_no_tick(tmp_pat
     proc = _start_live_run(out, sock, 60, "--json")
     try:
         _wait_for_ticks(sock, proc, 1000)
-        rig_sim = [p for p in group_members(proc.pid)
-                   if b"rig-sim" in Path(f"/proc/{p}/cmdline").read_bytes()]
+        rig_sim = [p for p, cmdline in descendants(proc.pid).items() if "rig-sim" in cmdline]
         assert len(rig_sim) == 1
         os.kill(rig_sim[0], signal.SIGKILL)
         stdout, stderr = proc.communicate(timeout=120)
@@ -261,13 +260,11 @@ def test_an_adapter_that_vanishes_mid_trial_is_a_fault_and_loses_no_tick(tmp_pat
     (["--offset", "3"], "offset = 3.0"),
     (["--out", "/no/such/dir/x.mcap"], "no such directory"),
     (["--faults", "explode=1"], "unknown fault"),
-    (["--f-max-pps", "5000"], "f_max_pps = 5000.0: Input should be less than or equal to 1000"),
-    (["--train-start-phase", "0"],
-     "train_start_phase = 0.0: Input should be greater than 0; allowed (0, 1]"),
+    (["--stim-code", "fast"], "invalid choice: 'fast'"),
+    (["--calibration", "no-such-run"], "no calibration 'no-such-run'"),
     (["--allowed-overruns", "-1"],
      "allowed_overruns = -1: Input should be greater than or equal to 0; allowed [0, 1e+06]"),
-    (["--rig", "{bench}", "--f-max-pps", "1000"],
-     "f_max_pps = 1000: above the stimulator's stimulator.max_pulse_rate_pps = 120"),
+    (["--rig", "{bench}"], "a bench trial needs the calibration of its preparation"),
 ])
 def test_bad_run_arguments_are_refused_clearly(args, needle, tmp_path):
     bench = tmp_path / "bench.toml"

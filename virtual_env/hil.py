@@ -17,13 +17,10 @@ the rig obeys: a VCM length command and stimulus pulses. Where the tendon sits d
     form; park the fibre at slack when no stretched solution exists; and command
     ``x_enc + v (dt + servo_lead)`` to make up for the servo's lag.
 
-Stimulation u is rate-coded (DESIGN.md): pulses at u·f_max per second, each on a tick, from a
-phase accumulator (in pulses) that fires when it reaches 1, so the pulses are a deterministic
-function of the logged u. A train (a stance: u > 0) starts the accumulator at
-``train_start_phase``: 1 fires its first pulse at once, and so delivers half a pulse more than
-the continuous count u·f_max·t on average; 0.5 rounds the count to the nearest, the unbiased
-code, which the HIL split needs to hop like ``simulate`` (README, "The thesis's HIL split").
-Like the controller, :meth:`HilController.update` is pure: same state and sample, same outputs.
+Stimulation u becomes pulses through the coupling's stimulation map, calibrated on the
+preparation (:mod:`virtual_env.stimulation`): each pulse on a tick, with its amplitude, a
+deterministic function of the logged u and the logged map. Like the controller,
+:meth:`HilController.update` is pure: same state and sample, same outputs.
 """
 
 from __future__ import annotations
@@ -37,6 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from virtual_env.controller import ControllerState, HopperController, TickOutput
 from virtual_env.muscle import HillMuscle
 from virtual_env.params import ModelParams, Trial
+from virtual_env.stimulation import NO_TRAIN, StimulationCode, StimulationMap
 
 
 class SeriesElastic(StrEnum):
@@ -49,9 +47,10 @@ class VirtualCoupling(StrEnum):
     IMPLICIT = "implicit"
 
 
-#: Centre of the ±3 mm VCM travel: the MTC spans ≈ 31.4–36 mm in the hopping cells (physical
-#: tendon), the fibre ≈ 24.1–29.0 mm (virtual tendon, MODEL.md §8).
-DEFAULT_VCM_ZERO_M = {SeriesElastic.PHYSICAL: 0.0335, SeriesElastic.VIRTUAL: 0.0265}
+#: Centre of the ±3 mm VCM travel. The MTC starts each stance at its landing length, 31.39 mm,
+#: and the frog preparation's high hops land as deep as 37.4 mm (physical tendon): the travel
+#: is set to [31.3, 37.3] mm. The fibre spans ≈ 24.3–30.2 mm (virtual tendon): [24.25, 30.25] mm.
+DEFAULT_VCM_ZERO_M = {SeriesElastic.PHYSICAL: 0.0343, SeriesElastic.VIRTUAL: 0.02725}
 
 
 class CouplingParams(BaseModel):
@@ -66,13 +65,12 @@ class CouplingParams(BaseModel):
     force_lowpass_hz: float = Field(0.0, ge=0.0, le=1000.0,
                                     description="low-pass on the force feeding the virtual SE "
                                                 "(0 = off)")
-    f_max_pps: float = Field(120.0, gt=0.0, le=1000.0, description="pulse rate at u = 1")
+    stimulation: StimulationMap = Field(default_factory=lambda: default_stimulation_map(),
+                                        description="u → pulses, from the preparation's "
+                                                    "calibration")
     virtual_coupling: VirtualCoupling = Field(
         VirtualCoupling.EXPLICIT, description="how the virtual SE turns force into a fibre "
                                               "command (virtual series_elastic only)")
-    train_start_phase: float = Field(
-        1.0, gt=0.0, le=1.0, description="rate code's phase at a train's first tick, in pulses: "
-                                         "1 = first pulse at once, 0.5 = count rounded")
     servo_lead_ms: float = Field(0.0, ge=0.0, le=20.0,
                                  description="implicit coupling's lead for the servo lag, "
                                              "2ζ/ω_n of the drive (1.5 ms: 150 Hz, ζ = 0.7)")
@@ -81,6 +79,18 @@ class CouplingParams(BaseModel):
     def zero_m(self) -> float:
         return DEFAULT_VCM_ZERO_M[self.series_elastic] if self.vcm_zero_m is None else (
             self.vcm_zero_m)
+
+    @property
+    def f_max_pps(self) -> float:
+        """The highest pulse rate the stimulation code asks for (the link must carry it)."""
+        return self.stimulation.train_rate_pps
+
+
+def default_stimulation_map() -> StimulationMap:
+    """The simulated rigs' default: the calibration of their default preparation (seed 0)."""
+    from virtual_env.calibration_data import default_calibration
+
+    return default_calibration().stimulation_map()
 
 
 class HilState:
@@ -92,14 +102,15 @@ class HilState:
     def __init__(self, controller: ControllerState) -> None:
         self.controller = controller
         self.force_filtered_n = 0.0
-        self.pulse_phase = -1.0  # negative: no train running
-        self.activation_est = 0.0  # the implicit coupling's estimate, from the pulses sent
+        self.pulse_phase = NO_TRAIN  # the stimulation code's train phase
+        self.activation_est = 0.0  # the implicit coupling's estimate, from the stimulation
         self.ce_velocity_m_per_s = 0.0  # the implicit coupling's last solution
 
 
 class HilOutput(NamedTuple):
     tick: TickOutput
     pulse: bool
+    amplitude_mv: int  # the pulse's amplitude (0 without a pulse)
     l_cmd_m: float  # the length the VCM must produce (MTC or CE, by coupling)
     setpoint_um: float  # the same, as VCM position relative to its zero
 
@@ -107,8 +118,8 @@ class HilOutput(NamedTuple):
 class HilController:
     """One validated parameter set compiled for the real-time tick."""
 
-    __slots__ = ("controller", "coupling", "implicit", "kappa", "lead_s", "lp_alpha", "muscle",
-                 "pulse_jump", "pulses_per_tick", "virtual", "zero_m")
+    __slots__ = ("code", "controller", "coupling", "implicit", "kappa", "lead_s", "lp_alpha",
+                 "muscle", "virtual", "zero_m")
 
     def __init__(self, params: ModelParams, coupling: CouplingParams) -> None:
         self.controller = HopperController(params)
@@ -117,8 +128,7 @@ class HilController:
         self.virtual = coupling.series_elastic == SeriesElastic.VIRTUAL
         self.implicit = self.virtual and coupling.virtual_coupling == VirtualCoupling.IMPLICIT
         self.zero_m = coupling.zero_m
-        self.pulses_per_tick = coupling.f_max_pps * params.dt_s
-        self.pulse_jump = 1.0 / (coupling.f_max_pps * params.tau_act_s)  # DESIGN.md's mapping
+        self.code = StimulationCode(coupling.stimulation, params.dt_s)
         self.lead_s = params.dt_s + coupling.servo_lead_ms * 1e-3
         self.kappa = self.muscle.k_se / (params.l_slack_m * params.l_slack_m)  # F_se = κ σ²
         fc = coupling.force_lowpass_hz
@@ -135,27 +145,19 @@ class HilController:
                ) -> tuple[HilState, HilOutput]:
         """One tick from the load-cell force and the encoder's VCM position."""
         _, out = self.controller.update(s.controller, force_n)
-        if out.stim > 0.0 and s.pulse_phase < 0.0:
-            s.pulse_phase = self.coupling.train_start_phase
-        elif out.stim == 0.0:
-            s.pulse_phase = -1.0
-        else:
-            s.pulse_phase += out.stim * self.pulses_per_tick
-        pulse = s.pulse_phase >= 1.0
-        if pulse:
-            s.pulse_phase -= 1.0
+        s.pulse_phase, pulse, amplitude_mv = self.code.pulse(s.pulse_phase, out.stim)
         if self.implicit:
             l_cmd = self._implicit_command(s, force_n, self.zero_m + position_um * 1e-6,
-                                           out.l_mtc_cmd_m, pulse)
+                                           out.l_mtc_cmd_m, out.stim)
         elif self.virtual:
             s.force_filtered_n += self.lp_alpha * (force_n - s.force_filtered_n)
             l_cmd = out.l_mtc_cmd_m - self.muscle.se_length(s.force_filtered_n)
         else:
             l_cmd = out.l_mtc_cmd_m
-        return s, HilOutput(out, pulse, l_cmd, (l_cmd - self.zero_m) * 1e6)
+        return s, HilOutput(out, pulse, amplitude_mv, l_cmd, (l_cmd - self.zero_m) * 1e6)
 
     def _implicit_command(self, s: HilState, force_n: float, l_ce_m: float, l_mtc_next_m: float,
-                          pulse: bool) -> float:
+                          stim: float) -> float:
         """The fibre command of the implicit coupling (see the module docstring).
 
         With stretch σ = l_mtc⁺ − x_enc − l_slack − v dt and F_se = κ σ², the balance is the
@@ -164,7 +166,7 @@ class HilController:
         """
         m = self.muscle
         dt = m.dt_s
-        s.activation_est = (s.activation_est + (self.pulse_jump if pulse else 0.0)) * m.tau_decay
+        s.activation_est = m.activate(s.activation_est, stim)  # the code makes force ≈ u
         v_last = s.ce_velocity_m_per_s
         c = (max(s.activation_est, m.a_min) * m.f_max_n * m.force_length(l_ce_m)
              * m.force_velocity_slope(v_last))

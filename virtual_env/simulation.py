@@ -19,6 +19,8 @@ from virtual_env.controller import Event, HopperController, Phase
 from virtual_env.muscle import HillMuscle
 from virtual_env.ode5 import DormandPrince5
 from virtual_env.params import FlightMuscle, ModelParams, Trial
+from virtual_env.preparation import Preparation, PreparationParams
+from virtual_env.stimulation import NO_TRAIN, StimulationCode, StimulationMap
 
 #: Columns of a trial's time series, one row per tick, in the units their names give.
 COLUMNS = (
@@ -79,12 +81,65 @@ class SoftwareMuscle:
         self.l_mtc_m = l_mtc_next_m
 
 
-def simulate(trial: Trial) -> TrialSeries:
-    """Run ``trial`` offline with the default (per-tick implicit muscle) scheme."""
+class PulsedPreparation:
+    """A simulated preparation as the hopper's plant: u through a stimulation code into pulses,
+    the preparation advanced in the rig's sub-steps with the MTC moving linearly over the tick.
+
+    It is the prediction of a HIL trial (``hilctl simulate --calibration``): the same code and
+    the same kind of muscle as on the rig, without the rig's servo, load cell and latencies.
+    """
+
+    __slots__ = ("_pulse_width_s", "_substeps", "code", "l_mtc_m", "phase", "preparation")
+
+    def __init__(self, params: ModelParams, l_mtc_m: float, preparation: PreparationParams,
+                 stimulation: StimulationMap, substep_s: float = 0.25e-3) -> None:
+        self._substeps = max(1, round(params.dt_s / substep_s))
+        self.preparation = Preparation(preparation, params.dt_s / self._substeps,
+                                       l_mtc_m - params.l_slack_m, base=params)
+        self.code = StimulationCode(stimulation, params.dt_s)
+        self._pulse_width_s = stimulation.pulse_width_us * 1e-6
+        self.phase = NO_TRAIN
+        self.l_mtc_m = l_mtc_m
+
+    @property
+    def activation(self) -> float:
+        return self.preparation.activation
+
+    @property
+    def l_ce_m(self) -> float:
+        return self.preparation.l_ce_m
+
+    def rest(self) -> None:
+        """No imposed rest: the preparation relaxes by itself (``flight_muscle`` relax only)."""
+
+    def read(self) -> float:
+        return self.preparation.force_n
+
+    def write(self, l_mtc_next_m: float, stim: float) -> None:
+        self.phase, pulse, amplitude_mv = self.code.pulse(self.phase, stim)
+        if pulse:
+            self.preparation.pulse(amplitude_mv * 1e-3, self._pulse_width_s)
+        start, n = self.l_mtc_m, self._substeps
+        for i in range(1, n + 1):
+            self.preparation.advance(start + (l_mtc_next_m - start) * i / n)
+        self.l_mtc_m = l_mtc_next_m
+
+
+def simulate(trial: Trial, preparation: PreparationParams | None = None,
+             stimulation: StimulationMap | None = None) -> TrialSeries:
+    """Run ``trial`` offline with the default (per-tick implicit muscle) scheme; with a
+    ``preparation`` and its ``stimulation`` map, on that pulse-driven muscle instead."""
     p = trial.params
     controller = HopperController(p)
     state = controller.initial_state(trial)
-    plant = SoftwareMuscle(p, state.l_mtc_frozen_m)
+    if preparation is not None and stimulation is not None:
+        if p.flight_muscle != FlightMuscle.RELAX:
+            raise ValueError(f"flight_muscle = {p.flight_muscle.value!r}: a preparation relaxes "
+                             f"by itself; only 'relax' applies")
+        plant: SoftwareMuscle | PulsedPreparation = PulsedPreparation(
+            p, state.l_mtc_frozen_m, preparation, stimulation)
+    else:
+        plant = SoftwareMuscle(p, state.l_mtc_frozen_m)
     flight_mode = p.flight_muscle
     dt = p.dt_s
     rows: list[tuple] = []

@@ -72,9 +72,14 @@ class LockstepRig:
         self.sim.tick()
         return self.io.read()
 
+    def rest(self, duration_s: float) -> None:
+        """A protocol's rest: the preparation recovers as if that much time had passed."""
+        self.sim.emulator.plant.rest(duration_s)
+
     @property
     def link_error(self) -> str | None:
         return self.io.link_error
 
-    def write(self, setpoint_um: float, enable: bool, pulse: bool) -> None:
-        self.io.write(setpoint_um, enable, pulse)
+    def write(self, setpoint_um: float, enable: bool, pulse: bool,
+              amplitude_mv: int | None = None) -> None:
+        self.io.write(setpoint_um, enable, pulse, amplitude_mv)

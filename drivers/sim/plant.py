@@ -1,8 +1,11 @@
 """The simulated rig's physics: muscle, VCM position servo, load cell and encoder.
 
 It runs on its own sub-step (default 0.25 ms, finer for the servo) so that it is a plant sampled
-by the controller, not a copy of the controller's discretisation. The muscle is
-:class:`virtual_env.muscle.HillMuscle` built for the sub-step.
+by the controller, not a copy of the controller's discretisation. The muscle is a frog
+preparation (:class:`virtual_env.preparation.Preparation`) built for the sub-step: nerve pulses
+of a given amplitude and width in, twitches that sum, fuse, recruit and fatigue out. Which
+preparation is drawn from the seed (:func:`virtual_env.preparation.draw_preparation`) unless the
+configuration names one.
 
 Two ways to place the series elastic element (MODEL.md §8):
 
@@ -11,10 +14,8 @@ Two ways to place the series elastic element (MODEL.md §8):
 * ``virtual`` — the thesis's split: the VCM moves the CE itself and the controller owns the SE in
   software; the load cell reads A·F_max·f_l(l_ce)·f_v(v_vcm).
 
-Stimulation: each pulse adds an impulse of area 1/f_max to τ dA/dt = s − A, i.e. A jumps by
-1/(f_max·τ), so a steady train at u·f_max pulses/s gives mean activation u (DESIGN.md). The
-mapping is linear as specified: with τ = 17 ms one pulse adds 0.49, so trains near f_max ripple
-and their peaks exceed 1; no saturation is modelled.
+The preparation keeps running between trials (its fatigue recovers with rest): rig-sim advances
+it on its own clock, an in-process rig when it is stepped or told to :meth:`Plant.rest`.
 """
 
 from __future__ import annotations
@@ -25,8 +26,8 @@ import random
 from pydantic import BaseModel, ConfigDict, Field
 
 from virtual_env.hil import DEFAULT_VCM_ZERO_M, SeriesElastic
-from virtual_env.muscle import HillMuscle
-from virtual_env.params import ModelParams, with_overrides
+from virtual_env.params import ModelParams
+from virtual_env.preparation import Preparation, PreparationParams, draw_preparation
 
 ADC_MIN, ADC_MAX = -(1 << 23), (1 << 23) - 1
 
@@ -44,7 +45,10 @@ class PlantConfig(BaseModel):
     servo_damping: float = Field(0.7, gt=0.0, le=10.0)
     slew_m_per_s: float = Field(0.5, gt=0.0, le=10.0)
     travel_m: float = Field(3e-3, gt=0.0, le=0.05)
-    f_max_pps: float = Field(120.0, gt=0.0, le=1000.0)
+    f_max_pps: float = Field(120.0, gt=0.0, le=1000.0, description="top pulse rate the "
+                                                                    "stimulator link carries")
+    preparation: PreparationParams | None = Field(None, description="default: drawn from the "
+                                                                     "seed")
     loadcell_offset_counts: int = Field(12_345, ge=ADC_MIN, le=ADC_MAX)
     loadcell_n_per_count: float = Field(5.0 / (1 << 23), gt=0.0)
     loadcell_noise_n: float = Field(0.5e-3, ge=0.0, description="gaussian σ")
@@ -69,10 +73,8 @@ class Plant:
     def __init__(self, config: PlantConfig, seed: int, params: ModelParams | None = None) -> None:
         self.config = config
         params = params or ModelParams()
-        self.muscle = HillMuscle(with_overrides(params, dt_s=config.substep_s))
         self._rng = random.Random(seed)
         self._omega = 2.0 * math.pi * config.servo_bandwidth_hz
-        self._pulse_jump = 1.0 / (config.f_max_pps * params.tau_act_s)
         self._physical = config.series_elastic is SeriesElastic.PHYSICAL
         self._zero_m = config.zero_m
         self.position_m = 0.0
@@ -80,11 +82,12 @@ class Plant:
         self.target_m = 0.0
         self.enabled = False
         self.slew_limited = False
-        self.activation = 0.0
-        self.l_ce_m = self._zero_m - (params.l_slack_m if self._physical else 0.0)
-        self.force_n = self._force()
+        l_ce_m = self._zero_m - (params.l_slack_m if self._physical else 0.0)
+        self.preparation = Preparation(config.preparation or draw_preparation(seed),
+                                       config.substep_s, l_ce_m, base=params)
+        self.muscle = self.preparation.muscle
+        self.force_n = 0.0
         self.pulses_seen = 0
-        self._pending_pulses = 0
 
     # -- inputs ------------------------------------------------------------------------------------
 
@@ -93,9 +96,23 @@ class Plant:
         self.target_m = target_m
         self.enabled = enabled
 
-    def pulse(self, count: int = 1) -> None:
+    def pulse(self, amplitude_v: float, width_s: float, count: int = 1) -> None:
         """Nerve pulses delivered now; they act at the start of the next sub-step."""
-        self._pending_pulses += count
+        for _ in range(count):
+            self.preparation.pulse(amplitude_v, width_s)
+        self.pulses_seen += count
+
+    def rest(self, duration_s: float) -> None:
+        """Time passes with the rig idle (a protocol's rest on an in-process rig)."""
+        self.preparation.rest(duration_s)
+
+    @property
+    def activation(self) -> float:
+        return self.preparation.activation
+
+    @property
+    def l_ce_m(self) -> float:
+        return self.preparation.l_ce_m
 
     # -- physics -----------------------------------------------------------------------------------
 
@@ -105,21 +122,15 @@ class Plant:
 
     def _substep(self) -> None:
         cfg = self.config
-        if self._pending_pulses:
-            self.activation += self._pending_pulses * self._pulse_jump
-            self.pulses_seen += self._pending_pulses
-            self._pending_pulses = 0
-        self.activation = self.muscle.activate(self.activation, 0.0)
         if self.enabled:
             self._servo(cfg.substep_s / cfg.servo_substeps, cfg.servo_substeps)
         else:
             self.velocity_m_per_s = 0.0  # coil off: the model has no passive VCM dynamics
+        length_m = self._zero_m + self.position_m
         if self._physical:
-            l_mtc = self._zero_m + self.position_m
-            self.l_ce_m = self.muscle.contract(self.l_ce_m, self.activation, l_mtc)
+            self.force_n = self.preparation.advance(length_m)
         else:
-            self.l_ce_m = self._zero_m + self.position_m
-        self.force_n = self._force()
+            self.force_n = self.preparation.advance_fibre(length_m, self.velocity_m_per_s)
 
     def _servo(self, h: float, steps: int) -> None:
         """Second-order position servo, semi-implicit Euler, slew limit and hard stops."""
@@ -137,14 +148,6 @@ class Plant:
                 x = travel if x > 0 else -travel
                 v = 0.0
         self.position_m, self.velocity_m_per_s, self.slew_limited = x, v, limited
-
-    def _force(self) -> float:
-        m = self.muscle
-        if self._physical:
-            return m.se_force(self._zero_m + self.position_m - self.l_ce_m)
-        f = self.activation * m.f_max_n * m.force_length(self.l_ce_m) * m.force_velocity(
-            self.velocity_m_per_s)
-        return max(f, 0.0)
 
     # -- sensors -----------------------------------------------------------------------------------
 

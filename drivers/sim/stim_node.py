@@ -11,6 +11,7 @@ from drivers.stimulator.protocol import (
     PULSE_WIDTH_US_RANGE,
     PULSES_PER_TRIGGER_RANGE,
     STATUS_LAYOUT,
+    TRIGGER_AT_LAYOUT,
     Command,
     Frame,
     FrameParser,
@@ -20,18 +21,21 @@ from drivers.stimulator.protocol import (
 )
 
 _PAYLOAD_LEN = {Command.CONFIGURE: CONFIGURE_LAYOUT.size, Command.TRIGGER: 0, Command.STOP: 0,
-                Command.STATUS: 0}
+                Command.STATUS: 0, Command.TRIGGER_AT: TRIGGER_AT_LAYOUT.size}
 
 
 class StimNode:
-    """Bytes in, reply bytes out. A trigger delivers its pulses to the plant at once (a train of a
-    few pulses of ≤ 2 ms is instantaneous next to τ = 17 ms)."""
+    """Bytes in, reply bytes out. A trigger delivers its pulses to the plant at once, at the
+    configured width and amplitude (TRIGGER_AT: its own amplitude); a train of a few pulses of
+    ≤ 2 ms is instantaneous next to the preparation's calcium transient."""
 
     def __init__(self, plant: Plant, rng: random.Random, nack_rate: float = 0.0) -> None:
         self.plant = plant
         self.parser = FrameParser()
         self.state = StimState.UNCONFIGURED
         self.pulses_per_trigger = 1
+        self.pulse_width_s = 0.0
+        self.amplitude_v = 0.0
         self.pulses_delivered = 0
         self.nacks_sent = 0
         self._rng = rng
@@ -55,12 +59,19 @@ class StimNode:
                     and PULSES_PER_TRIGGER_RANGE[0] <= pulses <= PULSES_PER_TRIGGER_RANGE[1]):
                 return self._nack(frame, NackReason.OUT_OF_RANGE)
             self.pulses_per_trigger, self.state = pulses, StimState.ARMED
-        elif cmd is Command.TRIGGER:
+            self.pulse_width_s, self.amplitude_v = width_us * 1e-6, amplitude_mv * 1e-3
+        elif cmd in (Command.TRIGGER, Command.TRIGGER_AT):
+            amplitude_v = self.amplitude_v
+            if cmd is Command.TRIGGER_AT:
+                (amplitude_mv,) = TRIGGER_AT_LAYOUT.unpack(frame.payload)
+                if not AMPLITUDE_MV_RANGE[0] <= amplitude_mv <= AMPLITUDE_MV_RANGE[1]:
+                    return self._nack(frame, NackReason.OUT_OF_RANGE)
+                amplitude_v = amplitude_mv * 1e-3
             if self.state is not StimState.ARMED:
                 return self._nack(frame, NackReason.NOT_CONFIGURED)
             if self._nack_rate and self._rng.random() < self._nack_rate:
                 return self._nack(frame, NackReason.DEVICE_FAULT)
-            self.plant.pulse(self.pulses_per_trigger)
+            self.plant.pulse(amplitude_v, self.pulse_width_s, self.pulses_per_trigger)
             self.pulses_delivered += self.pulses_per_trigger
         elif cmd is Command.STOP:
             if self.state is not StimState.UNCONFIGURED:

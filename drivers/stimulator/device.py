@@ -30,6 +30,7 @@ from drivers.lifecycle import Lifecycle
 from drivers.stimulator.protocol import (
     CONFIGURE_LAYOUT,
     STATUS_LAYOUT,
+    TRIGGER_AT_LAYOUT,
     Command,
     FrameParser,
     NackReason,
@@ -104,10 +105,13 @@ class SerialStimulator(Lifecycle):
             "pulse_width_us": train.pulse_width_us, "amplitude_mv": train.amplitude_mv,
             "pulses_per_trigger": train.pulses_per_trigger})
 
-    def trigger(self) -> None:
+    def trigger(self, amplitude_mv: int | None = None) -> None:
         if self._state is not LifecycleState.ACTIVE:
             raise LifecycleError(f"SerialStimulator.trigger() in state {self._state.value}")
-        self._send(Command.TRIGGER)
+        if amplitude_mv is None:
+            self._send(Command.TRIGGER)
+        else:
+            self._send(Command.TRIGGER_AT, TRIGGER_AT_LAYOUT.pack(amplitude_mv))
         self.triggers_sent += 1
 
     def stop(self) -> None:

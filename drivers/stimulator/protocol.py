@@ -5,8 +5,15 @@ Frame (both directions)::
     0xA5 | len | seq | cmd | payload[len] | crc16 (little-endian)
 
 ``len`` counts payload bytes only (≤ MAX_PAYLOAD); the CRC is CRC-16/CCITT-FALSE (poly 0x1021,
-init 0xFFFF) over ``len, seq, cmd, payload``. Every request is answered with ACK, NACK (with a
-reason code) or STATUS_REPLY carrying the request's ``seq``.
+init 0xFFFF) over ``len, seq, cmd, payload``. Every well-formed request is answered with ACK, NACK
+(with a reason code) or STATUS_REPLY carrying the request's ``seq``. A frame whose CRC fails is
+not answered: its ``seq`` cannot be trusted, so a reply could acknowledge the wrong request. The
+stimulator counts it (STATUS_REPLY's ``crc_errors``) and the host's reply timeout retries or
+reports it.
+
+TRIGGER delivers a train at the configured amplitude; TRIGGER_AT carries the amplitude of its own
+train, for a stimulation code that sets each pulse's charge (the recruitment code): 8 bytes and a
+7-byte ACK per pulse, 150 bits at 8N1.
 
 The parser must survive a noisy USB-serial link: it never raises, whatever bytes arrive. After
 a bad length or a bad CRC it drops only the start byte it tried and scans again from the next
@@ -32,13 +39,14 @@ class Command(IntEnum):
     TRIGGER = 0x02  # no payload: deliver one train of pulses_per_trigger pulses now
     STOP = 0x03  # no payload: abort the current train, disarm outputs
     STATUS = 0x04  # no payload
+    TRIGGER_AT = 0x05  # payload: amplitude_mv u16: one train now, at this amplitude
     ACK = 0x80  # payload: acknowledged command u8
     NACK = 0x81  # payload: refused command u8, reason u8
     STATUS_REPLY = 0x82  # payload: see STATUS_LAYOUT
 
 
 class NackReason(IntEnum):
-    BAD_CRC = 1  # a frame's CRC failed (the stimulator saw garbage)
+    BAD_CRC = 1  # reserved: a frame whose CRC fails gets no reply (its seq is not trusted)
     UNKNOWN_COMMAND = 2
     BAD_LENGTH = 3  # payload length does not match the command
     OUT_OF_RANGE = 4  # a configuration value outside the device's limits
@@ -55,6 +63,7 @@ class StimState(IntEnum):
 
 
 CONFIGURE_LAYOUT = struct.Struct("<HHB")
+TRIGGER_AT_LAYOUT = struct.Struct("<H")
 #: state u8, pulses_delivered u32, crc_errors u16, nacks_sent u16
 STATUS_LAYOUT = struct.Struct("<BIHH")
 #: Device limits checked by both ends.
@@ -160,9 +169,9 @@ LINK_UTILISATION = 0.5
 
 
 def needed_baudrate(max_pulse_rate_pps: float) -> float:
-    """Baud that carries one TRIGGER and its ACK per pulse at the top rate, using only
-    :data:`LINK_UTILISATION` of the line."""
-    per_pulse_bits = (frame_len(0) + frame_len(1)) * BITS_PER_BYTE
+    """Baud that carries one trigger (the larger TRIGGER_AT) and its ACK per pulse at the top
+    rate, using only :data:`LINK_UTILISATION` of the line."""
+    per_pulse_bits = (frame_len(TRIGGER_AT_LAYOUT.size) + frame_len(1)) * BITS_PER_BYTE
     return max_pulse_rate_pps * per_pulse_bits / LINK_UTILISATION
 
 
@@ -182,6 +191,7 @@ def check_link_budget(baudrate: int, max_pulse_rate_pps: float) -> None:
     if baudrate < needed_bps:
         raise ValueError(
             f"stimulator.baudrate = {baudrate}: too slow for {max_pulse_rate_pps:g} pulses/s "
-            f"(each needs a {frame_len(0)}-byte trigger and a {frame_len(1)}-byte ack); "
+            f"(each needs a {frame_len(TRIGGER_AT_LAYOUT.size)}-byte trigger and a "
+            f"{frame_len(1)}-byte ack); "
             f"need ≥ {needed_bps:.0f} baud at {LINK_UTILISATION:.0%} line use"
         )

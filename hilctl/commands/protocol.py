@@ -148,6 +148,8 @@ def run_run(args: argparse.Namespace) -> int:
                 raise
         _close_run(registry, schedule, result.run_id,
                    "aborted" if result.status == "aborted" else "done", result.reason or None)
+        if result.status == "finished":
+            _save_calibration(schedule, result.run_dir, result.run_id, args.rig, registry)
     finally:
         registry.close()
         close = getattr(inner, "close", None)
@@ -163,6 +165,25 @@ def run_run(args: argparse.Namespace) -> int:
 
 
 # -- helpers ---------------------------------------------------------------------------------------
+
+
+def _save_calibration(schedule: Schedule, run_dir: Path, run_id: str, rig: str,
+                      registry: Registry) -> None:
+    """A run that calibrated the stimulation leaves its calibration (file and registry row)."""
+    from hilctl.calibration import calibration_from_run, save_calibration
+    from protocols.runner import JOURNAL, Journal
+
+    calibration = calibration_from_run(schedule, Journal(run_dir / JOURNAL).records(), run_id,
+                                       rig)
+    if calibration is None:
+        return
+    path = save_calibration(calibration, run_dir, registry)
+    t, fused = calibration.twitch, calibration.force_frequency[-1]
+    fit = calibration.model_fit
+    print(f"calibration {run_id}: twitch peak {t.peak_force_n:.3f} N at "
+          f"{t.time_to_peak_s * 1e3:.1f} ms; fused {fused.plateau_force_n:.3f} N "
+          f"at {fused.rate_pps:g} pps"
+          + (f"; model fit RMS {fit.rms_error_n * 1e3:.1f} mN" if fit else "") + f"; {path}")
 
 
 def _close_run(registry: Registry, schedule: Schedule, run_id: str, status: str,

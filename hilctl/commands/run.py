@@ -7,6 +7,8 @@ import json
 import time
 from pathlib import Path
 
+from pydantic import ValidationError
+
 from drivers.interfaces import DriverError
 from drivers.rig import open_rig
 from hilctl.commands.simulate import add_trial_arguments, trial_from_args
@@ -16,8 +18,10 @@ from hilctl.loop import LoopRuntime, TrialSummary
 from hilctl.recorder import recording
 from hilctl.rigs import rig_configuration
 from hilctl.safety import OverrunMode, SafetyLimits
+from virtual_env.calibration_data import default_calibration
 from virtual_env.hil import CouplingParams, SeriesElastic, VirtualCoupling
-from virtual_env.params import Trial
+from virtual_env.params import Trial, describe_validation_error
+from virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode, StimulationMap
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -50,13 +54,17 @@ def add_coupling_arguments(p: argparse.ArgumentParser) -> None:
                    metavar="MS", help="implicit coupling's lead for the servo lag "
                                       "(default %(default)g)")
     p.add_argument("--vcm-zero-mm", type=float, default=None, metavar="MM",
-                   help="muscle length at VCM position 0 (default 33.5 physical, 26.5 virtual)")
-    p.add_argument("--f-max-pps", type=float, default=CouplingParams().f_max_pps, metavar="PPS",
-                   help="stimulation pulse rate at u = 1 (default %(default)g; up to 1000)")
-    p.add_argument("--train-start-phase", type=float, default=CouplingParams().train_start_phase,
-                   metavar="PULSES", help="rate code's phase at a train's first tick: 1 fires "
-                                          "at once, 0.5 rounds the pulse count (default "
-                                          "%(default)g)")
+                   help="muscle length at VCM position 0 (default 34.3 physical, 27.25 virtual)")
+    p.add_argument("--stim-code", choices=[c.value for c in StimCode],
+                   default=DEFAULT_STIM_CODE.value,
+                   help="how u becomes pulses: rate (frequency, linearised by the calibration's "
+                        "force-frequency curve) or recruitment (fused rate, amplitude through "
+                        "its recruitment curve); default %(default)s")
+    p.add_argument("--calibration", metavar="RUN_ID|FILE",
+                   help="the preparation's stimulation calibration (a run id in --data-dir's "
+                        "registry, or a calibration.json); default on a simulated rig: its "
+                        "default preparation's")
+    p.add_argument("--stimulation-map", help=argparse.SUPPRESS)  # a parent's map, whole
 
 
 def coupling_argv(coupling: CouplingParams) -> list[str]:
@@ -65,8 +73,8 @@ def coupling_argv(coupling: CouplingParams) -> list[str]:
             "--virtual-coupling", coupling.virtual_coupling.value,
             "--force-lowpass-hz", repr(coupling.force_lowpass_hz),
             "--servo-lead-ms", repr(coupling.servo_lead_ms),
-            "--vcm-zero-mm", repr(coupling.zero_m * 1e3), "--f-max-pps", repr(coupling.f_max_pps),
-            "--train-start-phase", repr(coupling.train_start_phase)]
+            "--vcm-zero-mm", repr(coupling.zero_m * 1e3),
+            "--stimulation-map", coupling.stimulation.model_dump_json()]
 
 
 def add_rig_arguments(p: argparse.ArgumentParser) -> None:
@@ -112,7 +120,33 @@ def coupling_from_args(args: argparse.Namespace) -> CouplingParams:
         series_elastic=args.series_elastic, virtual_coupling=args.virtual_coupling,
         force_lowpass_hz=args.force_lowpass_hz, servo_lead_ms=args.servo_lead_ms,
         vcm_zero_m=None if args.vcm_zero_mm is None else args.vcm_zero_mm * 1e-3,
-        f_max_pps=args.f_max_pps, train_start_phase=args.train_start_phase)
+        stimulation=stimulation_from_args(args))
+
+
+def stimulation_from_args(args: argparse.Namespace) -> StimulationMap:
+    """The map a trial's stimulation code uses: a parent's (whole), the named calibration's,
+    or the default preparation's."""
+    if getattr(args, "stimulation_map", None):
+        try:
+            return StimulationMap.model_validate_json(args.stimulation_map)
+        except ValidationError as exc:
+            raise UserError(describe_validation_error(exc, (StimulationMap,))) from None
+    code = StimCode(args.stim_code)
+    if args.calibration is None:
+        return default_calibration().stimulation_map(code)
+    from hilctl.calibration import resolve_calibration
+
+    data_dir = Path(getattr(args, "data_dir", None) or "data")
+    return resolve_calibration(args.calibration, data_dir).stimulation_map(code)
+
+
+def require_calibration(rig: str, coupling: CouplingParams) -> None:
+    """A bench's preparation is not the simulated one: its trials need its own calibration."""
+    if rig not in ("sim", "lockstep") and (
+            coupling.stimulation.calibration_id == default_calibration().run_id):
+        raise UserError(f"--rig {rig}: a bench trial needs the calibration of its preparation "
+                        f"(--calibration RUN_ID|FILE); make one with 'hilctl protocol run "
+                        f"stimulation_calibration --rig {rig}'")
 
 
 def limits_from_args(args: argparse.Namespace) -> SafetyLimits:
@@ -126,6 +160,7 @@ def run_realtime_trial(trial: Trial, args: argparse.Namespace, out: Path | None
     ``out=None`` runs the loop alone, unrecorded (the benchmark's baseline condition).
     """
     coupling, limits = coupling_from_args(args), limits_from_args(args)
+    require_calibration(args.rig, coupling)
     with rig_configuration(args.rig, coupling, args.seed, args.faults,
                            args.sample_timeout_ticks, args.keep_cpu_awake) as (config, rig_meta):
         try:

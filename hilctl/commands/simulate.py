@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 
-from hilctl.errors import UserError, validate_all
+from hilctl.errors import UserError, trial_problems
 from hilctl.offline import run_offline, write_offline_log
 from hilctl.trial_log import json_safe
-from virtual_env.params import ModelParams, Trial, describe_validation_error
+from virtual_env.params import ModelParams, Trial
+from virtual_env.preparation import PreparationParams
+from virtual_env.stimulation import StimulationMap
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -21,6 +23,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="use the monolithic ode5 reference with N sub-steps per tick")
     p.add_argument("--out", metavar="TRIAL.mcap", help="write every tick to an MCAP file")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    p.add_argument("--calibration", metavar="RUN_ID|FILE",
+                   help="run the hopper on the preparation this calibration fitted, through "
+                        "its stimulation code: the prediction of that preparation's HIL trial")
+    p.add_argument("--stim-code", choices=["rate", "recruitment"], default=None,
+                   help="with --calibration: the code (default the rig's default)")
+    p.add_argument("--data-dir", default="data", metavar="DIR",
+                   help="where --calibration RUN_ID is looked up (default %(default)s)")
     p.set_defaults(run=run)
 
 
@@ -47,15 +56,10 @@ def trial_from_args(args: argparse.Namespace) -> Trial:
     """The trial the flags describe; every problem of theirs in one :class:`UserError`."""
     changes = {"gain": args.gain, "offset": args.offset, "delay_ms": args.delay_ms,
                "t_ext_s": args.t_ext_s, **parse_overrides(args.set)}
-    params, errors = validate_all(ModelParams, changes)
-    trial, trial_errors = validate_all(Trial, {"params": params,
-                                               "initial_height_m": args.initial_height_m,
-                                               "duration_s": args.duration_s})
-    lines = [line for e in errors + trial_errors
-             for line in describe_validation_error(e).split("\n")]
-    if lines:  # the trial checks its params again: a problem of theirs is said once
-        raise UserError("invalid parameters:\n" + "\n".join(dict.fromkeys(lines)))
-    return trial  # type: ignore[return-value]
+    trial, problems = trial_problems(changes, args.initial_height_m, args.duration_s)
+    if trial is None:
+        raise UserError("invalid parameters:\n" + "\n".join(problems))
+    return trial
 
 
 def parse_overrides(items: list[str]) -> dict[str, object]:
@@ -80,7 +84,10 @@ def run(args: argparse.Namespace) -> int:
     trial = trial_from_args(args)
     if args.n_sub is not None and args.n_sub < 1:
         raise UserError(f"--n-sub = {args.n_sub}: must be a whole number ≥ 1")
-    result = run_offline(trial, args.n_sub)
+    if args.calibration is not None and args.n_sub is not None:
+        raise UserError("--calibration and --n-sub: the ode5 reference has the software muscle "
+                        "only; choose one")
+    result = run_offline(trial, args.n_sub, prediction=_prediction(args))
     if args.out:
         mode = "simulate" if args.n_sub is None else "simulate-reference"
         write_offline_log(args.out, trial, result.series, mode, n_sub=args.n_sub)
@@ -92,6 +99,23 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+
+
+def _prediction(args: argparse.Namespace) -> tuple[PreparationParams, StimulationMap] | None:
+    """The fitted preparation and stimulation map of ``--calibration``, if given."""
+    if args.calibration is None:
+        return None
+    from pathlib import Path
+
+    from hilctl.calibration import resolve_calibration
+    from virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode
+
+    calibration = resolve_calibration(args.calibration, Path(args.data_dir))
+    if calibration.model_fit is None:
+        raise UserError(f"--calibration {args.calibration}: it has no model fit")
+    code = StimCode(args.stim_code) if args.stim_code else DEFAULT_STIM_CODE
+    return (PreparationParams.model_validate(calibration.model_fit.params),
+            calibration.stimulation_map(code))
 
 
 def _human_summary(m: dict, trial: Trial, out: str | None) -> str:

@@ -1,0 +1,262 @@
+"""A simulated frog nerve–muscle preparation: stimulus pulses in, tendon force out.
+
+The software muscle of the hopper model takes a continuous stimulation u and a first-order
+activation (τ dA/dt = u − A). A real preparation takes *pulses* on its nerve, and responds as a
+frog muscle does: a twitch that peaks 25–45 ms after its pulse, summation and fusion as the rate
+rises (unfused at 30 pps, fused at 100–120 pps), recruitment of more motor units as the pulse
+charge rises, and fatigue that builds with use and recovers with rest. This module is that
+preparation, as pure model code (no I/O, no clock): the simulated rig's plant advances it, and
+``hilctl simulate --calibration`` runs the hopper model with a fitted copy of it.
+
+Excitation–contraction coupling — the two-step pulse-driven model of Ding, Binder-Macleod &
+Wexler (J Appl Physiol 85:2176–2189, 1998). Each pulse i at t_i releases calcium R_i into a
+critically damped two-stage store, so that between pulses
+
+    dE/dt = −E/τ_c,   E ← E + R_i at each pulse,   R_i = 1 + (R_0 − 1) exp(−(t_i − t_{i−1})/τ_c)
+    dC/dt = (E − C)/τ_c                            (C_N of Ding et al.: Σ R_i (t−t_i)/τ_c e^…)
+    x     = C/(K_m + C)
+    da/dt = x/(τ_1 + τ_2) − a/(τ_1 + τ_2 x)        (their dF/dt, with A = F/(τ_1 + τ_2))
+
+``a`` is the fraction of the muscle's maximal force the recruited units develop: with the force
+scale A of Ding et al. set to 1/(τ_1 + τ_2), a fused train (x → 1) gives a → 1, so ``a`` is an
+activation the Hill mechanics can take. R_0 > 1 is their facilitation of closely spaced pulses.
+Both stages are advanced exactly between pulses (E and C in closed form, a by the exponential of
+its linear equation with x held over the sub-step), so the step is stable at any rate.
+
+Recruitment — the fraction ρ of motor units a pulse excites is a sigmoid of its charge
+q = amplitude·width (Durfee & MacLean, "Methods for estimating isometric recruitment curves of
+electrically stimulated muscle", IEEE TBME 36:654, 1989, for the shape), rescaled so that a pulse
+of no charge recruits nothing. Newly recruited (or dropped) units take up (or lose) their force
+over τ_c, the time their calcium transient takes to build.
+
+Fatigue — after Ding, Wexler & Binder-Macleod (J Appl Physiol 89:1322–1332, 2000): force capacity
+falls in proportion to the force produced and recovers exponentially with rest; the relaxation
+time τ_1 lengthens with it. Two components, a fast one (recovers in about a minute: within a
+trial) and a slow one (recovers over tens of minutes: across a session), because a frog
+preparation allows only a few trials about five minutes apart (Wongviriyawong 2007, sec. 3.4).
+Potentiation is not modelled.
+
+Mechanics — the Hill-type contractile element of the hopper model (force–length, force–velocity)
+with activation ρ·a·capacity, in series with its quadratic tendon, advanced by the same
+unconditionally stable backward-Euler step (:class:`virtual_env.muscle.HillMuscle`).
+
+A seed draws a preparation within physiological ranges (:func:`draw_preparation`),
+deterministically: the same seed, the same frog.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from virtual_env.muscle import HillMuscle
+from virtual_env.params import ModelParams, with_overrides
+
+#: The calibration protocol's pulse width; recruitment thresholds are quoted at it.
+REFERENCE_PULSE_WIDTH_S = 0.2e-3
+
+
+class PreparationParams(BaseModel):
+    """One preparation: its excitation–contraction coupling, recruitment, fatigue and size."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    # size (the Hill mechanics take the rest of their constants from ModelParams)
+    f_max_n: float = Field(1.5, gt=0.0, le=100.0, description="isometric maximum force")
+    # excitation–contraction coupling (Ding et al. 1998)
+    latency_s: float = Field(0.010, ge=0.0, le=0.05, description="nerve conduction, "
+                                                                 "transmission and excitation")
+    tau_c_s: float = Field(0.0045, gt=0.0, le=0.2, description="calcium-stage time constant")
+    r0: float = Field(1.5, ge=1.0, le=5.0, description="facilitation of a pulse that follows "
+                                                       "at once (R_0)")
+    k_m: float = Field(0.05, gt=0.0, le=10.0, description="calcium level of half force (K_m)")
+    tau_1_s: float = Field(0.010, gt=0.0, le=1.0, description="force relaxation time, "
+                                                              "unbound (τ_1)")
+    tau_2_s: float = Field(0.010, ge=0.0, le=1.0, description="added relaxation time when "
+                                                              "bound (τ_2)")
+    # recruitment, at the reference pulse width (0.2 ms)
+    recruit_half_v: float = Field(3.6, gt=0.0, le=100.0, description="amplitude recruiting "
+                                                                     "half the units at 0.2 ms")
+    recruit_slope_v: float = Field(0.5, gt=0.0, le=50.0, description="sigmoid's width at 0.2 ms")
+    # fatigue (Ding et al. 2000): capacity lost per second at full force, and recovery
+    fatigue_fast_per_s: float = Field(0.004, ge=0.0, le=1.0, description="fast capacity loss "
+                                                                         "per s at full force")
+    recovery_fast_s: float = Field(60.0, gt=0.0, le=1e5, description="fast recovery time")
+    fatigue_slow_per_s: float = Field(0.02, ge=0.0, le=1.0, description="slow capacity loss "
+                                                                        "per s at full force")
+    recovery_slow_s: float = Field(1800.0, gt=0.0, le=1e6, description="slow recovery time")
+    fatigue_slowing: float = Field(0.5, ge=0.0, le=10.0, description="τ_1 lengthening per unit "
+                                                                    "of capacity lost")
+
+    def muscle_params(self, base: ModelParams | None = None) -> ModelParams:
+        """The Hill mechanics of this preparation: ``base`` with its maximal force."""
+        return with_overrides(base or ModelParams(), f_max_n=self.f_max_n)
+
+    def recruited(self, amplitude_v: float, width_s: float) -> float:
+        """Fraction of motor units a pulse recruits: a sigmoid of its charge, 0 at no charge.
+
+        The charge is scaled to the reference width, so ``recruit_half_v`` is the amplitude
+        that recruits half at 0.2 ms and half the amplitude at 0.4 ms."""
+        if amplitude_v <= 0.0 or width_s <= 0.0:
+            return 0.0
+        v_eq = amplitude_v * width_s / REFERENCE_PULSE_WIDTH_S
+        s0 = _sigmoid(-self.recruit_half_v / self.recruit_slope_v)
+        s = _sigmoid((v_eq - self.recruit_half_v) / self.recruit_slope_v)
+        return (s - s0) / (1.0 - s0)
+
+
+#: The physiological ranges a seed draws from, as (low, high) of a uniform draw.
+DRAW_RANGES: dict[str, tuple[float, float]] = {
+    "f_max_n": (1.2, 1.8),
+    "latency_s": (0.008, 0.012),
+    "tau_c_s": (0.004, 0.0055),
+    "r0": (1.3, 1.7),
+    "k_m": (0.035, 0.06),
+    "tau_1_s": (0.008, 0.012),
+    "tau_2_s": (0.005, 0.015),
+    "recruit_half_v": (3.2, 4.2),
+    "recruit_slope_v": (0.4, 0.55),
+    "fatigue_fast_per_s": (0.003, 0.005),
+    "fatigue_slow_per_s": (0.018, 0.022),
+}
+
+
+def draw_preparation(seed: int) -> PreparationParams:
+    """A preparation drawn within :data:`DRAW_RANGES`; seed 0 is the default preparation."""
+    if seed == 0:
+        return PreparationParams()
+    rng = random.Random(f"preparation:{seed}")
+    return PreparationParams(**{name: rng.uniform(lo, hi)
+                                for name, (lo, hi) in DRAW_RANGES.items()})
+
+
+def _sigmoid(z: float) -> float:
+    return 1.0 / (1.0 + math.exp(-z))
+
+
+class Preparation:
+    """State of one preparation, advanced in sub-steps of a fixed length ``dt_s``.
+
+    ``pulse()`` delivers a pulse at the start of the next sub-step; ``advance(l_mtc)`` moves the
+    state to the end of that sub-step with the muscle–tendon length ending at ``l_mtc`` (the rig's
+    VCM holds it) and returns the tendon force. ``advance_fibre(l_ce, v)`` is the thesis's split,
+    where the VCM moves the fibre itself and the tendon is software: it returns the fibre's force.
+    ``rest(duration_s)`` lets time pass with no pulse and the length held, in closed form for the
+    fatigue (the fibre's own dynamics settle within a second).
+    """
+
+    __slots__ = (
+        "_fast_decay",
+        "_h_over_tau_c",
+        "_pending",
+        "_slow_decay",
+        "_tau_c_decay",
+        "a",
+        "c",
+        "e",
+        "fatigue_fast",
+        "fatigue_slow",
+        "force_n",
+        "l_ce_m",
+        "last_pulse_s",
+        "muscle",
+        "params",
+        "recruited",
+        "recruited_target",
+        "time_s",
+    )
+
+    def __init__(self, params: PreparationParams, dt_s: float, l_ce_m: float,
+                 base: ModelParams | None = None) -> None:
+        self.params = params
+        self.muscle = HillMuscle(with_overrides(params.muscle_params(base), dt_s=dt_s))
+        self._tau_c_decay = math.exp(-dt_s / params.tau_c_s)
+        self._h_over_tau_c = dt_s / params.tau_c_s
+        self._fast_decay = math.exp(-dt_s / params.recovery_fast_s)
+        self._slow_decay = math.exp(-dt_s / params.recovery_slow_s)
+        self.e = self.c = self.a = 0.0
+        self.recruited = self.recruited_target = 0.0
+        self.fatigue_fast = self.fatigue_slow = 0.0
+        self.last_pulse_s = -math.inf
+        self.time_s = 0.0
+        self.l_ce_m = l_ce_m
+        self.force_n = 0.0
+        #: (time the pulse's action potential reaches the fibres, its recruited fraction)
+        self._pending: list[tuple[float, float]] = []
+
+    @property
+    def dt_s(self) -> float:
+        return self.muscle.dt_s
+
+    @property
+    def capacity(self) -> float:
+        """Force capacity left, 1 when fresh (fatigue lowers it)."""
+        return max(0.0, 1.0 - self.fatigue_fast - self.fatigue_slow)
+
+    @property
+    def activation(self) -> float:
+        """What the Hill element takes: recruited fraction × developed force × capacity."""
+        return self.recruited * self.a * self.capacity
+
+    def pulse(self, amplitude_v: float, width_s: float) -> None:
+        """A nerve pulse now; the fibres are excited ``latency_s`` later."""
+        self._pending.append((self.time_s + self.params.latency_s,
+                              self.params.recruited(amplitude_v, width_s)))
+
+    def advance(self, l_mtc_m: float) -> float:
+        """One sub-step, tendon on the rig: the MTC ends at ``l_mtc_m``; the tendon's force."""
+        act = self._excite()
+        self.l_ce_m = self.muscle.contract(self.l_ce_m, act, l_mtc_m)
+        self.force_n = self.muscle.se_force(l_mtc_m - self.l_ce_m)
+        return self.force_n
+
+    def advance_fibre(self, l_ce_m: float, v_m_per_s: float) -> float:
+        """One sub-step, tendon in software: the fibre at ``l_ce_m`` moving at ``v``; its force."""
+        act = self._excite()
+        m = self.muscle
+        self.l_ce_m = l_ce_m
+        self.force_n = max(0.0, act * m.f_max_n * m.force_length(l_ce_m)
+                           * m.force_velocity(v_m_per_s))
+        return self.force_n
+
+    def rest(self, duration_s: float) -> None:
+        """Let ``duration_s`` pass unstimulated: the force decays, the fatigue recovers."""
+        p = self.params
+        self.e = self.c = self.a = 0.0
+        self.fatigue_fast *= math.exp(-duration_s / p.recovery_fast_s)
+        self.fatigue_slow *= math.exp(-duration_s / p.recovery_slow_s)
+        self.time_s += duration_s
+
+    def _excite(self) -> float:
+        """Deliver pending pulses, advance the calcium, force and fatigue states one sub-step;
+        the activation over it."""
+        p = self.params
+        h = self.muscle.dt_s
+        pending = self._pending
+        while pending and pending[0][0] <= self.time_s + 0.5 * h:
+            _, fraction = pending.pop(0)
+            interval = self.time_s - self.last_pulse_s
+            self.e += 1.0 + (p.r0 - 1.0) * math.exp(-interval / p.tau_c_s)
+            self.recruited_target = fraction
+            self.last_pulse_s = self.time_s
+        decay = self._tau_c_decay
+        # E(t) = E₀ e^(−t/τ_c) feeding dC/dt = (E − C)/τ_c: C(t) = (C₀ + E₀ t/τ_c) e^(−t/τ_c)
+        self.c = (self.c + self.e * self._h_over_tau_c) * decay
+        self.e *= decay
+        self.recruited = self.recruited_target + (self.recruited - self.recruited_target) * decay
+        x = self.c / (p.k_m + self.c)
+        lost = self.fatigue_fast + self.fatigue_slow
+        tau_1 = p.tau_1_s * (1.0 + p.fatigue_slowing * lost)
+        tau_f = tau_1 + p.tau_2_s * x
+        a_ss = x * tau_f / (tau_1 + p.tau_2_s)  # 1 when fused (x → 1), fatigued or not
+        self.a = a_ss + (self.a - a_ss) * math.exp(-h / tau_f)
+        act = self.activation
+        # dD/dt = α·act − D/τ_rec, act held over the sub-step
+        self.fatigue_fast = (self.fatigue_fast * self._fast_decay + p.fatigue_fast_per_s
+                             * p.recovery_fast_s * act * (1.0 - self._fast_decay))
+        self.fatigue_slow = (self.fatigue_slow * self._slow_decay + p.fatigue_slow_per_s
+                             * p.recovery_slow_s * act * (1.0 - self._slow_decay))
+        self.time_s += h
+        return act
