@@ -12,7 +12,10 @@ from pathlib import Path
 
 import pytest
 from api_inprocess import AUTH, api_client
+from pydantic import ValidationError
 from starlette.websockets import WebSocketDisconnect
+
+from hilctl.api.settings import Settings
 
 JSON = {**AUTH, "content-type": "application/json"}
 
@@ -141,3 +144,10 @@ def test_a_start_refused_with_409_writes_no_trial_row(tmp_path, faulted_loop):
         assert r.status_code == 409
         assert r.json()["message"] == "start_trial: the loop is fault; recover it first"
         assert c.get("/api/v1/trials").json()["total"] == 0
+
+
+@pytest.mark.parametrize("value", ["nan", "inf"])
+def test_the_service_settings_refuse_non_finite_numbers(monkeypatch, value):
+    monkeypatch.setenv("HILCTL_RATE_LIMIT_PER_S", value)
+    with pytest.raises(ValidationError, match="rate_limit_per_s\n  Input should be a finite"):
+        Settings()

@@ -12,7 +12,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 class Settings(BaseSettings):
     """Everything the api process needs; closed by default (loopback, no CORS, small bodies)."""
 
-    model_config = SettingsConfigDict(env_prefix="HILCTL_", extra="ignore")
+    model_config = SettingsConfigDict(env_prefix="HILCTL_", extra="ignore", allow_inf_nan=False)
 
     api_token: SecretStr | None = Field(
         None, description="bearer token for mutating calls; generated into the data dir if unset")
