@@ -8,6 +8,8 @@ from typing import Any
 
 from pydantic import BaseModel, ValidationError
 
+from virtual_env.params import ModelParams, Trial, describe_validation_error
+
 
 class UserError(Exception):
     """Bad input or configuration; the message names the field, the value and what is allowed."""
@@ -43,3 +45,16 @@ def validate_all(model: type[BaseModel], fields: Mapping[str, Any]
 def _blamed(message: str) -> str | None:
     match = _BLAMED_FIELD.match(message)
     return match[1] if match else None
+
+
+def trial_problems(changes: Mapping[str, Any], initial_height_m: float, duration_s: float
+                   ) -> tuple[Trial | None, list[str]]:
+    """The trial of model ``changes`` and its start, or one line per problem (all of them)."""
+    params, errors = validate_all(ModelParams, changes)
+    trial, trial_errors = validate_all(Trial, {"params": params,
+                                               "initial_height_m": initial_height_m,
+                                               "duration_s": duration_s})
+    lines = [line for e in errors + trial_errors
+             for line in describe_validation_error(e).split("\n")]
+    # the trial checks its params again: a problem of theirs is said once
+    return (None, list(dict.fromkeys(lines))) if lines else (trial, [])  # type: ignore[return-value]

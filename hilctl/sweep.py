@@ -24,14 +24,13 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
-from pydantic import ValidationError
 from tqdm import tqdm
 
 from hilctl import plots
-from hilctl.errors import UserError
+from hilctl.errors import UserError, trial_problems
 from hilctl.sweep_engine import batch_metrics, simulate_batch
 from hilctl.trial_log import json_safe
-from virtual_env.params import ModelParams, Trial, describe_validation_error
+from virtual_env.params import Trial
 
 #: The swept axes, in grid order (the last one varies fastest), as the CLI flags name them.
 AXES = ("gain", "offset", "delay_ms", "initial_height_m")
@@ -107,16 +106,14 @@ class SweepSpec:
         return [Cell(*values) for values in itertools.product(*(self.axes[a] for a in AXES))]
 
     def trial(self, cell: Cell) -> Trial:
-        """The cell's trial, validated; a bad value is reported with the cell it belongs to."""
-        try:
-            params = ModelParams.model_validate(
-                {**self.overrides, "gain": cell.gain, "offset": cell.offset,
-                 "delay_ms": cell.delay_ms})
-            return Trial(params=params, initial_height_m=cell.initial_height_m,
-                         duration_s=self.duration_s)
-        except ValidationError as exc:
+        """The cell's trial, validated; its problems (all) are reported with the cell."""
+        trial, problems = trial_problems(
+            {**self.overrides, "gain": cell.gain, "offset": cell.offset, "delay_ms": cell.delay_ms},
+            cell.initial_height_m, self.duration_s)
+        if trial is None:
             where = ", ".join(f"{a} {getattr(cell, a)!r}" for a in AXES)
-            raise UserError(f"cell ({where}): {describe_validation_error(exc)}") from None
+            raise UserError(f"cell ({where}): " + "\n".join(problems))
+        return trial
 
     def manifest(self) -> dict:
         return {"duration_s": self.duration_s, "overrides": self.overrides}

@@ -49,3 +49,11 @@ def test_validate_all_keeps_the_valid_fields_for_the_checks_that_follow():
 def test_hilctl_simulate_prints_one_line_per_problem_and_exits_2(capsys):
     assert main(["simulate", "--offset", "1.5", "--delay-ms", "0.3", "--duration-s", "1"]) == 2
     assert capsys.readouterr().err == f"hilctl simulate: invalid parameters:\n{OFFSET}\n{DELAY}\n"
+
+
+def test_a_sweep_cell_reports_all_its_problems(tmp_path, capsys):
+    assert main(["sweep", "--offset", "1.5", "--delay-ms", "0.3", "--duration-s", "1",
+                 "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err == (f"hilctl sweep: cell (gain 1.0, offset 1.5, delay_ms 0.3, initial_height_m "
+                   f"1.2): {OFFSET}\n{DELAY}\n")
