@@ -311,15 +311,7 @@ def load_protocol(path: str | Path) -> LoadedProtocol:
 def parse_protocol(raw: bytes | str, source: str = "<protocol>", path: Path | None = None
                    ) -> LoadedProtocol:
     data = raw.encode() if isinstance(raw, str) else raw
-    if len(data) > MAX_PROTOCOL_BYTES:
-        raise ProtocolError(source, [f"(file): larger than {MAX_PROTOCOL_BYTES} bytes "
-                                     "(MAX_PROTOCOL_BYTES); a protocol is a few KiB"])
-    try:
-        doc = yaml.load(data, Loader=_BoundedLoader)  # a SafeLoader: no tags run code
-    except _TooLarge as exc:
-        raise ProtocolError(source, [f"(file): {exc}"]) from None
-    except yaml.YAMLError as exc:
-        raise ProtocolError(source, [f"not valid YAML: {exc}"]) from exc
+    doc = load_yaml(data, source)
     if not isinstance(doc, dict):
         raise ProtocolError(source, [f"must be a mapping with metadata and steps, got {_fmt(doc)}"])
     try:
@@ -327,6 +319,20 @@ def parse_protocol(raw: bytes | str, source: str = "<protocol>", path: Path | No
     except ValidationError as exc:
         raise ProtocolError(source, describe_errors(exc)) from exc
     return LoadedProtocol(protocol=protocol, path=path, sha256=hashlib.sha256(data).hexdigest())
+
+
+def load_yaml(data: bytes, source: str) -> Any:
+    """The YAML document in ``data``, within the size, depth and node bounds, or a
+    :class:`ProtocolError` saying which bound or what syntax error (never RecursionError)."""
+    if len(data) > MAX_PROTOCOL_BYTES:
+        raise ProtocolError(source, [f"(file): larger than {MAX_PROTOCOL_BYTES} bytes "
+                                     "(MAX_PROTOCOL_BYTES); a protocol is a few KiB"])
+    try:
+        return yaml.load(data, Loader=_BoundedLoader)  # a SafeLoader: no tags run code
+    except _TooLarge as exc:
+        raise ProtocolError(source, [f"(file): {exc}"]) from None
+    except yaml.YAMLError as exc:
+        raise ProtocolError(source, [f"not valid YAML: {exc}"]) from exc
 
 
 class _TooLarge(Exception):

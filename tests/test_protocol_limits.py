@@ -148,3 +148,11 @@ def test_the_api_answers_422_with_the_limit_named(tmp_path, text):
         r = c.post("/api/v1/protocols", json={"yaml": text}, headers=AUTH)
     assert r.status_code == 422, r.text
     assert "MAX_YAML_DEPTH" in r.json()["message"] or "MAX_EXPANDED_STEPS" in r.json()["message"]
+
+
+def test_a_limits_file_nested_1000_deep_is_one_clear_error(tmp_path, capsys):
+    path = tmp_path / "limits.yaml"
+    path.write_text("max_trial_s: " + "[" * 1000 + "]" * 1000)
+    assert main(["protocol", "plan", "gain_set", "--limits", str(path)]) == 2
+    assert f"--limits {path}: 1 error(s):\n  (file): YAML nested more than {MAX_YAML_DEPTH} deep" \
+        in capsys.readouterr().err

@@ -10,7 +10,6 @@ import argparse
 import sys
 from pathlib import Path
 
-import yaml
 from pydantic import ValidationError
 
 import protocols
@@ -27,7 +26,13 @@ from protocols.plan import (
 )
 from protocols.registered import RegisteredExecutor
 from protocols.runner import Progress, ProtocolRunner, TrialExecutor
-from protocols.schema import LoadedProtocol, ProtocolError, describe_errors, load_protocol
+from protocols.schema import (
+    LoadedProtocol,
+    ProtocolError,
+    describe_errors,
+    load_protocol,
+    load_yaml,
+)
 
 LIBRARY = Path(protocols.__file__).resolve().parent / "library"
 DEFAULT_DATA_DIR = Path("data")  # as the service's data_dir: protocol_runs/, registry.sqlite
@@ -206,12 +211,10 @@ def load_limits(path: Path | None) -> RigLimits:
     if path is None:
         return RigLimits()
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = load_yaml(path.read_bytes(), f"--limits {path}") or {}
         return RigLimits.model_validate(data)
     except OSError as exc:
         raise UserError(f"--limits {path}: cannot read: {exc.strerror}") from exc
-    except yaml.YAMLError as exc:
-        raise UserError(f"--limits {path}: not valid YAML: {exc}") from exc
     except ValidationError as exc:
         raise ProtocolError(str(path), describe_errors(exc)) from exc
 
