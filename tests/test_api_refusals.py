@@ -151,3 +151,14 @@ def test_the_service_settings_refuse_non_finite_numbers(monkeypatch, value):
     monkeypatch.setenv("HILCTL_RATE_LIMIT_PER_S", value)
     with pytest.raises(ValidationError, match="rate_limit_per_s\n  Input should be a finite"):
         Settings()
+
+
+def test_a_stored_protocol_that_is_not_utf8_is_refused_not_a_500(tmp_path):
+    (tmp_path / "protocols").mkdir()
+    (tmp_path / "protocols" / "mine.yaml").write_bytes(b"metadata: {name: mine}\n\xff\xfe\n")
+    with api_client(tmp_path) as c:
+        one = c.get("/api/v1/protocols/mine")
+        listed = c.get("/api/v1/protocols")
+    assert one.status_code == 422
+    assert "(file): not UTF-8 text (byte 0xff at offset 23)" in one.json()["message"]
+    assert listed.status_code == 200 and "mine" not in [p["name"] for p in listed.json()]

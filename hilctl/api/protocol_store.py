@@ -84,7 +84,7 @@ class ProtocolStore:
         cached = self._cache.get(path)
         if cached is not None and cached[0] == key:
             return cached[1]
-        stored = self._validated(name, path.read_text(), source, path)
+        stored = self._validated(name, _text_of(path, name), source, path)
         self._cache[path] = (key, stored)
         return stored
 
@@ -130,3 +130,14 @@ class ProtocolStore:
             raise ProtocolError(name, [f"metadata.name: must be {name!r} (the name in the URL), "
                                        f"got {file_name!r}"])
         return StoredProtocol(file_name, source, text, loaded, plan_protocol(loaded))
+
+
+def _text_of(path: Path, name: str) -> str:
+    """A stored file's text; a hand-edited file that is not UTF-8 is refused like any invalid one
+    (it was a UnicodeDecodeError: a 500, and ``GET /protocols`` failed with it)."""
+    raw = path.read_bytes()
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ProtocolError(name, [f"(file): not UTF-8 text (byte 0x{raw[exc.start]:02x} at "
+                                   f"offset {exc.start})"]) from None
