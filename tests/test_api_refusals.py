@@ -137,10 +137,12 @@ def faulted_loop():
     server.server_close()
 
 
-def test_a_start_refused_with_409_writes_no_trial_row(tmp_path, faulted_loop):
+@pytest.mark.parametrize("body", [{"duration_s": 1.0}, {"protocol": "gain_set"}],
+                         ids=["trial", "protocol"])
+def test_a_start_refused_with_409_writes_no_trial_row(tmp_path, faulted_loop, body):
     with api_client(tmp_path, loop_socket=faulted_loop) as c:
         assert c.get("/api/v1/status").json()["state"] == "fault"
-        r = c.post("/api/v1/trials", json={"duration_s": 1.0}, headers=AUTH)
+        r = c.post("/api/v1/trials", json=body, headers=AUTH)
         assert r.status_code == 409
         assert r.json()["message"] == "start_trial: the loop is fault; recover it first"
         assert c.get("/api/v1/trials").json()["total"] == 0
