@@ -5,7 +5,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 hadolint docker/Dockerfile
 python3 -c 'import sys, yaml; doc = yaml.safe_load(open("docker/compose.yaml")); \
-    assert "hilctl" in doc["services"], "compose.yaml: no hilctl service"'
+    assert "hilctl" in doc["services"], "compose.yaml: no hilctl service"; \
+    assert doc["services"]["hilctl"].get("init") is True, "compose.yaml: init: true (PID 1 reaps)"'
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 prefix=$work/hilctl

@@ -9,6 +9,7 @@ services:
       context: ..
       dockerfile: docker/Dockerfile
     image: hilctl:latest
+    init: true                   # an init as PID 1 reaps what a restarted loop leaves behind
     command: ["serve", "--sim", "--host", "0.0.0.0", "--port", "8000"]
     ports:
       - "127.0.0.1:8000:8000"   # loopback on the host: put a TLS proxy in front to expose it

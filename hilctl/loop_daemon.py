@@ -8,15 +8,17 @@ shared-memory ring and recorder process, so a crashed trial never corrupts the n
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
 from pydantic import ValidationError
 
 from drivers.rig import open_rig
+from hilctl.children import die_with_parent, lock_data_dir
 from hilctl.control import CommandServer
-from hilctl.loop import LoopRuntime, LoopState
-from hilctl.recorder import recording
+from hilctl.loop import LoopRuntime, LoopState, TrialSummary
+from hilctl.recorder import RecorderStartError, recording
 from hilctl.rigs import rig_configuration
 from hilctl.safety import SafetyLimits
 from virtual_env.hil import CouplingParams
@@ -94,15 +96,19 @@ class LoopDaemon:
         self.pending = None
         metadata = self.runtime.trial_metadata(trial, self.rig_meta, "realtime")
         metadata["hilctl.trial"]["trial_id"] = pending["id"]
-        with recording(out, metadata, trial.params.dt_s) as ring:
-            self.ring_name = ring.name
-            try:
-                if pending["pulses"] is None:
-                    summary = self.runtime.run_trial(trial, ring)
-                else:  # isometric: VCM held, pulses on the given ticks
-                    summary = self.runtime.run_isometric(trial, pending["pulses"], ring)
-            finally:
-                self.ring_name = None
+        try:
+            with recording(out, metadata, trial.params.dt_s) as ring:
+                self.ring_name = ring.name
+                try:
+                    if pending["pulses"] is None:
+                        summary = self.runtime.run_trial(trial, ring)
+                    else:  # isometric: VCM held, pulses on the given ticks
+                        summary = self.runtime.run_isometric(trial, pending["pulses"], ring)
+                finally:
+                    self.ring_name = None
+        except RecorderStartError as exc:  # no tick ran: the rig was never activated
+            summary = TrialSummary(status="failed", faults=[
+                {"tick": 0, "reason": "recorder", "detail": str(exc)}])
         self.last_trial = {"id": pending["id"], "out": str(out), **summary.as_json(str(out))}
         self.trial = None
         if self.runtime.rig.link_error is not None:  # that port is gone: a fresh loop opens it
@@ -114,20 +120,25 @@ def run_daemon(socket_path: Path, data_dir: Path, rig: str, coupling: CouplingPa
                limits: SafetyLimits, seed: int = 0, faults: str = "", realtime: bool = True,
                sample_timeout_ticks: int | None = None, lock_phase: bool = True,
                keep_cpu_awake: bool = False) -> int:
+    die_with_parent()  # the service died, even by SIGKILL: the rig made safe, the trial finished
     data_dir.mkdir(parents=True, exist_ok=True)
-    with rig_configuration(rig, coupling, seed, faults, sample_timeout_ticks,
-                           keep_cpu_awake) as (config, rig_meta):
-        runtime = LoopRuntime(open_rig(config), coupling, limits, realtime=realtime,
-                              lock_phase=lock_phase, keep_cpu_awake=keep_cpu_awake)
-        runtime.configure()
-        daemon = LoopDaemon(runtime, data_dir, rig_meta)
-        server = CommandServer(socket_path, daemon.handle)
-        runtime.idle_hook = server.poll
-        try:
-            daemon.serve(server)
-        finally:
-            server.close()
-            runtime.close()
+    lock_fd = lock_data_dir(data_dir)  # one loop per data directory, rig-sim's life included
+    try:
+        with rig_configuration(rig, coupling, seed, faults, sample_timeout_ticks,
+                               keep_cpu_awake) as (config, rig_meta):
+            runtime = LoopRuntime(open_rig(config), coupling, limits, realtime=realtime,
+                                  lock_phase=lock_phase, keep_cpu_awake=keep_cpu_awake)
+            runtime.configure()
+            daemon = LoopDaemon(runtime, data_dir, rig_meta)
+            server = CommandServer(socket_path, daemon.handle)
+            runtime.idle_hook = server.poll
+            try:
+                daemon.serve(server)
+            finally:
+                server.close()
+                runtime.close()
+    finally:
+        os.close(lock_fd)
     if daemon.exit_reason is not None:
         print(f"hilctl loop: exiting: {daemon.exit_reason}", file=sys.stderr)
         return 1

@@ -8,8 +8,12 @@ Crash safety: chunks are small (64 KiB) and the file is flushed to the OS at lea
 ``flush_every_ticks`` ticks (0.25 s of trial) and every 0.25 s of wall time, so a SIGKILL loses
 well under a second; ``hilctl recover`` rebuilds the index of such a file.
 
-One recorder records one trial: it finishes the file on the ring's END record, on SIGTERM/SIGINT,
-or when its parent (the loop) dies — the last two leave a ``recorder_stopped`` event saying why.
+One recorder records one trial: it finishes the file on the ring's END record, on SIGTERM, or when
+its parent (the loop) dies — the last two leave a ``recorder_stopped`` event saying why. SIGINT is
+ignored: a terminal's Ctrl-C reaches the loop's whole process group, and it is the loop's to act
+on (it ends the trial, and END finishes the file with its summary).
+
+It answers its start on stdout: :data:`READY_LINE`, or ``error: <why>`` if it cannot record.
 
     python -m hilctl.recorder --ring NAME --out TRIAL.mcap --metadata-json FILE|-
                               [--dt-s DT] [--start-time-ns NS] [--parent-pid PID]
@@ -32,6 +36,8 @@ from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
+from hilctl.children import python_argv
+from hilctl.errors import UserError
 from hilctl.ring import TICK_RECORD_FIELDS, RecordKind, TickRing
 from hilctl.rt import leave_cpu, pinned_cpu
 from hilctl.trial_log import EVENTS_TOPIC, PARAMS_TOPIC, TICK_TOPIC, TrialLogWriter
@@ -46,6 +52,11 @@ _FINISH_TIMEOUT_S = 30.0
 _READY_TIMEOUT_S = 30.0
 #: What the recorder prints on stdout once it can no longer lose a record.
 READY_LINE = b"recording\n"
+_ERROR_PREFIX = b"error: "
+
+
+class RecorderStartError(UserError):
+    """The recorder could not start recording a trial; the message is its own reason."""
 
 
 class Recorder:
@@ -163,10 +174,10 @@ def start_recorder_process(ring_name: str, out_path: str | Path,
     """
     loop_cpu = pinned_cpu()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hilctl.recorder", "--ring", ring_name, "--out", str(out_path),
-         "--metadata-json", "-", "--dt-s", repr(dt_s), "--start-time-ns", str(start_time_ns),
-         "--parent-pid", str(os.getpid()),
-         *([] if loop_cpu is None else ["--leave-cpu", str(loop_cpu)])],
+        python_argv("hilctl.recorder", "--ring", ring_name, "--out", str(out_path),
+                    "--metadata-json", "-", "--dt-s", repr(dt_s), "--start-time-ns",
+                    str(start_time_ns), "--parent-pid", str(os.getpid()),
+                    *([] if loop_cpu is None else ["--leave-cpu", str(loop_cpu)])),
         stdin=subprocess.PIPE, stdout=subprocess.PIPE)
     proc.stdin.write(json.dumps(metadata, allow_nan=False).encode())
     proc.stdin.close()
@@ -184,11 +195,17 @@ def _wait_ready(proc: subprocess.Popen, out_path: str | Path) -> None:
     ready, _, _ = select.select([proc.stdout], [], [], _READY_TIMEOUT_S)
     line = proc.stdout.readline() if ready else b""
     proc.stdout.close()
-    if line != READY_LINE:
-        proc.kill()
-        status = proc.wait()
-        raise RuntimeError(f"recorder for {out_path}: did not start within {_READY_TIMEOUT_S:g} s "
-                           f"(exit status {status}; its message is on stderr above)")
+    if line == READY_LINE:
+        return
+    proc.kill()
+    status = proc.wait()
+    if line.startswith(_ERROR_PREFIX):
+        reason = line[len(_ERROR_PREFIX):].decode(errors="replace").strip()
+    elif ready:
+        reason = f"it exited at start (exit status {status}; its message is on stderr above)"
+    else:
+        reason = f"it did not start within {_READY_TIMEOUT_S:g} s"
+    raise RecorderStartError(f"recorder for {out_path}: {reason}")
 
 
 @contextlib.contextmanager
@@ -235,22 +252,22 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.leave_cpu is not None:
         leave_cpu(args.leave_cpu)
-    metadata = _read_metadata(args.metadata_json)
-    try:
-        ring = TickRing.attach(args.ring)
-    except FileNotFoundError:
-        parser.exit(2, f"recorder: --ring {args.ring!r}: no such shared-memory ring\n")
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     stop: list[str] = []
-    for signum in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(signum, lambda s, _f: stop.append(signal.Signals(s).name))
+    signal.signal(signal.SIGTERM, lambda s, _f: stop.append(signal.Signals(s).name))
     def should_stop() -> str | None:
         if stop:
             return stop[0]
         return "producer exited without END" if os.getppid() != args.parent_pid else None
 
-    recorder = Recorder(ring, args.out, metadata, args.dt_s, args.start_time_ns)
-    sys.stdout.buffer.write(READY_LINE)
-    sys.stdout.buffer.flush()
+    try:
+        ring = _attach(args.ring)
+        recorder = Recorder(ring, args.out, _read_metadata(args.metadata_json), args.dt_s,
+                            args.start_time_ns)
+    except (ValueError, OSError) as exc:
+        _answer_start(_ERROR_PREFIX + str(exc).encode(errors="replace") + b"\n")
+        return 2
+    _answer_start(READY_LINE)
     recorder.run(should_stop)
     print(f"recorder: {recorder.ticks_written} ticks to {args.out}, ring drops {ring.drops}",
           file=sys.stderr)
@@ -258,15 +275,27 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _answer_start(line: bytes) -> None:
+    sys.stdout.buffer.write(line)
+    sys.stdout.buffer.flush()
+
+
+def _attach(name: str) -> TickRing:
+    try:
+        return TickRing.attach(name)
+    except FileNotFoundError:
+        raise ValueError(f"--ring {name!r}: no such shared-memory ring") from None
+
+
 def _read_metadata(source: str) -> dict[str, dict[str, Any]]:
     text = sys.stdin.read() if source == "-" else Path(source).read_text()
     try:
         metadata = json.loads(text)
     except json.JSONDecodeError as exc:
-        sys.exit(f"recorder: --metadata-json {source}: not JSON ({exc})")
+        raise ValueError(f"--metadata-json {source}: not JSON ({exc})") from None
     if not isinstance(metadata, dict) or not all(isinstance(v, dict) for v in metadata.values()):
-        sys.exit(f"recorder: --metadata-json {source}: expected an object of objects "
-                 "(record name -> {key: value})")
+        raise ValueError(f"--metadata-json {source}: expected an object of objects "
+                         "(record name -> {key: value})")
     return metadata
 
 

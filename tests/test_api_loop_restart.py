@@ -12,14 +12,14 @@ import json
 import os
 import signal
 import time
-from pathlib import Path
 
 import pytest
 from api_harness import Server, loop_available
+from proc_helpers import descendants, wait_until_gone
 from pydantic import ValidationError
 
 from drivers.interfaces import Fault
-from hilctl.api.loop_process import RestartPolicy, group_members
+from hilctl.api.loop_process import RestartPolicy
 from hilctl.api.settings import Settings
 from hilctl.api.supervisor import SHUTDOWN_ERROR
 from hilctl.registry import Registry
@@ -45,12 +45,12 @@ def _status_until(c, condition, what: str) -> dict:
 
 
 def _kill_loop(c) -> tuple[int, list[int]]:
-    """SIGKILL the loop process; returns its pid and the processes of its group (rig-sim...)."""
+    """SIGKILL the loop process; returns its pid and the processes it started (rig-sim...)."""
     pid = c.get("/status").json()["loop"]["pid"]
-    members = group_members(pid)
-    assert pid in members and len(members) >= 2, members  # the loop and its rig-sim at least
+    started = descendants(pid)
+    assert any("rig-sim" in cmdline for cmdline in started.values()), started
     os.kill(pid, signal.SIGKILL)
-    return pid, members
+    return pid, list(started)
 
 
 @needs_loop
@@ -85,7 +85,7 @@ def test_a_killed_loop_fails_its_trial_and_comes_back(tmp_path):
         assert [e["event"] for e in loop["events"]] == [
             "loop_exited", "loop_restarting", "loop_restarted"]
         assert f"pid {old_pid}: killed by SIGKILL" in loop["events"][0]["detail"]
-        assert [p for p in old_members if p in group_members(old_pid)] == []  # nothing leaked
+        wait_until_gone(old_members, "the killed loop's rig-sim and recorder")  # no leak
 
         r = c.post("/trials", json={"duration_s": 0.1})
         assert r.status_code == 201, r.text
@@ -105,7 +105,7 @@ def test_a_killed_loop_fails_its_trial_and_comes_back(tmp_path):
 def test_without_a_loop_trials_are_refused_and_estop_still_answers(tmp_path, env, state):
     with Server(tmp_path, sim=True, env=env) as server, \
             server.client(headers=server.auth, timeout=GUARD_S + 10) as c:
-        old_pid, old_members = _kill_loop(c)
+        _, old_members = _kill_loop(c)
         status = _status_until(c, lambda s: s["loop"]["state"] == state, f"loop {state}")
         assert status["state"] == "unavailable" and status["loop"]["pid"] is None
         assert f"the loop is {state}" in status["loop_error"]
@@ -123,7 +123,7 @@ def test_without_a_loop_trials_are_refused_and_estop_still_answers(tmp_path, env
         assert "setpoint timeout" in estop["message"]
         assert c.get("/health").json()["loop"] == "unavailable"
     assert server.process.returncode == 0  # a pending restart does not hold up the shutdown
-    assert [p for p in old_members if p in group_members(old_pid)] == []
+    wait_until_gone(old_members, "the killed loop's rig-sim")
 
 
 def test_restart_policy_backs_off_and_stops_at_the_limit():
@@ -166,8 +166,7 @@ def test_an_unplugged_rig_fails_its_trial_and_a_fresh_loop_reopens_it(tmp_path):
         _status_until(c, lambda s: (s["loop_trial"] or {}).get("id") == trial_id
                       and s["tick"] >= IN_FLIGHT_TICKS, "first 0.1 s of the trial recorded")
         loop_pid = c.get("/status").json()["loop"]["pid"]
-        rig_sim = [p for p in group_members(loop_pid)
-                   if b"rig-sim" in Path(f"/proc/{p}/cmdline").read_bytes()]
+        rig_sim = [p for p, cmdline in descendants(loop_pid).items() if "rig-sim" in cmdline]
         assert len(rig_sim) == 1
         os.kill(rig_sim[0], signal.SIGKILL)
 

@@ -15,7 +15,7 @@ from mcap.reader import make_reader
 from test_ring import tick_values
 
 from hilctl.cli import main as hilctl_main
-from hilctl.recorder import Recorder, start_recorder_process
+from hilctl.recorder import Recorder, RecorderStartError, start_recorder_process
 from hilctl.recovery import RECOVERY_METADATA, is_complete, recover_trial_log
 from hilctl.ring import TICK_RECORD_FIELDS, TickRing
 from hilctl.trial_log import parameter_hash, read_trial_log
@@ -176,10 +176,10 @@ def test_a_stop_right_after_the_start_loses_no_tick(tmp_path):
     assert read_trial_log(out).columns["tick"].tolist() == list(range(200))
 
 
-def test_a_recorder_that_cannot_start_is_an_error(tmp_path, capfd):
-    with pytest.raises(RuntimeError, match=r"recorder for .*bad\.mcap: did not start"):
+def test_a_recorder_that_cannot_start_is_an_error_with_its_reason(tmp_path):
+    with pytest.raises(RecorderStartError, match=r"recorder for .*bad\.mcap: --ring "
+                                                 r"'hilctl-no-such-ring': no such shared-memory"):
         start_recorder_process("hilctl-no-such-ring", tmp_path / "bad.mcap", METADATA)
-    assert "--ring 'hilctl-no-such-ring': no such shared-memory ring" in capfd.readouterr().err
 
 
 _ORPHANING_PARENT = """

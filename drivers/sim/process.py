@@ -21,6 +21,7 @@ from drivers.sim.plant import PlantConfig
 from drivers.sim.ports import RigRunner, SlcanPtyPort
 from drivers.sim.pty import Pty
 from drivers.stimulator.protocol import slowest_baudrate
+from hilctl.children import die_with_parent
 from hilctl.rt import CpuAwake
 
 BITRATE = 1_000_000
@@ -41,6 +42,7 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
+    die_with_parent(_stop)  # whoever started us died, even by SIGKILL: stop too
     can_port, stim_port = SlcanPtyPort(), Pty()
     runner = RigRunner(RigEmulator(seed, plant, faults), can_port, stim_port)
     ready = {"can": {"interface": "slcan", "channel": can_port.pty.path, "bitrate": BITRATE},

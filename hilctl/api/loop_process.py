@@ -1,9 +1,11 @@
 """The loop as a child of the service: start it, wait until it answers, stop it, start it again.
 
-The loop runs in a process group of its own, so the processes it starts (rig-sim with ``--sim``,
-one recorder per trial) can be found and stopped even after the loop itself was killed: nothing
-of a dead loop outlives it. Because of that group, a Ctrl-C at the terminal reaches only the
-service, which then asks the loop to shut down (the loop makes the rig safe).
+The loop runs in a process group of its own, so the recorder it starts for each trial can be
+found and stopped even after the loop itself was killed; rig-sim (``--sim``) runs in a session
+of its own and ends with the loop (:func:`hilctl.children.die_with_parent`), as the loop ends
+with the service, even a SIGKILLed one: nothing of a dead loop outlives it. Because of that
+group, a Ctrl-C at the terminal reaches only the service, which then asks the loop to shut down
+(the loop makes the rig safe).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from hilctl.api.loop_client import LoopClient, LoopRefused, LoopUnavailable
+from hilctl.children import child_env
 from hilctl.errors import UserError
 
 _READY_TIMEOUT_S = 60.0
@@ -62,7 +65,8 @@ class LoopProcess:
         ``client.process`` is set to this object: the supervisor tells from it a dead loop from
         a slow one, and starts it again.
         """
-        self.process = subprocess.Popen(self.command, stdin=subprocess.DEVNULL, process_group=0)
+        self.process = subprocess.Popen(self.command, stdin=subprocess.DEVNULL, process_group=0,
+                                        env=child_env())  # it ends with us: die_with_parent
         client.process = self
         deadline = time.monotonic() + _READY_TIMEOUT_S
         delay = 0.02

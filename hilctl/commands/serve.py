@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 import os
 import socket
-import sys
 from pathlib import Path
 
+from hilctl.children import check_data_dir_free, python_argv
 from hilctl.commands.run import add_coupling_arguments, coupling_argv, coupling_from_args
 from hilctl.errors import UserError
 from hilctl.safety import OverrunMode
@@ -57,8 +57,8 @@ def loop_command(rig: str, data_dir: Path, socket: Path, coupling: CouplingParam
         extra += ["--sample-timeout-ticks", str(sample_timeout_ticks)]
     if keep_cpu_awake:
         extra.append("--keep-cpu-awake")
-    return [sys.executable, "-m", "hilctl.cli", "loop", "--socket", str(socket),
-            "--data-dir", str(data_dir), "--rig", rig, *extra]
+    return python_argv("hilctl.cli", "loop", "--socket", str(socket), "--data-dir",
+                       str(data_dir), "--rig", rig, *extra)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -83,6 +83,8 @@ def run(args: argparse.Namespace) -> int:
                                          args.sample_timeout_ticks, args.keep_cpu_awake)})
     _check_can_listen(settings.host, settings.port)  # before the loop and the rig are started
     settings.data_dir.mkdir(parents=True, exist_ok=True)
+    if rig is not None:  # one loop per data directory (the loop holds the lock)
+        check_data_dir_free(settings.data_dir)
     token, generated = ensure_token(settings)
     if generated:
         print(f"hilctl serve: API token (shown once; stored in {settings.token_path}, mode "
