@@ -146,3 +146,25 @@ def test_ctrl_c_at_the_terminal_ends_a_sim_run_cleanly(tmp_path):
     assert all(e["kind"] != "recorder_stopped" for e in log.events)
     assert log.metadata["hilctl.summary"]["status"] == "interrupted"
     wait_until_gone(children, "rig-sim and the recorder to end")
+
+
+@pytest.mark.parametrize("tab", ["closed", "open"])
+def test_ctrl_c_on_serve_with_a_telemetry_socket_is_quiet(tmp_path, tab):
+    """A browser tab closed its telemetry socket (or still has it open) while no trial runs: the
+    socket's handler must not wait on for data that never comes (the shutdown waited out its
+    graceful timeout, then cancelled it with chained tracebacks)."""
+    from websockets.sync.client import connect
+
+    server = Server(tmp_path / "data").start()
+    try:
+        with connect(server.url.replace("http", "ws") + "/api/v1/telemetry") as ws:
+            assert '"hello"' in ws.recv()
+            if tab == "open":
+                returncode = server.stop()
+        if tab == "closed":
+            returncode = server.stop()
+    finally:
+        server.stop()
+    stderr = "".join(server.stderr)
+    assert returncode == 0, stderr
+    assert "graceful shutdown exceeded" not in stderr and "Traceback" not in stderr, stderr

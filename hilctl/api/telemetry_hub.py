@@ -4,6 +4,11 @@ One reader task drains the shared-memory ring (a lossy :class:`~hilctl.ring.Ring
 loop is never held back) and hands each subscriber the ticks its rate asks for. Every subscriber
 has a bounded queue of batches: when a client is too slow, its oldest batch is dropped and the
 samples lost are counted and sent with its next batch. Nobody waits for a slow client.
+
+With nothing to send (no trial running) a subscriber still gets an empty batch every
+:data:`_HEARTBEAT_READS` reads: its socket's handler only learns that the client is gone when a
+send fails, and a closed browser tab must not leave a handler waiting for ever (it held up the
+service's shutdown by the graceful timeout, then was cancelled with tracebacks).
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ _INDEX = [TICK_RECORD_FIELDS.index(n) for n in STREAM_FIELDS]
 _QUEUE_BATCHES = 8
 _READ_PERIOD_S = 0.02  # batches at ≈ 50 per second
 _MAX_READ = 4096
+_HEARTBEAT_READS = 25  # an empty batch after ≈ 0.5 s without data
 
 
 @dataclass(eq=False)
@@ -39,6 +45,7 @@ class Subscriber:
     dropped: int = 0  # samples this client lost because it was slow
     ring_lost: int = 0  # samples the ring reader lost (lapped by the loop)
     countdown: int = 0
+    idle_reads: int = 0  # reads since this subscriber was last sent a batch
 
     def offer(self, batch: dict[str, Any]) -> None:
         """Queue ``batch``; a full queue loses its oldest batch, counted in ``dropped``."""
@@ -110,10 +117,7 @@ class TelemetryHub:
 
     def pump(self) -> None:
         """Read what the loop published since the last call and hand it to every subscriber."""
-        if not self._attach():
-            return
-        assert self._reader is not None
-        records, lost = self._reader.read_new(_MAX_READ)
+        records, lost = self._reader.read_new(_MAX_READ) if self._attach() else ([], 0)
         ticks = [values for kind, values in records if kind == RecordKind.TICK]
         others = [{"kind": kind.name.lower(), **values} for kind, values in records
                   if kind != RecordKind.TICK]
@@ -129,7 +133,9 @@ class TelemetryHub:
                 rows.append([_finite(values[i]) for i in _INDEX])
                 sub.countdown = sub.every
             sub.countdown -= 1
-        if rows or others:
+        sub.idle_reads += 1
+        if rows or others or sub.idle_reads >= _HEARTBEAT_READS:
+            sub.idle_reads = 0
             sub.offer({"type": "batch", "fields": STREAM_FIELDS, "ticks": rows,
                        "records": others, "ring_lost": sub.ring_lost})
 
