@@ -4,6 +4,10 @@ The metrics are :func:`virtual_env.metrics.trial_metrics` on the logged columns,
 exactly as the simulation that wrote it. The return map (apex n+1 against apex n) says whether
 the hopping is self-stabilising: near its fixed point a slope inside (−1, 1) means a disturbance
 of the apex shrinks from hop to hop.
+
+A damaged or cut-short file is refused (TrialFileError, naming the first tick it lacks): scored,
+part of a trial would read as the trial. A readable file that holds less than the trial ran is
+scored with a ``note`` saying so.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hilctl.trial_log import TrialLog, read_trial_log
+from hilctl.trial_log import TrialFileError, TrialLog, read_trial_log
 from virtual_env.controller import Phase
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import ModelParams
@@ -35,15 +39,20 @@ class TrialAnalysis:
     hops: list[dict]
     return_map: dict
     timing: dict | None
+    note: str | None = None  # why the file may hold less than the trial ran (TrialLog.partial)
 
     def summary(self) -> dict:
         """The ``analyze --json`` object: ``simulate --json``'s keys plus the analyses."""
         return {**self.metrics, "initial_height_m": self.initial_height_m, "hops": self.hops,
-                "return_map": self.return_map, "timing": self.timing}
+                "return_map": self.return_map, "timing": self.timing,
+                "complete": self.note is None, "note": self.note}
 
 
 def analyze_file(path: str | Path) -> tuple[TrialLog, TrialAnalysis]:
+    """Read and score one file; TrialFileError if it is damaged or cut short."""
     log = read_trial_log(path)
+    if (problem := log.problem()) is not None:
+        raise TrialFileError(problem)
     return log, analyze_log(log)
 
 
@@ -61,7 +70,7 @@ def analyze_log(log: TrialLog) -> TrialAnalysis:
                          hop_table(columns, params,
                                    [y0 - params.landing_height_m, *metrics["apex_heights_m"]]),
                          return_map(metrics["apex_heights_m"]),
-                         timing_summary(log, params.dt_s))
+                         timing_summary(log, params.dt_s), log.partial())
 
 
 def with_model_time(columns: dict[str, np.ndarray], dt_s: float) -> dict[str, np.ndarray]:

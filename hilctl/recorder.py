@@ -40,14 +40,19 @@ from hilctl.children import python_argv
 from hilctl.errors import UserError
 from hilctl.ring import TICK_RECORD_FIELDS, RecordKind, TickRing
 from hilctl.rt import leave_cpu, pinned_cpu
-from hilctl.trial_log import EVENTS_TOPIC, PARAMS_TOPIC, TICK_TOPIC, TrialLogWriter
+from hilctl.trial_log import (
+    EVENTS_TOPIC,
+    PARAMS_TOPIC,
+    SUMMARY_METADATA,
+    TICK_TOPIC,
+    TrialLogWriter,
+)
 
 DEFAULT_DT_S = 0.0005
 BATCH_RECORDS = 256
 FLUSH_EVERY_TICKS = 500
 FLUSH_EVERY_S = 0.25
 IDLE_SLEEP_S = 0.003
-SUMMARY_METADATA = "hilctl.summary"
 _FINISH_TIMEOUT_S = 30.0
 _READY_TIMEOUT_S = 30.0
 #: What the recorder prints on stdout once it can no longer lose a record.

@@ -7,28 +7,32 @@ records sit between chunks. Those are rewritten as a complete, indexed file, wit
 ``hilctl.recovery`` metadata record saying what was kept. As the recorder flushes every 0.25 s,
 the loss is the last fraction of a second.
 
+The same walk finds damage (bit flips) anywhere in the file: a chunk whose CRC fails ends the
+intact data like a cut; a metadata record that is not JSON is dropped, and said so, and the walk
+goes on (the trial's parameters sit in the first records: stopping there would keep nothing).
+
 In place (the default), the rebuilt file replaces the original atomically and the original bytes
 are kept next to it as ``TRIAL.mcap.bak``: nothing is lost even if recovery misjudged. A file that
-is already complete is left alone.
+is complete and undamaged is left alone.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mcap.exceptions import EndOfFile, McapError
+from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import MAGIC_SIZE, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from hilctl.trial_log import EVENTS_TOPIC, PARAMS_TOPIC, TICK_TOPIC
+from hilctl.trial_log import EVENTS_TOPIC, PARAMS_TOPIC, RECOVERY_METADATA, TICK_TOPIC
 
-RECOVERY_METADATA = "hilctl.recovery"
 _MAGIC = b"\x89MCAP0\r\n"
 _CHUNK_BYTES = 64 * 1024
 
@@ -41,6 +45,7 @@ class RecoveryReport:
     status: str  # "complete" (left alone) or "recovered"
     ticks: int = 0
     last_tick: int | None = None
+    expected_ticks: int | None = None  # the ticks the trial was to run, if its metadata says
     param_changes: int = 0
     events: list[dict] = field(default_factory=list)
     metadata: list[str] = field(default_factory=list)
@@ -48,16 +53,20 @@ class RecoveryReport:
     discarded_bytes: int = 0
     backup: Path | None = None
     problem: str | None = None  # why reading stopped before the end of the file
+    dropped_metadata: list[str] = field(default_factory=list)  # damaged records left out
 
     def describe(self) -> str:
-        if self.status == "complete":
-            return f"{self.path}: complete and indexed; left alone"
         last = "none" if self.last_tick is None else str(self.last_tick)
-        lines = [f"{self.path}: recovered {self.ticks} ticks (last tick {last}), "
-                 f"{self.param_changes} parameter changes, {len(self.events)} events, "
-                 f"metadata {', '.join(self.metadata) or 'none'}",
+        of = "" if self.expected_ticks is None else f" of the trial's {self.expected_ticks}"
+        held = f"{self.ticks}{of} ticks (last tick {last})"
+        if self.status == "complete":
+            return f"{self.path}: complete and indexed, {held}; left alone"
+        lines = [f"{self.path}: recovered {held}, {self.param_changes} parameter changes, "
+                 f"{len(self.events)} events, metadata {', '.join(self.metadata) or 'none'}",
                  f"  kept {self.kept_bytes} bytes, discarded {self.discarded_bytes} "
                  f"({self.problem or 'the file ends after a complete record'})"]
+        if self.dropped_metadata:
+            lines.append(f"  damaged metadata left out: {', '.join(self.dropped_metadata)}")
         if self.backup:
             lines.append(f"  original kept as {self.backup}")
         return "\n".join(lines)
@@ -75,7 +84,7 @@ def is_complete(path: str | Path) -> bool:
         f.seek(0)
         try:
             return make_reader(f).get_summary() is not None
-        except (McapError, ValueError, EOFError, KeyError):
+        except Exception:  # a damaged summary fails in any of its decoders: not complete
             return False
 
 
@@ -86,9 +95,9 @@ def recover_trial_log(path: str | Path, out: str | Path | None = None) -> Recove
     MCAP file at all. The api service calls this on every trial file when it starts.
     """
     path = Path(path)
-    if is_complete(path):
-        return RecoveryReport(path, "complete")
     contents = _read_intact(path)
+    if contents.problem is None and not contents.dropped_metadata and is_complete(path):
+        return _tally_all(RecoveryReport(path, "complete"), contents)
     target = path if out is None else Path(out)
     tmp = target.with_name(target.name + ".recovering")
     try:
@@ -125,6 +134,7 @@ class _Contents:
     kept_bytes: int = 0
     size: int = 0
     problem: str | None = None
+    dropped_metadata: list[str] = field(default_factory=list)
 
 
 def _read_intact(path: Path) -> _Contents:
@@ -156,7 +166,9 @@ def _read_intact(path: Path) -> _Contents:
 
 
 def _collect(contents: _Contents, record: object) -> None:
-    if isinstance(record, Header):
+    if isinstance(record, Metadata) and not _is_json_metadata(record):
+        contents.dropped_metadata.append(record.name)
+    elif isinstance(record, Header):
         contents.header = record
     elif isinstance(record, Schema):
         contents.schemas[record.id] = record
@@ -168,10 +180,43 @@ def _collect(contents: _Contents, record: object) -> None:
         contents.metadata.append(record)
 
 
+def _is_json_metadata(record: Metadata) -> bool:
+    """Every value is JSON text, as the trial writer stores it (else a bit flip damaged it)."""
+    try:
+        for value in record.metadata.values():
+            json.loads(value)
+    except ValueError:
+        return False
+    return True
+
+
+def _tally_all(report: RecoveryReport, contents: _Contents) -> RecoveryReport:
+    """``report`` with the ticks, changes, events and expected length of ``contents``."""
+    topics = {c.id: c.topic for c in contents.channels.values()}
+    for m in contents.messages:
+        if m.channel_id in topics:
+            _tally(report, topics[m.channel_id], m)
+    report.expected_ticks = _expected_ticks(contents.metadata)
+    return report
+
+
+def _expected_ticks(metadata: list[Metadata]) -> int | None:
+    """The ticks the trial was to run (duration / dt), from its metadata records."""
+    records = {m.name: m.metadata for m in metadata}
+    try:
+        duration_s = float(json.loads(records["hilctl.trial"]["duration_s"]))
+        dt_s = float(json.loads(records["hilctl.params"]["dt_s"]))
+        return round(duration_s / dt_s)
+    except (KeyError, TypeError, ValueError, ZeroDivisionError, OverflowError):
+        return None
+
+
 def _write_recovered(tmp: Path, contents: _Contents, source: Path) -> RecoveryReport:
     report = RecoveryReport(source, "recovered", kept_bytes=contents.kept_bytes,
                             discarded_bytes=contents.size - contents.kept_bytes,
-                            problem=contents.problem)
+                            problem=contents.problem,
+                            dropped_metadata=contents.dropped_metadata,
+                            expected_ticks=_expected_ticks(contents.metadata))
     with tmp.open("wb") as f:
         writer = Writer(f, chunk_size=_CHUNK_BYTES, compression=CompressionType.ZSTD)
         header = contents.header
@@ -212,4 +257,5 @@ def _tally(report: RecoveryReport, topic: str, message: Message) -> None:
     elif topic == PARAMS_TOPIC:
         report.param_changes += 1
     elif topic == EVENTS_TOPIC:
-        report.events.append(json.loads(message.data))
+        with contextlib.suppress(ValueError):  # a CRC of 0 means unchecked: it may be damaged
+            report.events.append(json.loads(message.data))

@@ -4,6 +4,10 @@
 phase, height, velocity, stimulation, pulses and length commands exactly. A tick the loop faulted
 on carries the safe outputs (no stimulation, the previous command held) instead, and ends the
 comparison, as it ended the trial.
+
+A file that is damaged or cut short is refused, naming the first tick it lacks: a replay of part
+of a trial must not read as the trial replayed. A readable file that holds less than the trial
+ran (rebuilt by ``hilctl recover``, or its end never recorded) is replayed with a note saying so.
 """
 
 from __future__ import annotations
@@ -28,18 +32,23 @@ class ReplayReport:
     mismatched_ticks: int
     first_mismatch_tick: int | None
     first_mismatch_fields: tuple[str, ...] = ()
+    note: str | None = None  # why the file may hold less than the trial ran (TrialLog.partial)
 
     def as_json(self) -> dict:
         return {"ticks": self.ticks, "mismatched_ticks": self.mismatched_ticks,
-                "first_mismatch_tick": self.first_mismatch_tick}
+                "first_mismatch_tick": self.first_mismatch_tick, "complete": self.note is None,
+                "note": self.note}
 
 
 def replay(path: str | Path) -> ReplayReport:
-    """Replay a real-time trial file; raises UserError if it is not one."""
+    """Replay a real-time trial file; raises UserError if it is not one, or is damaged or cut
+    short."""
     try:
         log = read_trial_log(path)
     except (OSError, ValueError) as exc:
         raise UserError(f"{path}: cannot read the trial file ({exc})") from None
+    if (problem := log.problem()) is not None:
+        raise UserError(f"{path}: {problem}")
     return replay_log(log, str(path))
 
 
@@ -48,11 +57,17 @@ def replay_log(log: TrialLog, name: str = "trial") -> ReplayReport:
     if "hilctl.loop" not in meta or "l_cmd_m" not in log.columns:
         raise UserError(f"{name}: no real-time tick data (hilctl.loop metadata, l_cmd_m); "
                         f"only files written by 'hilctl run' can be replayed")
+    missing = [n for n in ("hilctl.params", "hilctl.trial") if n not in meta] + [
+        c for c in ("force_n", "encoder_um", "fault_bits", *COMPARED) if c not in log.columns]
+    if missing:
+        raise UserError(f"{name}: {', '.join(missing)} missing (the file is damaged, or "
+                        f"'hilctl recover' had to leave it out); it cannot be replayed")
     params = ModelParams.model_validate(meta["hilctl.params"])
     trial_meta = meta["hilctl.trial"]
-    trial = Trial(params=params, initial_height_m=trial_meta["initial_height_m"],
-                  duration_s=trial_meta["duration_s"])
-    hil = HilController(params, CouplingParams.model_validate(meta["hilctl.loop"]["coupling"]))
+    trial = Trial(params=params, initial_height_m=trial_meta.get("initial_height_m"),
+                  duration_s=trial_meta.get("duration_s"))
+    hil = HilController(params, CouplingParams.model_validate(meta["hilctl.loop"].get(
+        "coupling")))
     state = hil.initial_state(trial)
     cols = log.columns
     force = cols["force_n"].tolist()
@@ -90,7 +105,7 @@ def replay_log(log: TrialLog, name: str = "trial") -> ReplayReport:
             mismatched += 1
             if first is None:
                 first, first_fields = k, tuple(bad)
-    return ReplayReport(len(ticks), mismatched, first, first_fields)
+    return ReplayReport(len(ticks), mismatched, first, first_fields, log.partial())
 
 
 def _changes_by_tick(param_changes: list[dict]) -> dict[int, list[dict]]:

@@ -153,14 +153,74 @@ class TrialLogWriter:
         self.close()
 
 
+#: Metadata the recorder writes when the trial ends (its END record), and ``hilctl recover``
+#: when it rebuilds a file.
+SUMMARY_METADATA = "hilctl.summary"
+RECOVERY_METADATA = "hilctl.recovery"
+#: No hilctl writer makes chunks near this size; a larger claim is a damaged chunk header.
+_MAX_CHUNK_BYTES = 16 * 2**20
+
+
+class TrialFileError(ValueError):
+    """A trial file that cannot be used as it is: not MCAP, damaged or cut short. The message
+    says what is missing and from which tick."""
+
+
 @dataclass
 class TrialLog:
-    """A trial read back: metadata, tick columns (numpy), parameter changes and events."""
+    """A trial read back: metadata, tick columns (numpy), parameter changes and events.
+
+    ``closed`` is False when the file has no footer (its writer was stopped before finishing it);
+    ``damage`` names the first record that could not be read. Either way everything before it
+    was read; :meth:`problem` says so in words.
+    """
 
     metadata: dict[str, dict[str, Any]]
     columns: dict[str, np.ndarray]
     param_changes: list[dict] = field(default_factory=list)
     events: list[dict] = field(default_factory=list)
+    closed: bool = True
+    damage: str | None = None
+
+    def problem(self) -> str | None:
+        """Why this file is not the trial as it was recorded (damaged, cut short), or None."""
+        if self.damage is not None:
+            return (f"damaged: {self.damage}; intact up to {self.ticks_held()}; run "
+                    f"'hilctl recover' to rebuild the intact part")
+        if not self.closed:
+            return (f"incomplete: the file ends after {self.ticks_held()} (its writer was "
+                    f"stopped before finishing it); run 'hilctl recover'")
+        return None
+
+    def partial(self) -> str | None:
+        """Why a readable file may hold less than the trial ran, or None: it was rebuilt by
+        ``hilctl recover``, or a real-time trial's end was never recorded."""
+        if RECOVERY_METADATA in self.metadata:
+            return f"recovered by 'hilctl recover': it holds {self.ticks_held()}"
+        if "hilctl.loop" in self.metadata and SUMMARY_METADATA not in self.metadata:
+            stopped = next((str(e.get("detail")) for e in self.events
+                            if e.get("kind") == "recorder_stopped"), None)
+            why = f" (the recorder was stopped: {stopped})" if stopped else ""
+            return f"the trial's end was not recorded{why}: it holds {self.ticks_held()}"
+        return None
+
+    def ticks_held(self) -> str:
+        """'tick 507 (508 of the trial's 30000 ticks)', from the columns and the metadata."""
+        ticks = self.columns.get("tick", np.empty(0))
+        of = self.expected_ticks()
+        total = "" if of is None else f" of the trial's {of}"
+        if not len(ticks):
+            return f"no tick (0{total} ticks)"
+        return f"tick {int(ticks[-1])} ({len(ticks)}{total} ticks)"
+
+    def expected_ticks(self) -> int | None:
+        """The ticks the trial was to run (duration / dt), if the metadata says."""
+        try:
+            duration_s = float(self.metadata["hilctl.trial"]["duration_s"])
+            dt_s = float(self.metadata["hilctl.params"]["dt_s"])
+            return round(duration_s / dt_s)
+        except (KeyError, TypeError, ValueError, ZeroDivisionError, OverflowError):
+            return None
 
 
 def read_trial_log(path: str | Path) -> TrialLog:
@@ -170,31 +230,63 @@ def read_trial_log(path: str | Path) -> TrialLog:
     out of each decompressed chunk: the generic reader's per-message objects, its message-index
     parsing and its log-time heap took 80 % of reading 120,000 ticks. Ticks, parameter changes
     and events are put in tick order (a sort that costs nothing when, as usual, they were
-    written in order). A file whose writer was killed is read up to its last complete record.
+    written in order). A file whose writer was killed, or that is damaged, is read up to its
+    last intact record (chunks are checked against their CRC) and says so (``closed``,
+    ``damage``); TrialFileError if it is not an MCAP file at all.
     """
     payloads: dict[int, list[bytes]] = {}
     topics: dict[int, str] = {}
     metadata: dict[str, dict[str, Any]] = {}
     data = Path(path).read_bytes()
     if data[:len(MCAP0_MAGIC)] != MCAP0_MAGIC:
-        raise ValueError(f"{path}: not an MCAP file (bad magic)")
-    for opcode, body in _records(data, len(MCAP0_MAGIC)):
-        if opcode == Opcode.CHUNK:
-            chunk = Chunk.read(ReadDataStream(BytesIO(body)))
-            stream, size = get_chunk_data_stream(chunk)
-            for inner, content in _records(stream.read(size), 0):
-                _take(inner, content, payloads, topics)
-        elif opcode == Opcode.METADATA:
-            m = Metadata.read(ReadDataStream(BytesIO(body)))
-            metadata[m.name] = {k: json.loads(v) for k, v in m.metadata.items()}
-        else:
-            _take(opcode, body, payloads, topics)
+        raise TrialFileError(f"{path}: not an MCAP file (bad magic)")
+    closed, damage = False, None
+    for opcode, body, pos in _records(data, len(MCAP0_MAGIC)):
+        try:
+            closed = _read_record(opcode, body, payloads, topics, metadata) or closed
+        except Exception as exc:  # damaged bytes fail in any decoder: zstd, struct, JSON, ...
+            damage = f"{_record_name(opcode)} at byte {pos} cannot be read ({_why(exc)})"
+            break
     by_topic: dict[str, list[bytes]] = {}
     for channel_id, messages in payloads.items():
         by_topic.setdefault(topics.get(channel_id, ""), []).extend(messages)
-    return TrialLog(metadata, _columns(_decode_all(by_topic.get(TICK_TOPIC, []))),
-                    _by_tick(_decode_all(by_topic.get(PARAMS_TOPIC, []))),
-                    _by_tick(_decode_all(by_topic.get(EVENTS_TOPIC, []))))
+    try:
+        ticks = _columns(_decode_all(by_topic.get(TICK_TOPIC, [])))
+        changes = _by_tick(_decode_all(by_topic.get(PARAMS_TOPIC, [])))
+        events = _by_tick(_decode_all(by_topic.get(EVENTS_TOPIC, [])))
+    except Exception as exc:  # intact framing around damaged content (no CRC caught it)
+        raise TrialFileError(f"{path}: damaged: its messages cannot be decoded "
+                             f"({_why(exc)})") from None
+    return TrialLog(metadata, ticks, changes, events, closed=closed, damage=damage)
+
+
+def _read_record(opcode: int, body: bytes, payloads: dict[int, list[bytes]],
+                 topics: dict[int, str], metadata: dict[str, dict[str, Any]]) -> bool:
+    """Take one top-level record's contents; True for the footer (the writer finished)."""
+    if opcode == Opcode.CHUNK:
+        chunk = Chunk.read(ReadDataStream(BytesIO(body)))
+        if chunk.uncompressed_size > _MAX_CHUNK_BYTES:
+            raise ValueError(f"it claims {chunk.uncompressed_size} bytes uncompressed")
+        stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+        for inner, content, _ in _records(stream.read(size), 0):
+            _take(inner, content, payloads, topics)
+    elif opcode == Opcode.METADATA:
+        m = Metadata.read(ReadDataStream(BytesIO(body)))
+        metadata[m.name] = {k: json.loads(v) for k, v in m.metadata.items()}
+    else:
+        _take(opcode, body, payloads, topics)
+    return opcode == Opcode.FOOTER
+
+
+def _record_name(opcode: int) -> str:
+    try:
+        return f"the {Opcode(opcode).name.lower().replace('_', ' ')} record"
+    except ValueError:
+        return f"a record of unknown opcode {opcode:#04x}"
+
+
+def _why(exc: Exception) -> str:
+    return f"{type(exc).__name__}: {exc}".rstrip(": ")
 
 
 def _by_tick(records: list[dict]) -> list[dict]:
@@ -208,7 +300,8 @@ _MESSAGE_HEADER_BYTES = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish
 
 
 def _records(data: bytes, pos: int):
-    """(opcode, content) of each complete record from ``pos`` on (a truncated tail is dropped)."""
+    """(opcode, content, offset) of each complete record from ``pos`` on (a truncated tail is
+    dropped)."""
     header = _RECORD_HEADER.size
     size = len(data)
     while pos + header <= size:
@@ -216,7 +309,7 @@ def _records(data: bytes, pos: int):
         body = pos + header
         if body + length > size:
             return
-        yield opcode, data[body:body + length]
+        yield opcode, data[body:body + length], pos
         pos = body + length
 
 

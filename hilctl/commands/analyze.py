@@ -90,5 +90,7 @@ def human_summary(a: TrialAnalysis, path: str, wall_s: float) -> str:
         if a.timing["one_period_share"] is not None:
             lines.append(f"  round trip   {a.timing['one_period_share']:.1%} of samples saw the "
                          f"previous tick's setpoint")
+    if a.note is not None:
+        lines.append(f"  note: {a.note}")
     lines.append(f"  read and analysed in {wall_s:.2f} s")
     return "\n".join(lines)

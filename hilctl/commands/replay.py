@@ -31,4 +31,6 @@ def run(args: argparse.Namespace) -> int:
               f"{report.first_mismatch_tick} ({', '.join(report.first_mismatch_fields)})")
     else:
         print(f"{report.ticks} ticks replayed, all outputs identical")
+    if report.note is not None and not args.json:
+        print(f"note: {report.note}")
     return 1 if args.verify and report.mismatched_ticks else 0
