@@ -167,3 +167,26 @@ def test_a_file_cut_short_is_incomplete_from_its_last_tick(originals, base):
     assert status == 0
     assert read_trial_log(path).problem() is None
     assert "recovered by 'hilctl recover'" in (read_trial_log(path).partial() or "")
+
+
+def test_a_damaged_chunk_in_a_whole_file_is_found_and_recovered(originals):
+    """A bit flipped inside a chunk of a file its writer finished: the footer and index are fine,
+    so only the chunk's CRC shows it. replay names the chunk and the last intact tick; recover
+    rebuilds the intact part (not 'complete; left alone') and says how much of the trial it kept."""
+    scratch, files = originals
+    data = bytearray(files["realtime"])
+    data[len(data) // 2] ^= 0x10
+    path = scratch / "flipped.mcap"
+    path.write_bytes(bytes(data))
+    status, stderr = _cli("replay", str(path))
+    assert status == 2 and "damaged: the chunk record at byte " in stderr, stderr
+    assert "intact up to tick " in stderr and "run 'hilctl recover'" in stderr, stderr
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["recover", str(path)]) == 0
+    kept = read_trial_log(path)
+    assert kept.problem() is None
+    assert f"recovered {len(kept.columns['tick'])} of the trial's {TRIAL.ticks} ticks" in (
+        out.getvalue())
+    status, _ = _cli("replay", str(path))
+    assert status == 0
