@@ -330,13 +330,15 @@ class LoopRuntime:
     def run_isometric(self, trial: Trial, pulse_ticks: frozenset[int], recorder: Recorder | None,
                       amplitude_mv: int | None = None) -> TrialSummary:
         """An isometric contraction: the VCM held at the landing length, pulses on given ticks
-        (at ``amplitude_mv``, or the stimulator's configured amplitude).
+        (at ``amplitude_mv``, or by default the stimulation map's, the calibration's amplitude).
 
         The calibration steps of a protocol (twitch, tetanus, force–frequency) run here, through
         the same deadlines, safety checks and recorder as a hopping trial.
         """
         if self.state != LoopState.INACTIVE:
             raise ParamError(f"start_trial: the loop is {self.state}; it must be inactive")
+        if amplitude_mv is None:
+            amplitude_mv = round(self.coupling.stimulation.amplitude_v * 1e3)
         self._hil = HilController(trial.params, self.coupling)
         monitor = self._monitor = SafetyMonitor(self.limits, self.dt_s)
         hs = self._hil.initial_state(trial)

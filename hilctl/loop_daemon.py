@@ -77,8 +77,15 @@ class LoopDaemon:
             answer({"ok": False, "error": f"pulse_ticks: must be a list of ticks in "
                                           f"[0, {trial.ticks}) (an isometric contraction)"})
             return
+        amplitude_mv = request.get("pulse_amplitude_mv")
+        if amplitude_mv is not None and not (isinstance(amplitude_mv, int)
+                                             and 0 <= amplitude_mv <= 10_000):
+            answer({"ok": False, "error": f"pulse_amplitude_mv = {amplitude_mv!r}: must be a "
+                                          f"whole number of mV in [0, 10000]"})
+            return
         self.pending = {"id": str(request.get("trial_id") or out.stem), "trial": trial,
-                        "out": out, "pulses": None if pulses is None else frozenset(pulses)}
+                        "out": out, "pulses": None if pulses is None else frozenset(pulses),
+                        "amplitude_mv": amplitude_mv}
         answer({"ok": True, "tick": 0})
 
     def serve(self, server: CommandServer) -> None:
@@ -103,7 +110,8 @@ class LoopDaemon:
                     if pending["pulses"] is None:
                         summary = self.runtime.run_trial(trial, ring)
                     else:  # isometric: VCM held, pulses on the given ticks
-                        summary = self.runtime.run_isometric(trial, pending["pulses"], ring)
+                        summary = self.runtime.run_isometric(trial, pending["pulses"], ring,
+                                                             pending["amplitude_mv"])
                 finally:
                     self.ring_name = None
         except RecorderStartError as exc:  # no tick ran: the rig was never activated

@@ -8,11 +8,11 @@ from pathlib import Path
 
 from hilctl import __version__
 from hilctl.trial_log import EVENTS_TOPIC, TICK_FIELDS, TICK_TOPIC, TrialLogWriter
-from virtual_env.preparation import PreparationParams
-from virtual_env.stimulation import StimulationMap
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import Trial
+from virtual_env.preparation import PreparationParams
 from virtual_env.simulation import TrialSeries, simulate, simulate_reference
+from virtual_env.stimulation import StimulationMap
 
 
 @dataclass(frozen=True)

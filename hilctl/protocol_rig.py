@@ -93,12 +93,12 @@ class RealtimeExecutor:
         metrics = isometric_results(cols["time_s"], cols["force_n"], last_pulse_s, step.rate_pps)
         return TrialOutcome(status=_outcome(summary), metrics=metrics, mcap_path=out_path)
 
-    def rest(self, duration_s: float) -> None:
-        """The rig stays configured, outputs safe; an in-process rig's preparation rests in
-        model time (rig-sim's and a bench's rest in real time)."""
+    def rest(self, duration_s: float, wait_s: float) -> None:
+        """The rig stays configured, outputs safe; an in-process rig's preparation rests the
+        whole ``duration_s`` in model time (rig-sim's and a bench's rest in real time)."""
         if self._runtime is not None and self._rig == LOCKSTEP:
             self._runtime.rig.rest(duration_s)  # type: ignore[attr-defined]
-        time.sleep(duration_s)
+        time.sleep(wait_s)
 
     def close(self) -> None:
         self._stack.close()

@@ -94,9 +94,9 @@ class OfflineExecutor:
         write_isometric_log(out_path, dt, force, pulses, metadata)
         return TrialOutcome(status="completed", metrics=metrics, mcap_path=out_path)
 
-    def rest(self, duration_s: float) -> None:
+    def rest(self, duration_s: float, wait_s: float) -> None:
         self.plant.rest(duration_s)
-        self.sleep(duration_s)
+        self.sleep(wait_s)
 
 
 def first_hops(series: TrialSeries, n_hops: int) -> TrialSeries:

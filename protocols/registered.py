@@ -35,8 +35,8 @@ class RegisteredExecutor:
         return self._recorded(params, out_path, provenance,
                               lambda: self.inner.run_isometric(step, out_path, provenance))
 
-    def rest(self, duration_s: float) -> None:
-        self.inner.rest(duration_s)
+    def rest(self, duration_s: float, wait_s: float) -> None:
+        self.inner.rest(duration_s, wait_s)
 
     def _recorded(self, params: dict[str, Any], out_path: Path, provenance: Provenance,
                   run: Any) -> TrialOutcome:

@@ -78,7 +78,11 @@ class TrialExecutor(Protocol):
     def run_isometric(self, step: PlannedIsometric, out_path: Path, provenance: Provenance
                       ) -> TrialOutcome: ...
 
-    def rest(self, duration_s: float) -> None: ...
+    def rest(self, duration_s: float, wait_s: float) -> None:
+        """A rest of ``duration_s`` for the tissue, waited out in ``wait_s`` of wall-clock time
+        (shorter under ``--time-scale`` on a simulated rig, whose preparation still gets the
+        whole rest)."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -193,7 +197,7 @@ class ProtocolRunner:
         key = {"index": step.index, "hash": step.content_hash(), "kind": step.kind}
         if isinstance(step, PlannedRest):
             journal.append("step_started", **key, attempt=1)
-            self.executor.rest(step.duration_s / self.time_scale)
+            self.executor.rest(step.duration_s, step.duration_s / self.time_scale)
             outcome = TrialOutcome(status="completed")
         else:
             attempt = 1 + sum(1 for r in journal.records() if r["event"] == "step_started"

@@ -28,7 +28,7 @@ def test_forty_tick_delay_is_exactly_forty_ticks():
 
 
 def test_zero_delay_passes_the_sample_through():
-    c = HopperController(ModelParams(delay_ms=0.0))
+    c = HopperController(ModelParams(gain=1.0, offset=0.05, delay_ms=0.0))
     s = _state(c, 0.9, -0.1, Phase.STANCE)
     assert c.reflex(s, 0.75) == (0.75, pytest.approx(0.05 + 1.0 * 0.75 / 1.5))
 

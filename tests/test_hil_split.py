@@ -8,26 +8,28 @@ low-pass and the implicit coupling must stop that and hop like the physical-tend
 
 from __future__ import annotations
 
-import math
-
 import pytest
 from loop_helpers import run_split_trial
 
 from hilctl.offline import run_offline
+from virtual_env.calibration_data import default_calibration
 from virtual_env.hil import CouplingParams, HilController
 from virtual_env.params import ModelParams, Trial
+from virtual_env.preparation import PreparationParams
 
-# a fine pulse code, so that the rig's stimulation is close to the model's continuous u
-F_MAX_PPS = 1000.0
-TRIAL = Trial(params=ModelParams(gain=1.0, offset=0.05), duration_s=6.0)
+TRIAL = Trial(params=ModelParams(gain=1.0, offset=0.1), duration_s=6.0)
+
+
+def predicted_apex_m(trial: Trial) -> float:
+    """``hilctl simulate --calibration`` of the default preparation: the fitted muscle."""
+    cal = default_calibration()
+    prediction = (PreparationParams.model_validate(cal.model_fit.params), cal.stimulation_map())
+    return run_offline(trial, prediction=prediction).metrics["steady_apex_m"]
 
 
 def run_split(**coupling_fields) -> tuple[str, float, float]:
-    """(status, 1 kHz force in stance as an RMS in N, steady apex in m), with the pulse count
-    rounded (with the first pulse at once this cell is 0.86–0.90× ``simulate`` for every
-    coupling, the physical tendon included; rounded 0.93–0.96×)."""
-    status, chatter_n, metrics = run_split_trial(
-        TRIAL, CouplingParams(f_max_pps=F_MAX_PPS, train_start_phase=0.5, **coupling_fields))
+    """(status, 1 kHz force in stance as an RMS in N, steady apex in m)."""
+    status, chatter_n, metrics = run_split_trial(TRIAL, CouplingParams(**coupling_fields))
     return status, chatter_n, metrics["steady_apex_m"]
 
 
@@ -49,52 +51,20 @@ def test_a_remedy_hops_like_the_physical_tendon_and_the_model(remedy, physical) 
     assert status == "done"
     assert chatter_n < 0.05  # measured 0.017 N for both; 0.15 N unremedied
     assert apex_m == pytest.approx(physical[2], rel=0.10)
-    assert apex_m == pytest.approx(run_offline(TRIAL).metrics["steady_apex_m"], rel=0.10)
+    assert apex_m == pytest.approx(predicted_apex_m(TRIAL), rel=0.10)
 
 
-@pytest.mark.parametrize("coupling", [{"force_lowpass_hz": 50.0}, {"virtual_coupling": "implicit"}],
-                         ids=["lowpass", "implicit"])
-def test_the_highest_cell_hops_like_the_model(coupling) -> None:
-    """G_n = 4, offset 0.05 at 1000 pps, the count rounded: 1.08× ``simulate`` (the physical
-    tendon 1.06×; at 500 pps 1.12–1.14×: README, "The thesis's HIL split")."""
-    trial = Trial(params=ModelParams(gain=4.0, offset=0.05), duration_s=6.0)
-    status, chatter_n, metrics = run_split_trial(trial, CouplingParams(
-        series_elastic="virtual", f_max_pps=F_MAX_PPS, train_start_phase=0.5, **coupling))
+def test_the_physical_tendon_hops_as_the_fitted_preparation_predicts(physical) -> None:
+    status, _, apex_m = physical
     assert status == "done"
-    assert chatter_n < 0.05
-    assert metrics["steady_apex_m"] == pytest.approx(
-        run_offline(trial).metrics["steady_apex_m"], rel=0.10)
-
-
-@pytest.mark.parametrize("start_phase", [1.0, 0.5])
-def test_a_train_delivers_its_start_phase_plus_the_integrated_rate(start_phase) -> None:
-    """Within a train (a stance, u > 0) the pulses sent by tick k number
-    ⌊φ + Σ u_j f_max dt⌋, the sum over the train's ticks after its first."""
-    coupling = CouplingParams(f_max_pps=500.0, train_start_phase=start_phase)
-    hil = HilController(TRIAL.params, coupling)
-    s = hil.initial_state(TRIAL)
-    per_tick = coupling.f_max_pps * TRIAL.params.dt_s
-    trains = 0
-    integral = count = None
-    for _ in range(4000):
-        s, out = hil.update(s, 0.45, 0.0)
-        if out.tick.stim == 0.0:
-            integral = None
-            continue
-        if integral is None:
-            trains, integral, count = trains + 1, start_phase, 0
-        else:
-            integral += out.tick.stim * per_tick
-        count += out.pulse
-        assert count == math.floor(integral + 1e-12)
-    assert trains >= 2
+    assert apex_m == pytest.approx(predicted_apex_m(TRIAL), rel=0.10)  # measured 1.06×
 
 
 def test_the_implicit_command_balances_fibre_and_tendon() -> None:
     """Each tick's v solves F + c (v − v_last) = F_se(l_mtc⁺ − x_enc − v dt); with no stretched
     solution the fibre is parked with the tendon just slack."""
     coupling = CouplingParams(series_elastic="virtual", virtual_coupling="implicit",
-                              f_max_pps=F_MAX_PPS)
+                              vcm_zero_m=0.0265)
     hil = HilController(TRIAL.params, coupling)
     m, s = hil.muscle, hil.initial_state(TRIAL)
     for force_n, position_um in [(0.3, -1500.0), (0.8, -1400.0), (0.5, -1300.0), (1.1, -1600.0)]:

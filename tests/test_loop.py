@@ -176,7 +176,8 @@ def test_recover_refused_unless_in_fault():
 
 
 def _approach_from(runtime, setpoint_um: float) -> None:
-    """Start the next trial's approach from a VCM at ``setpoint_um``: a long way to move."""
+    """Start the next trial's approach from a VCM at ``setpoint_um``: at the lower stop, below
+    the trial's first length (-2906 µm, the landing length): upwards all the way."""
     runtime.setpoint_um = setpoint_um
 
 
@@ -194,7 +195,7 @@ def test_a_fault_during_the_approach_holds_the_vcm_and_ends_the_trial_before_its
                 else:
                     rig.force_override = lambda _tick, _force: 10.0
         runtime.idle_hook = idle_hook
-        _approach_from(runtime, -2500.0)
+        _approach_from(runtime, -3000.0)
         summary, rec = _run(runtime)
         assert summary.status == "failed" and summary.ticks == 0 and rec.ticks == []
         assert summary.faults[0]["reason"] == reason
@@ -215,10 +216,10 @@ def test_a_stop_during_the_approach_aborts_the_trial_with_no_tick():
     try:
         runtime.idle_hook = lambda _slack_ns: runtime.handle_command({"op": "stop_trial"},
                                                                       lambda _answer: None)
-        _approach_from(runtime, -2500.0)
+        _approach_from(runtime, -3000.0)
         summary, rec = _run(runtime)
         assert summary.status == "aborted" and rec.ticks == []
-        assert rig.writes == [(-2490.0, False), (-2480.0, False), (-2480.0, False)], (
+        assert rig.writes == [(-2990.0, False), (-2980.0, False), (-2980.0, False)], (
             "the stop lands on the next held tick; the VCM stays where that tick sent it")
         assert rec.events[-1]["kind"] == "stop" and runtime.state == LoopState.INACTIVE
     finally:
@@ -236,7 +237,7 @@ def test_a_stall_during_the_approach_re_phases_instead_of_bursting():
         polls = []
         runtime.idle_hook = lambda _slack_ns: polls.append(
             _stall(runtime, 3000) if len(polls) == 20 else None)
-        _approach_from(runtime, -2500.0)
+        _approach_from(runtime, -3000.0)
         summary, _ = _run(runtime)
         assert summary.status == "done"
         gaps = [b - a for a, b in itertools.pairwise(read_ns)]

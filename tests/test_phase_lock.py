@@ -16,6 +16,7 @@ from hilctl.phase_lock import (
     best_position,
 )
 from hilctl.rigs import lockstep_rig
+from hilctl.ring import TICK_RECORD_FIELDS
 from hilctl.rt import VirtualClock
 from hilctl.safety import SafetyLimits
 from virtual_env.hil import CouplingParams
@@ -93,6 +94,10 @@ def _trial_ticks(lock_phase: bool, duration_s: float = 0.2, moves_at_tick: int |
     return rec, runtime
 
 
+#: Where a tick record holds lag_ticks.
+LAG = TICK_RECORD_FIELDS.index("lag_ticks")
+
+
 def test_a_trial_runs_at_the_phase_where_samples_are_prompt():
     rec, runtime = _trial_ticks(lock_phase=True)
     lock = runtime.locked_phase
@@ -101,7 +106,7 @@ def test_a_trial_runs_at_the_phase_where_samples_are_prompt():
     assert lock.shift_us == 225.0
     event = next(e for e in rec.events if e["kind"] == "phase_lock")
     assert json.loads(event["detail"]) == lock.as_dict()
-    lag = [values[-1] for values in rec.ticks]
+    lag = [values[LAG] for values in rec.ticks]
     assert len(lag) == 400 and set(lag) == {0}
 
 
@@ -109,7 +114,7 @@ def test_without_the_lock_the_trial_keeps_the_phase_it_started_at():
     rec, runtime = _trial_ticks(lock_phase=False)
     assert runtime.locked_phase is None
     assert not any(e["kind"] == "phase_lock" for e in rec.events)
-    assert {values[-1] for values in rec.ticks} == {1}
+    assert {values[LAG] for values in rec.ticks} == {1}
 
 
 def test_a_virtual_clock_has_no_phase_to_lock():
@@ -122,7 +127,7 @@ def test_a_virtual_clock_has_no_phase_to_lock():
 def test_a_lock_lost_mid_trial_is_found_again():
     # rig ticks count the approach too: move the rig's clock 1 s into the trial
     rec, _ = _trial_ticks(lock_phase=True, duration_s=3.0, moves_at_tick=3000)
-    lag = [values[-1] for values in rec.ticks]
+    lag = [values[LAG] for values in rec.ticks]
     assert lag[:1000] == [0] * 1000  # locked before the move
     assert lag.count(1) > 100  # lost when the rig's clock moved
     assert lag[-2000:] == [0] * 2000  # and locked again within a second

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from hilctl.calibration import calibration_from_run, load_calibration_file, parse_calibration
-from hilctl.cli import main
+from hilctl.cli import build_parser, main
+from hilctl.commands.run import coupling_from_args
 from hilctl.errors import UserError
 from virtual_env.calibration_data import default_calibration
 from virtual_env.preparation import Preparation, PreparationParams, draw_preparation
@@ -147,10 +148,14 @@ def test_calibration_round_trip_protocol_record_show(tmp_path, capsys) -> None:
     assert fit["f_max_n"] == pytest.approx(truth.f_max_n, rel=0.1)
     assert fit["recruit_half_v"] == pytest.approx(truth.recruit_half_v, rel=0.1)
     assert shown["model_fit"]["rms_error_n"] < 0.02
-    # and a trial made with it logs its map
-    out = tmp_path / "pred.mcap"
+    # the model runs on it (the prediction), and a trial's coupling logs its map
     assert main(["simulate", "--calibration", from_file.run_id, "--data-dir", str(tmp_path),
                  "--json", "--duration-s", "2"]) == 0
+    args = build_parser().parse_args(["run", "--calibration", from_file.run_id,
+                                      "--stim-code", "rate"])
+    args.data_dir = tmp_path
+    stimulation = coupling_from_args(args).stimulation
+    assert (stimulation.calibration_id, stimulation.code) == (from_file.run_id, StimCode.RATE)
 
 
 def test_a_malformed_calibration_is_refused_naming_the_field(tmp_path) -> None:

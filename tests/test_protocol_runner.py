@@ -54,8 +54,8 @@ class ScriptedExecutor:
     run_trial = _outcome
     run_isometric = _outcome
 
-    def rest(self, duration_s: float) -> None:
-        self.rests.append(duration_s)
+    def rest(self, duration_s: float, wait_s: float) -> None:
+        self.rests.append(wait_s)
 
 
 PROTOCOL = """
@@ -230,8 +230,10 @@ def test_offline_calibration_tetanic_force_rises_with_pulse_rate(tmp_path):
     by_index = {r["index"]: r for r in records if r["event"] == "step_completed"}
     fusion = [s for s in schedule.steps
               if isinstance(s, PlannedIsometric) and s.label == "tetanic fusion"]
-    peaks = [by_index[s.index]["metrics"]["peak_force_n"] for s in fusion]
-    assert peaks == sorted(peaks) and peaks[-1] > 2 * peaks[0]
+    plateaus = [by_index[s.index]["metrics"]["plateau_force_n"] for s in fusion]
+    ripples = [by_index[s.index]["metrics"]["ripple"] for s in fusion]
+    assert plateaus == sorted(plateaus) and plateaus[-1] > 1.8 * plateaus[0]
+    assert ripples[0] > 0.25 and max(ripples[3:]) < 0.05  # unfused at 30 pps, fused from 100
     twitch = by_index[0]["metrics"]
     assert 0 < twitch["time_to_peak_s"] < twitch["half_relaxation_s"] + twitch["time_to_peak_s"]
     assert all(math.isfinite(twitch[k]) for k in ("rise_time_s", "relaxation_time_s"))
@@ -268,10 +270,11 @@ def test_a_shipped_file_runs_from_the_cli_with_registry_rows_and_resumes_as_a_no
             "--data-dir", str(tmp_path)]
     assert main(args) == 0
     out = capsys.readouterr().out
-    run_id = out.split()[1].rstrip(":")
-    assert "23 steps run, 0 skipped" in out
+    run_id = out.split("\nrun ")[1].split(":")[0]
+    assert f"calibration {run_id}: twitch peak" in out
+    assert "35 steps run, 0 skipped" in out
     assert main([*args, "--resume", run_id]) == 0
-    assert "0 steps run, 23 skipped" in capsys.readouterr().out
+    assert "0 steps run, 35 skipped" in capsys.readouterr().out
     run_dir = tmp_path / "protocol_runs" / run_id
     assert (run_dir / "protocol.yaml").read_bytes() == (
         LIBRARY / "stimulation_calibration.yaml").read_bytes()
@@ -280,7 +283,7 @@ def test_a_shipped_file_runs_from_the_cli_with_registry_rows_and_resumes_as_a_no
     rows = registry.list(protocol_run_id=run_id, limit=100).trials
     assert run["status"] == "done" and run["protocol_hash"] == load_protocol(
         LIBRARY / "stimulation_calibration.yaml").sha256
-    assert len(rows) == 12  # one per contraction, none for rests, none again on resume
+    assert len(rows) == 18  # one per contraction, none for rests, none again on resume
     assert all(r["status"] == "done" and r["metrics"]["peak_force_n"] > 0 for r in rows)
-    assert sorted(r["protocol_step"] for r in rows) == [0, *range(2, 23, 2)]
+    assert sorted(r["protocol_step"] for r in rows) == [0, *range(2, 35, 2)]
     assert all(Path(r["mcap_path"]).parent == run_dir for r in rows)

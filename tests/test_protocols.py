@@ -79,8 +79,8 @@ def test_calibration_sweeps_the_thesis_rates_and_passes_the_120_pps_stimulator()
              if isinstance(s, PlannedIsometric) and s.label == "tetanic fusion"]
     amplitudes = [s.amplitude_v for s in schedule.steps
                   if isinstance(s, PlannedIsometric) and s.label == "amplitude sweep"]
-    assert rates == [30, 50, 70, 100, 110]
-    assert amplitudes == [5, 6, 7, 8, 9, 10]
+    assert rates == [30, 50, 70, 100, 110, 120]
+    assert amplitudes == [1.5, 2, 2.5, 3, 3.5, 4, 4.5, 5, 6, 8, 10]  # up to the thesis's 5-10 V
 
 
 # -- path-qualified errors -------------------------------------------------------------------------
@@ -245,13 +245,13 @@ def test_a_protocol_beyond_the_rig_is_refused_at_plan_time_with_paths():
     ]
 
 
-def test_a_slower_stimulator_refuses_the_110_pps_calibration():
+def test_a_slower_stimulator_refuses_the_110_and_120_pps_calibration():
     loaded = load_protocol(LIBRARY / "stimulation_calibration.yaml")
     with pytest.raises(ProtocolError) as info:
         plan_protocol(loaded, RigLimits(max_pulse_rate_pps=100))
     assert info.value.errors == [
-        "steps[2].rates_pps[4]: must be ≤ 100 pps, the stimulator's max pulse rate "
-        "(max_pulse_rate_pps), got 110"]
+        f"steps[2].rates_pps[{i}]: must be ≤ 100 pps, the stimulator's max pulse rate "
+        f"(max_pulse_rate_pps), got {rate}" for i, rate in ((4, 110), (5, 120))]
 
 
 def test_an_n_hops_trial_is_checked_on_its_estimate():

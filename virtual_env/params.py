@@ -31,15 +31,18 @@ class FlightMuscle(StrEnum):
 class ModelParams(BaseModel):
     """Every parameter of the virtual hopper, its muscle and its reflex.
 
-    Defaults reproduce MODEL.md §4. ``gain`` is the normalised gain G_n = G·F_max, so that
+    Defaults reproduce MODEL.md §4, but for the operator's two knobs: G_n 4 and offset 0.1 are
+    where the default simulated frog preparation hops within the VCM's ±3 mm travel (at the
+    thesis's G_n 1, offset 0.05 its slow twitch lets the leg sink past the travel on the first
+    landing). ``gain`` is the normalised gain G_n = G·F_max, so that
     ``stim = offset + gain · F(t − Δ) / F_max``.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     # reflex (the operator's knobs)
-    gain: float = Field(1.0, ge=0.0, le=100.0, description="normalised feedback gain G_n = G·F_max")
-    offset: float = Field(0.05, ge=0.0, le=1.0, description="stimulation offset")
+    gain: float = Field(4.0, ge=0.0, le=100.0, description="normalised feedback gain G_n = G·F_max")
+    offset: float = Field(0.1, ge=0.0, le=1.0, description="stimulation offset")
     delay_ms: float = Field(20.0, ge=0.0, le=1000.0, description="reflex delay, whole ticks")
     t_ext_s: float = Field(0.0, ge=0.0, le=60.0, description="extended flight after touchdown")
     flight_muscle: FlightMuscle = FlightMuscle.RELAX

@@ -32,7 +32,7 @@ from hilctl.api.settings import Settings
 from hilctl.api.supervisor import Supervisor
 from hilctl.api.telemetry_hub import TelemetryHub
 from hilctl.registry import Registry
-from virtual_env.params import Trial
+from virtual_env.params import ModelParams, Trial
 
 
 def _lower_priority(nice: int) -> None:
@@ -70,7 +70,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             _lower_priority(settings.api_nice)
             await supervisor.start()
             if settings.start_trial_s is not None and child is not None:
-                await supervisor.start_trial(Trial(duration_s=settings.start_trial_s))
+                await supervisor.start_trial(Trial(
+                    params=ModelParams(gain=settings.start_trial_gain,
+                                       offset=settings.start_trial_offset),
+                    duration_s=settings.start_trial_s))
             yield
         finally:
             await app.state.telemetry.close()

@@ -27,6 +27,9 @@ class Settings(BaseSettings):
     start_trial_s: float | None = Field(None, gt=0.0, le=3600.0,
                                         description="run one default trial of this length once "
                                                     "the loop is up (the demo / smoke run)")
+    start_trial_gain: float = Field(4.0, ge=0.0, le=100.0, description="that trial's G_n: "
+                                    "where the default simulated preparation hops (≈ 440 mm)")
+    start_trial_offset: float = Field(0.1, ge=0.0, le=1.0, description="that trial's offset")
     loop_timeout_s: float = Field(2.0, gt=0.0, le=60.0)
     status_period_s: float = Field(0.1, gt=0.0, le=10.0,
                                    description="how often the service polls the loop's status")

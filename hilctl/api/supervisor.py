@@ -34,7 +34,7 @@ from hilctl.api.settings import Settings
 from hilctl.errors import UserError
 from hilctl.registry import Registry, default_recovery
 from hilctl.trial_log import json_safe, read_trial_log
-from protocols.isometric import isometric_recording, isometric_results
+from protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv
 from protocols.plan import PlannedIsometric, PlannedTrial, Schedule
 from protocols.runner import ProtocolRunner, Provenance, TrialOutcome
 from virtual_env.controller import Phase
@@ -358,6 +358,7 @@ class Supervisor:
 
     async def start_trial(self, trial: Trial, trial_id: str | None = None,
                           out: Path | None = None, pulse_ticks: list[int] | None = None,
+                          pulse_amplitude_mv: int | None = None,
                           **protocol: Any) -> tuple[str, int | None]:
         """Create the trial (unless a protocol run pre-created it) and start it on the loop."""
         client = self._require_client()
@@ -375,7 +376,9 @@ class Supervisor:
         self._activate(trial_id)
         self.registry.mark_running(trial_id, str(out), None)  # before the poller can see its end
         try:
-            extra = {} if pulse_ticks is None else {"pulse_ticks": pulse_ticks}
+            extra: dict[str, Any] = {} if pulse_ticks is None else {"pulse_ticks": pulse_ticks}
+            if pulse_amplitude_mv is not None:
+                extra["pulse_amplitude_mv"] = pulse_amplitude_mv
             answer = await client.request("start_trial", trial_id=trial_id,
                                           trial=trial.model_dump(mode="json"), out=str(out),
                                           **extra)
@@ -508,7 +511,8 @@ class LoopExecutor:
         trial_id = self.trial_ids[step.index]
         sup = self.supervisor
         sup.call(sup.start_trial(Trial(duration_s=record_s), trial_id=trial_id, out=out_path,
-                                 pulse_ticks=sorted(pulses)))
+                                 pulse_ticks=sorted(pulses),
+                                 pulse_amplitude_mv=pulse_amplitude_mv(step.amplitude_v)))
         sup.call(sup.wait_trial(trial_id))
         row = sup.registry.get(trial_id) or {}
         if row.get("status") == "aborted" and self.cancel.is_set():
@@ -517,8 +521,8 @@ class LoopExecutor:
         return TrialOutcome(status="completed" if row.get("status") == "done" else "fault",
                             metrics=metrics, mcap_path=out_path)
 
-    def rest(self, duration_s: float) -> None:
-        if self.cancel.wait(duration_s):
+    def rest(self, duration_s: float, wait_s: float) -> None:
+        if self.cancel.wait(wait_s):  # rig-sim's preparation rests in real time
             raise RunCancelled
 
 
@@ -548,7 +552,8 @@ def trial_results(trial_log: Any, trial_json: dict[str, Any]) -> dict[str, Any]:
         step = trial_json["isometric"]
         *_, last_pulse_s = isometric_recording(step.get("rate_pps"), step.get("train_s"),
                                                step["duration_s"], Trial().params.dt_s)
-        return json_safe(isometric_results(columns["time_s"], columns["force_n"], last_pulse_s))
+        return json_safe(isometric_results(columns["time_s"], columns["force_n"], last_pulse_s,
+                                           step.get("rate_pps")))
     trial = Trial.model_validate(trial_json)
     collapsed = bool(np.any(columns["phase"] == Phase.COLLAPSED))
     if "model_time_s" not in columns:
