@@ -105,7 +105,10 @@ def _trial_section(t: ReportedTrial) -> str:
     ret = [("pairs fitted", rm["pairs"]), ("slope", rm["slope"]),
            ("fixed point (mm)", _scaled(rm["fixed_point_m"], 1e3)),
            ("locally stable (|slope| < 1)", "—" if rm["stable"] is None else rm["stable"])]
-    parts = [f"<h2>{_e(t.path.name)}</h2><div class='figs'>"]
+    parts = [f"<h2>{_e(t.path.name)}</h2>"]
+    if a.note is not None:  # scored, but not the whole trial: said where the reader looks
+        parts.append(f"<p class='note'>Not the whole trial: {_e(a.note)}.</p>")
+    parts.append("<div class='figs'>")
     parts += [_img(fig) for fig in trial_figures(t.log, a).values()]
     parts.append("</div><h3>Parameters</h3>" + _kv_table(params))
     parts.append("<h3>Metrics (MODEL.md §9)</h3>" + _kv_table(metrics))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import tempfile
 from collections import Counter
 from pathlib import Path
@@ -190,3 +191,19 @@ def test_a_damaged_chunk_in_a_whole_file_is_found_and_recovered(originals):
         out.getvalue())
     status, _ = _cli("replay", str(path))
     assert status == 0
+
+
+def test_analyze_and_report_say_a_recovered_file_is_not_the_whole_trial(originals):
+    scratch, files = originals
+    path = scratch / "recovered.mcap"
+    path.write_bytes(files["realtime"][:len(files["realtime"]) * 2 // 3])
+    assert _cli("recover", str(path))[0] == 0
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["analyze", str(path), "--json"]) == 0
+        assert main(["report", str(path)]) == 0
+    summary = json.loads(out.getvalue().splitlines()[0])
+    assert summary["complete"] is False
+    assert summary["note"].startswith("recovered by 'hilctl recover': it holds tick ")
+    html = path.with_suffix(".html").read_text()
+    assert "Not the whole trial: recovered by &#x27;hilctl recover&#x27;" in html
