@@ -168,3 +168,26 @@ def test_ctrl_c_on_serve_with_a_telemetry_socket_is_quiet(tmp_path, tab):
     stderr = "".join(server.stderr)
     assert returncode == 0, stderr
     assert "graceful shutdown exceeded" not in stderr and "Traceback" not in stderr, stderr
+
+
+def test_a_recorder_that_cannot_start_fails_the_trial_not_the_loop(tmp_path):
+    sock, data = tmp_path / "loop.sock", tmp_path / "data"
+    proc = _start_loop(sock, data)
+    try:
+        (data / "taken.mcap").mkdir()  # the recorder cannot create its file there
+        started = request(sock, {"id": 1, "op": "start_trial", "trial_id": "t1",
+                                 "trial": {"duration_s": 1}, "out": str(data / "taken.mcap")})
+        assert started["ok"], started
+
+        def ended() -> dict | None:
+            return request(sock, {"id": 2, "op": "status"}).get("last_trial")
+
+        wait_until(ended, "the trial's end")
+        last = ended()
+        assert proc.poll() is None, "the loop lives on"
+        assert last["status"] == "failed" and last["ticks"] == 0
+        assert last["faults"][0]["reason"] == "recorder"
+        assert "Is a directory" in last["faults"][0]["detail"]
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=60)
