@@ -251,6 +251,9 @@ class LoopRuntime:
             "params": self.params.model_dump(mode="json"),
             "limits": self.limits.model_dump(mode="json"),
             "guarantees": self.guarantees.as_dict(),
+            # which calibration turns u into pulses, and how: the page names it beside the curves
+            "stimulation": {"code": self.coupling.stimulation.code.value,
+                            "calibration_id": self.coupling.stimulation.calibration_id},
         }
 
     @property

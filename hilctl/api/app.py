@@ -20,7 +20,7 @@ from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
 
 from hilctl import __version__
-from hilctl.api import control, errors, params, protocols, telemetry, trials
+from hilctl.api import calibrations, control, errors, params, protocols, telemetry, trials
 from hilctl.api.auth import ensure_token
 from hilctl.api.guard import DOCS_PATH, Guard
 from hilctl.api.loop_client import LoopClient
@@ -95,7 +95,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     errors.install(app)
 
     api = APIRouter(prefix=API_PREFIX, responses=ERROR_RESPONSES)
-    for module in (control, params, trials, protocols, telemetry):
+    for module in (control, params, trials, protocols, calibrations, telemetry):
         api.include_router(module.router)
     app.include_router(api)
 

@@ -42,7 +42,7 @@ async def status(sup: Sup, reg: Annotated[Registry, Depends(registry)]) -> Statu
     return Status(state=s.get("state", "unavailable"), loop=loop, tick=s.get("tick"),
                   phase=s.get("phase"),
                   faults=s.get("faults") or [], timing=s.get("timing"),
-                  guarantees=s.get("guarantees"),
+                  guarantees=s.get("guarantees"), stimulation=s.get("stimulation"),
                   loop_trial=s.get("trial"), last_trial=s.get("last_trial"),
                   active_trial=active, status_age_s=time.monotonic() - sup.status_at)
 

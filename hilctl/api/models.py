@@ -10,6 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 from hilctl.loop import LIVE_LIMIT_FIELDS, LIVE_MODEL_FIELDS
 from hilctl.safety import SafetyLimits
 from virtual_env.params import ModelParams, Trial
+from virtual_env.stimulation import Calibration, StimCode
 
 TrialStatus = Literal["queued", "running", "done", "failed", "aborted"]
 LoopState = Literal["unconfigured", "inactive", "active", "fault", "unavailable"]
@@ -168,6 +169,13 @@ class LoopInfo(BaseModel):
         default_factory=list, description="the service's loop events, oldest first (bounded)")
 
 
+class StimulationInUse(BaseModel):
+    """How the loop turns the reflex's u into pulses: the code and the calibration it inverts."""
+
+    code: StimCode
+    calibration_id: str = Field(description="a run id (GET /calibrations/{calibration_id})")
+
+
 class Status(BaseModel):
     state: LoopState
     loop: LoopInfo
@@ -178,6 +186,8 @@ class Status(BaseModel):
     timing: Timing | None = None
     guarantees: dict[str, Any] | None = Field(
         None, description="real-time guarantees the loop obtained (SCHED_FIFO, mlockall...)")
+    stimulation: StimulationInUse | None = Field(
+        None, description="the stimulation code and calibration the loop's trials use")
     loop_trial: dict[str, Any] | None = Field(None, description="the loop's own view")
     last_trial: dict[str, Any] | None = None
     active_trial: TrialOut | None = None
@@ -236,6 +246,35 @@ class ProtocolDetail(ProtocolSummary):
     steps: list[str] = Field(description="the expanded schedule, one line per step")
 
 
+CalibrationSource = Literal["registry", "default"]
+_SOURCE = Field(description="registry: measured by a stimulation_calibration run in this data "
+                            "directory; default: the shipped default preparation's, which the "
+                            "simulated rigs use unless told otherwise")
+
+
+class CalibrationSummary(BaseModel):
+    """One line of the list: enough to choose a calibration without fetching every curve."""
+
+    run_id: str
+    created: str = Field(description="ISO 8601")
+    rig: str
+    source: CalibrationSource = _SOURCE
+    pulse_width_us: int
+    amplitude_v: float
+    max_rate_pps: float = Field(description="the force–frequency curve's highest rate")
+    max_force_n: float = Field(description="the force–frequency curve's highest plateau")
+    twitch_peak_force_n: float
+    rms_error_n: float | None = Field(description="the model fit's RMS error (None: not fitted)")
+    url: str
+
+
+class CalibrationOut(Calibration):
+    """A whole calibration as measured (virtual_env.stimulation.Calibration) and where it is
+    kept."""
+
+    source: CalibrationSource = _SOURCE
+
+
 class Problem(BaseModel):
     """Every refusal: ``message`` is readable; ``detail`` keeps FastAPI's shape."""
 
@@ -246,7 +285,7 @@ class Problem(BaseModel):
 #: The refusals any route may give, documented once for the OpenAPI schema.
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     401: {"model": Problem, "description": "missing or wrong bearer token (nothing changed)"},
-    404: {"model": Problem, "description": "no such trial, protocol or file"},
+    404: {"model": Problem, "description": "no such trial, protocol, calibration or file"},
     409: {"model": Problem, "description": "conflicts with the loop's state"},
     413: {"model": Problem, "description": "request body too large"},
     422: {"model": Problem, "description": "invalid input: field, value and allowed range"},
