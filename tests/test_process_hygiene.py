@@ -191,3 +191,29 @@ def test_a_recorder_that_cannot_start_fails_the_trial_not_the_loop(tmp_path):
     finally:
         proc.terminate()
         proc.communicate(timeout=60)
+
+
+_ORPHAN_REAPER = """
+import ctypes, os, subprocess, sys, time
+from hilctl.api.loop_process import reap_orphans
+ctypes.CDLL(None).prctl(36, 1, 0, 0, 0)  # PR_SET_CHILD_SUBREAPER: orphans come to us, as to PID 1
+kept = subprocess.Popen([sys.executable, "-c", "pass"])
+orphan_maker = "import subprocess as s, sys; print(s.Popen([sys.executable, '-c', 'pass']).pid)"
+subprocess.run([sys.executable, "-c", orphan_maker], check=True, stdout=open("orphan.pid", "w"))
+orphan = int(open("orphan.pid").read())
+def zombie(pid):
+    return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[:2] == ["Z", str(os.getpid())]
+deadline = time.monotonic() + 60
+while not (zombie(orphan) and zombie(kept.pid)):
+    assert time.monotonic() < deadline
+    time.sleep(0.01)
+print(reap_orphans({kept.pid}) == [orphan], os.path.exists(f"/proc/{orphan}"), kept.wait())
+"""
+
+
+def test_as_pid_1_the_service_reaps_orphans_but_not_its_own_children(tmp_path):
+    """An orphan handed to the reaping process is collected; a child a Popen waits for is not
+    (its Popen still gets its exit status)."""
+    result = subprocess.run([sys.executable, "-c", _ORPHAN_REAPER], cwd=tmp_path,
+                            capture_output=True, text=True, timeout=120, check=False)
+    assert result.stdout.split() == ["True", "False", "0"], result.stderr

@@ -17,7 +17,7 @@ import signal
 import subprocess
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from pathlib import Path
 
 from hilctl.api.loop_client import LoopClient, LoopRefused, LoopUnavailable
@@ -140,6 +140,28 @@ def group_members(pgid: int) -> list[int]:
         if int(pgrp) == pgid and state != "Z":
             members.append(int(entry.name))
     return members
+
+
+def reap_orphans(keep: Collection[int]) -> list[int]:
+    """Collect the exit status of our zombie children but those in ``keep``; their pids.
+
+    As PID 1 (a container started without an init) the service is handed every orphan: a
+    killed loop's rig-sim or recorder would stay a zombie for ever. The children a ``Popen``
+    waits for itself are in ``keep``: their status is that ``Popen``'s to take.
+    """
+    me, reaped = os.getpid(), []
+    for entry in os.scandir("/proc"):
+        if not entry.name.isdigit() or int(entry.name) in keep:
+            continue
+        try:
+            state, ppid = Path(entry.path, "stat").read_text().rsplit(")", 1)[1].split()[:2]
+        except OSError:  # it ended while we looked
+            continue
+        if state == "Z" and int(ppid) == me:
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(int(entry.name), os.WNOHANG)
+                reaped.append(int(entry.name))
+    return reaped
 
 
 class RestartPolicy:

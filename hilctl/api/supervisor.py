@@ -18,6 +18,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
 import threading
 import time
 import uuid
@@ -29,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from hilctl.api.loop_client import LoopClient, LoopRefused, LoopUnavailable
-from hilctl.api.loop_process import LoopProcess, RestartPolicy
+from hilctl.api.loop_process import LoopProcess, RestartPolicy, reap_orphans
 from hilctl.api.settings import Settings
 from hilctl.errors import UserError
 from hilctl.registry import Registry, default_recovery
@@ -147,6 +148,9 @@ class Supervisor:
         while not self._closing:
             await asyncio.sleep(self.settings.status_period_s)
             await self.refresh()
+            if os.getpid() == 1:  # no init in the container: orphans are ours to reap
+                process = self.process
+                reap_orphans(() if process is None or process.pid is None else (process.pid,))
 
     async def refresh(self) -> dict[str, Any] | None:
         if self.client is None:
