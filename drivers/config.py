@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic.fields import FieldInfo
@@ -116,6 +116,19 @@ class TimingConfig(BaseModel):
         return self
 
 
+class StimulationConfig(BaseModel):
+    """How this rig's trials code their stimulation: the code and the preparation's calibration
+    (a run id in the data directory's registry, or a calibration.json). The command line's
+    ``--stim-code`` and ``--calibration`` take precedence."""
+
+    model_config = _FROZEN
+
+    code: Literal["rate", "recruitment"] | None = Field(
+        None, description="virtual_env.stimulation.StimCode; default: the loop's")
+    calibration: str | None = Field(None, min_length=1, max_length=1000,
+                                    description="run id or calibration.json path")
+
+
 class RigConfig(BaseModel):
     """Everything the drivers need; logged with every trial (calibration included)."""
 
@@ -126,6 +139,7 @@ class RigConfig(BaseModel):
     timing: TimingConfig = TimingConfig()
     load_cell: LoadCellCalibration = LoadCellCalibration()
     encoder: EncoderCalibration = EncoderCalibration()
+    stimulation: StimulationConfig = StimulationConfig()
     travel_um: float = Field(3000.0, gt=0.0, le=20_000.0, description="VCM travel, ± from zero")
 
     @model_validator(mode="after")

@@ -20,12 +20,14 @@ from pydantic import ValidationError
 from hilctl.errors import UserError
 from hilctl.registry import Registry, now_iso
 from protocols.plan import PlannedIsometric, Schedule, expand
+from virtual_env.calibration_data import default_calibration
 from virtual_env.params import describe_validation_error
 from virtual_env.preparation_fit import fit_preparation
 from virtual_env.stimulation import (
     Calibration,
     ForceFrequencyPoint,
     RecruitmentPoint,
+    StimulationMap,
     TwitchFigures,
 )
 
@@ -79,6 +81,18 @@ def calibration_from_run(schedule: Schedule, records: list[dict[str, Any]], run_
     if fit:
         calibration = calibration.model_copy(update={"model_fit": fit_preparation(calibration)})
     return calibration
+
+
+def uncalibrated_bench(rig: str, stimulation: StimulationMap) -> str | None:
+    """Why a hopping trial on ``rig`` must not start with ``stimulation``, or None. A bench's
+    preparation is not the simulated one: its trials need its own calibration (its isometric
+    calibration steps do not, which is how it gets one)."""
+    if rig in ("sim", "lockstep", "offline") or (
+            stimulation.calibration_id != default_calibration().run_id):
+        return None
+    return (f"--rig {rig}: a bench trial needs the calibration of its preparation "
+            f"(--calibration RUN_ID|FILE, or [stimulation] calibration in the rig file); make "
+            f"one with 'hilctl protocol run {CALIBRATION_PROTOCOL} --rig {rig}'")
 
 
 def _finite(value: Any, name: str) -> float:

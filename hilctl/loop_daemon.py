@@ -15,6 +15,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from drivers.rig import open_rig
+from hilctl.calibration import uncalibrated_bench
 from hilctl.children import die_with_parent, lock_data_dir
 from hilctl.control import CommandServer
 from hilctl.loop import LoopRuntime, LoopState, TrialSummary
@@ -82,6 +83,12 @@ class LoopDaemon:
                                              and 0 <= amplitude_mv <= 10_000):
             answer({"ok": False, "error": f"pulse_amplitude_mv = {amplitude_mv!r}: must be a "
                                           f"whole number of mV in [0, 10000]"})
+            return
+        problem = None if pulses is not None else uncalibrated_bench(
+            self.rig_meta.get("file", "sim") if self.rig_meta.get("kind") == "bench" else "sim",
+            self.runtime.coupling.stimulation)
+        if problem is not None:
+            answer({"ok": False, "error": problem})
             return
         self.pending = {"id": str(request.get("trial_id") or out.stem), "trial": trial,
                         "out": out, "pulses": None if pulses is None else frozenset(pulses),

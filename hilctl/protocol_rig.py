@@ -14,10 +14,11 @@ import time
 from pathlib import Path
 
 from drivers.rig import open_rig
+from hilctl.calibration import uncalibrated_bench
+from hilctl.errors import UserError
 from hilctl.loop import LoopRuntime, TrialSummary
 from hilctl.recorder import recording
-from hilctl.rigs import lockstep_rig, rig_configuration
-from hilctl.ring import TickRing
+from hilctl.rigs import LOCKSTEP, LockstepRing, lockstep_rig, rig_configuration
 from hilctl.rt import VirtualClock
 from hilctl.safety import SafetyLimits
 from hilctl.trial_log import read_trial_log
@@ -27,9 +28,7 @@ from protocols.runner import Provenance, TrialOutcome
 from virtual_env.hil import CouplingParams
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import Trial
-
-#: ``--rig lockstep``: the rig emulator in-process, deterministic and faster than real time.
-LOCKSTEP = "lockstep"
+from virtual_env.stimulation import StimulationMap
 
 
 class RealtimeExecutor:
@@ -68,10 +67,13 @@ class RealtimeExecutor:
         metadata = runtime.trial_metadata(trial, self._rig_meta, "protocol-realtime")
         metadata["hilctl.protocol"] = provenance.model_dump(mode="json")
         with recording(out, metadata, trial.params.dt_s) as ring:
-            return run(runtime, _WaitingRing(ring) if self._rig == LOCKSTEP else ring)
+            return run(runtime, LockstepRing(ring) if self._rig == LOCKSTEP else ring)
 
     def run_trial(self, step: PlannedTrial, out_path: Path, provenance: Provenance
                   ) -> TrialOutcome:
+        problem = uncalibrated_bench(self._rig, self._coupling.stimulation)
+        if problem is not None:
+            raise UserError(problem)
         summary = self._recorded(step.trial, out_path, provenance,
                                  lambda rt, ring: rt.run_trial(step.trial, ring))
         log = read_trial_log(out_path)
@@ -93,6 +95,13 @@ class RealtimeExecutor:
         metrics = isometric_results(cols["time_s"], cols["force_n"], last_pulse_s, step.rate_pps)
         return TrialOutcome(status=_outcome(summary), metrics=metrics, mcap_path=out_path)
 
+    def use_stimulation(self, stimulation: StimulationMap) -> None:
+        """The run's later trials code their stimulation with ``stimulation`` (a calibration
+        the run made)."""
+        self._coupling = self._coupling.model_copy(update={"stimulation": stimulation})
+        if self._runtime is not None:
+            self._runtime.coupling = self._coupling
+
     def rest(self, duration_s: float, wait_s: float) -> None:
         """The rig stays configured, outputs safe; an in-process rig's preparation rests the
         whole ``duration_s`` in model time (rig-sim's and a bench's rest in real time)."""
@@ -107,18 +116,3 @@ class RealtimeExecutor:
 
 def _outcome(summary: TrialSummary) -> str:
     return {"done": "completed", "collapsed": "collapsed"}.get(summary.status, "fault")
-
-
-class _WaitingRing:
-    """A ring the lock-step loop may wait on: with no real time to keep, a full ring means
-    "let the recorder catch up", not "drop the tick"."""
-
-    def __init__(self, ring: TickRing) -> None:
-        self._ring = ring
-        self.push_params, self.push_event = ring.push_params, ring.push_event
-        self.push_end = ring.push_end
-
-    def push_tick(self, values: tuple) -> bool:
-        while self._ring.backlog >= self._ring.capacity - 64:  # room for events and END
-            time.sleep(0.001)
-        return self._ring.push_tick(values)

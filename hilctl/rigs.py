@@ -14,6 +14,7 @@ import selectors
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -23,8 +24,11 @@ from drivers.sim.inprocess import InProcessRig, LockstepRig
 from drivers.sim.plant import PlantConfig
 from hilctl.children import child_env, cwd_proof
 from hilctl.errors import UserError
+from hilctl.ring import TickRing
 from virtual_env.hil import CouplingParams
 
+#: ``--rig lockstep``: the rig emulator in-process, deterministic and faster than real time.
+LOCKSTEP = "lockstep"
 _READY_TIMEOUT_S = 30.0
 _SIM_SAMPLE_TIMEOUT_TICKS = 100  # 50 ms: above the VM's throttling stalls (15–20 ms)
 
@@ -60,7 +64,8 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
                     "bitrate": ready["can"]["bitrate"]},
             "stimulator": {"port": ready["stimulator"]["port"],
                            "baudrate": ready["stimulator"]["baudrate"],
-                           "max_pulse_rate_pps": coupling.f_max_pps},
+                           "max_pulse_rate_pps": coupling.f_max_pps,
+                           "amplitude_mv": round(coupling.stimulation.amplitude_v * 1e3)},
             "load_cell": PlantConfig().load_cell_section(),
             # a pty's tty worker runs at normal priority, with tails of ≈ 5 ms (DESIGN.md)
             "timing": {"sample_timeout_ticks": sample_timeout_ticks or _SIM_SAMPLE_TIMEOUT_TICKS},
@@ -121,5 +126,21 @@ def lockstep_rig(coupling: CouplingParams, seed: int = 0, faults: FaultSpec | No
                         f_max_pps=coupling.f_max_pps)
     # in-process the serial link has no real baud rate: size it for the pulse rate
     rig = rig_cls(InProcessRig(seed, faults, plant), stimulator={
-        "max_pulse_rate_pps": coupling.f_max_pps, "baudrate": 2_000_000})
+        "max_pulse_rate_pps": coupling.f_max_pps, "baudrate": 2_000_000,
+        "amplitude_mv": round(coupling.stimulation.amplitude_v * 1e3)})
     return rig, {"kind": "lockstep", "seed": seed, **plant.model_dump(mode="json")}
+
+
+class LockstepRing:
+    """A tick ring the lock-step loop may wait on: with no real time to keep, a full ring means
+    "let the recorder catch up", not "the recorder fell behind"."""
+
+    def __init__(self, ring: TickRing) -> None:
+        self._ring = ring
+        self.push_params, self.push_event = ring.push_params, ring.push_event
+        self.push_end, self.push_last_tick = ring.push_end, ring.push_last_tick
+
+    def push_tick(self, values: tuple) -> bool:
+        while self._ring.backlog >= self._ring.tick_capacity:
+            time.sleep(0.001)  # the recorder is another process: nothing to wake on here
+        return self._ring.push_tick(values)

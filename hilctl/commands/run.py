@@ -9,14 +9,17 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from drivers.config import StimulationConfig, load_rig_config
 from drivers.interfaces import DriverError
 from drivers.rig import open_rig
+from drivers.sim.faults import FaultSpec
 from hilctl.commands.simulate import add_trial_arguments, trial_from_args
 from hilctl.control import CommandServer
 from hilctl.errors import UserError
 from hilctl.loop import LoopRuntime, TrialSummary
 from hilctl.recorder import recording
-from hilctl.rigs import rig_configuration
+from hilctl.rigs import LOCKSTEP, LockstepRing, lockstep_rig, rig_configuration
+from hilctl.rt import VirtualClock
 from hilctl.safety import OverrunMode, SafetyLimits
 from virtual_env.calibration_data import default_calibration
 from virtual_env.hil import CouplingParams, SeriesElastic, VirtualCoupling
@@ -55,11 +58,11 @@ def add_coupling_arguments(p: argparse.ArgumentParser) -> None:
                                       "(default %(default)g)")
     p.add_argument("--vcm-zero-mm", type=float, default=None, metavar="MM",
                    help="muscle length at VCM position 0 (default 34.3 physical, 27.25 virtual)")
-    p.add_argument("--stim-code", choices=[c.value for c in StimCode],
-                   default=DEFAULT_STIM_CODE.value,
+    p.add_argument("--stim-code", choices=[c.value for c in StimCode], default=None,
                    help="how u becomes pulses: rate (frequency, linearised by the calibration's "
                         "force-frequency curve) or recruitment (fused rate, amplitude through "
-                        "its recruitment curve); default %(default)s")
+                        f"its recruitment curve); default the rig file's [stimulation] code, "
+                        f"else {DEFAULT_STIM_CODE.value}")
     p.add_argument("--calibration", metavar="RUN_ID|FILE",
                    help="the preparation's stimulation calibration (a run id in --data-dir's "
                         "registry, or a calibration.json); default on a simulated rig: its "
@@ -78,9 +81,13 @@ def coupling_argv(coupling: CouplingParams) -> list[str]:
 
 
 def add_rig_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rig", default="sim", metavar="sim|CONFIG.toml",
-                   help="'sim' starts the simulated rig; otherwise a bench configuration file")
-    p.add_argument("--seed", type=int, default=0, help="simulated rig's seed (default 0)")
+    p.add_argument("--rig", default="sim", metavar="sim|lockstep|CONFIG.toml",
+                   help="'sim' starts the simulated rig (real time); 'lockstep' runs it in this "
+                        "process on a virtual clock (deterministic, faster than real time); "
+                        "otherwise a bench configuration file")
+    p.add_argument("--seed", type=int, default=0,
+                   help="the simulated rig's preparation and noise (default 0: the default "
+                        "preparation)")
     p.add_argument("--faults", default="", metavar="SPEC", help="simulated rig's fault injection")
     add_coupling_arguments(p)
     p.add_argument("--overrun-policy", choices=[m.value for m in OverrunMode],
@@ -131,22 +138,32 @@ def stimulation_from_args(args: argparse.Namespace) -> StimulationMap:
             return StimulationMap.model_validate_json(args.stimulation_map)
         except ValidationError as exc:
             raise UserError(describe_validation_error(exc, (StimulationMap,))) from None
-    code = StimCode(args.stim_code)
-    if args.calibration is None:
+    section = _rig_stimulation(getattr(args, "rig", "sim"))
+    code = StimCode(args.stim_code or section.code or DEFAULT_STIM_CODE)
+    calibration = args.calibration or section.calibration
+    if calibration is None:
         return default_calibration().stimulation_map(code)
     from hilctl.calibration import resolve_calibration
 
     data_dir = Path(getattr(args, "data_dir", None) or "data")
-    return resolve_calibration(args.calibration, data_dir).stimulation_map(code)
+    return resolve_calibration(calibration, data_dir).stimulation_map(code)
+
+
+def _rig_stimulation(rig: str | None) -> StimulationConfig:
+    """The ``[stimulation]`` section of a bench's rig file (empty for the simulated rigs)."""
+    path = Path(rig or "sim")
+    if rig is None or rig in ("sim", LOCKSTEP, "offline") or not path.is_file():
+        return StimulationConfig()
+    return load_rig_config(path).stimulation
 
 
 def require_calibration(rig: str, coupling: CouplingParams) -> None:
     """A bench's preparation is not the simulated one: its trials need its own calibration."""
-    if rig not in ("sim", "lockstep") and (
-            coupling.stimulation.calibration_id == default_calibration().run_id):
-        raise UserError(f"--rig {rig}: a bench trial needs the calibration of its preparation "
-                        f"(--calibration RUN_ID|FILE); make one with 'hilctl protocol run "
-                        f"stimulation_calibration --rig {rig}'")
+    from hilctl.calibration import uncalibrated_bench
+
+    problem = uncalibrated_bench(rig, coupling.stimulation)
+    if problem is not None:
+        raise UserError(problem)
 
 
 def limits_from_args(args: argparse.Namespace) -> SafetyLimits:
@@ -161,6 +178,8 @@ def run_realtime_trial(trial: Trial, args: argparse.Namespace, out: Path | None
     """
     coupling, limits = coupling_from_args(args), limits_from_args(args)
     require_calibration(args.rig, coupling)
+    if args.rig == LOCKSTEP:
+        return _run_lockstep_trial(trial, args, coupling, limits, out)
     with rig_configuration(args.rig, coupling, args.seed, args.faults,
                            args.sample_timeout_ticks, args.keep_cpu_awake) as (config, rig_meta):
         try:
@@ -186,6 +205,29 @@ def run_realtime_trial(trial: Trial, args: argparse.Namespace, out: Path | None
                 server.close()
             runtime.close()
     return summary
+
+
+def _run_lockstep_trial(trial: Trial, args: argparse.Namespace, coupling: CouplingParams,
+                        limits: SafetyLimits, out: Path | None) -> TrialSummary:
+    """The rig emulator in this process, one rig tick per loop tick on a virtual clock: the
+    same drivers, codecs and loop as ``--rig sim``, deterministic and faster than real time
+    (rehearsal, studies)."""
+    try:
+        faults = FaultSpec.parse(args.faults)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    rig, rig_meta = lockstep_rig(coupling, args.seed, faults)
+    runtime = LoopRuntime(rig, coupling, limits, trial.params.dt_s, realtime=False,
+                          clock=VirtualClock())
+    try:
+        runtime.configure()
+        if out is None:
+            return runtime.run_trial(trial, None)
+        metadata = runtime.trial_metadata(trial, rig_meta, "lockstep")
+        with recording(out, metadata, trial.params.dt_s) as ring:
+            return runtime.run_trial(trial, LockstepRing(ring))
+    finally:
+        runtime.close()
 
 
 def run(args: argparse.Namespace) -> int:

@@ -40,6 +40,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--start-trial", type=float, default=None, metavar="DURATION_S",
                    help="once the loop is up, run one trial of the default parameters this "
                         "long (see it on the page and in GET /api/v1/trials)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="with --sim: the simulated preparation (default 0: the default one)")
     add_coupling_arguments(p)
     p.add_argument("--access-log", action="store_true",
                    help="log every request (off by default: it costs CPU the loop may need)")
@@ -48,9 +50,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def loop_command(rig: str, data_dir: Path, socket: Path, coupling: CouplingParams,
                  overrun_policy: str | None = None, sample_timeout_ticks: int | None = None,
-                 keep_cpu_awake: bool = False) -> list[str]:
+                 keep_cpu_awake: bool = False, seed: int = 0) -> list[str]:
     """``hilctl loop`` for this service (it starts its recorder, and rig-sim for ``sim``)."""
-    extra = coupling_argv(coupling)
+    extra = [*coupling_argv(coupling), "--seed", str(seed)]
     if overrun_policy:
         extra += ["--overrun-policy", overrun_policy]
     if sample_timeout_ticks is not None:
@@ -80,7 +82,8 @@ def run(args: argparse.Namespace) -> int:
         settings = settings.model_copy(update={
             "loop_command": loop_command(rig, settings.data_dir, settings.socket_path,
                                          coupling_from_args(args), args.overrun_policy,
-                                         args.sample_timeout_ticks, args.keep_cpu_awake)})
+                                         args.sample_timeout_ticks, args.keep_cpu_awake,
+                                         args.seed)})
     _check_can_listen(settings.host, settings.port)  # before the loop and the rig are started
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     if rig is not None:  # one loop per data directory (the loop holds the lock)
