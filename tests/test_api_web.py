@@ -44,7 +44,8 @@ def test_openapi_docs_use_vendored_assets(server):
     for path in ("/api/v1/health", "/api/v1/status", "/api/v1/params", "/api/v1/trials",
                  "/api/v1/trials/{trial_id}", "/api/v1/trials/{trial_id}/mcap",
                  "/api/v1/trials/{trial_id}/stop", "/api/v1/protocols",
-                 "/api/v1/protocols/{name}", "/api/v1/estop", "/api/v1/recover"):
+                 "/api/v1/protocols/{name}", "/api/v1/estop", "/api/v1/recover",
+                 "/api/v1/calibrations", "/api/v1/calibrations/{calibration_id}"):
         assert path in paths, path
     gain = schema["components"]["schemas"]["TrialRequest"]["properties"]["gain"]
     assert {"minimum": 0.0, "maximum": 100.0}.items() <= gain["anyOf"][0].items()

@@ -60,6 +60,7 @@ async function refreshStatus() {
   const active = s.active_trial;
   $("active-trial").textContent = active ? `${active.id.slice(0, 8)} (${active.status})` : "none";
   $("active-trial").dataset.id = active ? active.id : "";
+  showStimulationInUse(s.stimulation);
 }
 
 // -- parameters ------------------------------------------------------------------------------
@@ -162,6 +163,119 @@ async function refreshTrials() {
   }
 }
 
+// -- calibration -----------------------------------------------------------------------------
+// The curves the stimulation code inverts, drawn from GET /calibrations/{id}: the latest one
+// unless the operator picks another; beside them, which calibration and code the loop uses (from
+// the status), marked when it is not the one shown.
+
+let calibrationShown = null;   // the run id plotted
+let calibrationPicked = false; // the operator chose one: new calibrations do not replace it
+let stimulationInUse = null;   // {code, calibration_id} from the loop's status
+const calPlots = {};
+const fromZero = (u, lo, hi) => [0, (hi > 0 ? hi : 1) * 1.05];  // forces and ripple start at 0
+
+function calPlot(id, xLabel, series, axes) {
+  const el = $(id);
+  const opts = {
+    width: Math.max(280, el.clientWidth - 2), height: 200,
+    legend: { show: true },
+    scales: { x: { time: false }, y: { range: fromZero }, ...(axes.scales || {}) },
+    axes: [{ label: xLabel }, ...axes.y],
+    series: [{ label: xLabel }, ...series],
+  };
+  calPlots[id] = new uPlot(opts, [[], ...series.map(() => [])], el);
+}
+
+function makeCalibrationPlots() {
+  const dots = (stroke) => ({ stroke, width: 1.5, points: { show: true, size: 7, fill: stroke } });
+  calPlot("plot-ff", "rate (pps)",
+    [{ label: "plateau force (N)", ...dots("#2f5d8a") },
+     { label: "ripple (%)", scale: "ripple", dash: [4, 4], ...dots("#c07a14") }],
+    { scales: { ripple: { range: fromZero } },
+      y: [{ label: "plateau force (N)", size: 60 },
+          { label: "ripple (%)", scale: "ripple", side: 1, size: 50, grid: { show: false } }] });
+  calPlot("plot-rec", "amplitude (V)", [{ label: "force (N)", ...dots("#2f5d8a") }],
+    { y: [{ label: "force (N)", size: 60 }] });
+}
+
+function showFigures(c) {
+  const ms = (s) => fmt(s * 1000, 1) + " ms";
+  const rows = [
+    ["twitch time to peak", ms(c.twitch.time_to_peak_s)],
+    ["twitch half relaxation", ms(c.twitch.half_relaxation_s)],
+    ["twitch peak force", fmt(c.twitch.peak_force_n, 3) + " N"],
+    ["model fit RMS error", c.model_fit ? fmt(c.model_fit.rms_error_n, 4) + " N" : "not fitted"],
+    ["pulse width", c.pulse_width_us + " µs"],
+    ["force–frequency amplitude", fmt(c.amplitude_v, 1) + " V"],
+    ["recruitment rate", fmt(c.recruitment_rate_pps, 0) + " pps"],
+    ["rig", c.rig || "?"],
+    ["created", c.created.replace("T", " ").slice(0, 19)],
+  ];
+  const body = $("calibration-figures").querySelector("tbody");
+  body.replaceChildren();
+  for (const [name, value] of rows) {
+    const tr = document.createElement("tr");
+    for (const text of [name, value]) {
+      const td = document.createElement("td");
+      td.textContent = text;
+      tr.append(td);
+    }
+    body.append(tr);
+  }
+}
+
+async function showCalibration(id) {
+  let c;
+  try { c = await call("GET", "/calibrations/" + encodeURIComponent(id)); } catch (err) { say(err.message); return; }
+  const ff = c.force_frequency, rec = c.recruitment;
+  calPlots["plot-ff"].setData([ff.map((p) => p.rate_pps), ff.map((p) => p.plateau_force_n),
+    ff.map((p) => p.ripple * 100)]);
+  calPlots["plot-rec"].setData([rec.map((p) => p.amplitude_v), rec.map((p) => p.force_n)]);
+  $("plot-ff").dataset.points = ff.length;
+  $("plot-rec").dataset.points = rec.length;
+  showFigures(c);
+  calibrationShown = c.run_id;
+  $("calibration-id").textContent = c.source === "default" ? `${c.run_id} (shipped default)` : c.run_id;
+  $("calibration").dataset.calibrationId = c.run_id;
+  showStimulationInUse(stimulationInUse);
+}
+
+async function refreshCalibrations() {
+  let list;
+  try { list = await call("GET", "/calibrations"); } catch (err) { return; }
+  const sel = $("calibration-select");
+  const key = list.map((c) => c.run_id).join("\n");
+  if (sel.dataset.key !== key) {
+    const keep = sel.value;
+    sel.replaceChildren();
+    for (const c of list) {
+      const opt = document.createElement("option");
+      opt.value = c.run_id;
+      opt.textContent = `${c.run_id} (${c.source === "default" ? "default preparation" : c.created.replace("T", " ").slice(0, 16)})`;
+      sel.append(opt);
+    }
+    sel.dataset.key = key;
+    sel.value = keep;
+  }
+  const picked = calibrationPicked && list.some((c) => c.run_id === sel.value);
+  const want = picked ? sel.value : (list.length ? list[0].run_id : null);
+  if (want !== null && want !== calibrationShown) {
+    sel.value = want;
+    await showCalibration(want);
+  }
+}
+
+function showStimulationInUse(stim) {
+  stimulationInUse = stim || null;
+  const el = $("calibration-in-use");
+  el.textContent = stim ? `${stim.code} code, calibration ${stim.calibration_id}` : "– (no loop)";
+  el.dataset.calibrationId = stim ? stim.calibration_id : "";
+  el.dataset.loop = stim ? "reported" : "none";
+  const differs = !!stim && calibrationShown !== null && stim.calibration_id !== calibrationShown;
+  el.classList.toggle("differs", differs);
+  el.title = differs ? "the loop's trials use another calibration than the one shown" : "";
+}
+
 // -- live traces -----------------------------------------------------------------------------
 
 const plots = [];
@@ -246,6 +360,10 @@ function wire() {
     await act("trial stopped", () => call("POST", `/trials/${id}/stop`));
     refreshStatus(); refreshTrials();
   });
+  $("calibration-select").addEventListener("change", () => {
+    calibrationPicked = true;
+    refreshCalibrations();
+  });
   $("params-form").addEventListener("submit", async (ev) => {
     ev.preventDefault();
     const changes = changedParams();
@@ -257,12 +375,15 @@ function wire() {
 
 wire();
 makePlots();
+makeCalibrationPlots();
 requestAnimationFrame(draw);
 connectTelemetry();
 loadProtocols();
 loadParams();
 refreshStatus();
 refreshTrials();
+refreshCalibrations();
 setInterval(refreshStatus, 500);
 setInterval(refreshTrials, 2000);
+setInterval(refreshCalibrations, 10000);  // calibrations are made rarely (hilctl protocol run)
 setInterval(() => { if (!$("params").querySelector("input.changed")) loadParams(); }, 5000);
