@@ -252,10 +252,19 @@ class Supervisor:
         return None if self.client is None else self.client.process
 
     def loop_info(self) -> dict[str, Any]:
-        """``GET /status``'s ``loop``: is it up, restarting or down, and how it last ended."""
+        """``GET /status``'s ``loop``: is it up, restarting or down, and how it last ended.
+
+        A managed loop that has exited since the last poll is taken as lost here already: its
+        connection drops a moment before its exit can be seen, and in that moment it must not
+        read as ``down`` with only a lost connection as the reason.
+        """
         process = self.process
+        if self._lost is None and process is not None and process.exited and not self._closing:
+            self._loop_exited(process)
         state = ("restarting" if self._lost == "restarting"  # up once it answered the restart
-                 else "up" if self.status is not None else "down")
+                 else "up" if self.status is not None or (
+                     self._lost is None and process is not None and process.alive)
+                 else "down")
         return {"state": state, "managed": process is not None,
                 "pid": process.pid if process is not None and process.alive else None,
                 "restarts": self.restarts, "last_exit": self.last_exit,
@@ -282,6 +291,7 @@ class Supervisor:
 
     def _loop_exited(self, process: LoopProcess) -> None:
         self._lost, self.last_exit = "restarting", process.exit_reason
+        self.status, self.status_error = None, self._unavailable("its process has ended")
         self._event("loop_exited", f"pid {process.pid}: {self.last_exit}")
         self._spawn(self._restart(process))
 
