@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import itertools
 import json
+import threading
+import time
 
 import pytest
 from api_harness import Server, loop_available
@@ -174,3 +176,33 @@ def test_restart_keeps_the_registry(server):
     assert after["total"] == before["total"] > 0
     assert {t["id"]: t["status"] for t in after["trials"]} == \
         {t["id"]: t["status"] for t in before["trials"]}
+
+
+CALIBRATION = """
+metadata: {name: quick_calibration, version: "1.0", description: "a twitch and two sweeps"}
+defaults: {pulse_width_ms: 0.2, amplitude_v: 10.0}
+steps:
+  - {kind: twitch}
+  - {kind: force_frequency, rates_pps: [30, 120], train_s: 0.2, rest_s: 0.1}
+  - {kind: amplitude, amplitudes_v: [3, 10], rate_pps: 80, train_s: 0.2, rest_s: 0.1}
+"""
+
+
+def test_a_calibration_run_through_the_service_is_listed(c):
+    """The service's protocol runs leave their calibration too: the page and
+    GET /calibrations show it, newest first."""
+    stored = c.post("/protocols", json={"yaml": CALIBRATION})
+    assert stored.status_code == 201, stored.json()
+    created = c.post("/trials", json={"protocol": "quick_calibration"}).json()
+    assert "trial_ids" in created, created
+    for trial_id in created["trial_ids"]:
+        assert _finished(c, trial_id)["status"] == "done"
+    # the run saves its calibration once its last step is done (the fit takes a second)
+    deadline = time.monotonic() + GUARD_S
+    while (newest := c.get("/calibrations").json()[0])["source"] != "registry":
+        assert time.monotonic() < deadline, "the run left no calibration"
+        threading.Event().wait(0.1)
+    shown = c.get(f"/calibrations/{newest['run_id']}").json()
+    assert [p["rate_pps"] for p in shown["force_frequency"]] == [30.0, 120.0]
+    assert shown["force_frequency"][0]["ripple"] > shown["force_frequency"][1]["ripple"]
+    assert shown["model_fit"]["rms_error_n"] >= 0.0

@@ -49,8 +49,9 @@ class VirtualCoupling(StrEnum):
 
 #: Centre of the ±3 mm VCM travel. The MTC starts each stance at its landing length, 31.39 mm,
 #: and the frog preparation's high hops land as deep as 37.4 mm (physical tendon): the travel
-#: is set to [31.3, 37.3] mm. The fibre spans ≈ 24.3–30.2 mm (virtual tendon): [24.25, 30.25] mm.
-DEFAULT_VCM_ZERO_M = {SeriesElastic.PHYSICAL: 0.0343, SeriesElastic.VIRTUAL: 0.02725}
+#: is set to [31.3, 37.3] mm. The fibre (virtual tendon) starts a stance as short as 24.1 mm (the
+#: tendon stretched by the rising force) and reaches 30.2 mm: [24.05, 30.05] mm.
+DEFAULT_VCM_ZERO_M = {SeriesElastic.PHYSICAL: 0.0343, SeriesElastic.VIRTUAL: 0.02705}
 
 
 class CouplingParams(BaseModel):

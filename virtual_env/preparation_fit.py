@@ -36,7 +36,7 @@ TIMING_BOUNDS: dict[str, tuple[float, float]] = {
     "tau_2_s": (0.0, 0.08),
 }
 #: The fit's contractions run at this sub-step (the plant's), at the reference MTC length.
-FIT_STEP_S = 0.25e-3
+FIT_STEP_S = 0.5e-3
 REFERENCE_MTC_M = 0.0314
 _TWITCH_RECORD_S = 0.25
 _TRAIN_S = 0.2
@@ -97,7 +97,7 @@ def fit_preparation(calibration: Calibration, start: PreparationParams | None = 
         return _residuals(candidate(x), calibration, width_s)[0]
 
     result = least_squares(residuals, x0, bounds=(lo, hi), x_scale=np.maximum(x0, 1e-3),
-                           diff_step=1e-3, max_nfev=200)
+                           diff_step=1e-3, max_nfev=100)
     fitted = PreparationParams.model_validate(candidate(result.x).model_dump())
     _, force_errors = _residuals(fitted, calibration, width_s)
     rms = float(np.sqrt(np.mean(np.square(force_errors))))

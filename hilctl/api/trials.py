@@ -73,10 +73,11 @@ async def create_trial(req: TrialRequest, sup: Sup,
                 "type": "value_error", "loc": ("body", "protocol"), "input": req.protocol,
                 "msg": f"no protocol {req.protocol!r}; known: {', '.join(store.names())}"}]
             ) from exc
-        if stored.schedule.count("trial") == 0:
-            raise RequestValidationError([{
+        schedule = stored.schedule
+        if sum(schedule.count(kind) for kind in ("trial", "twitch", "tetanus")) == 0:
+            raise RequestValidationError([{  # a calibration alone is a run: it has contractions
                 "type": "value_error", "loc": ("body", "protocol"), "input": req.protocol,
-                "msg": "the protocol has no hopping trial to run"}])
+                "msg": "the protocol has no trial or contraction to run (only rests)"}])
         _refuse_unless_ready(sup)
         run_id, ids = sup.start_protocol(stored.schedule)
         return TrialCreated(id=ids[0], status="queued", protocol_run_id=run_id, trial_ids=ids)

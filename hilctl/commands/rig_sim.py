@@ -24,7 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    default=SeriesElastic.PHYSICAL.value,
                    help="tendon in the plant (physical) or left to the controller (virtual)")
     p.add_argument("--vcm-zero-mm", type=float, default=None,
-                   help="muscle length at VCM position 0 (default 34.3 physical, 27.25 virtual)")
+                   help="muscle length at VCM position 0 (default 34.3 physical, 27.05 virtual)")
     p.add_argument("--f-max-pps", type=float, default=PlantConfig().f_max_pps, metavar="PPS",
                    help="pulse rate that means full activation (default %(default)g); the "
                         "stimulator link's baud rate is sized for it")

@@ -57,7 +57,7 @@ def add_coupling_arguments(p: argparse.ArgumentParser) -> None:
                    metavar="MS", help="implicit coupling's lead for the servo lag "
                                       "(default %(default)g)")
     p.add_argument("--vcm-zero-mm", type=float, default=None, metavar="MM",
-                   help="muscle length at VCM position 0 (default 34.3 physical, 27.25 virtual)")
+                   help="muscle length at VCM position 0 (default 34.3 physical, 27.05 virtual)")
     p.add_argument("--stim-code", choices=[c.value for c in StimCode], default=None,
                    help="how u becomes pulses: rate (frequency, linearised by the calibration's "
                         "force-frequency curve) or recruitment (fused rate, amplitude through "
