@@ -36,7 +36,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
-    cli = [sys.executable, "-m", "hilctl.cli"]
+    cli = [sys.executable, "-P", "-m", "hilctl.cli"]
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "trial60.mcap"
         subprocess.run([*cli, "simulate", "--duration-s", "60", "--out", str(path)],

@@ -45,7 +45,7 @@ def start_server(data_dir: Path) -> tuple[subprocess.Popen, str]:
     port = free_port()
     env = {**os.environ, "HILCTL_API_TOKEN": TOKEN}
     # overruns are what is measured here, so they are counted, not turned into faults
-    proc = subprocess.Popen([sys.executable, "-m", "hilctl.cli", "serve", "--sim", "--port",
+    proc = subprocess.Popen([sys.executable, "-P", "-m", "hilctl.cli", "serve", "--sim", "--port",
                              str(port), "--data-dir", str(data_dir), "--overrun-policy", "skip"],
                             env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

@@ -41,6 +41,7 @@ from loop_helpers import outcome, run_split_trial, stance_chatter_n
 
 from hilctl.analysis import timing_summary
 from hilctl.calibration import load_calibration_file
+from hilctl.children import python_argv
 from hilctl.commands.run import add_loop_timing_arguments, coupling_argv, loop_timing_argv
 from hilctl.offline import run_offline
 from hilctl.safety import SafetyLimits
@@ -69,10 +70,11 @@ def run_realtime_split_trial(trial: Trial, coupling: CouplingParams, *run_flags:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "split.mcap"
         result = subprocess.run(
-            [sys.executable, "-m", "hilctl.cli", "run", "--rig", "sim", "--gain", repr(p.gain),
-             "--offset", repr(p.offset), "--duration-s", repr(trial.duration_s), "--out",
-             str(out), "--overrun-policy", "skip", "--sample-timeout-ticks", "4000", "--json",
-             *coupling_argv(coupling), *run_flags], capture_output=True, text=True, check=False)
+            python_argv("hilctl.cli", "run", "--rig", "sim", "--gain", repr(p.gain),
+                        "--offset", repr(p.offset), "--duration-s", repr(trial.duration_s),
+                        "--out", str(out), "--overrun-policy", "skip", "--sample-timeout-ticks",
+                        "4000", "--json", *coupling_argv(coupling), *run_flags),
+            capture_output=True, text=True, check=False)
         if not out.exists():
             sys.exit(f"hilctl run failed:\n{result.stderr}")
         log = read_trial_log(out)

@@ -23,7 +23,6 @@ import os
 import signal
 import statistics
 import subprocess
-import sys
 import time
 import timeit
 
@@ -33,6 +32,7 @@ from drivers.can.codec import DEFAULT_DBC, default_codecs
 from drivers.config import rig_config
 from drivers.rig import RigIO, open_rig
 from drivers.sim.inprocess import InProcessRig
+from hilctl.children import python_argv
 from hilctl.rt import acquire_guarantees, collector_paused, cpu_kept_awake
 
 PERIOD_NS = 500_000
@@ -97,7 +97,7 @@ def _unpinned() -> None:
 
 def bench_pty(seconds: float, slcan_impl: str, keep_cpu_awake: bool) -> None:
     awake = ["--keep-cpu-awake"] if keep_cpu_awake else []
-    proc = subprocess.Popen([sys.executable, "-m", "hilctl.cli", "rig-sim", "--seed", "1", *awake],
+    proc = subprocess.Popen(python_argv("hilctl.cli", "rig-sim", "--seed", "1", *awake),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=_unpinned)
     try:

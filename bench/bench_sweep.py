@@ -20,6 +20,7 @@ import sys
 import tempfile
 import time
 
+from hilctl.children import python_argv
 from hilctl.sweep import SweepSpec, parse_values, run_sweep
 from hilctl.sweep_engine import COMPILED
 from virtual_env.params import ModelParams, Trial
@@ -56,9 +57,9 @@ def first_call_s(cache_dir: str | None) -> float:
 def cli_s(jobs: int) -> float:
     with tempfile.TemporaryDirectory() as out:
         start = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "hilctl.cli", "sweep", "--gain", GAINS, "--offset",
-                        OFFSETS, "--duration-s", str(DURATION_S), "--jobs", str(jobs), "--out",
-                        out, "--no-plots", "--json"], check=True, capture_output=True)
+        subprocess.run(python_argv("hilctl.cli", "sweep", "--gain", GAINS, "--offset", OFFSETS,
+                                   "--duration-s", str(DURATION_S), "--jobs", str(jobs), "--out",
+                                   out, "--no-plots", "--json"), check=True, capture_output=True)
         return time.perf_counter() - start
 
 
