@@ -183,14 +183,31 @@ class TrialLog:
     damage: str | None = None
 
     def problem(self) -> str | None:
-        """Why this file is not the trial as it was recorded (damaged, cut short), or None."""
+        """Why this file is not the trial as it was recorded (damaged, cut short, ticks lost
+        inside it), or None."""
         if self.damage is not None:
             return (f"damaged: {self.damage}; intact up to {self.ticks_held()}; run "
                     f"'hilctl recover' to rebuild the intact part")
         if not self.closed:
             return (f"incomplete: the file ends after {self.ticks_held()} (its writer was "
                     f"stopped before finishing it); run 'hilctl recover'")
-        return None
+        return self._gap()
+
+    def _gap(self) -> str | None:
+        """Ticks missing inside the file (a recorder that fell behind, before the loop stopped
+        on it): no recovery brings them back, and the rest cannot stand for the trial."""
+        ticks = self.columns.get("tick", np.empty(0, dtype=np.int64))
+        steps = np.flatnonzero(np.diff(np.concatenate(([-1], ticks))) != 1)
+        if not steps.size:
+            return None
+        first = int(steps[0])
+        after = f"after tick {int(ticks[first - 1])}" if first else "at its start"
+        missing = int(ticks[-1]) + 1 - len(ticks)
+        if missing <= 0:
+            return f"damaged: its ticks are out of sequence {after}"
+        return (f"incomplete: {missing} ticks are missing inside the file, the first gap "
+                f"{after} (the recorder fell behind: see its ring_full events); it holds "
+                f"{len(ticks)} ticks, not the trial")
 
     def partial(self) -> str | None:
         """Why a readable file may hold less than the trial ran, or None: it was rebuilt by

@@ -22,6 +22,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from loop_helpers import make_runtime
+from test_ring import tick_values
 
 from hilctl.cli import main
 from hilctl.offline import write_offline_log
@@ -207,3 +208,25 @@ def test_analyze_and_report_say_a_recovered_file_is_not_the_whole_trial(original
     assert summary["note"].startswith("recovered by 'hilctl recover': it holds tick ")
     html = path.with_suffix(".html").read_text()
     assert "Not the whole trial: recovered by &#x27;hilctl recover&#x27;" in html
+
+
+def test_a_file_with_ticks_lost_inside_is_not_scored_or_sent_to_recover(tmp_path):
+    """The issue's service trial: ticks the ring refused left gaps (7,988 of 42,031), yet the
+    file was scored and replay sent the operator to 'recover', which found the file complete."""
+    path = tmp_path / "gaps.mcap"
+    with TickRing.create(capacity=16) as ring:
+        recorder = Recorder(ring, path, {"hilctl.params": TRIAL.params.model_dump(mode="json"),
+                                         "hilctl.trial": {"duration_s": TRIAL.duration_s,
+                                                          "initial_height_m": 1.0}})
+        for k in range(20):  # the last 8 refused: nobody drains the ring
+            ring.push_tick(tick_values(k))
+        recorder.poll()
+        for k in range(20, 30):
+            ring.push_tick(tick_values(k))
+        ring.push_end({"ticks": 30})
+        recorder.run()
+    for command in ("analyze", "replay"):
+        status, stderr = _cli(command, str(path))
+        assert status == 2, stderr
+        assert "incomplete: 8 ticks are missing inside the file, the first gap after tick 11" \
+            in stderr and "recover" not in stderr, stderr
