@@ -101,7 +101,7 @@ class TelemetryHub:
                 log.warning("telemetry: cannot attach ring %r: %s", name, exc)
                 return False
             self._reader = RingReader(self._ring)
-            self._reader.read_new(self._ring.capacity)  # start at now, not 8 s back
+            self._reader.read_new(self._ring.capacity)  # start at now, not the ring's backlog
             self._attached = name
         return True
 
