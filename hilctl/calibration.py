@@ -87,9 +87,9 @@ def uncalibrated_bench(rig: str, stimulation: StimulationMap) -> str | None:
     """Why a hopping trial on ``rig`` must not start with ``stimulation``, or None. A bench's
     preparation is not the simulated one: its trials need its own calibration (its isometric
     calibration steps do not, which is how it gets one)."""
-    if rig in ("sim", "lockstep", "offline") or (
+    if rig in ("sim", "lockstep", "offline") or not Path(rig).is_file() or (
             stimulation.calibration_id != default_calibration().run_id):
-        return None
+        return None  # (a rig file that does not exist is refused as such)
     return (f"--rig {rig}: a bench trial needs the calibration of its preparation "
             f"(--calibration RUN_ID|FILE, or [stimulation] calibration in the rig file); make "
             f"one with 'hilctl protocol run {CALIBRATION_PROTOCOL} --rig {rig}'")

@@ -167,17 +167,6 @@ def test_a_protocol_runs_its_isometric_steps_on_the_loop(c, tmp_path):
     assert len(set(log.columns["l_cmd_m"].tolist())) == 1
 
 
-def test_restart_keeps_the_registry(server):
-    with server.client() as c:
-        before = c.get("/trials", params={"limit": 500}).json()
-    server.stop()
-    with Server(server.data_dir, sim=True) as again, again.client() as c:
-        after = c.get("/trials", params={"limit": 500}).json()
-    assert after["total"] == before["total"] > 0
-    assert {t["id"]: t["status"] for t in after["trials"]} == \
-        {t["id"]: t["status"] for t in before["trials"]}
-
-
 CALIBRATION = """
 metadata: {name: quick_calibration, version: "1.0", description: "a twitch and two sweeps"}
 defaults: {pulse_width_ms: 0.2, amplitude_v: 10.0}
@@ -206,3 +195,15 @@ def test_a_calibration_run_through_the_service_is_listed(c):
     assert [p["rate_pps"] for p in shown["force_frequency"]] == [30.0, 120.0]
     assert shown["force_frequency"][0]["ripple"] > shown["force_frequency"][1]["ripple"]
     assert shown["model_fit"]["rms_error_n"] >= 0.0
+
+
+def test_restart_keeps_the_registry(server):
+    with server.client() as c:
+        before = c.get("/trials", params={"limit": 500}).json()
+    server.stop()
+    with Server(server.data_dir, sim=True) as again, again.client() as c:
+        after = c.get("/trials", params={"limit": 500}).json()
+    assert after["total"] == before["total"] > 0
+    assert {t["id"]: t["status"] for t in after["trials"]} == \
+        {t["id"]: t["status"] for t in before["trials"]}
+

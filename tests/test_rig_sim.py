@@ -27,6 +27,8 @@ from drivers.rig import RigIO, open_rig
 TICKS = 4000  # 2 s at 2 kHz
 PULSE_EVERY = 20  # 100 pulses/s, below f_max = 120
 STIM_TICKS = range(1000, 3000)
+#: The simulated preparation needs the calibration's 10 V to be maximally recruited.
+SUPRAMAXIMAL = {"amplitude_mv": 10_000}
 
 
 @contextlib.contextmanager
@@ -86,7 +88,8 @@ def test_the_stimulator_link_is_sized_for_the_pulse_rate() -> None:
 def test_closed_loop_2s_at_2khz_over_ptys() -> None:
     with rig_sim() as ready:
         # replies are late, never lost, on a pty: a budget of seconds keeps timing out of the test
-        io = open_rig(rig_config({"can": ready["can"], "stimulator": ready["stimulator"],
+        io = open_rig(rig_config({"can": ready["can"],
+                                  "stimulator": {**ready["stimulator"], **SUPRAMAXIMAL},
                                   "timing": {"ack_timeout_ticks": 10_000}}))
         io.configure()
         io.activate()
@@ -117,7 +120,7 @@ def test_closed_loop_2s_at_2khz_over_ptys() -> None:
     assert stim.status.pulses_delivered == triggers
     rest = statistics.median(s.force_n for s in samples[200:900])
     stimulated = max(s.force_n for s in samples[1000:3000])
-    assert stimulated - rest > 0.5  # 100 pps ≈ 0.8 activation: most of F_max = 1.5 N
+    assert stimulated - rest > 0.5  # a fused train: most of the preparation's 1.5 N
     assert samples[-1].force_n - rest < 0.05  # relaxed again after the train
 
 
@@ -161,7 +164,8 @@ def _short_loop(io: RigIO, ticks: int, pulse_every: int) -> list:
 
 def test_faults_cross_the_process_boundary() -> None:
     with rig_sim("--faults", "drop=0.05,nack=0.3") as ready:
-        io = open_rig(rig_config({"can": ready["can"], "stimulator": ready["stimulator"]}))
+        io = open_rig(rig_config({"can": ready["can"],
+                                  "stimulator": {**ready["stimulator"], **SUPRAMAXIMAL}}))
         io.configure()
         io.activate()  # injected nacks hit triggers only, so arming succeeds
         _short_loop(io, 600, pulse_every=10)
@@ -174,7 +178,8 @@ def test_faults_cross_the_process_boundary() -> None:
 
 def test_virtual_series_elastic_over_ptys() -> None:
     with rig_sim("--series-elastic", "virtual") as ready:
-        io = open_rig(rig_config({"can": ready["can"], "stimulator": ready["stimulator"]}))
+        io = open_rig(rig_config({"can": ready["can"],
+                                  "stimulator": {**ready["stimulator"], **SUPRAMAXIMAL}}))
         io.configure()
         io.activate()
         samples = _short_loop(io, 600, pulse_every=20)

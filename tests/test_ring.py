@@ -107,7 +107,7 @@ def test_attach_sees_the_same_ring(small_ring):
 def test_bad_geometry_and_foreign_memory_are_rejected():
     with pytest.raises(ValueError, match="capacity = 100: must be a power of two"):
         TickRing.create(capacity=100)
-    with pytest.raises(ValueError, match="slot_bytes = 64: must be a multiple of 8 and ≥ 168"):
+    with pytest.raises(ValueError, match="slot_bytes = 64: must be a multiple of 8 and ≥ 176"):
         TickRing.create(capacity=8, slot_bytes=64)
     foreign = shared_memory.SharedMemory(create=True, size=4096)
     try:

@@ -143,7 +143,7 @@ def test_keep_cpu_awake_spins_both_cpus_at_idle_priority_during_the_trial_only(t
 
 def test_live_commands_over_the_socket_and_estop(tmp_path):
     out, sock = tmp_path / "live.mcap", tmp_path / "loop.sock"
-    proc = _start_live_run(out, sock, 20, "--json")
+    proc = _start_live_run(out, sock, 20, "--json", "--gain", "1", "--offset", "0.1")
     try:
         _wait_for_ticks(sock, proc, 1000)
         bad = request(sock, {"id": 1, "op": "set_params", "changes": {"gain": -1}})
