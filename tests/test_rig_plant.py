@@ -66,13 +66,15 @@ def test_load_cell_offset_gain_noise_and_range() -> None:
 
 def test_virtual_series_elastic_reads_the_ce_force() -> None:
     plant = Plant(PlantConfig(series_elastic=SeriesElastic.VIRTUAL), seed=0)
-    assert plant.l_ce_m == pytest.approx(PlantConfig(series_elastic="virtual").zero_m)
+    prep = plant.preparation
+    assert prep.l_ce_m == pytest.approx(PlantConfig(series_elastic="virtual").zero_m)
     plant.command(0.0, True)
     plant.pulse(10.0, 0.2e-3)
     plant.advance(0.04)  # past the preparation's latency, near the twitch's peak
-    assert 0.0 < plant.activation < 1.0
+    assert 0.0 < prep.activation < 1.0
     m = plant.muscle
-    want = plant.activation * m.f_max_n * m.force_length(plant.l_ce_m) * m.force_velocity(0.0)
+    want = (prep.activation * m.f_max_n * m.force_length(prep.l_ce_m)
+            * m.force_velocity(plant.velocity_m_per_s))
     assert plant.force_n == pytest.approx(want)
 
 

@@ -154,6 +154,7 @@ class Preparation:
         "_slow_decay",
         "_tau_c_decay",
         "a",
+        "activation",
         "c",
         "e",
         "fatigue_fast",
@@ -179,6 +180,7 @@ class Preparation:
         self.e = self.c = self.a = 0.0
         self.recruited = self.recruited_target = 0.0
         self.fatigue_fast = self.fatigue_slow = 0.0
+        self.activation = 0.0  # over the last sub-step
         self.last_pulse_s = -math.inf
         self.time_s = 0.0
         self.l_ce_m = l_ce_m
@@ -195,10 +197,6 @@ class Preparation:
         """Force capacity left, 1 when fresh (fatigue lowers it)."""
         return max(0.0, 1.0 - self.fatigue_fast - self.fatigue_slow)
 
-    @property
-    def activation(self) -> float:
-        """What the Hill element takes: recruited fraction × developed force × capacity."""
-        return self.recruited * self.a * self.capacity
 
     def pulse(self, amplitude_v: float, width_s: float) -> None:
         """A nerve pulse now; the fibres are excited ``latency_s`` later."""
@@ -252,7 +250,8 @@ class Preparation:
         tau_f = tau_1 + p.tau_2_s * x
         a_ss = x * tau_f / (tau_1 + p.tau_2_s)  # 1 when fused (x → 1), fatigued or not
         self.a = a_ss + (self.a - a_ss) * math.exp(-h / tau_f)
-        act = self.activation
+        # what the Hill element takes: recruited fraction × developed force × capacity
+        act = self.activation = self.recruited * self.a * self.capacity
         # dD/dt = α·act − D/τ_rec, act held over the sub-step
         self.fatigue_fast = (self.fatigue_fast * self._fast_decay + p.fatigue_fast_per_s
                              * p.recovery_fast_s * act * (1.0 - self._fast_decay))

@@ -106,14 +106,6 @@ class Plant:
         """Time passes with the rig idle (a protocol's rest on an in-process rig)."""
         self.preparation.rest(duration_s)
 
-    @property
-    def activation(self) -> float:
-        return self.preparation.activation
-
-    @property
-    def l_ce_m(self) -> float:
-        return self.preparation.l_ce_m
-
     # -- physics -----------------------------------------------------------------------------------
 
     def advance(self, dt_s: float) -> None:
