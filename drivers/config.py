@@ -28,6 +28,7 @@ from drivers.stimulator.protocol import (
     check_link_budget,
 )
 from virtual_env.params import allowed_range
+from virtual_env.stimulation import StimCode
 
 CAN_INTERFACES = ("socketcan", "slcan", "virtual")
 SLCAN_IMPLEMENTATIONS = ("fast", "python-can")
@@ -123,7 +124,7 @@ class StimulationConfig(BaseModel):
 
     model_config = _FROZEN
 
-    code: Literal["rate", "recruitment"] | None = Field(
+    code: Literal["rate", "recruitment"] | None = Field(  # STIM_CODES
         None, description="virtual_env.stimulation.StimCode; default: the loop's")
     calibration: str | None = Field(None, min_length=1, max_length=1000,
                                     description="run id or calibration.json path")
@@ -173,7 +174,15 @@ def describe(exc: ValidationError) -> str:
 
 
 _TYPE_NAMES = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
-_CHOICES = {("can", "interface"): CAN_INTERFACES, ("can", "slcan_impl"): SLCAN_IMPLEMENTATIONS}
+STIM_CODES = tuple(c.value for c in StimCode)
+_CHOICES = {("can", "interface"): CAN_INTERFACES, ("can", "slcan_impl"): SLCAN_IMPLEMENTATIONS,
+            ("stimulation", "code"): STIM_CODES}
+
+
+def _optional_of(annotation: Any) -> Any:
+    """``X`` of ``X | None`` (a field that may be left out), else the annotation itself."""
+    args = [a for a in getattr(annotation, "__args__", ()) if a is not type(None)]
+    return args[0] if len(args) == 1 and type(None) in annotation.__args__ else annotation
 
 
 def _allowed(loc: tuple[str, ...], kind: str) -> str | None:
@@ -193,7 +202,7 @@ def _allowed(loc: tuple[str, ...], kind: str) -> str | None:
         return f"a table [{'.'.join(loc)}] of {', '.join(table.model_fields)}"
     if loc in _CHOICES:
         return f"one of {', '.join(_CHOICES[loc])}"
-    kind_name = _TYPE_NAMES.get(info.annotation)  # type: ignore[arg-type]
+    kind_name = _TYPE_NAMES.get(_optional_of(info.annotation))
     bounds = allowed_range(model, name)
     if kind_name and bounds:
         return f"{kind_name} in {bounds}"

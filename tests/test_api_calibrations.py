@@ -140,3 +140,16 @@ def test_get_status_passes_the_loops_stimulation_on(tmp_path):
         r = c.get(f"{API}/status")
     assert r.status_code == 200, r.text
     assert r.json()["stimulation"] == loop["stimulation"]
+
+
+def test_a_stored_calibration_that_no_longer_validates_is_left_out_and_named(tmp_path):
+    broken = _measured("frog-broken", "2026-12-17T10:00:00+00:00", 1.0)
+    broken["twitch"]["time_to_peak_s"] = -1.0
+    _store(tmp_path, broken)
+    with api_client(tmp_path) as c:
+        listed = c.get(f"{API}/calibrations")
+        shown = c.get(f"{API}/calibrations/frog-broken")
+    assert listed.status_code == 200
+    assert [r["run_id"] for r in listed.json()] == [DEFAULT_CALIBRATION_ID]
+    assert shown.status_code == 409
+    assert "twitch.time_to_peak_s = -1.0" in shown.json()["message"]

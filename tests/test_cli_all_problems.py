@@ -55,5 +55,5 @@ def test_a_sweep_cell_reports_all_its_problems(tmp_path, capsys):
     assert main(["sweep", "--offset", "1.5", "--delay-ms", "0.3", "--duration-s", "1",
                  "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
-    assert err == (f"hilctl sweep: cell (gain 1.0, offset 1.5, delay_ms 0.3, initial_height_m "
+    assert err == (f"hilctl sweep: cell (gain 4.0, offset 1.5, delay_ms 0.3, initial_height_m "
                    f"1.2): {OFFSET}\n{DELAY}\n")

@@ -17,7 +17,7 @@ from virtual_env.hil import CouplingParams, HilController
 from virtual_env.params import ModelParams, Trial
 from virtual_env.preparation import PreparationParams
 
-TRIAL = Trial(params=ModelParams(gain=1.0, offset=0.1), duration_s=6.0)
+TRIAL = Trial(params=ModelParams(gain=4.0, offset=0.1), duration_s=6.0)
 
 
 def predicted_apex_m(trial: Trial) -> float:
@@ -57,7 +57,7 @@ def test_a_remedy_hops_like_the_physical_tendon_and_the_model(remedy, physical) 
 def test_the_physical_tendon_hops_as_the_fitted_preparation_predicts(physical) -> None:
     status, _, apex_m = physical
     assert status == "done"
-    assert apex_m == pytest.approx(predicted_apex_m(TRIAL), rel=0.10)  # measured 1.06×
+    assert apex_m == pytest.approx(predicted_apex_m(TRIAL), rel=0.10)
 
 
 def test_the_implicit_command_balances_fibre_and_tendon() -> None:

@@ -26,7 +26,7 @@ def _fields() -> list[tuple[str, str, type]]:
 
 def _wrong(kind: type) -> tuple[str, str]:
     """A TOML value of the wrong type for ``kind``, and how it reads back in the message."""
-    return ("3", "3") if kind is str else ('"fast"', "'fast'")
+    return ("3", "3") if kind in (str, str | None) else ('"fast"', "'fast'")
 
 
 def _toml(table: str, name: str, value: str) -> str:

@@ -88,7 +88,7 @@ def test_link_budget_refuses_slow_baud() -> None:
 
 def test_the_slowest_standard_rate_that_carries_the_pulse_rate() -> None:
     assert slowest_baudrate(120.0) == 115_200
-    assert slowest_baudrate(1000.0) == 460_800  # 13 bytes per pulse at 50 % line use
+    assert slowest_baudrate(1000.0) == 460_800  # 15 bytes per pulse at 50 % line use
     check_link_budget(slowest_baudrate(1000.0), 1000.0)
-    with pytest.raises(ValueError, match=r"need ≥ 2600000 baud"):
+    with pytest.raises(ValueError, match=r"need ≥ 3000000 baud"):
         slowest_baudrate(10_000.0)

@@ -9,6 +9,7 @@ which. A registry calibration with the same run id hides the shipped one.
 
 from __future__ import annotations
 
+import logging
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, status
@@ -17,9 +18,11 @@ from fastapi import Path as PathParam
 from hilctl.api.deps import registry
 from hilctl.api.models import CalibrationOut, CalibrationSource, CalibrationSummary
 from hilctl.calibration import parse_calibration
+from hilctl.errors import UserError
 from hilctl.registry import Registry
 from virtual_env.calibration_data import default_calibration
 
+log = logging.getLogger(__name__)
 router = APIRouter(tags=["calibrations"])
 Reg = Annotated[Registry, Depends(registry)]
 CalibrationId = Annotated[str, PathParam(min_length=1, max_length=200,
@@ -27,9 +30,21 @@ CalibrationId = Annotated[str, PathParam(min_length=1, max_length=200,
 
 
 def calibration_out(data: dict[str, Any], source: CalibrationSource) -> CalibrationOut:
-    """The stored JSON validated as a calibration today (a field problem is named, not hidden)."""
-    calibration = parse_calibration(data, f"calibration {data.get('run_id')!r}")
+    """The stored JSON validated as a calibration today; one that no longer validates (stored
+    by an older hilctl, or edited) is a 409 naming the field, not a 500."""
+    try:
+        calibration = parse_calibration(data, f"stored calibration {data.get('run_id')!r}")
+    except UserError as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
     return CalibrationOut(**dict(calibration), source=source)
+
+
+def _valid(data: dict[str, Any]) -> CalibrationOut | None:
+    try:
+        return calibration_out(data, "registry")
+    except HTTPException as exc:
+        log.warning("GET /calibrations leaves out %s", exc.detail)
+        return None
 
 
 def summary(c: CalibrationOut) -> CalibrationSummary:
@@ -45,7 +60,7 @@ def summary(c: CalibrationOut) -> CalibrationSummary:
 
 def all_calibrations(reg: Registry) -> list[CalibrationOut]:
     """The registry's, newest first, then the default preparation's unless one hides it."""
-    out = [calibration_out(c, "registry") for c in reg.calibrations()]
+    out = [c for c in map(_valid, reg.calibrations()) if c is not None]
     default = default_calibration()
     if all(c.run_id != default.run_id for c in out):
         out.append(CalibrationOut(**dict(default), source="default"))
