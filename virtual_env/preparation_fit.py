@@ -8,7 +8,8 @@ this module fits its parameters to what the calibration measured, by least squar
 
 * size and excitation–contraction coupling (F_max, τ_c, K_m, τ_1, τ_2, the latency) to the
   twitch's peak, time to peak and half-relaxation and to each tetanus's plateau and ripple,
-  the contractions simulated isometrically at the rig's reference length;
+  the contractions simulated isometrically at the rig's reference length (the latency on a
+  grid first: it shifts the response by whole sub-steps, which a gradient cannot see);
 * recruitment (the sigmoid's half-amplitude and width) to the amplitude sweep, whose fused
   forces are the recruited fraction times one fused force.
 
@@ -29,13 +30,15 @@ from virtual_env.stimulation import Calibration, ModelFit
 #: The preparation's parameters the timing fit moves, with their bounds.
 TIMING_BOUNDS: dict[str, tuple[float, float]] = {
     "f_max_n": (0.2, 10.0),
-    "latency_s": (0.0, 0.03),
     "tau_c_s": (0.001, 0.03),
     "k_m": (0.005, 1.0),
     "tau_1_s": (0.002, 0.06),
     "tau_2_s": (0.0, 0.08),
 }
-#: The fit's contractions run at this sub-step (the plant's), at the reference MTC length.
+#: The latency moves the response by whole sub-steps, so the solver sees no slope in it: it is
+#: chosen on this grid first, then the rest is fitted with it held.
+LATENCY_GRID_S = tuple(k * 0.5e-3 for k in range(8, 33))
+#: The fit's contractions run at this sub-step, at the reference MTC length.
 FIT_STEP_S = 0.5e-3
 REFERENCE_MTC_M = 0.0314
 _TWITCH_RECORD_S = 0.25
@@ -90,11 +93,20 @@ def fit_preparation(calibration: Calibration, start: PreparationParams | None = 
     x0 = np.clip([getattr(start, n) for n in names], lo, hi)
     x0[0] = calibration.force_frequency[-1].plateau_force_n / 0.85  # F_max from the tetanus
 
+    latency = {"latency_s": start.latency_s}
+
     def candidate(x: np.ndarray) -> PreparationParams:
-        return start.model_copy(update={**dict(zip(names, x.tolist(), strict=True)), **recruit})
+        return start.model_copy(update={**dict(zip(names, x.tolist(), strict=True)), **recruit,
+                                        **latency})
 
     def residuals(x: np.ndarray) -> np.ndarray:
         return _residuals(candidate(x), calibration, width_s)[0]
+
+    def cost(latency_s: float) -> float:
+        latency["latency_s"] = latency_s
+        return float(np.sum(np.square(residuals(x0))))
+
+    latency["latency_s"] = min(LATENCY_GRID_S, key=cost)
 
     result = least_squares(residuals, x0, bounds=(lo, hi), x_scale=np.maximum(x0, 1e-3),
                            diff_step=1e-3, max_nfev=100)
