@@ -1,4 +1,5 @@
-"""A trial log scored after the fact: MODEL.md §9's metrics, hop by hop, its return map, timing.
+"""A trial log scored after the fact: docs/design/model.md §9's metrics, hop by hop, its return
+map, timing.
 
 The metrics are :func:`virtual_env.metrics.trial_metrics` on the logged columns, so a log scores
 exactly as the simulation that wrote it. The return map (apex n+1 against apex n) says whether

@@ -1,7 +1,7 @@
 """The loop's command channel: newline-delimited JSON over a Unix stream socket.
 
 The api process (or a script) sends one request per line and gets one answer per line
-(LOOP_PROTOCOL in README.md). The loop polls the socket only in the slack of a tick, never
+(docs/reference/loop-commands.md). The loop polls the socket only in the slack of a tick, never
 blocking: accepting, reading and answering are all non-blocking, a line is handled only when
 ``budget_ns`` remains before the next deadline, and a change is *applied* at the next tick
 boundary, where the answer is sent with the tick it took effect.

@@ -1,6 +1,7 @@
 """The 2 kHz loop: read → update → write → record, on absolute deadlines, with a safety lifecycle.
 
-Lifecycle (DESIGN.md, Safety): UNCONFIGURED → INACTIVE (sensors read, outputs safe) → ACTIVE
+Lifecycle (docs/design/architecture.md, Safety): UNCONFIGURED → INACTIVE (sensors read, outputs
+safe) → ACTIVE
 (VCM and stimulation live) → FAULT (stimulation off, VCM held) → ``recover()`` → INACTIVE, all in
 one process. A trial runs while ACTIVE; a fault ends it, with every tick up to and including the
 fault tick recorded.

@@ -1,7 +1,8 @@
 """The recorder: a process of its own that drains a :class:`~hilctl.ring.TickRing` into one MCAP.
 
 It lives outside the loop because the MCAP writer costs 12–19 µs a message and stalls for
-milliseconds on every chunk (DESIGN.md, measured figures); the loop only pays a ``pack_into``. The
+milliseconds on every chunk (docs/design/architecture.md, measured figures); the loop only pays a
+``pack_into``. The
 recorder is not real-time: it polls the ring, sleeping a few milliseconds when it is empty.
 
 Crash safety: chunks are small (64 KiB) and the file is flushed to the OS at least every

@@ -111,7 +111,7 @@ def _trial_section(t: ReportedTrial) -> str:
     parts.append("<div class='figs'>")
     parts += [_img(fig) for fig in trial_figures(t.log, a).values()]
     parts.append("</div><h3>Parameters</h3>" + _kv_table(params))
-    parts.append("<h3>Metrics (MODEL.md §9)</h3>" + _kv_table(metrics))
+    parts.append("<h3>Metrics (docs/design/model.md §9)</h3>" + _kv_table(metrics))
     parts.append("<h3>Return map</h3>" + _kv_table(ret))
     if a.timing:
         parts.append("<h3>Timing</h3>" + _timing_table(a.timing))

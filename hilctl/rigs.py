@@ -67,7 +67,8 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
                            "max_pulse_rate_pps": coupling.f_max_pps,
                            "amplitude_mv": round(coupling.stimulation.amplitude_v * 1e3)},
             "load_cell": PlantConfig().load_cell_section(),
-            # a pty's tty worker runs at normal priority, with tails of ≈ 5 ms (DESIGN.md)
+            # a pty's tty worker runs at normal priority, with tails of ≈ 5 ms
+            # (docs/design/architecture.md)
             "timing": {"sample_timeout_ticks": sample_timeout_ticks or _SIM_SAMPLE_TIMEOUT_TICKS},
         })
         yield config, {"kind": "sim", "seed": seed, "faults": faults,

@@ -2,7 +2,8 @@
 
 The wait sleeps with ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` until shortly before the
 deadline, then spins on the same clock: a plain sleep is ≈ 63 µs late with millisecond tails here,
-sleep-then-spin under SCHED_FIFO is late by well under 20 µs at p99.9 (DESIGN.md). Spinning only
+sleep-then-spin under SCHED_FIFO is late by well under 20 µs at p99.9
+(docs/design/architecture.md). Spinning only
 the last ``spin_ns`` keeps the loop far below the kernel's 95 % real-time throttle.
 
 Guarantees (SCHED_FIFO, CPU affinity, ``mlockall``, a frozen and disabled garbage collector) are

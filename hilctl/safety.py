@@ -1,4 +1,5 @@
-"""Safety limits and the fault reasons that stop stimulation and hold the VCM (DESIGN.md, Safety).
+"""Safety limits and the fault reasons that stop stimulation and hold the VCM
+(docs/design/architecture.md, Safety).
 
 The tissue is irreplaceable, so every check runs every tick, on the sample before ``update()``
 and on the command after it; the first failing check names the fault. Limits are configuration,

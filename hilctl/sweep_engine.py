@@ -175,7 +175,7 @@ def _run_cell(c, ints, buf, phase_out, y_out, ydot_out, force_out, mtime_out):
     for tick in range(ticks):
         force = _se_force(l_mtc - l_ce, l_slack, k_se)
         mtime_out[tick] = model_time
-        # MODEL.md §5: phase switches, in order, on the state at the start of the tick
+        # docs/design/model.md §5: phase switches, in order, on the state at the start of the tick
         event_contact = False
         if phase == _FLIGHT and y <= y_land and ydot < 0.0:
             event_contact = True

@@ -48,7 +48,7 @@ TICK_FIELDS: dict[str, dict] = {
     "stim": {**_NUMBER, "description": "stimulation u in [0, 1]"},
 }
 
-#: Fields only the real-time loop knows (DESIGN.md, Logging).
+#: Fields only the real-time loop knows (docs/design/architecture.md, Logging).
 REALTIME_TICK_FIELDS: dict[str, dict] = {
     "model_time_s": {**_NUMBER, "description": "model time (excludes extended flight)"},
     "actual_time_s": {**_NUMBER, "description": "monotonic wake time since trial start"},

@@ -90,7 +90,7 @@ def stance_chatter_n(phase: np.ndarray, force_n: np.ndarray) -> float:
 def run_split_trial(trial: Trial, coupling: CouplingParams, seed: int = 0
                     ) -> tuple[str, float, dict]:
     """One trial on the lock-step rig (preparation ``seed``) with ``coupling``: (status, RMS of
-    the stance Nyquist force in N, MODEL.md §9 metrics)."""
+    the stance Nyquist force in N, docs/design/model.md §9 metrics)."""
     runtime, _ = make_runtime(coupling=coupling, seed=seed)
     rec = ListRecorder()
     try:

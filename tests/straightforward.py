@@ -1,4 +1,4 @@
-"""A direct transcription of MODEL.md §6, kept as the oracle for the fast tick.
+"""A direct transcription of docs/design/model.md §6, kept as the oracle for the fast tick.
 
 Generic ode5 over a closure, a deque for the delay line, everything recomputed from the
 parameters every tick: slow and obvious. ``virtual_env.simulation.simulate`` must give exactly

@@ -73,7 +73,7 @@ def test_unsigned_fields_wrap_and_signed_fields_are_range_checked() -> None:
 
 
 def test_worst_case_frame_bits() -> None:
-    assert frame_bits_worst_case(8) == 135  # DESIGN.md: 111–135 µs at 1 Mbit/s
+    assert frame_bits_worst_case(8) == 135  # docs/design/architecture.md: 111–135 µs at 1 Mbit/s
     assert frame_bits_worst_case(0) == 55
 
 

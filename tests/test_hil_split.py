@@ -1,4 +1,5 @@
-"""The thesis's HIL split (MODEL.md §8) on the rig emulator: the instability, and its remedies.
+"""The thesis's HIL split (docs/design/model.md §8) on the rig emulator: the instability, and its
+remedies.
 
 The tendon lives in software and the rig's fibre is commanded to ``l_mtc − l_se(F)``. Fed with the
 raw load-cell force this explicit coupling oscillates at the Nyquist rate (1 kHz); the force

@@ -1,4 +1,4 @@
-"""MODEL.md §9 metrics on series whose answers are known in closed form."""
+"""docs/design/model.md §9 metrics on series whose answers are known in closed form."""
 
 import math
 

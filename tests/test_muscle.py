@@ -88,7 +88,7 @@ def test_activation_update_is_exact_exponential():
 
 
 def test_step_stays_finite_where_explicit_ode5_fails():
-    # touchdown: MTC stretched at about v_max with the muscle at rest (MODEL.md §7)
+    # touchdown: MTC stretched at about v_max with the muscle at rest (docs/design/model.md §7)
     l_ce, a = 0.028, 0.0
     l_mtc = l_ce + P.l_slack_m
     for _ in range(200):

@@ -1,4 +1,5 @@
-"""The pure model of MODEL.md: ode5, the Hill muscle, the leg, the reflex and the phase machine.
+"""The pure model of docs/design/model.md: ode5, the Hill muscle, the leg, the reflex and the phase
+machine.
 
 No I/O and no clock: the same code runs offline, in the 2 kHz loop and in replay.
 """

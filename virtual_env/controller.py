@@ -1,4 +1,4 @@
-"""The controller tick of MODEL.md §6: phase machine, delay line, reflex, leg step.
+"""The controller tick of docs/design/model.md §6: phase machine, delay line, reflex, leg step.
 
 ``HopperController.update(state, force_n)`` is the one function that runs in the 2 kHz loop, in
 offline simulation and in replay. It reads only its arguments and the controller's frozen
@@ -32,7 +32,7 @@ class Event(IntEnum):
 
 
 class ControllerState:
-    """Everything the controller remembers between ticks (MODEL.md §1)."""
+    """Everything the controller remembers between ticks (docs/design/model.md §1)."""
 
     __slots__ = (
         "delay_buf", "ext_left", "l_mtc_frozen_m", "model_time_s", "phase", "saved_ydot_m_per_s",
@@ -87,7 +87,7 @@ class TickOutput(NamedTuple):
     ydot_m_per_s: float
     stim: float
     force_delayed_n: float
-    l_mtc_m: float  # this tick's MTC length (the sensor length of MODEL.md §6 step 2)
+    l_mtc_m: float  # this tick's MTC length (the sensor length of docs/design/model.md §6 step 2)
     l_mtc_cmd_m: float  # MTC length at the end of the tick: the next position command
 
 

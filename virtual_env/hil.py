@@ -3,7 +3,7 @@
 In a HIL run the real muscle replaces the software one. Each tick the controller takes the
 calibrated load-cell force, runs :meth:`HopperController.update`, and turns its outputs into what
 the rig obeys: a VCM length command and stimulus pulses. Where the tendon sits decides the command
-(MODEL.md §8):
+(docs/design/model.md §8):
 
 * ``physical`` — the tendon is on the rig: command the MTC length l_mtc(y_{k+1}).
 * ``virtual`` — the thesis's split, the SE in software: command the fibre length. Two couplings:
@@ -11,7 +11,8 @@ the rig obeys: a VCM length command and stimulus pulses. Where the tendon sits d
   - ``explicit``: ``l_mtc(y_{k+1}) − l_se(F)``. Fed with the raw force it oscillates at the
     Nyquist rate; ``force_lowpass_hz`` (a first-order low-pass on the force feeding l_se) is one
     remedy.
-  - ``implicit`` (MODEL.md §8): solve for the fibre velocity v that makes the tendon's force at
+  - ``implicit`` (docs/design/model.md §8): solve for the fibre velocity v that makes the tendon's
+  force at
     the end of the tick equal the fibre's, the fibre's force predicted from the measured one by
     its force–velocity slope, ``F + c (v − v_last) = F_se(l_mtc⁺ − x_enc − v dt)``, in closed
     form; park the fibre at slack when no stretched solution exists; and command

@@ -1,4 +1,5 @@
-"""The virtual leg: two massless segments, a point mass, one knee extensor (MODEL.md §2).
+"""The virtual leg: two massless segments, a point mass, one knee extensor (docs/design/model.md
+§2).
 
 y = 2 L_s sin(θ/2),  l_mtc = l_ref − r (θ − θ_ref),  stance ÿ = r F / (m L_s cos(θ/2)) − g.
 

@@ -1,4 +1,4 @@
-"""The metrics of MODEL.md §9, computed from a trial's time series.
+"""The metrics of docs/design/model.md §9, computed from a trial's time series.
 
 They take plain numpy columns, so the same code scores an offline simulation, a real-time trial
 read back from its MCAP file, and a replay.
@@ -104,7 +104,8 @@ def last_complete_stance(phase: np.ndarray) -> slice | None:
 
 def work_loop(leg_force_n: np.ndarray, y: np.ndarray, y_land: float, stance: slice | None
               ) -> dict:
-    """Leg work loop of one stance: F_leg against compression x = y_land − y (MODEL.md §9)."""
+    """Leg work loop of one stance: F_leg against compression x = y_land − y
+    (docs/design/model.md §9)."""
     keys = ("w_in_j", "w_out_j", "net_j", "lobe_absorb_j", "lobe_return_j", "hysteresis",
             "linearity_r2")
     if stance is None or stance.stop - stance.start < 4:

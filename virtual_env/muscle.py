@@ -1,8 +1,10 @@
-"""The Hill-type muscle–tendon complex of MODEL.md §3, and its unconditionally stable tick step.
+"""The Hill-type muscle–tendon complex of docs/design/model.md §3, and its unconditionally stable
+tick step.
 
 A contractile element (CE: activation × force–length × force–velocity) in series with a
 quadratic series elastic element (SE). The CE–SE pair is stiff at the frog's scale — an explicit
-step at 0.5 ms goes non-finite in the first stance (MODEL.md §7) — so the per-tick step is
+step at 0.5 ms goes non-finite in the first stance (docs/design/model.md §7) — so the per-tick step
+is
 implicit: exact exponential activation, backward-Euler CE, its velocity found by Illinois regula
 falsi on a bracket that always contains exactly one root.
 

@@ -1,10 +1,11 @@
 """Fixed-step explicit Runge–Kutta integration, with the ode5 (Dormand–Prince) tableau.
 
 Simulink's ``ode5`` solver is Dormand–Prince with the 5th-order weights, six stages and no error
-estimate (MODEL.md §7). It is written here the way ``scipy.integrate._ivp.rk`` writes its methods:
+estimate (docs/design/model.md §7). It is written here the way ``scipy.integrate._ivp.rk`` writes
+its methods:
 the Butcher tableau as class constants and one short step. State vectors are plain sequences of
 floats: for the handful of states of the hopper, Python floats are several times faster than
-numpy arrays (DESIGN.md's measurements).
+numpy arrays (docs/design/architecture.md's measurements).
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Model parameters: thesis Table C.1 plus the choices of MODEL.md §4, validated at the boundary.
+"""Model parameters: thesis Table C.1 plus the choices of docs/design/model.md §4, validated at the
+boundary.
 
 Every quantity carries its unit in its name. The models are frozen so that a parameter set can be
 hashed, logged and replayed; a change is a new object (``params.model_copy(update=...)`` followed
@@ -21,7 +22,7 @@ TICK_S = 0.0005
 
 
 class FlightMuscle(StrEnum):
-    """What the software muscle does while the hopper is airborne (MODEL.md §5)."""
+    """What the software muscle does while the hopper is airborne (docs/design/model.md §5)."""
 
     RELAX = "relax"
     RESET = "reset"
@@ -31,7 +32,8 @@ class FlightMuscle(StrEnum):
 class ModelParams(BaseModel):
     """Every parameter of the virtual hopper, its muscle and its reflex.
 
-    Defaults reproduce MODEL.md §4, but for the operator's two knobs: G_n 4 and offset 0.1 are
+    Defaults reproduce docs/design/model.md §4, but for the operator's two knobs: G_n 4 and offset
+    0.1 are
     where the default simulated frog preparation hops within the VCM's ±3 mm travel (at the
     thesis's G_n 1, offset 0.05 its slow twitch lets the leg sink past the travel on the first
     landing). ``gain`` is the normalised gain G_n = G·F_max, so that
@@ -47,7 +49,7 @@ class ModelParams(BaseModel):
     t_ext_s: float = Field(0.0, ge=0.0, le=60.0, description="extended flight after touchdown")
     flight_muscle: FlightMuscle = FlightMuscle.RELAX
 
-    # muscle (Hill type, MODEL.md §3)
+    # muscle (Hill type, docs/design/model.md §3)
     f_max_n: float = Field(1.5, gt=0.0, le=1e5, description="isometric maximum force")
     l_opt_m: float = Field(0.028, gt=0.0, le=10.0, description="CE optimum length")
     l_slack_m: float = Field(0.007, gt=0.0, le=10.0, description="SE slack length")
@@ -60,7 +62,7 @@ class ModelParams(BaseModel):
     tau_act_s: float = Field(0.017, gt=0.0, le=10.0, description="excitation-contraction τ")
     a_min: float = Field(1e-3, gt=0.0, le=0.1, description="activation floor of f_v inverse")
 
-    # leg (MODEL.md §2)
+    # leg (docs/design/model.md §2)
     mass_kg: float = Field(
         _THESIS_MASS_FRACTION * _HUMAN_MASS_KG * 1.5 / _HUMAN_F_MAX_N,
         gt=0.0,
@@ -108,7 +110,7 @@ class ModelParams(BaseModel):
 
     @property
     def l_ref(self) -> float:
-        """MTC length at θ_ref: CE at l_opt, SE slack (MODEL.md §4 [O])."""
+        """MTC length at θ_ref: CE at l_opt, SE slack (docs/design/model.md §4 [O])."""
         return self.l_opt_m + self.l_slack_m if self.l_ref_m is None else self.l_ref_m
 
 

@@ -6,7 +6,8 @@ the plant is *read* (the force the muscle exerts now), the controller *updates*,
 measures, so the force at the touchdown tick is the one at the length the leg had in flight.
 
 :func:`simulate_reference` integrates leg and muscle together with ``n_sub`` ode5 steps per tick
-(MODEL.md §7's accuracy reference): same phase machine and reflex, no sample-and-hold of the force.
+(docs/design/model.md §7's accuracy reference): same phase machine and reflex, no sample-and-hold
+of the force.
 """
 
 from __future__ import annotations

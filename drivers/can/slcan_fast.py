@@ -1,7 +1,8 @@
 """A python-can SLCAN (Lawicel) interface that reads whole chunks from the tty.
 
 python-can's stock ``slcan`` bus reads one byte per ``read`` call: ≈ 260 µs per round trip and
-about half the ticks of a 2 kHz loop stalled (DESIGN.md). This bus speaks the same ASCII protocol
+about half the ticks of a 2 kHz loop stalled (docs/design/architecture.md). This bus speaks the
+same ASCII protocol
 but owns a non-blocking file descriptor: one ``os.read`` takes everything the adapter has sent,
 every complete line in it is parsed at once, and ``recv(timeout=0)`` never waits. It works with any
 Lawicel-compatible USB-CAN adapter (CANable, USBtin, ...) and with ``hilctl rig-sim``'s pty.

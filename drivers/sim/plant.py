@@ -7,7 +7,7 @@ of a given amplitude and width in, twitches that sum, fuse, recruit and fatigue 
 preparation is drawn from the seed (:func:`virtual_env.preparation.draw_preparation`) unless the
 configuration names one.
 
-Two ways to place the series elastic element (MODEL.md §8):
+Two ways to place the series elastic element (docs/design/model.md §8):
 
 * ``physical`` — the tendon is in the plant: the VCM sets the MTC length, the load cell reads the
   SE force. The controller closes no stiff loop and the coupling is stable.

@@ -1,6 +1,7 @@
 """The serial stimulator driver: write and go in the tick, replies matched up later by sequence.
 
-pyserial on a pty has ≈ 5 ms tails (DESIGN.md), so the tick never waits for the stimulator: a
+pyserial on a pty has ≈ 5 ms tails (docs/design/architecture.md), so the tick never waits for the
+stimulator: a
 trigger is written and remembered by sequence number; :meth:`SerialStimulator.poll` (called every
 tick) reads the port every ``reply_read_ticks`` ticks, matches the replies that arrived, and expires
 those unanswered for too many ticks. Reading replies in batches keeps the tick to one system call on

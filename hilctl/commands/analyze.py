@@ -15,8 +15,9 @@ from hilctl.trial_log import TrialLog, json_safe
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "analyze", help="metrics, hop table, return map and timing of a trial log",
-        description="Read a trial's MCAP file and print MODEL.md §9's metrics (the keys of "
-                    "`hilctl simulate --json`), a per-hop table, the return map (apex n+1 "
+        description="Read a trial's MCAP file and print the model's metrics "
+                    "(docs/design/model.md §9: the keys of `hilctl simulate --json`), a "
+                    "per-hop table, the return map (apex n+1 "
                     "against apex n: fixed point and slope, |slope| < 1 is locally stable) "
                     "and, for real-time logs, a timing summary.")
     p.add_argument("trial", metavar="TRIAL.mcap")

@@ -49,8 +49,8 @@ def add_coupling_arguments(p: argparse.ArgumentParser) -> None:
                    help="tendon on the rig (physical) or in software (virtual, the thesis split)")
     p.add_argument("--virtual-coupling", choices=[m.value for m in VirtualCoupling],
                    default=VirtualCoupling.EXPLICIT.value,
-                   help="virtual tendon: l_se of the force (explicit) or MODEL.md §8's implicit "
-                        "solve (default %(default)s)")
+                   help="virtual tendon: l_se of the force (explicit) or the implicit solve "
+                        "(docs/design/model.md §8; default %(default)s)")
     p.add_argument("--force-lowpass-hz", type=float, default=0.0, metavar="HZ",
                    help="low-pass on the force feeding the explicit virtual tendon (0 = off)")
     p.add_argument("--servo-lead-ms", type=float, default=CouplingParams().servo_lead_ms,

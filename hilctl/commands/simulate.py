@@ -17,7 +17,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "simulate", help="run one trial offline (the thesis's simulation study)",
         description="Run one trial of the virtual hopper against the software muscle, as fast "
-                    "as the CPU allows, and print its metrics (MODEL.md §9).")
+                    "as the CPU allows, and print its metrics (docs/design/model.md §9).")
     add_trial_arguments(p)
     p.add_argument("--n-sub", type=int, metavar="N",
                    help="use the monolithic ode5 reference with N sub-steps per tick")

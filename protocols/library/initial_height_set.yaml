@@ -9,11 +9,11 @@ metadata:
     Drops the hopper from five heights, y0 = 1.02, 1.05, 1.10, 1.15 and 1.20 x the 0.99 m landing
     height, with the reflex fixed, and shows that the steady apex does not depend on where it
     started (positive force feedback's emergent energy regulation). Offset 0.01 as in the thesis.
-    Gain: the thesis's "gain 1" is run as G_n = 4, because under MODEL.md's normalisation
-    (G_n = G*F_max) the thesis's 673 mm is reached only at G_n 3.5-4 (MODEL.md sec. 4 caveat);
+    Gain: the thesis's "gain 1" is run as G_n = 4, because under docs/design/model.md's normalisation
+    (G_n = G*F_max) the thesis's 673 mm is reached only at G_n 3.5-4 (docs/design/model.md sec. 4 caveat);
     at G_n = 1, offset 0.01 this model hops irregularly at about 6 mm and collapses from 1.188 m,
     whereas G_n = 4 settles at 679-680 mm from every height. Offset 0.01 needs more VCM travel
-    than +-3 mm under every coupling studied (MODEL.md sec. 8): check on the simulated rig before
+    than +-3 mm under every coupling studied (docs/design/model.md sec. 8): check on the simulated rig before
     using tissue. Trials are 5 min apart against fatigue and potentiation (sec. 3.4), each preceded
     by a reference twitch; the run aborts when one falls below 70 % of the first.
 defaults:

@@ -8,7 +8,7 @@ metadata:
   description: >-
     Steps the stimulation offset over 0.02, 0.06, 0.10, 0.14 and 0.18 (the span of Fig. 4-11)
     at a fixed normalised gain G_n = 1, delay 20 ms, drop height 1.2 m, 15 s per trial. The
-    thesis does not print the gain of this set; G_n = 1 is the cell MODEL.md's coupling study
+    thesis does not print the gain of this set; G_n = 1 is the cell docs/design/model.md's coupling study
     found stable (its offsets 0.05 and 0.1 are inside this span). Trials are 5 min apart against
     fatigue and potentiation (sec. 3.4), each preceded by a reference twitch; the run aborts when
     one falls below 70 % of the first.
