@@ -106,14 +106,21 @@ def fit_preparation(calibration: Calibration, start: PreparationParams | None = 
         latency["latency_s"] = latency_s
         return float(np.sum(np.square(residuals(x0))))
 
-    latency["latency_s"] = min(LATENCY_GRID_S, key=cost)
+    best_on_grid = min(LATENCY_GRID_S, key=cost)
 
-    result = least_squares(residuals, x0, bounds=(lo, hi), x_scale=np.maximum(x0, 1e-3),
-                           diff_step=1e-3, max_nfev=100)
-    fitted = PreparationParams.model_validate(candidate(result.x).model_dump())
-    _, force_errors = _residuals(fitted, calibration, width_s)
-    rms = float(np.sqrt(np.mean(np.square(force_errors))))
-    return ModelFit(params=fitted.model_dump(), rms_error_n=rms)
+    def solve(latency_s: float) -> ModelFit:
+        latency["latency_s"] = latency_s
+        result = least_squares(residuals, x0, bounds=(lo, hi), x_scale=np.maximum(x0, 1e-3),
+                               diff_step=1e-3, max_nfev=100)
+        fitted = PreparationParams.model_validate(candidate(result.x).model_dump())
+        _, force_errors = _residuals(fitted, calibration, width_s)
+        rms = float(np.sqrt(np.mean(np.square(force_errors))))
+        return ModelFit(params=fitted.model_dump(), rms_error_n=rms)
+
+    # the grid's choice is made with the other parameters at their start: solve from it and from
+    # the start's latency, and keep the better
+    fits = [solve(t) for t in dict.fromkeys((best_on_grid, start.latency_s))]
+    return min(fits, key=lambda f: f.rms_error_n)
 
 
 def _residuals(params: PreparationParams, cal: Calibration, width_s: float
