@@ -13,12 +13,12 @@ import argparse
 import json
 import platform
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 from hilctl.analysis import analyze_file
+from hilctl.children import python_argv
 from hilctl.trial_log import read_trial_log
 
 
@@ -36,7 +36,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
-    cli = [sys.executable, "-P", "-m", "hilctl.cli"]
+    cli = python_argv("hilctl.cli")
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "trial60.mcap"
         subprocess.run([*cli, "simulate", "--duration-s", "60", "--out", str(path)],

@@ -29,6 +29,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from hilctl.children import python_argv
 from hilctl.trial_log import read_trial_log
 
 TOKEN = "bench-" + os.urandom(8).hex()
@@ -45,8 +46,8 @@ def start_server(data_dir: Path) -> tuple[subprocess.Popen, str]:
     port = free_port()
     env = {**os.environ, "HILCTL_API_TOKEN": TOKEN}
     # overruns are what is measured here, so they are counted, not turned into faults
-    proc = subprocess.Popen([sys.executable, "-P", "-m", "hilctl.cli", "serve", "--sim", "--port",
-                             str(port), "--data-dir", str(data_dir), "--overrun-policy", "skip"],
+    proc = subprocess.Popen(python_argv("hilctl.cli", "serve", "--sim", "--port", str(port),
+                                        "--data-dir", str(data_dir), "--overrun-policy", "skip"),
                             env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     for line in proc.stderr:  # the line uvicorn prints once the lifespan is done

@@ -16,11 +16,11 @@ from __future__ import annotations
 import argparse
 import json
 import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
 from hilctl.calibration import load_calibration_file
+from hilctl.children import python_argv
 from hilctl.offline import run_offline
 from virtual_env.calibration_data import default_calibration
 from virtual_env.params import ModelParams, Trial
@@ -31,17 +31,17 @@ def hil_metrics(args: argparse.Namespace, gain: float, offset: float, height_m: 
     """The §9 metrics of one lock-step trial, through the CLI a lab would use."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "t.mcap"
-        run = [sys.executable, "-m", "hilctl.cli", "run", "--rig", "lockstep", "--seed",
-               str(args.seed), "--gain", repr(gain), "--offset", repr(offset),
-               "--initial-height-m", repr(height_m), "--duration-s", repr(args.duration_s),
-               "--out", str(out)]
+        run = python_argv("hilctl.cli", "run", "--rig", "lockstep", "--seed", str(args.seed),
+                          "--gain", repr(gain), "--offset", repr(offset),
+                          "--initial-height-m", repr(height_m),
+                          "--duration-s", repr(args.duration_s), "--out", str(out))
         if args.calibration:
             run += ["--calibration", str(args.calibration)]
         subprocess.run(run, capture_output=True, check=False)
         if not out.exists():
             return {"status": "no file"}
-        result = subprocess.run([sys.executable, "-m", "hilctl.cli", "analyze", str(out),
-                                 "--json"], capture_output=True, text=True, check=False)
+        result = subprocess.run(python_argv("hilctl.cli", "analyze", str(out), "--json"),
+                                capture_output=True, text=True, check=False)
     return json.loads(result.stdout) if result.returncode == 0 else {"status": "damaged"}
 
 

@@ -36,11 +36,6 @@ def python_argv(module: str, *args: str) -> list[str]:
     return [sys.executable, "-P", "-m", module, *args]
 
 
-def cwd_proof(argv: list[str]) -> list[str]:
-    """``argv`` (``python -m …``) with ``-P`` after the interpreter, if it is not there."""
-    return argv if argv[1:2] == ["-P"] else [argv[0], "-P", *argv[1:]]
-
-
 def child_env() -> dict[str, str]:
     """The environment for a child: ours, plus our pid for its :func:`die_with_parent`."""
     return {**os.environ, PARENT_PID_ENV: str(os.getpid())}

@@ -13,7 +13,6 @@ import json
 import selectors
 import signal
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,7 +21,7 @@ from drivers.config import RigConfig, load_rig_config, rig_config
 from drivers.sim.faults import FaultSpec
 from drivers.sim.inprocess import InProcessRig, LockstepRig
 from drivers.sim.plant import PlantConfig
-from hilctl.children import child_env, cwd_proof
+from hilctl.children import child_env, python_argv
 from hilctl.errors import UserError
 from hilctl.ring import TickRing
 from virtual_env.hil import CouplingParams
@@ -81,16 +80,17 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
 def sim_rig_process(coupling: CouplingParams, seed: int = 0, faults: str = "",
                     keep_cpu_awake: bool = False) -> Iterator[dict]:
     """Start ``hilctl rig-sim``, yield its ready line, stop it with SIGTERM."""
-    cmd = [sys.executable, "-m", "hilctl.cli", "rig-sim", "--seed", str(seed),
-           "--series-elastic", coupling.series_elastic.value,
-           "--vcm-zero-mm", repr(coupling.zero_m * 1e3), "--f-max-pps", repr(coupling.f_max_pps)]
+    cmd = python_argv("hilctl.cli", "rig-sim", "--seed", str(seed),
+                      "--series-elastic", coupling.series_elastic.value,
+                      "--vcm-zero-mm", repr(coupling.zero_m * 1e3),
+                      "--f-max-pps", repr(coupling.f_max_pps))
     if faults:
         cmd += ["--faults", faults]
     if keep_cpu_awake:
         cmd.append("--keep-cpu-awake")
     # a session of its own: a terminal's Ctrl-C is for the loop, which ends the trial; rig-sim
     # ends with it (die_with_parent), its port never closed under the loop's last ticks
-    proc = subprocess.Popen(cwd_proof(cmd), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=child_env(), start_new_session=True)
     try:
         yield _ready_line(proc)
