@@ -19,6 +19,7 @@ from pydantic import ValidationError
 
 from hilctl.errors import UserError
 from hilctl.registry import Registry, now_iso
+from hilctl.rigs import bench_file
 from protocols.plan import PlannedIsometric, Schedule, expand
 from virtual_env.calibration_data import default_calibration
 from virtual_env.params import describe_validation_error
@@ -87,9 +88,8 @@ def uncalibrated_bench(rig: str, stimulation: StimulationMap) -> str | None:
     """Why a hopping trial on ``rig`` must not start with ``stimulation``, or None. A bench's
     preparation is not the simulated one: its trials need its own calibration (its isometric
     calibration steps do not, which is how it gets one)."""
-    if rig in ("sim", "lockstep", "offline") or not Path(rig).is_file() or (
-            stimulation.calibration_id != default_calibration().run_id):
-        return None  # (a rig file that does not exist is refused as such)
+    if bench_file(rig) is None or stimulation.calibration_id != default_calibration().run_id:
+        return None
     return (f"--rig {rig}: a bench trial needs the calibration of its preparation "
             f"(--calibration RUN_ID|FILE, or [stimulation] calibration in the rig file); make "
             f"one with 'hilctl protocol run {CALIBRATION_PROTOCOL} --rig {rig}'")
@@ -101,6 +101,19 @@ def _finite(value: Any, name: str) -> float:
                         f"not reach the level); check the nerve contact and run "
                         f"{CALIBRATION_PROTOCOL} again")
     return float(value)
+
+
+def keep_run_calibration(schedule: Schedule, run_dir: Path, run_id: str, rig: str,
+                         registry: Registry) -> tuple[Calibration, Path] | None:
+    """The calibration a finished run's journal makes, saved (file and registry row), with
+    its file; None if the run made none."""
+    from protocols.runner import JOURNAL, Journal
+
+    calibration = calibration_from_run(schedule, Journal(run_dir / JOURNAL).records(), run_id,
+                                       rig)
+    if calibration is None:
+        return None
+    return calibration, save_calibration(calibration, run_dir, registry)
 
 
 def save_calibration(calibration: Calibration, run_dir: Path, registry: Registry) -> Path:

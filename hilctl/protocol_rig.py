@@ -18,7 +18,13 @@ from hilctl.calibration import uncalibrated_bench
 from hilctl.errors import UserError
 from hilctl.loop import LoopRuntime, TrialSummary
 from hilctl.recorder import recording
-from hilctl.rigs import LOCKSTEP, LockstepRing, lockstep_rig, rig_configuration
+from hilctl.rigs import (
+    LOCKSTEP,
+    SIMULATED_RIGS,
+    LockstepRing,
+    lockstep_rig,
+    rig_configuration,
+)
 from hilctl.rt import VirtualClock
 from hilctl.safety import SafetyLimits
 from hilctl.trial_log import read_trial_log
@@ -34,7 +40,7 @@ from virtual_env.stimulation import StimulationMap
 class RealtimeExecutor:
     def __init__(self, rig: str, coupling: CouplingParams, limits: SafetyLimits, seed: int = 0,
                  realtime: bool = True, sample_timeout_ticks: int | None = None) -> None:
-        self.simulated = rig in ("sim", LOCKSTEP)
+        self.simulated = rig in SIMULATED_RIGS
         self._rig, self._coupling, self._limits = rig, coupling, limits
         self._seed, self._realtime = seed, realtime
         self._sample_timeout_ticks = sample_timeout_ticks

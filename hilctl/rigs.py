@@ -28,6 +28,16 @@ from virtual_env.hil import CouplingParams
 
 #: ``--rig lockstep``: the rig emulator in-process, deterministic and faster than real time.
 LOCKSTEP = "lockstep"
+#: The rigs whose preparation is simulated (``offline``: protocol runs on the pure model).
+SIMULATED_RIGS = ("sim", LOCKSTEP, "offline")
+
+
+def bench_file(rig: str | None) -> Path | None:
+    """The bench's configuration file ``rig`` names, or None for a simulated rig (or a file
+    that does not exist, which ``rig_configuration`` refuses as such)."""
+    if rig is None or rig in SIMULATED_RIGS or not Path(rig).is_file():
+        return None
+    return Path(rig)
 _READY_TIMEOUT_S = 30.0
 _SIM_SAMPLE_TIMEOUT_TICKS = 100  # 50 ms: above the VM's throttling stalls (15–20 ms)
 

@@ -85,7 +85,7 @@ class CouplingParams(BaseModel):
     @property
     def f_max_pps(self) -> float:
         """The highest pulse rate the stimulation code asks for (the link must carry it)."""
-        return self.stimulation.train_rate_pps
+        return self.stimulation.max_rate_pps
 
 
 def default_stimulation_map() -> StimulationMap:

@@ -112,11 +112,6 @@ class StimulationMap(_Frozen):
     force_frequency: list[tuple[float, float]] = Field(min_length=2)
     recruitment: list[tuple[float, float]] = Field(min_length=2)
 
-    @property
-    def train_rate_pps(self) -> float:
-        """The highest rate a train of this code runs at (the stimulator link carries it)."""
-        return self.max_rate_pps
-
 
 def _monotone(points: list[tuple[float, float]]) -> tuple[list[float], list[float]]:
     """(x, y) through the origin with y made non-decreasing (a running maximum), so that the

@@ -32,13 +32,13 @@ import numpy as np
 from hilctl.api.loop_client import LoopClient, LoopRefused, LoopUnavailable
 from hilctl.api.loop_process import LoopProcess, RestartPolicy, reap_orphans
 from hilctl.api.settings import Settings
-from hilctl.calibration import calibration_from_run, save_calibration
+from hilctl.calibration import keep_run_calibration
 from hilctl.errors import UserError
 from hilctl.registry import Registry, default_recovery
 from hilctl.trial_log import TrialFileError, json_safe, read_trial_log
 from protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv
 from protocols.plan import PlannedIsometric, PlannedTrial, Schedule
-from protocols.runner import JOURNAL, Journal, ProtocolRunner, Provenance, RunResult, TrialOutcome
+from protocols.runner import ProtocolRunner, Provenance, TrialOutcome
 from virtual_env.controller import Phase
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import Trial
@@ -469,7 +469,8 @@ class Supervisor:
             if result.status == "aborted":
                 status, error = "aborted", result.reason
             else:  # a calibration run leaves its calibration, as on the CLI
-                await asyncio.to_thread(self._save_calibration, runner, result)
+                await asyncio.to_thread(keep_run_calibration, runner.schedule, result.run_dir,
+                                        result.run_id, "service", self.registry)
         except RunCancelled:
             status, error = "aborted", "stopped by the operator"
         except Exception as exc:
@@ -481,13 +482,6 @@ class Supervisor:
             if trial_id != self._active:
                 self._signal_end(trial_id)
         self.registry.set_protocol_run(run_id, status, error)
-
-    def _save_calibration(self, runner: ProtocolRunner, result: RunResult) -> None:
-        records = Journal(result.run_dir / JOURNAL).records()
-        rig = str((self.status or {}).get("rig", {}).get("kind", "service"))
-        calibration = calibration_from_run(runner.schedule, records, result.run_id, rig)
-        if calibration is not None:
-            save_calibration(calibration, result.run_dir, self.registry)
 
     def call(self, coro: Any) -> Any:
         """Run ``coro`` on the service's event loop from a worker thread and wait for it."""

@@ -214,14 +214,12 @@ class _CalibrationWatcher:
 def _save_calibration(schedule: Schedule, run_dir: Path, run_id: str, rig: str,
                       registry: Registry) -> Calibration | None:
     """A run that calibrated the stimulation leaves its calibration (file and registry row)."""
-    from hilctl.calibration import calibration_from_run, save_calibration
-    from protocols.runner import JOURNAL, Journal
+    from hilctl.calibration import keep_run_calibration
 
-    calibration = calibration_from_run(schedule, Journal(run_dir / JOURNAL).records(), run_id,
-                                       rig)
-    if calibration is None:
+    kept = keep_run_calibration(schedule, run_dir, run_id, rig, registry)
+    if kept is None:
         return None
-    path = save_calibration(calibration, run_dir, registry)
+    calibration, path = kept
     t, fused = calibration.twitch, calibration.force_frequency[-1]
     fit = calibration.model_fit
     print(f"calibration {run_id}: twitch peak {t.peak_force_n:.3f} N at "

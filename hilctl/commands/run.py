@@ -18,7 +18,7 @@ from hilctl.control import CommandServer
 from hilctl.errors import UserError
 from hilctl.loop import LoopRuntime, TrialSummary
 from hilctl.recorder import recording
-from hilctl.rigs import LOCKSTEP, LockstepRing, lockstep_rig, rig_configuration
+from hilctl.rigs import LOCKSTEP, LockstepRing, bench_file, lockstep_rig, rig_configuration
 from hilctl.rt import VirtualClock
 from hilctl.safety import OverrunMode, SafetyLimits
 from virtual_env.calibration_data import default_calibration
@@ -151,10 +151,8 @@ def stimulation_from_args(args: argparse.Namespace) -> StimulationMap:
 
 def _rig_stimulation(rig: str | None) -> StimulationConfig:
     """The ``[stimulation]`` section of a bench's rig file (empty for the simulated rigs)."""
-    path = Path(rig or "sim")
-    if rig is None or rig in ("sim", LOCKSTEP, "offline") or not path.is_file():
-        return StimulationConfig()
-    return load_rig_config(path).stimulation
+    path = bench_file(rig)
+    return StimulationConfig() if path is None else load_rig_config(path).stimulation
 
 
 def require_calibration(rig: str, coupling: CouplingParams) -> None:
