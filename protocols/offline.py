@@ -27,6 +27,7 @@ from protocols.isometric import (
 )
 from protocols.plan import PlannedIsometric, PlannedTrial
 from protocols.runner import Provenance, TrialOutcome
+from virtual_env.calibration_data import default_calibration
 from virtual_env.leg import Leg
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import ModelParams
@@ -69,8 +70,11 @@ class OfflineExecutor:
                       ) -> TrialOutcome:
         dt = ModelParams().dt_s
         plant = self.plant
-        amplitude_v = step.amplitude_v if step.amplitude_v is not None else 10.0
-        width_s = (step.pulse_width_ms if step.pulse_width_ms is not None else 0.2) * 1e-3
+        # a step that names no amplitude or width pulses as the loop does: at the calibration's
+        default = default_calibration()
+        amplitude_v = step.amplitude_v if step.amplitude_v is not None else default.amplitude_v
+        width_s = (step.pulse_width_ms * 1e-3 if step.pulse_width_ms is not None
+                   else default.pulse_width_us * 1e-6)
         n_ticks = round((PRE_STIMULUS_S + step.duration_s) / dt)
         pulses = np.zeros(n_ticks, dtype=np.int64)
         times = pulse_times(step.rate_pps, step.train_s)
