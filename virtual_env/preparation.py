@@ -197,7 +197,6 @@ class Preparation:
         """Force capacity left, 1 when fresh (fatigue lowers it)."""
         return max(0.0, 1.0 - self.fatigue_fast - self.fatigue_slow)
 
-
     def pulse(self, amplitude_v: float, width_s: float) -> None:
         """A nerve pulse now; the fibres are excited ``latency_s`` later."""
         self._pending.append((self.time_s + self.params.latency_s,
