@@ -53,6 +53,8 @@ _LOOP_STATUSES = {"done": "done", "collapsed": "done", "failed": "failed", "abor
 _START_GUARD_S = 30.0
 #: A running trial whose loop has not answered for this long is marked failed.
 _LOOP_LOST_S = 10.0
+#: How long a start waits for a protocol run to wind down (its calibration fit takes seconds).
+_SETTLE_S = 60.0
 _MAX_LOOP_EVENTS = 50
 #: Why an e-stop needs no loop: the rig's own fail-safes once nothing commands it.
 RIG_SAFE_WITHOUT_LOOP = (
@@ -88,6 +90,8 @@ class Supervisor:
         self._active_since = 0.0
         self._ended: dict[str, asyncio.Event] = {}
         self._runs: dict[str, threading.Event] = {}  # protocol run id -> cancel flag
+        self._run_trials: dict[str, list[str]] = {}  # protocol run id -> its trials
+        self._run_tasks: dict[str, asyncio.Task[Any]] = {}
         self._tasks: set[asyncio.Task[Any]] = set()
         self._poller: asyncio.Task[None] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -138,10 +142,21 @@ class Supervisor:
         self.registry.finish(trial_id, "aborted", error=SHUTDOWN_ERROR)
         self._results(trial_id)
 
-    def _spawn(self, coro: Any) -> None:
+    def _spawn(self, coro: Any) -> asyncio.Task[Any]:
         task = asyncio.create_task(coro)
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
+        return task
+
+    async def settle(self) -> None:
+        """Let protocol runs whose every trial has ended finish winding down (keeping the
+        calibration they made, closing the run): a client that starts the next trial as soon
+        as the last one reports ``done`` is not refused for a run that is only tidying up."""
+        ending = [task for run_id, task in self._run_tasks.items()
+                  if all((self.registry.get(t) or {}).get("status") not in ("queued", "running")
+                         for t in self._run_trials.get(run_id, ()))]
+        if ending:
+            await asyncio.wait(ending, timeout=_SETTLE_S)
 
     # -- status ------------------------------------------------------------------------------------
 
@@ -457,7 +472,8 @@ class Supervisor:
         self._runs[run_id] = cancel
         executor = LoopExecutor(self, trial_ids, cancel)
         runner = ProtocolRunner(schedule, executor, self.settings.data_dir / "protocol_runs")
-        self._spawn(self._run_protocol(run_id, runner, trial_ids))
+        self._run_trials[run_id] = list(trial_ids.values())
+        self._run_tasks[run_id] = self._spawn(self._run_protocol(run_id, runner, trial_ids))
         return run_id, list(trial_ids.values())
 
     async def _run_protocol(self, run_id: str, runner: ProtocolRunner,
@@ -482,6 +498,8 @@ class Supervisor:
             if trial_id != self._active:
                 self._signal_end(trial_id)
         self.registry.set_protocol_run(run_id, status, error)
+        self._run_trials.pop(run_id, None)
+        self._run_tasks.pop(run_id, None)
 
     def call(self, coro: Any) -> Any:
         """Run ``coro`` on the service's event loop from a worker thread and wait for it."""

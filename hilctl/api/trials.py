@@ -78,10 +78,12 @@ async def create_trial(req: TrialRequest, sup: Sup,
             raise RequestValidationError([{  # a calibration alone is a run: it has contractions
                 "type": "value_error", "loc": ("body", "protocol"), "input": req.protocol,
                 "msg": "the protocol has no trial or contraction to run (only rests)"}])
+        await sup.settle()
         _refuse_unless_ready(sup)
         run_id, ids = sup.start_protocol(stored.schedule)
         return TrialCreated(id=ids[0], status="queued", protocol_run_id=run_id, trial_ids=ids)
     trial = trial_from_request(req, known_params(sup))
+    await sup.settle()
     _refuse_unless_ready(sup)
     trial_id, tick = await sup.start_trial(trial)
     return TrialCreated(id=trial_id, status="running", tick=tick, trial_ids=[trial_id])
