@@ -13,6 +13,7 @@ from starlette.exceptions import HTTPException
 
 from hilctl.api.loop_client import LoopRefused, LoopUnavailable
 from hilctl.api.models import ParamsPatch, TrialRequest
+from hilctl.api.problems import all_problems
 from hilctl.api.supervisor import TrialConflict
 from hilctl.safety import SafetyLimits
 from protocols.schema import ProtocolError
@@ -63,7 +64,7 @@ def _range(model: Any, name: str) -> str | None:
 
 
 async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
-    errors = list(exc.errors())
+    errors = all_problems(request, exc) or list(exc.errors())
     detail = []
     for err in errors:
         item = {k: v for k, v in err.items() if k in ("type", "loc", "msg", "ctx")}

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from fastapi.exceptions import RequestValidationError
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
-from hilctl.loop import LIVE_LIMIT_FIELDS, LIVE_MODEL_FIELDS
+from hilctl.runtime.manager import LIVE_LIMIT_FIELDS, LIVE_MODEL_FIELDS
 from hilctl.safety import SafetyLimits
 from virtual_env.params import ModelParams, Trial
 from virtual_env.stimulation import Calibration, StimCode
@@ -20,7 +19,7 @@ PROTOCOL_NAME_PATTERN = r"^[a-z0-9][a-z0-9_\-]*$"
 ProtocolName = Annotated[str, Field(pattern=PROTOCOL_NAME_PATTERN, max_length=80)]
 
 _TRIAL_FIELDS = ("gain", "offset", "delay_ms", "t_ext_s")  # the CLI's model knobs
-_START_FIELDS = ("initial_height_m", "duration_s")
+START_FIELDS = ("initial_height_m", "duration_s")
 
 
 def _optional(model: type[BaseModel], name: str) -> tuple[Any, Any]:
@@ -45,7 +44,7 @@ ParamsPatch = create_model(
 _TrialFields = create_model(
     "_TrialFields", __base__=_Closed,
     **{name: _optional(ModelParams, name) for name in _TRIAL_FIELDS},
-    **{name: _optional(Trial, name) for name in _START_FIELDS},
+    **{name: _optional(Trial, name) for name in START_FIELDS},
 )
 
 
@@ -60,55 +59,6 @@ class TrialRequest(_TrialFields):  # type: ignore[misc, valid-type]
 
     def trial_fields(self) -> dict[str, Any]:
         return self.model_dump(exclude_none=True, exclude={"overrides", "protocol"})
-
-
-def trial_from_request(req: TrialRequest, base: ModelParams) -> Trial:
-    """The validated trial, the model's cross-field checks included; 422 at the offending field.
-
-    Fields not given keep ``base`` (the loop's current parameters), so a trial started without
-    arguments runs what the operator last applied.
-    """
-    fields = req.trial_fields()
-    if req.protocol is not None and (fields or req.overrides):
-        raise RequestValidationError([{
-            "type": "value_error", "loc": ("body", "protocol"), "input": req.protocol,
-            "msg": "give either a protocol or trial fields, not both"}])
-    model = {k: v for k, v in fields.items() if k not in _START_FIELDS}
-    overlap = sorted(set(model) & set(req.overrides))
-    if overlap:
-        raise RequestValidationError([{
-            "type": "value_error", "loc": ("body", "overrides", overlap[0]),
-            "input": req.overrides[overlap[0]],
-            "msg": f"{overlap[0]} is a field of its own: give it once"}])
-    start = {k: v for k, v in fields.items() if k in _START_FIELDS}
-    try:
-        params = ModelParams.model_validate({**base.model_dump(), **req.overrides, **model})
-        return Trial(params=params, **start)
-    except ValidationError as exc:
-        raise RequestValidationError(_relocate(exc, set(req.overrides))) from exc
-
-
-def params_from_patch(patch: BaseModel, params: ModelParams, limits: SafetyLimits
-                      ) -> tuple[dict[str, Any], ModelParams, SafetyLimits]:
-    """The changes and the validated parameters and limits they give (cross-field checks too)."""
-    changes = patch.model_dump(exclude_unset=True, mode="json")
-    model = {k: v for k, v in changes.items() if k in LIVE_MODEL_FIELDS}
-    limit = {k: v for k, v in changes.items() if k in LIVE_LIMIT_FIELDS}
-    try:
-        return (changes, ModelParams.model_validate({**params.model_dump(), **model}),
-                SafetyLimits.model_validate({**limits.model_dump(), **limit}))
-    except ValidationError as exc:
-        raise RequestValidationError(_relocate(exc, set())) from exc
-
-
-def _relocate(exc: ValidationError, overrides: set[str]) -> list[dict[str, Any]]:
-    """Model errors at the request location where the operator wrote the value."""
-    out = []
-    for err in exc.errors(include_url=False):
-        loc = tuple(p for p in err["loc"] if p != "params")
-        prefix = ("body", "overrides") if loc and loc[0] in overrides else ("body",)
-        out.append({**err, "loc": prefix + loc})
-    return out
 
 
 # -- responses -------------------------------------------------------------------------------------

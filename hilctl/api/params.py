@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Request
 from fastapi.exceptions import RequestValidationError
 
 from hilctl.api.deps import MUTATING, supervisor
 from hilctl.api.loop_client import LoopRefused, LoopUnavailable
-from hilctl.api.models import ParamsOut, ParamsPatch, params_from_patch
+from hilctl.api.models import ParamsOut, ParamsPatch
+from hilctl.api.problems import Problem, check_params_patch, judged_by, refuse, value_problem
 from hilctl.api.supervisor import Supervisor
 from hilctl.safety import SafetyLimits
 from virtual_env.params import ModelParams
@@ -46,18 +47,23 @@ async def get_params(sup: Sup) -> ParamsOut:
                      tick=(sup.status or {}).get("tick"))
 
 
+def _judge(request: Request, body: dict[str, Any]) -> list[Problem]:
+    sup = request.app.state.supervisor
+    return check_params_patch(body, known_params(sup), known_limits(sup)).problems
+
+
 @router.patch("/params", response_model=ParamsOut, dependencies=MUTATING)
+@judged_by(_judge)
 async def patch_params(patch: ParamsPatch, sup: Sup) -> ParamsOut:  # type: ignore[valid-type]
     """Change live fields (reflex knobs, safety limits), validated as a whole set and applied
     at a tick boundary; ``tick`` is the first tick the change applies to."""
-    changes, params, limits = params_from_patch(patch, known_params(sup), known_limits(sup))
-    if not changes:
-        raise RequestValidationError([{"type": "missing", "loc": ("body",), "input": {},
-                                       "msg": "give at least one parameter to change"}])
+    checked = check_params_patch(patch.model_dump(exclude_unset=True), known_params(sup),
+                                 known_limits(sup))
+    refuse(checked.problems)
     try:
-        answer = await sup.command("set_params", changes=changes)
+        answer = await sup.command("set_params", changes=checked.changes)
     except LoopRefused as exc:  # the loop's own check (e.g. not changeable while active)
-        raise RequestValidationError([{"type": "value_error", "loc": ("body",),
-                                       "input": changes, "msg": str(exc)}]) from exc
-    return ParamsOut(params=params.model_dump(mode="json"), limits=limits.model_dump(mode="json"),
-                     tick=answer.get("tick"))
+        raise RequestValidationError(
+            [value_problem(("body",), checked.changes, str(exc))]) from exc
+    return ParamsOut(params=checked.params.model_dump(mode="json"),
+                     limits=checked.limits.model_dump(mode="json"), tick=answer.get("tick"))

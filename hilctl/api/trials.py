@@ -10,7 +10,6 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
 from fastapi import Path as PathParam
-from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse
 
 from hilctl.api.deps import MUTATING, protocol_store, registry, supervisor
@@ -22,12 +21,14 @@ from hilctl.api.models import (
     TrialOut,
     TrialRequest,
     TrialStatus,
-    trial_from_request,
 )
 from hilctl.api.params import known_params
-from hilctl.api.protocol_store import ProtocolNotFound, ProtocolStore
+from hilctl.api.problems import Problem, check_trial_request, judged_by, refuse, value_problem
+from hilctl.api.protocol_store import ProtocolNotFound, ProtocolStore, StoredProtocol
 from hilctl.api.supervisor import Supervisor, TrialConflict
 from hilctl.registry import Registry
+from protocols.schema import ProtocolError
+from virtual_env.params import Trial
 
 router = APIRouter(tags=["trials"])
 Sup = Annotated[Supervisor, Depends(supervisor)]
@@ -59,32 +60,47 @@ def _refuse_unless_ready(sup: Supervisor) -> None:
         raise TrialConflict(f"start_trial: the loop is {state}; recover it first")
 
 
+def _check(body: dict[str, Any], sup: Supervisor, store: ProtocolStore
+           ) -> tuple[Trial | None, StoredProtocol | None, list[Problem]]:
+    """The trial or the stored protocol asked for, and every problem of the request."""
+    checked = check_trial_request(body, known_params(sup))
+    problems, name, stored = list(checked.problems), checked.request.protocol, None
+    if name is not None:
+        try:
+            stored = store.get(name)
+        except ProtocolNotFound:
+            problems.append(value_problem(("body", "protocol"), name,
+                                          f"no protocol {name!r}; known: "
+                                          f"{', '.join(store.names())}"))
+        except ProtocolError as exc:  # a stored file edited since it was saved
+            problems += [value_problem(("body", "protocol"), name, f"protocol {name}: {e}")
+                         for e in exc.errors]
+        else:
+            if sum(stored.schedule.count(k) for k in ("trial", "twitch", "tetanus")) == 0:
+                problems.append(value_problem(  # a calibration alone is a run: it has contractions
+                    ("body", "protocol"), name,
+                    "the protocol has no trial or contraction to run (only rests)"))
+    return checked.trial, stored, problems
+
+
+def _judge(request: Request, body: dict[str, Any]) -> list[Problem]:
+    return _check(body, request.app.state.supervisor, request.app.state.protocols)[2]
+
+
 @router.post("/trials", status_code=201, response_model=TrialCreated, dependencies=MUTATING)
+@judged_by(_judge)
 async def create_trial(req: TrialRequest, sup: Sup,
                        store: Annotated[ProtocolStore, Depends(protocol_store)]) -> TrialCreated:
     """Start a trial now (fields not given keep the loop's current parameters), or queue a
     protocol's trials and run them in order."""
-    if req.protocol is not None:
-        trial_from_request(req, known_params(sup))  # refuses protocol mixed with fields
-        try:
-            stored = store.get(req.protocol)
-        except ProtocolNotFound as exc:
-            raise RequestValidationError([{
-                "type": "value_error", "loc": ("body", "protocol"), "input": req.protocol,
-                "msg": f"no protocol {req.protocol!r}; known: {', '.join(store.names())}"}]
-            ) from exc
-        schedule = stored.schedule
-        if sum(schedule.count(kind) for kind in ("trial", "twitch", "tetanus")) == 0:
-            raise RequestValidationError([{  # a calibration alone is a run: it has contractions
-                "type": "value_error", "loc": ("body", "protocol"), "input": req.protocol,
-                "msg": "the protocol has no trial or contraction to run (only rests)"}])
-        await sup.settle()
-        _refuse_unless_ready(sup)
-        run_id, ids = sup.start_protocol(stored.schedule)
-        return TrialCreated(id=ids[0], status="queued", protocol_run_id=run_id, trial_ids=ids)
-    trial = trial_from_request(req, known_params(sup))
+    trial, stored, problems = _check(req.model_dump(exclude_unset=True), sup, store)
+    refuse(problems)
     await sup.settle()
     _refuse_unless_ready(sup)
+    if stored is not None:
+        run_id, ids = sup.start_protocol(stored.schedule)
+        return TrialCreated(id=ids[0], status="queued", protocol_run_id=run_id, trial_ids=ids)
+    assert trial is not None  # no protocol and no problem: the trial
     trial_id, tick = await sup.start_trial(trial)
     return TrialCreated(id=trial_id, status="running", tick=tick, trial_ids=[trial_id])
 
