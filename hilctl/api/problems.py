@@ -23,7 +23,6 @@ from pydantic import BaseModel, ValidationError
 
 from hilctl.api.models import START_FIELDS, ParamsPatch, TrialRequest
 from hilctl.errors import validate_all
-from hilctl.loop import LIVE_LIMIT_FIELDS, LIVE_MODEL_FIELDS
 from hilctl.safety import SafetyLimits
 from virtual_env.params import ModelParams, Trial
 
@@ -113,8 +112,8 @@ def check_params_patch(body: Mapping[str, Any], params: ModelParams, limits: Saf
     if not body:
         problems.append({"type": "missing", "loc": ("body",), "input": {},
                          "msg": "give at least one parameter to change"})
-    model = {k: v for k, v in changes.items() if k in LIVE_MODEL_FIELDS}
-    limit = {k: v for k, v in changes.items() if k in LIVE_LIMIT_FIELDS}
+    model = {k: v for k, v in changes.items() if k in ModelParams.model_fields}
+    limit = {k: v for k, v in changes.items() if k in SafetyLimits.model_fields}
     new_params, errors = validate_all(ModelParams, {**params.model_dump(), **model})
     new_limits, limit_errors = validate_all(SafetyLimits, {**limits.model_dump(), **limit})
     problems = _once(problems + _located(errors + limit_errors, set()))
