@@ -1,41 +1,44 @@
-"""A compiled batch engine for sweeps: many offline trials, each bit-identical to ``simulate``.
+"""The compiled engine of offline trials: ``simulate``'s default scheme, bit for bit, fast.
 
 The tick of :func:`virtual_env.simulation.simulate` (controller, ode5 leg, backward-Euler muscle
 with Illinois regula falsi) is transcribed here as one flat loop over plain floats, so that numba
-can compile it (the ``fast`` extra). Every float operation is the one the model performs, in the
-same order, and numba's ``math.exp``/``math.asin``/``math.sqrt`` are the C library's, exactly as
-CPython's, so a cell's record is bit for bit the record ``simulate`` writes (tested).
+can compile it. Every float operation is the one the model performs, in the same order, and
+numba's ``math.exp``/``math.asin``/``math.sqrt`` are the C library's, exactly as CPython's, so a
+trial's columns and events are bit for bit the ones ``simulate`` returns (tested). It runs
+``hilctl simulate``, offline protocol trials and sweeps; the model stays the contract.
 
 Why not numpy vectorised across cells: numpy's SIMD ``exp`` and ``arcsin`` differ from libm in
 the last bit for 4.6 % and 8.4 % of arguments on this machine (measured on 10⁶ samples), which
-would break bit-equality and, on irregular cells, the 1e-9 equality of the metrics; and a tick
-needs ~300 small-array operations once the Illinois iteration is counted, at ~0.8 µs each here,
-so ~250 µs per tick whatever the number of cells (an estimate): a few times the baseline, not 10×.
+would break bit-equality; and a tick needs ~300 small-array operations once the Illinois
+iteration is counted, at ~0.8 µs each here, so ~250 µs per tick whatever the number of cells.
 
-Without numba the same function runs interpreted: correct, at about the speed of ``simulate``.
+numba is a default dependency; where it cannot be installed (or with ``NUMBA_DISABLE_JIT=1``)
+the same functions run interpreted: the same numbers, at about the speed of ``simulate``. The
+kernel is compiled on first use and cached on disk (``cache=True``); nothing in the real-time
+loop calls it, so no trial on the rig ever waits for a compile.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
-from virtual_env.controller import HopperController, Phase
+from virtual_env.controller import Event, HopperController, Phase
 from virtual_env.metrics import trial_metrics
 from virtual_env.muscle import _ECC_SLOPE, _MAX_ITER, HillMuscle
 from virtual_env.ode5 import DormandPrince5
 from virtual_env.params import FlightMuscle, Trial
+from virtual_env.simulation import TrialSeries
 
 try:
     import numba
-except ImportError:  # the ``fast`` extra is optional: run the same kernel interpreted
+except ImportError:  # a platform without numba wheels: run the same kernel interpreted
     numba = None
 
-#: True when the kernel is compiled (numba installed).
-COMPILED = numba is not None
+#: True when the kernel is compiled (numba installed and its JIT not disabled).
+COMPILED = numba is not None and not numba.config.DISABLE_JIT
 
 _A = DormandPrince5.A
 _A21 = _A[1][0]
@@ -49,6 +52,15 @@ _FLIGHT = int(Phase.FLIGHT)
 _STANCE = int(Phase.STANCE)
 _EXT_FLIGHT = int(Phase.EXT_FLIGHT)
 _COLLAPSED = int(Phase.COLLAPSED)
+_NO_EVENT = int(Event.NONE)
+_TOUCHDOWN = int(Event.TOUCHDOWN)
+_STANCE_START = int(Event.STANCE_START)
+_TAKEOFF = int(Event.TAKEOFF)
+_COLLAPSE = int(Event.COLLAPSE)
+_EVENT_NAMES = {int(e): e.name.lower() for e in Event if e != Event.NONE}
+#: The float columns the kernel records, in its ``rec`` rows.
+_FLOAT_COLUMNS = ("model_time_s", "y_m", "ydot_m_per_s", "force_n", "l_mtc_m", "l_ce_m",
+                  "activation", "stim")
 _RELAX, _RESET, _FREEZE = 0, 1, 2
 _FLIGHT_MODES = {FlightMuscle.RELAX: _RELAX, FlightMuscle.RESET: _RESET,
                  FlightMuscle.FREEZE: _FREEZE}
@@ -158,8 +170,12 @@ def _mtc_length(y, c):
     return c[7] - c[5] * 2.0 * math.asin(y * c[6])
 
 
-def _run_cell(c, ints, buf, phase_out, y_out, ydot_out, force_out, mtime_out):
-    """One trial of ``simulate``'s loop, recording the columns the metrics need; returns ticks."""
+def _run_cell(c, ints, buf, rec, codes):
+    """One trial of ``simulate``'s loop, recording every column of its rows; returns the ticks.
+
+    ``rec`` rows are the float columns of :data:`_FLOAT_COLUMNS`, ``codes`` rows the phase and
+    the event of each tick (0: none).
+    """
     dt, y_land, collapse, gain_per_n, offset = c[0], c[1], c[2], c[3], c[4]
     l_slack, k_se, tau_decay = c[10], c[11], c[20]
     ticks, n_buf, ext_ticks, mode = ints[0], ints[1], ints[2], ints[3]
@@ -174,11 +190,10 @@ def _run_cell(c, ints, buf, phase_out, y_out, ydot_out, force_out, mtime_out):
     act = 0.0
     for tick in range(ticks):
         force = _se_force(l_mtc - l_ce, l_slack, k_se)
-        mtime_out[tick] = model_time
         # docs/design/model.md §5: phase switches, in order, on the state at the start of the tick
-        event_contact = False
+        event = _NO_EVENT
         if phase == _FLIGHT and y <= y_land and ydot < 0.0:
-            event_contact = True
+            event = _TOUCHDOWN
             if ext_ticks > 0:
                 phase = _EXT_FLIGHT
                 ext_left = ext_ticks
@@ -187,22 +202,29 @@ def _run_cell(c, ints, buf, phase_out, y_out, ydot_out, force_out, mtime_out):
             else:
                 phase = _STANCE
         if phase == _EXT_FLIGHT and ext_left == 0:
-            event_contact = False
+            event = _STANCE_START
             phase = _STANCE
             ydot = saved_ydot
         if phase == _STANCE and y >= y_land and ydot > 0.0:
-            event_contact = True
+            event = _TAKEOFF
             phase = _FLIGHT
             l_frozen = _mtc_length(y, c)
         if not (y >= collapse and abs(ydot) < math.inf):
+            event = _COLLAPSE
             phase = _COLLAPSED
-        phase_out[tick] = phase
-        y_out[tick] = y
-        ydot_out[tick] = ydot
-        force_out[tick] = force
-        if phase == _COLLAPSED:
-            return tick + 1
         stance = phase == _STANCE
+        rec[0, tick] = model_time
+        rec[1, tick] = y
+        rec[2, tick] = ydot
+        rec[3, tick] = force
+        rec[4, tick] = _mtc_length(y, c) if stance else l_frozen
+        rec[5, tick] = l_ce
+        rec[6, tick] = act
+        codes[0, tick] = phase
+        codes[1, tick] = event
+        if phase == _COLLAPSED:
+            rec[7, tick] = 0.0
+            return tick + 1
         # delay line (read, then write) and reflex
         if n_buf > 0:
             j = tick % n_buf
@@ -214,6 +236,7 @@ def _run_cell(c, ints, buf, phase_out, y_out, ydot_out, force_out, mtime_out):
         if stance:
             stim = offset + gain_per_n * f_del
             stim = 0.0 if stim < 0.0 else 1.0 if stim > 1.0 else stim
+        rec[7, tick] = stim
         if stance or phase == _FLIGHT:
             y, ydot = _leg_step(y, ydot, force, stance, c)
         l_cmd = _mtc_length(y, c) if stance else l_frozen
@@ -229,20 +252,13 @@ def _run_cell(c, ints, buf, phase_out, y_out, ydot_out, force_out, mtime_out):
             l_ce = _contract(l_ce, a_next, l_cmd, c)
             act = a_next
             l_mtc = l_cmd
-        if mode == _RESET and event_contact:
+        if mode == _RESET and event in (_TOUCHDOWN, _TAKEOFF):
             l_ce = l_mtc - l_slack
             act = 0.0
     return ticks
 
 
-def _run_cells(consts, ints, bufs, phase, y, ydot, force, mtime, n_ticks):
-    """Every cell in turn; interpreted, plain lists avoid numpy-scalar arithmetic (5× faster)."""
-    for i in range(consts.shape[0]):
-        c, k = (consts[i], ints[i]) if COMPILED else (consts[i].tolist(), ints[i].tolist())
-        n_ticks[i] = _run_cell(c, k, bufs[i], phase[i], y[i], ydot[i], force[i], mtime[i])
-
-
-if numba is not None:
+if COMPILED:
     _jit = numba.njit(cache=True, nogil=True)
     _se_force = _jit(_se_force)
     _residual = _jit(_residual)
@@ -250,15 +266,6 @@ if numba is not None:
     _leg_step = _jit(_leg_step)
     _mtc_length = _jit(_mtc_length)
     _run_cell = _jit(_run_cell)
-    _run_cells = _jit(_run_cells)
-
-
-@dataclass(frozen=True)
-class CellRecord:
-    """The columns of one simulated trial that :func:`trial_metrics` reads."""
-
-    columns: dict[str, np.ndarray]
-    collapsed: bool
 
 
 def cell_constants(trial: Trial) -> tuple[list[float], list[int]]:
@@ -281,28 +288,36 @@ def cell_constants(trial: Trial) -> tuple[list[float], list[int]]:
     return [values[k] for k in _CONSTS], [ints[k] for k in _INTS]
 
 
-def simulate_batch(trials: Sequence[Trial]) -> list[CellRecord]:
-    """Run every trial with the default scheme; each record equals ``simulate``'s columns."""
-    n = len(trials)
-    packed = [cell_constants(t) for t in trials]
-    consts = np.array([c for c, _ in packed], dtype=np.float64).reshape(n, len(_CONSTS))
-    ints = np.array([i for _, i in packed], dtype=np.int64).reshape(n, len(_INTS))
-    max_ticks = int(ints[:, 0].max()) if n else 0
-    bufs = np.zeros((n, max(1, int(ints[:, 1].max()) if n else 1)))
-    phase = np.zeros((n, max_ticks), dtype=np.int8)
-    y, ydot, force, mtime = (np.zeros((n, max_ticks)) for _ in range(4))
-    n_ticks = np.zeros(n, dtype=np.int64)
-    _run_cells(consts, ints, bufs, phase, y, ydot, force, mtime, n_ticks)
-    records = []
-    for i in range(n):
-        m = int(n_ticks[i])
-        cols = {"phase": phase[i, :m], "y_m": y[i, :m], "ydot_m_per_s": ydot[i, :m],
-                "force_n": force[i, :m], "model_time_s": mtime[i, :m]}
-        records.append(CellRecord(cols, bool(m and phase[i, m - 1] == _COLLAPSED)))
-    return records
+def simulate_fast(trial: Trial) -> TrialSeries:
+    """``simulate(trial)`` (the default scheme, software muscle), by the kernel."""
+    consts, ints = cell_constants(trial)
+    ticks, n_buf = ints[0], ints[1]
+    rec = np.zeros((len(_FLOAT_COLUMNS), ticks))
+    codes = np.zeros((2, ticks), dtype=np.int8)
+    if COMPILED:
+        args = (np.array(consts), np.array(ints, dtype=np.int64), np.zeros(max(1, n_buf)))
+    else:  # interpreted, plain floats and lists avoid numpy-scalar arithmetic (5× faster)
+        args = (consts, ints, [0.0] * n_buf)
+    n = _run_cell(*args, rec, codes)
+    columns = {"tick": np.arange(n, dtype=np.int64)}
+    columns["time_s"] = columns["tick"] * trial.params.dt_s  # k·dt, as simulate computes it
+    columns.update({name: rec[i, :n] for i, name in enumerate(_FLOAT_COLUMNS)})
+    columns["phase"] = codes[0, :n]
+    events = [(int(k), _EVENT_NAMES[int(codes[1, k])]) for k in np.flatnonzero(codes[1, :n])]
+    collapsed = bool(n and codes[0, n - 1] == _COLLAPSED)
+    return TrialSeries(trial.params, columns, collapsed, events)
+
+
+def simulate_batch(trials: Sequence[Trial]) -> list[TrialSeries]:
+    """:func:`simulate_fast` of every trial."""
+    return [simulate_fast(t) for t in trials]
 
 
 def batch_metrics(trials: Sequence[Trial]) -> list[dict]:
-    """``trial_metrics`` of every trial, as ``run_offline`` computes them (no ``wall_s``)."""
-    return [trial_metrics(r.columns, t.params, r.collapsed)
-            for r, t in zip(simulate_batch(trials), trials, strict=True)]
+    """``trial_metrics`` of every trial, as ``run_offline`` computes them (no ``wall_s``); one
+    trial's columns in memory at a time."""
+    metrics = []
+    for trial in trials:
+        series = simulate_fast(trial)
+        metrics.append(trial_metrics(series.columns, trial.params, series.collapsed))
+    return metrics

@@ -1,7 +1,8 @@
 """The offline executor: a protocol's steps run on the pure simulation, as fast as the CPU allows.
 
-Trials go through :func:`virtual_env.simulation.simulate` and are logged with the same
-``/hil/tick`` MCAP the rig writes (:mod:`hilctl.offline`). Isometric contractions drive the
+Trials go through :func:`virtual_env.simulation.simulate`, run by the compiled engine
+(:func:`hilctl.sweep_engine.simulate_fast`, its series bit for bit), and are logged with the
+same ``/hil/tick`` MCAP the rig writes (:mod:`hilctl.offline`). Isometric contractions drive the
 simulated rig's physics (:class:`drivers.sim.plant.Plant`, VCM held, tendon in the plant) with
 the pulse train the stimulator would deliver, read through its noisy load cell. One preparation
 (drawn from ``seed``) serves the whole run, so it fatigues from step to step and recovers during
@@ -19,6 +20,7 @@ import numpy as np
 
 from drivers.sim.plant import Plant, PlantConfig
 from hilctl.offline import write_offline_log
+from hilctl.sweep_engine import simulate_fast
 from protocols.isometric import (
     PRE_STIMULUS_S,
     isometric_results,
@@ -31,7 +33,7 @@ from virtual_env.calibration_data import default_calibration
 from virtual_env.leg import Leg
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import ModelParams
-from virtual_env.simulation import TrialSeries, simulate
+from virtual_env.simulation import TrialSeries
 
 
 class OfflineExecutor:
@@ -56,7 +58,7 @@ class OfflineExecutor:
     def run_trial(self, step: PlannedTrial, out_path: Path, provenance: Provenance
                   ) -> TrialOutcome:
         trial = step.trial
-        series = simulate(trial)
+        series = simulate_fast(trial)
         if step.n_hops is not None:
             series = first_hops(series, step.n_hops)
         metrics = trial_metrics(series.columns, trial.params, series.collapsed)
