@@ -70,7 +70,8 @@ class Recorder:
 
     def __init__(self, ring: TickRing, out_path: str | Path,
                  metadata: Mapping[str, Mapping[str, Any]], dt_s: float = DEFAULT_DT_S,
-                 start_time_ns: int = 0, flush_every_ticks: int = FLUSH_EVERY_TICKS) -> None:
+                 start_time_ns: int | None = None,
+                 flush_every_ticks: int = FLUSH_EVERY_TICKS) -> None:
         self._ring = ring
         self._log = TrialLogWriter(out_path, dt_s, start_time_ns)
         for name, values in metadata.items():
@@ -132,7 +133,8 @@ class Recorder:
         if new <= 0 or (gap_tick is None and not drained):
             return
         tick = self._last_tick + 1 if gap_tick is None else gap_tick
-        self._log.write(EVENTS_TOPIC, tick, {"tick": tick, "kind": "ring_full", "detail": str(new)})
+        self._log.write(EVENTS_TOPIC, tick, {"tick": tick, "kind": "ring_full",
+                                             "detail": {"dropped_records": new}})
         self._reported_drops = drops
 
     def _maybe_flush(self) -> None:
@@ -171,8 +173,10 @@ class Recorder:
 
 def start_recorder_process(ring_name: str, out_path: str | Path,
                            metadata: Mapping[str, Mapping[str, Any]],
-                           dt_s: float = DEFAULT_DT_S, start_time_ns: int = 0) -> subprocess.Popen:
+                           dt_s: float = DEFAULT_DT_S, start_time_ns: int | None = None
+                           ) -> subprocess.Popen:
     """Start ``python -m hilctl.recorder`` for one trial; the metadata goes through its stdin.
+    Without ``start_time_ns`` the file's time base is the recorder's clock when it opens it.
 
     Returns once the recorder is ready (about 0.25 s), so the loop's first tick is safe from a
     stop that comes at once. Stop it early with ``terminate()`` (SIGTERM: it drains the ring and
@@ -181,8 +185,9 @@ def start_recorder_process(ring_name: str, out_path: str | Path,
     loop_cpu = pinned_cpu()
     proc = subprocess.Popen(
         python_argv("hilctl.recorder", "--ring", ring_name, "--out", str(out_path),
-                    "--metadata-json", "-", "--dt-s", repr(dt_s), "--start-time-ns",
-                    str(start_time_ns), "--parent-pid", str(os.getpid()),
+                    "--metadata-json", "-", "--dt-s", repr(dt_s),
+                    *([] if start_time_ns is None else ["--start-time-ns", str(start_time_ns)]),
+                    "--parent-pid", str(os.getpid()),
                     *([] if loop_cpu is None else ["--leave-cpu", str(loop_cpu)])),
         stdin=subprocess.PIPE, stdout=subprocess.PIPE)
     proc.stdin.write(json.dumps(metadata, allow_nan=False).encode())
@@ -249,8 +254,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--metadata-json", required=True, metavar="FILE",
                         help="JSON object: metadata record name -> object ('-' for stdin)")
     parser.add_argument("--dt-s", type=float, default=DEFAULT_DT_S, help="tick period")
-    parser.add_argument("--start-time-ns", type=int, default=0,
-                        help="log time of tick 0 (ns since the epoch, or 0)")
+    parser.add_argument("--start-time-ns", type=int, default=None,
+                        help="log time of tick 0, ns since the Unix epoch (default: now)")
     parser.add_argument("--parent-pid", type=int, default=os.getppid(),
                         help="the loop's pid: finish the file when it is no longer our parent")
     parser.add_argument("--leave-cpu", type=int, default=None, metavar="CPU",

@@ -8,7 +8,8 @@ records sit between chunks. Those are rewritten as a complete, indexed file, wit
 the loss is the last fraction of a second.
 
 The same walk finds damage (bit flips) anywhere in the file: a chunk whose CRC fails ends the
-intact data like a cut; a metadata record that is not JSON is dropped, and said so, and the walk
+intact data like a cut; a data section that fails its CRC (damage outside the chunks) is rebuilt
+from what reads; a metadata record that is not JSON is dropped, and said so, and the walk
 goes on (the trial's parameters sit in the first records: stopping there would keep nothing).
 
 In place (the default), the rebuilt file replaces the original atomically and the original bytes
@@ -31,7 +32,13 @@ from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import MAGIC_SIZE, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from hilctl.trial_log import EVENTS_TOPIC, PARAMS_TOPIC, RECOVERY_METADATA, TICK_TOPIC
+from hilctl.trial_log import (
+    EVENTS_TOPIC,
+    PARAMS_TOPIC,
+    RECOVERY_METADATA,
+    TICK_TOPIC,
+    with_detail_object,
+)
 
 _MAGIC = b"\x89MCAP0\r\n"
 _CHUNK_BYTES = 64 * 1024
@@ -144,7 +151,8 @@ def _read_intact(path: Path) -> _Contents:
         if f.read(MAGIC_SIZE) != _MAGIC:
             raise ValueError(f"{path}: not an MCAP file (bad magic)")
         f.seek(0)
-        records = StreamReader(f, emit_chunks=True, record_size_limit=contents.size).records
+        records = StreamReader(f, emit_chunks=True, validate_crcs=True,
+                               record_size_limit=contents.size).records
         while True:
             try:
                 record = next(records)
@@ -218,7 +226,8 @@ def _write_recovered(tmp: Path, contents: _Contents, source: Path) -> RecoveryRe
                             dropped_metadata=contents.dropped_metadata,
                             expected_ticks=_expected_ticks(contents.metadata))
     with tmp.open("wb") as f:
-        writer = Writer(f, chunk_size=_CHUNK_BYTES, compression=CompressionType.ZSTD)
+        writer = Writer(f, chunk_size=_CHUNK_BYTES, compression=CompressionType.ZSTD,
+                        enable_data_crcs=True)
         header = contents.header
         writer.start(profile=header.profile if header else "",
                      library=header.library if header else "hilctl recover")
@@ -257,5 +266,6 @@ def _tally(report: RecoveryReport, topic: str, message: Message) -> None:
     elif topic == PARAMS_TOPIC:
         report.param_changes += 1
     elif topic == EVENTS_TOPIC:
-        with contextlib.suppress(ValueError):  # a CRC of 0 means unchecked: it may be damaged
-            report.events.append(json.loads(message.data))
+        # a chunk CRC of 0 means unchecked: the event may be damaged
+        with contextlib.suppress(ValueError, TypeError):
+            report.events.append(with_detail_object(json.loads(message.data)))

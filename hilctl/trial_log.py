@@ -4,6 +4,11 @@ Offline simulations (``hilctl simulate --out``) and the real-time recorder write
 ``/hil/tick`` schema, so every tool that reads one reads the other. Channels are JSON with JSON
 Schema, which Foxglove and PlotJuggler open directly. Chunks are small so that a killed writer
 loses well under a second of ticks.
+
+The ecosystem's conventions, so that trial files line up and check themselves in any MCAP tool:
+every message's log and publish time is the trial's wall-clock start (ns since the Unix epoch,
+recorded in the ``hilctl.time`` metadata) plus tick·dt; an event's ``detail`` is a JSON object,
+which Foxglove can open and plot; chunk, data-section and summary CRCs are all written.
 """
 
 from __future__ import annotations
@@ -12,10 +17,12 @@ import hashlib
 import json
 import math
 import struct
+import zlib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
+from time import time_ns
 from typing import Any
 
 import numpy as np
@@ -86,12 +93,36 @@ EVENTS_SCHEMA = {
     "properties": {
         "tick": _INTEGER,
         "kind": {"type": "string", "description": "touchdown, takeoff, fault, recover, ..."},
-        "detail": {"type": "string"},
+        "detail": {"type": "object", "description": "what the event says, as named fields "
+                   "(free text as {\"text\": ...})"},
     },
     "required": ["tick", "kind"],
 }
 
 _CHUNK_BYTES = 64 * 1024
+#: The writer's own metadata: the wall-clock start of tick 0 and the tick period, in ns.
+TIME_METADATA = "hilctl.time"
+
+
+def event_detail(detail: Any) -> dict:
+    """``detail`` as the JSON object ``/hil/events`` carries. Producers, and files written
+    before it was an object, give the text of a JSON object (decoded) or plain text (kept as
+    ``{"text": ...}``), so every reader sees one form."""
+    if isinstance(detail, dict):
+        return detail
+    text = detail if isinstance(detail, str) else json.dumps(detail)
+    try:
+        decoded = json.loads(text)
+    except ValueError:
+        return {"text": text}
+    return decoded if isinstance(decoded, dict) else {"text": text}
+
+
+def with_detail_object(event: Mapping[str, Any]) -> dict:
+    """``event`` with its ``detail`` (if it has one) as an object: see :func:`event_detail`."""
+    if "detail" not in event:
+        return dict(event)
+    return {**event, "detail": event_detail(event["detail"])}
 
 
 def parameter_hash(params: Mapping[str, Any]) -> str:
@@ -102,16 +133,21 @@ def parameter_hash(params: Mapping[str, Any]) -> str:
 
 
 class TrialLogWriter:
-    """Writes one trial's channels and metadata to an MCAP file."""
+    """Writes one trial's channels and metadata to an MCAP file.
 
-    def __init__(self, path: str | Path, dt_s: float, start_time_ns: int = 0) -> None:
+    Tick k is stamped ``start_time_ns + k·dt``: the wall clock when the writer opens (the
+    trial's start), unless a caller names the start to make the file reproducible. The tick
+    columns do not depend on it; the file's bytes do.
+    """
+
+    def __init__(self, path: str | Path, dt_s: float, start_time_ns: int | None = None) -> None:
         self.path = Path(path)
         self._file = self.path.open("wb")
         self._writer = Writer(self._file, chunk_size=_CHUNK_BYTES,
-                              compression=CompressionType.ZSTD)
+                              compression=CompressionType.ZSTD, enable_data_crcs=True)
         self._writer.start(profile="", library=f"hilctl {__version__}")
         self._dt_ns = round(dt_s * 1e9)
-        self._start_ns = start_time_ns
+        self.start_time_ns = time_ns() if start_time_ns is None else start_time_ns
         self._channels = {
             topic: self._writer.register_channel(
                 topic=topic,
@@ -124,11 +160,15 @@ class TrialLogWriter:
             for topic, schema in ((TICK_TOPIC, TICK_SCHEMA), (PARAMS_TOPIC, PARAMS_SCHEMA),
                                   (EVENTS_TOPIC, EVENTS_SCHEMA))
         }
+        self.write_metadata(TIME_METADATA, {"start_time_ns": self.start_time_ns,
+                                            "dt_ns": self._dt_ns})
 
     def _stamp(self, tick: int) -> int:
-        return self._start_ns + tick * self._dt_ns
+        return self.start_time_ns + tick * self._dt_ns
 
     def write(self, topic: str, tick: int, record: Mapping[str, Any]) -> None:
+        if topic == EVENTS_TOPIC:
+            record = with_detail_object(record)
         t = self._stamp(tick)
         self._writer.add_message(self._channels[topic], log_time=t, publish_time=t,
                                  data=json.dumps(record, allow_nan=False).encode(), sequence=tick)
@@ -215,7 +255,7 @@ class TrialLog:
         if RECOVERY_METADATA in self.metadata:
             return f"recovered by 'hilctl recover': it holds {self.ticks_held()}"
         if "hilctl.loop" in self.metadata and SUMMARY_METADATA not in self.metadata:
-            stopped = next((str(e.get("detail")) for e in self.events
+            stopped = next((e.get("detail", {}).get("text") for e in self.events
                             if e.get("kind") == "recorder_stopped"), None)
             why = f" (the recorder was stopped: {stopped})" if stopped else ""
             return f"the trial's end was not recorded{why}: it holds {self.ticks_held()}"
@@ -248,8 +288,10 @@ def read_trial_log(path: str | Path) -> TrialLog:
     parsing and its log-time heap took 80 % of reading 120,000 ticks. Ticks, parameter changes
     and events are put in tick order (a sort that costs nothing when, as usual, they were
     written in order). A file whose writer was killed, or that is damaged, is read up to its
-    last intact record (chunks are checked against their CRC) and says so (``closed``,
-    ``damage``); TrialFileError if it is not an MCAP file at all.
+    last intact record (chunks are checked against their CRC, and a finished file's data
+    section against its own, which covers the metadata) and says so (``closed``, ``damage``);
+    TrialFileError if it is not an MCAP file at all. Event details are objects, also in files
+    written before they were (:func:`event_detail`).
     """
     payloads: dict[int, list[bytes]] = {}
     topics: dict[int, str] = {}
@@ -259,6 +301,10 @@ def read_trial_log(path: str | Path) -> TrialLog:
         raise TrialFileError(f"{path}: not an MCAP file (bad magic)")
     closed, damage = False, None
     for opcode, body, pos in _records(data, len(MCAP0_MAGIC)):
+        if opcode == Opcode.DATA_END and _data_crc_fails(data, body, pos):
+            damage = (f"the data section fails its CRC (checked at byte {pos}): a record "
+                      f"outside the chunks, such as the metadata, is damaged")
+            break
         try:
             closed = _read_record(opcode, body, payloads, topics, metadata) or closed
         except Exception as exc:  # damaged bytes fail in any decoder: zstd, struct, JSON, ...
@@ -270,7 +316,8 @@ def read_trial_log(path: str | Path) -> TrialLog:
     try:
         ticks = _columns(_decode_all(by_topic.get(TICK_TOPIC, [])))
         changes = _by_tick(_decode_all(by_topic.get(PARAMS_TOPIC, [])))
-        events = _by_tick(_decode_all(by_topic.get(EVENTS_TOPIC, [])))
+        events = _by_tick([with_detail_object(e)
+                           for e in _decode_all(by_topic.get(EVENTS_TOPIC, []))])
     except Exception as exc:  # intact framing around damaged content (no CRC caught it)
         raise TrialFileError(f"{path}: damaged: its messages cannot be decoded "
                              f"({_why(exc)})") from None
@@ -293,6 +340,13 @@ def _read_record(opcode: int, body: bytes, payloads: dict[int, list[bytes]],
     else:
         _take(opcode, body, payloads, topics)
     return opcode == Opcode.FOOTER
+
+
+def _data_crc_fails(data: bytes, body: bytes, pos: int) -> bool:
+    """The Data End record (at ``pos``) holds the CRC of everything before it; 0 means its
+    writer computed none (hilctl before it did), which cannot fail."""
+    expected = int.from_bytes(body[:4], "little")
+    return expected != 0 and zlib.crc32(memoryview(data)[:pos]) != expected
 
 
 def _record_name(opcode: int) -> str:

@@ -8,7 +8,6 @@ times only fail a test that would otherwise hang.
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import time
@@ -172,7 +171,7 @@ def test_an_unplugged_rig_fails_its_trial_and_a_fresh_loop_reopens_it(tmp_path):
 
         trial = c.get(f"/trials/{trial_id}", params={"wait_s": GUARD_S}).json()
         assert trial["status"] == "failed", trial
-        fault = json.loads(trial["events"][-1]["detail"])
+        fault = trial["events"][-1]["detail"]
         assert trial["events"][-1]["kind"] == "fault" and fault["driver_faults"] & Fault.LINK_DOWN
         assert "adapter disconnected" in fault["detail"]
         # the same words whether the service saw the trial end or the loop exit first

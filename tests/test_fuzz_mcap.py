@@ -24,6 +24,7 @@ from hypothesis import strategies as st
 from loop_helpers import make_runtime
 from test_ring import tick_values
 
+from hilctl import trial_log
 from hilctl.cli import main
 from hilctl.offline import write_offline_log
 from hilctl.recorder import Recorder
@@ -36,6 +37,8 @@ TRIED: Counter[str] = Counter()
 REFUSED: Counter[str] = Counter()
 FUZZ = settings(max_examples=200, suppress_health_check=[HealthCheck.too_slow], database=None)
 TRIAL = Trial(params=ModelParams(), duration_s=0.4)
+#: The base files' time base: fixed, so the same bytes are fuzzed on every run.
+START_TIME_NS = 1_700_000_000_000_000_000
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -53,7 +56,8 @@ def _realtime_file(folder: Path) -> bytes:
     try:
         metadata = runtime.trial_metadata(TRIAL, {"kind": "lockstep"}, "realtime")
         with TickRing.create(capacity=2**12) as ring:
-            recorder = Recorder(ring, out, metadata, TRIAL.params.dt_s, flush_every_ticks=100)
+            recorder = Recorder(ring, out, metadata, TRIAL.params.dt_s, START_TIME_NS,
+                                flush_every_ticks=100)
             runtime.run_trial(TRIAL, ring)
             while not recorder.ended and recorder.poll():
                 pass
@@ -65,7 +69,9 @@ def _realtime_file(folder: Path) -> bytes:
 
 def _offline_file(folder: Path) -> bytes:
     out = folder / "offline.mcap"
-    write_offline_log(out, TRIAL, simulate(TRIAL), "offline")
+    with pytest.MonkeyPatch.context() as patch:  # simulate's time base is the wall clock
+        patch.setattr(trial_log, "time_ns", lambda: START_TIME_NS)
+        write_offline_log(out, TRIAL, simulate(TRIAL), "offline")
     return out.read_bytes()
 
 

@@ -54,7 +54,7 @@ def test_a_stalled_recorder_ends_the_trial_on_a_recorder_fault_with_every_tick_k
     log = read_trial_log(out)
     assert log.columns["tick"].tolist() == list(range(fault_tick + 1))
     faults = [e for e in log.events if e["kind"] == "fault"]
-    assert len(faults) == 1 and '"reason": "recorder"' in faults[0]["detail"]
+    assert len(faults) == 1 and faults[0]["detail"]["reason"] == "recorder"
     assert log.metadata["hilctl.summary"]["status"] == "failed"
 
 

@@ -18,7 +18,7 @@ from hilctl.cli import main as hilctl_main
 from hilctl.recorder import Recorder, RecorderStartError, start_recorder_process
 from hilctl.recovery import RECOVERY_METADATA, is_complete, recover_trial_log
 from hilctl.ring import TICK_RECORD_FIELDS, TickRing
-from hilctl.trial_log import parameter_hash, read_trial_log
+from hilctl.trial_log import TIME_METADATA, parameter_hash, read_trial_log
 
 PARAMS = {"gain": 1.5, "offset": 0.05, "delay_ms": 10.0}
 METADATA = {
@@ -66,7 +66,9 @@ def test_cross_process_trial_is_recorded_completely(tmp_path):
     out = tmp_path / "trial.mcap"
     n = 10_000
     with TickRing.create() as ring:
+        before_ns = time.time_ns()
         recorder = start_recorder_process(ring.name, out, METADATA)
+        after_ns = time.time_ns()
         producer = multiprocessing.get_context("spawn").Process(target=_produce,
                                                                  args=(ring.name, n))
         producer.start()
@@ -79,8 +81,11 @@ def test_cross_process_trial_is_recorded_completely(tmp_path):
     assert log.param_changes == [
         {"tick": 0, "changes": PARAMS, "source": "config"},
         {"tick": n // 2, "changes": {"gain": 2.0}, "source": "api"}]
-    assert log.events == [{"tick": n // 2, "kind": "touchdown", "detail": ""}]
+    assert log.events == [{"tick": n // 2, "kind": "touchdown", "detail": {"text": ""}}]
+    clock = log.metadata.pop(TIME_METADATA)
     assert log.metadata == {**METADATA, "hilctl.summary": {"ticks": n, "ring_drops": 0}}
+    assert clock["dt_ns"] == 500_000
+    assert before_ns <= clock["start_time_ns"] <= after_ns  # the recorder's clock as it opened
     assert is_complete(out)
 
 
@@ -97,7 +102,7 @@ def test_a_full_ring_becomes_one_ring_full_event_at_the_gap(tmp_path):
         recorder.run()
     log = read_trial_log(out)
     assert log.columns["tick"].tolist() == [*range(12), *range(20, 30)]
-    assert log.events == [{"tick": 12, "kind": "ring_full", "detail": "8"}]
+    assert log.events == [{"tick": 12, "kind": "ring_full", "detail": {"dropped_records": 8}}]
 
 
 def test_a_non_finite_value_is_logged_as_null_not_lost(tmp_path):
@@ -142,7 +147,7 @@ def test_sigkill_mid_trial_then_recover_loses_under_a_second(tmp_path):
     assert ticks == list(range(len(ticks)))
     assert consumed_ticks - 2_000 <= len(ticks) <= consumed_ticks
     assert _tick_rows(log.columns) == [tick_values(k) for k in range(len(ticks))]
-    assert log.events == [{"tick": 0, "kind": "start", "detail": ""}]
+    assert log.events == [{"tick": 0, "kind": "start", "detail": {"text": ""}}]
     assert log.metadata[RECOVERY_METADATA]["ticks"] == len(ticks)
     assert {n: log.metadata[n] for n in METADATA} == METADATA
     assert (tmp_path / "trial.mcap.bak").stat().st_size > 0
@@ -162,7 +167,8 @@ def test_sigterm_drains_the_ring_and_finishes_cleanly(tmp_path):
     assert is_complete(out)
     log = read_trial_log(out)
     assert log.columns["tick"].tolist() == list(range(3_000))
-    assert log.events == [{"tick": 3_000, "kind": "recorder_stopped", "detail": "SIGTERM"}]
+    assert log.events == [{"tick": 3_000, "kind": "recorder_stopped",
+                           "detail": {"text": "SIGTERM"}}]
 
 
 def test_a_stop_right_after_the_start_loses_no_tick(tmp_path):
@@ -202,7 +208,7 @@ def test_recorder_finishes_the_file_when_its_loop_dies(tmp_path):
     log = read_trial_log(out)
     assert log.columns["tick"].tolist() == list(range(100))
     assert log.events[-1]["kind"] == "recorder_stopped"
-    assert log.events[-1]["detail"] == "producer exited without END"
+    assert log.events[-1]["detail"] == {"text": "producer exited without END"}
 
 
 def _alive(pid: int) -> bool:

@@ -69,7 +69,7 @@ def test_five_second_trial_logs_10000_contiguous_ticks_and_replays_exactly(tmp_p
     assert log.metadata["hilctl.loop"]["params_hash"]
     # the tick's phase was locked onto rig-sim's clock before the trial, and the round trip of
     # every sample is logged (how prompt it is depends on the machine: not asserted)
-    lock = json.loads(next(e["detail"] for e in log.events if e["kind"] == "phase_lock"))
+    lock = next(e["detail"] for e in log.events if e["kind"] == "phase_lock")
     assert len(lock["prompt_pct"]) == 10 and 0.0 <= lock["shift_us"] < 500.0
     assert log.columns["lag_ticks"].min() >= 0
     report = replay(out)
