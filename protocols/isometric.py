@@ -113,7 +113,8 @@ def write_isometric_log(path: str | Path, dt_s: float, force_n: np.ndarray, puls
                         metadata: Mapping[str, Mapping[str, Any]]) -> None:
     """One message per tick on ``/hil/isometric``, and metadata records stored as JSON text."""
     with Path(path).open("wb") as f:
-        writer = Writer(f, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
+        writer = Writer(f, chunk_size=64 * 1024, compression=CompressionType.ZSTD,
+                        enable_data_crcs=True)
         writer.start(profile="", library=f"hilctl {__version__}")
         schema = writer.register_schema(name=ISOMETRIC_SCHEMA["title"], encoding="jsonschema",
                                         data=json.dumps(ISOMETRIC_SCHEMA).encode())

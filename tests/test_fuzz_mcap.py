@@ -49,9 +49,9 @@ def report_counts():
               f"{TRIED[target] - REFUSED[target]} read")
 
 
-def _realtime_file(folder: Path) -> bytes:
-    """A real-time trial's file, written as ``hilctl run`` writes one."""
-    out = folder / "realtime.mcap"
+def write_realtime_trial(out: Path) -> Path:
+    """A real-time trial's file, written as ``hilctl run`` writes one (the loop on the lock-step
+    rig, recorded through the ring), stamped from START_TIME_NS."""
     runtime, _ = make_runtime()
     try:
         metadata = runtime.trial_metadata(TRIAL, {"kind": "lockstep"}, "realtime")
@@ -64,7 +64,7 @@ def _realtime_file(folder: Path) -> bytes:
             recorder.close()
     finally:
         runtime.close()
-    return out.read_bytes()
+    return out
 
 
 def _offline_file(folder: Path) -> bytes:
@@ -79,7 +79,8 @@ def _offline_file(folder: Path) -> bytes:
 def originals():
     with tempfile.TemporaryDirectory() as folder:
         scratch = Path(folder)
-        yield scratch, {"realtime": _realtime_file(scratch), "offline": _offline_file(scratch)}
+        yield scratch, {"realtime": write_realtime_trial(scratch / "realtime.mcap").read_bytes(),
+                        "offline": _offline_file(scratch)}
 
 
 def _cli(*argv: str) -> tuple[int, str]:
