@@ -17,6 +17,7 @@ from fastapi import APIRouter, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse
+from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 
 from hilctl import __version__
@@ -25,7 +26,6 @@ from hilctl.api.auth import ensure_token
 from hilctl.api.guard import DOCS_PATH, Guard
 from hilctl.api.loop_client import LoopClient
 from hilctl.api.loop_process import LoopProcess
-from hilctl.api.models import ERROR_RESPONSES
 from hilctl.api.protocol_store import ProtocolStore
 from hilctl.api.ratelimit import RateLimiter
 from hilctl.api.settings import Settings
@@ -43,6 +43,13 @@ def _lower_priority(nice: int) -> None:
     """
     with contextlib.suppress(OSError):
         os.setpriority(os.PRIO_PROCESS, 0, max(nice, os.getpriority(os.PRIO_PROCESS, 0)))
+
+
+def operation_id(route: APIRoute) -> str:
+    """The route function's name (``start_trial``, ``get_status``): a generated client's method
+    names, stable as long as the function keeps its name (tests/test_api_operations.py lists
+    them)."""
+    return route.name
 
 
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
@@ -85,7 +92,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             registry.close()
 
     app = FastAPI(title="hilctl", version=__version__, lifespan=lifespan, docs_url=None,
-                  redoc_url=None,
+                  redoc_url=None, generate_unique_id_function=operation_id,
                   description="Operator service of the hilctl real-time HIL controller. "
                               "Mutating calls need `Authorization: Bearer <token>`.")
     app.state.settings = settings
@@ -94,7 +101,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.protocols = ProtocolStore(settings.protocols_dir)
     errors.install(app)
 
-    api = APIRouter(prefix=API_PREFIX, responses=ERROR_RESPONSES)
+    api = APIRouter(prefix=API_PREFIX)
     for module in (control, params, trials, protocols, calibrations, telemetry):
         api.include_router(module.router)
     app.include_router(api)

@@ -16,7 +16,7 @@ from fastapi import APIRouter, Depends, HTTPException, status
 from fastapi import Path as PathParam
 
 from hilctl.api.deps import registry
-from hilctl.api.models import CalibrationOut, CalibrationSource, CalibrationSummary
+from hilctl.api.models import CalibrationOut, CalibrationSource, CalibrationSummary, refusals
 from hilctl.calibration import parse_calibration
 from hilctl.errors import UserError
 from hilctl.registry import Registry
@@ -73,7 +73,8 @@ async def list_calibrations(reg: Reg) -> list[CalibrationSummary]:
     return [summary(c) for c in all_calibrations(reg)]
 
 
-@router.get("/calibrations/{calibration_id}", response_model=CalibrationOut)
+@router.get("/calibrations/{calibration_id}", response_model=CalibrationOut,
+            responses=refusals(404, 409, 422))
 async def get_calibration(calibration_id: CalibrationId, reg: Reg) -> CalibrationOut:
     """One calibration whole: twitch, force–frequency and recruitment curves, model fit."""
     stored = reg.get_calibration(calibration_id)

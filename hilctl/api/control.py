@@ -9,7 +9,15 @@ from fastapi import APIRouter, Depends
 
 from hilctl import __version__
 from hilctl.api.deps import ESTOP, MUTATING, registry, supervisor
-from hilctl.api.models import CommandResult, EStopResult, Health, LoopInfo, Status
+from hilctl.api.models import (
+    MUTATING_REFUSALS,
+    CommandResult,
+    EStopResult,
+    Health,
+    LoopInfo,
+    Status,
+    refusals,
+)
 from hilctl.api.supervisor import Supervisor
 from hilctl.api.trials import trial_out
 from hilctl.registry import Registry
@@ -19,14 +27,14 @@ Sup = Annotated[Supervisor, Depends(supervisor)]
 
 
 @router.get("/health", response_model=Health)
-async def health(sup: Sup) -> Health:
+async def get_health(sup: Sup) -> Health:
     """Liveness of the service (200 even when the loop is down: the answer says so)."""
     return Health(ok=True, version=__version__,
                   loop="connected" if sup.status is not None else "unavailable")
 
 
 @router.get("/status", response_model=Status)
-async def status(sup: Sup, reg: Annotated[Registry, Depends(registry)]) -> Status:
+async def get_status(sup: Sup, reg: Annotated[Registry, Depends(registry)]) -> Status:
     """Lifecycle state, phase, tick, timing statistics, faults, the active trial, and the loop
     process (``loop``: up, restarting or down, restarts, last exit, the service's loop events).
 
@@ -47,7 +55,8 @@ async def status(sup: Sup, reg: Annotated[Registry, Depends(registry)]) -> Statu
                   active_trial=active, status_age_s=time.monotonic() - sup.status_at)
 
 
-@router.post("/estop", response_model=EStopResult, dependencies=ESTOP)
+@router.post("/estop", response_model=EStopResult, dependencies=ESTOP,
+             responses=refusals(401, 503))
 async def estop(sup: Sup) -> EStopResult:
     """Stimulation off and VCM held within one tick; the loop enters ``fault``.
 
@@ -57,7 +66,8 @@ async def estop(sup: Sup) -> EStopResult:
     return EStopResult(**await sup.estop())
 
 
-@router.post("/recover", response_model=CommandResult, dependencies=MUTATING)
+@router.post("/recover", response_model=CommandResult, dependencies=MUTATING,
+             responses=refusals(*MUTATING_REFUSALS, 409, 503))
 async def recover(sup: Sup) -> CommandResult:
     """From ``fault`` back to ``inactive`` (the loop refuses while a fault persists)."""
     answer = await sup.command("recover")

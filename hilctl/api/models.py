@@ -232,13 +232,21 @@ class Problem(BaseModel):
     detail: Any = None
 
 
-#: The refusals any route may give, documented once for the OpenAPI schema.
-ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+_REFUSALS: dict[int, dict[str, Any]] = {
     401: {"model": Problem, "description": "missing or wrong bearer token (nothing changed)"},
     404: {"model": Problem, "description": "no such trial, protocol, calibration or file"},
-    409: {"model": Problem, "description": "conflicts with the loop's state"},
+    409: {"model": Problem, "description": "conflicts with the loop's or the store's state"},
     413: {"model": Problem, "description": "request body too large"},
-    422: {"model": Problem, "description": "invalid input: field, value and allowed range"},
+    422: {"model": Problem, "description": "invalid input: every problem, each with its field, "
+                                           "value and allowed range"},
     429: {"model": Problem, "description": "too many mutating calls (never for e-stop)"},
     503: {"model": Problem, "description": "the loop is not running or not answering"},
 }
+#: What every mutating call may be refused for before its route runs (token, rate).
+MUTATING_REFUSALS = (401, 429)
+
+
+def refusals(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """The OpenAPI responses of the refusals a route can give: only those, so that a generated
+    client (and its reader) need not handle a 409 where none can come."""
+    return {code: _REFUSALS[code] for code in sorted(codes)}

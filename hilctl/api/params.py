@@ -9,7 +9,7 @@ from fastapi.exceptions import RequestValidationError
 
 from hilctl.api.deps import MUTATING, supervisor
 from hilctl.api.loop_client import LoopRefused, LoopUnavailable
-from hilctl.api.models import ParamsOut, ParamsPatch
+from hilctl.api.models import MUTATING_REFUSALS, ParamsOut, ParamsPatch, refusals
 from hilctl.api.problems import Problem, check_params_patch, judged_by, refuse, value_problem
 from hilctl.api.supervisor import Supervisor
 from hilctl.safety import SafetyLimits
@@ -39,7 +39,7 @@ def known_limits(sup: Supervisor) -> SafetyLimits:
     return SafetyLimits.model_validate((sup.status or {}).get("limits") or {})
 
 
-@router.get("/params", response_model=ParamsOut)
+@router.get("/params", response_model=ParamsOut, responses=refusals(503))
 async def get_params(sup: Sup) -> ParamsOut:
     """The loop's model parameters and safety limits (PATCH changes the live ones)."""
     return ParamsOut(params=current_params(sup).model_dump(mode="json"),
@@ -52,9 +52,10 @@ def _judge(request: Request, body: dict[str, Any]) -> list[Problem]:
     return check_params_patch(body, known_params(sup), known_limits(sup)).problems
 
 
-@router.patch("/params", response_model=ParamsOut, dependencies=MUTATING)
+@router.patch("/params", response_model=ParamsOut, dependencies=MUTATING,
+              responses=refusals(*MUTATING_REFUSALS, 413, 422, 503))
 @judged_by(_judge)
-async def patch_params(patch: ParamsPatch, sup: Sup) -> ParamsOut:  # type: ignore[valid-type]
+async def set_params(patch: ParamsPatch, sup: Sup) -> ParamsOut:  # type: ignore[valid-type]
     """Change live fields (reflex knobs, safety limits), validated as a whole set and applied
     at a tick boundary; ``tick`` is the first tick the change applies to."""
     checked = check_params_patch(patch.model_dump(exclude_unset=True), known_params(sup),

@@ -8,10 +8,12 @@ from fastapi import APIRouter, Depends, HTTPException, Path, Response, status
 
 from hilctl.api.deps import MUTATING, protocol_store
 from hilctl.api.models import (
+    MUTATING_REFUSALS,
     PROTOCOL_NAME_PATTERN,
     ProtocolDetail,
     ProtocolSummary,
     ProtocolUpload,
+    refusals,
 )
 from hilctl.api.protocol_store import (
     ProtocolExists,
@@ -38,7 +40,7 @@ def list_protocols(store: Store) -> list[dict]:
 
 
 @router.post("/protocols", status_code=201, response_model=ProtocolDetail,
-             dependencies=MUTATING)
+             dependencies=MUTATING, responses=refusals(*MUTATING_REFUSALS, 409, 413, 422))
 def create_protocol(body: ProtocolUpload, store: Store) -> dict:
     """Validated against the protocol schema, the model's ranges and the rig's limits."""
     try:
@@ -49,20 +51,22 @@ def create_protocol(body: ProtocolUpload, store: Store) -> dict:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
 
 
-@router.get("/protocols/{name}", response_model=ProtocolDetail)
+@router.get("/protocols/{name}", response_model=ProtocolDetail, responses=refusals(404, 422))
 def get_protocol(name: Name, store: Store) -> dict:
     return _get(store, name).detail()
 
 
-@router.put("/protocols/{name}", response_model=ProtocolDetail, dependencies=MUTATING)
-def put_protocol(name: Name, body: ProtocolUpload, store: Store) -> dict:
+@router.put("/protocols/{name}", response_model=ProtocolDetail, dependencies=MUTATING,
+            responses=refusals(*MUTATING_REFUSALS, 409, 413, 422))
+def replace_protocol(name: Name, body: ProtocolUpload, store: Store) -> dict:
     try:
         return store.save(body.yaml, name, create=False).detail()
     except ProtocolReadOnly as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
 
 
-@router.delete("/protocols/{name}", status_code=204, dependencies=MUTATING)
+@router.delete("/protocols/{name}", status_code=204, dependencies=MUTATING,
+               responses=refusals(*MUTATING_REFUSALS, 404, 409, 422))
 def delete_protocol(name: Name, store: Store) -> Response:
     try:
         store.delete(name)

@@ -14,6 +14,7 @@ from fastapi.responses import FileResponse
 
 from hilctl.api.deps import MUTATING, protocol_store, registry, supervisor
 from hilctl.api.models import (
+    MUTATING_REFUSALS,
     TRIAL_ID_PATTERN,
     CommandResult,
     TrialCreated,
@@ -21,6 +22,7 @@ from hilctl.api.models import (
     TrialOut,
     TrialRequest,
     TrialStatus,
+    refusals,
 )
 from hilctl.api.params import known_params
 from hilctl.api.problems import Problem, check_trial_request, judged_by, refuse, value_problem
@@ -87,9 +89,10 @@ def _judge(request: Request, body: dict[str, Any]) -> list[Problem]:
     return _check(body, request.app.state.supervisor, request.app.state.protocols)[2]
 
 
-@router.post("/trials", status_code=201, response_model=TrialCreated, dependencies=MUTATING)
+@router.post("/trials", status_code=201, response_model=TrialCreated, dependencies=MUTATING,
+             responses=refusals(*MUTATING_REFUSALS, 409, 413, 422, 503))
 @judged_by(_judge)
-async def create_trial(req: TrialRequest, sup: Sup,
+async def start_trial(req: TrialRequest, sup: Sup,
                        store: Annotated[ProtocolStore, Depends(protocol_store)]) -> TrialCreated:
     """Start a trial now (fields not given keep the loop's current parameters), or queue a
     protocol's trials and run them in order."""
@@ -105,14 +108,15 @@ async def create_trial(req: TrialRequest, sup: Sup,
     return TrialCreated(id=trial_id, status="running", tick=tick, trial_ids=[trial_id])
 
 
-@router.post("/trials/{trial_id}/stop", response_model=CommandResult, dependencies=MUTATING)
+@router.post("/trials/{trial_id}/stop", response_model=CommandResult, dependencies=MUTATING,
+             responses=refusals(*MUTATING_REFUSALS, 404, 409, 422, 503))
 async def stop_trial(trial_id: TrialId, sup: Sup, reg: Reg) -> CommandResult:
     """Stop a running trial (it ends ``aborted``) or drop a queued one; stops its protocol run."""
     _row(reg, trial_id)
     return CommandResult(tick=await sup.stop_trial(trial_id))
 
 
-@router.get("/trials", response_model=TrialList)
+@router.get("/trials", response_model=TrialList, responses=refusals(422))
 async def list_trials(
     reg: Reg,
     status_: Annotated[TrialStatus | None, Query(alias="status")] = None,
@@ -138,7 +142,7 @@ def _iso(value: datetime | None) -> str | None:
     return value.astimezone(UTC).isoformat(timespec="milliseconds")
 
 
-@router.get("/trials/{trial_id}", response_model=TrialOut)
+@router.get("/trials/{trial_id}", response_model=TrialOut, responses=refusals(404, 422))
 async def get_trial(
     trial_id: TrialId, reg: Reg, sup: Sup,
     wait_s: Annotated[float, Query(ge=0.0, le=300.0, description=(
@@ -155,8 +159,9 @@ async def get_trial(
 
 
 @router.get("/trials/{trial_id}/mcap", response_class=FileResponse,
-            responses={200: {"content": {"application/octet-stream": {}}}})
-def get_mcap(trial_id: TrialId, reg: Reg, request: Request) -> FileResponse:
+            responses={200: {"content": {"application/octet-stream": {}}},
+                       **refusals(404, 422)})
+def get_trial_mcap(trial_id: TrialId, reg: Reg, request: Request) -> FileResponse:
     """The trial's MCAP file (only files inside the data directory are ever served)."""
     row = _row(reg, trial_id)
     data_dir = Path(request.app.state.settings.data_dir).resolve()
