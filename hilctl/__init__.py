@@ -1,8 +1,16 @@
 """hilctl: a real-time hardware-in-the-loop controller for muscle-driven virtual hopping."""
 
-from importlib.metadata import PackageNotFoundError, version
 
-try:
-    __version__ = version("hilctl")
-except PackageNotFoundError:  # running from a source tree that was never installed
-    __version__ = "0.0.0+unknown"
+def __getattr__(name: str) -> str:
+    """``__version__``, looked up when first asked for: importlib.metadata takes longer to
+    import than the whole of ``hilctl --help`` needs."""
+    if name != "__version__":
+        raise AttributeError(f"module 'hilctl' has no attribute {name!r}")
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        value = version("hilctl")
+    except PackageNotFoundError:  # running from a source tree that was never installed
+        value = "0.0.0+unknown"
+    globals()["__version__"] = value
+    return value

@@ -1,8 +1,10 @@
 """The ``hilctl`` command: one sub-command per module in :mod:`hilctl.commands`.
 
-Each command module exposes ``register(subparsers)``, which adds its parser and sets ``run`` to a
-function of the parsed arguments returning the exit status. Errors the user can fix are printed as
-one message, never a traceback.
+Each command module exposes ``configure(parser)``, which adds its arguments and sets ``run`` to a
+function of the parsed arguments returning the exit status. Only the module of the command being
+run is imported: the others would load pydantic, numpy, numba, matplotlib, scipy or FastAPI for
+nothing, and ``hilctl --help`` would take seconds instead of a few tens of milliseconds. Errors
+the user can fix are printed as one message, never a traceback.
 """
 
 from __future__ import annotations
@@ -14,64 +16,98 @@ import sys
 import threading
 from collections.abc import Sequence
 
-from pydantic import ValidationError
-
 import hilctl
-from drivers.interfaces import ConfigurationError
-from hilctl import __version__
-from hilctl.errors import UserError
-from hilctl.safety import SafetyLimits
-from virtual_env.hil import CouplingParams
-from virtual_env.params import describe_validation_error
 
-#: Command modules, in the order ``hilctl --help`` lists them.
-COMMANDS = [
-    "hilctl.commands.simulate",
-    "hilctl.commands.run",
-    "hilctl.commands.serve",
-    "hilctl.commands.protocol",
-    "hilctl.commands.calibration",
-    "hilctl.commands.analyze",
-    "hilctl.commands.report",
-    "hilctl.commands.sweep",
-    "hilctl.commands.replay",
-    "hilctl.commands.recover",
-    "hilctl.commands.ddf",
-    "hilctl.commands.workloop",
-    "hilctl.commands.rig_sim",
-    "hilctl.commands.loop",
-    "hilctl.commands.bench",
-]
+#: name -> (module in hilctl.commands, one-line help), in the order ``hilctl --help`` lists them.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "simulate": ("simulate", "run one trial offline (the thesis's simulation study)"),
+    "run": ("run", "run one real-time trial on a rig"),
+    "serve": ("serve", "run the operator service (API, web page) with the loop under it"),
+    "protocol": ("protocol", "list, validate, plan and run experiment protocols"),
+    "calibration": ("calibration", "list and show stimulation calibrations"),
+    "analyze": ("analyze", "metrics, hop table, return map and timing of a trial log"),
+    "report": ("report", "write an HTML report (figures and tables) of a trial or a run"),
+    "sweep": ("sweep", "run a grid of offline trials (thesis Figs 4-4, 4-5, D-1 – D-4)"),
+    "replay": ("replay", "re-run a real-time trial from its log and compare every output"),
+    "recover": ("recover", "rebuild the index of a trial file cut short by a crash"),
+    "ddf": ("ddf", "import an Aurora Scientific .ddf file (work loop, twitch, tetanus)"),
+    "workloop": ("workloop", "work and power per cycle of an Aurora .ddf work-loop trial"),
+    "rig-sim": ("rig_sim", "simulated rig on pseudo-terminals (SLCAN + stimulator)"),
+    "loop": ("loop", "the loop process: one rig, trials on command (started by hilctl serve)"),
+    "bench": ("bench", "benchmarks that print figures"),
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+class _VersionAction(argparse.Action):
+    """``--version``, reading the installed version only when asked (importlib.metadata is slow
+    to import)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS,
+                 **kwargs: object) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS,
+                         help="show program's version number and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        parser.exit(message=f"hilctl {hilctl.__version__}\n")
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The full parser, or with ``command`` one whose other sub-commands are names only."""
     parser = argparse.ArgumentParser(prog="hilctl", description=hilctl.__doc__)
-    parser.add_argument("--version", action="version", version=f"hilctl {__version__}")
+    parser.add_argument("--version", action=_VersionAction)
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in COMMANDS:
-        importlib.import_module(name).register(subparsers)
+    for name, (module, help_text) in COMMANDS.items():
+        p = subparsers.add_parser(name, help=help_text)
+        if command is None or name == command:
+            importlib.import_module(f"hilctl.commands.{module}").configure(p)
     return parser
 
 
+def _command_in(argv: Sequence[str]) -> str:
+    """The sub-command ``argv`` names: its first word not an option (``hilctl``'s own options,
+    -h and --version, take no value), or '' for none."""
+    return next((a for a in argv if not a.startswith("-")), "")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(_command_in(argv)).parse_args(argv)
     # SIGTERM (docker stop, systemd, the service) stops a command like Ctrl-C: its finally
     # blocks make the rig safe and finish the trial file (uvicorn and rig-sim install their own)
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         return int(args.run(args) or 0)
-    except ValidationError as exc:
-        # the models commands build from flags, so each message gives the allowed range
-        details = describe_validation_error(exc, (CouplingParams, SafetyLimits))
-        print(f"hilctl {args.command}: invalid parameters:\n{details}", file=sys.stderr)
-    except (UserError, ConfigurationError) as exc:  # a rig file's problems, one line each
-        print(f"hilctl {args.command}: {exc}", file=sys.stderr)
     except KeyboardInterrupt:
         print(f"hilctl {args.command}: interrupted", file=sys.stderr)
         return 130
-    return 2
+    except Exception as exc:
+        message = _user_message(exc)
+        if message is None:
+            raise
+        print(f"hilctl {args.command}: {message}", file=sys.stderr)
+        return 2
+
+
+def _user_message(exc: Exception) -> str | None:
+    """The message of an error the user can fix, or None for a bug (shown with its traceback).
+    The error types are imported here, once one was raised: they load pydantic."""
+    from pydantic import ValidationError
+
+    from drivers.interfaces import ConfigurationError
+    from hilctl.errors import UserError
+
+    if isinstance(exc, ValidationError):
+        from hilctl.safety import SafetyLimits
+        from virtual_env.hil import CouplingParams
+        from virtual_env.params import describe_validation_error
+
+        # the models commands build from flags, so each message gives the allowed range
+        return "invalid parameters:\n" + describe_validation_error(
+            exc, (CouplingParams, SafetyLimits))
+    if isinstance(exc, UserError | ConfigurationError):  # a rig file's problems, one line each
+        return str(exc)
+    return None
 
 
 if __name__ == "__main__":

@@ -21,16 +21,18 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-from matplotlib.figure import Figure
 from tqdm import tqdm
 
-from hilctl import plots
 from hilctl.errors import UserError, trial_problems
 from hilctl.sweep_engine import batch_metrics, simulate_batch
 from hilctl.trial_log import json_safe
 from virtual_env.params import Trial
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 #: The swept axes, in grid order (the last one varies fastest), as the CLI flags name them.
 AXES = ("gain", "offset", "delay_ms", "initial_height_m")
@@ -322,6 +324,8 @@ def sweep_figures(rows: Sequence[dict], spec: SweepSpec) -> Iterator[tuple[str, 
     """(file name, figure): apex contours over gain × offset (Figs 4-4/4-5/D-4) for every delay
     and initial height, delay curves (D-1–D-3) when several delays were swept, and convergence
     from the initial heights (Fig 4-9) when several were."""
+    from hilctl import plots  # matplotlib: only a sweep that draws pays for its import
+
     gains, offsets = spec.axes["gain"], spec.axes["offset"]
     delays, heights = spec.axes["delay_ms"], spec.axes["initial_height_m"]
     if len(gains) > 1 and len(offsets) > 1:

@@ -12,14 +12,13 @@ from hilctl.errors import UserError
 from hilctl.trial_log import TrialLog, json_safe
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "analyze", help="metrics, hop table, return map and timing of a trial log",
-        description="Read a trial's MCAP file and print the model's metrics "
-                    "(docs/design/model.md §9: the keys of `hilctl simulate --json`), a "
-                    "per-hop table, the return map (apex n+1 "
-                    "against apex n: fixed point and slope, |slope| < 1 is locally stable) "
-                    "and, for real-time logs, a timing summary.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Read a trial's MCAP file and print the model's metrics "
+        "(docs/design/model.md §9: the keys of `hilctl simulate --json`), a "
+        "per-hop table, the return map (apex n+1 "
+        "against apex n: fixed point and slope, |slope| < 1 is locally stable) "
+        "and, for real-time logs, a timing summary.")
     p.add_argument("trial", metavar="TRIAL.mcap")
     p.add_argument("--json", action="store_true", help="print everything as one JSON object")
     p.add_argument("--plots", metavar="DIR", help="write the trial's figures (PNG) to DIR")

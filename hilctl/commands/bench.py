@@ -18,8 +18,7 @@ from hilctl.commands.run import add_rig_arguments, run_realtime_trial
 from hilctl.commands.simulate import add_trial_arguments, trial_from_args
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("bench", help="benchmarks that print figures")
+def configure(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
     loop = sub.add_parser("loop", help="loop timing on the simulated rig",
                           description=__doc__.splitlines()[0])

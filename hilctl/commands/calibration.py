@@ -15,9 +15,8 @@ from hilctl.calibration import list_calibrations, resolve_calibration
 from virtual_env.stimulation import Calibration
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("calibration", help="list and show stimulation calibrations",
-                              description=__doc__.splitlines()[0])
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = __doc__.splitlines()[0]
     sub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
     ls = sub.add_parser("list", help="every calibration, newest first")
     show = sub.add_parser("show", help="one calibration (default: the latest)")

@@ -17,12 +17,11 @@ from hilctl.workloop import IsometricTiming, isometric_timing
 SAMPLE_TOPIC = "/ddf/sample"
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "ddf", help="import an Aurora Scientific .ddf file (work loop, twitch, tetanus)",
-        description="Read a DMC .ddf file: header, calibration table, protocol array and data "
-                    "in engineering units; for twitch and tetanus trials also time the "
-                    "contraction (workloopR's isometric_timing).")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Read a DMC .ddf file: header, calibration table, protocol array and data "
+        "in engineering units; for twitch and tetanus trials also time the "
+        "contraction (workloopR's isometric_timing).")
     p.add_argument("file", metavar="FILE.ddf", help="the .ddf file")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--out", metavar="FILE.mcap",

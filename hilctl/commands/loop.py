@@ -9,12 +9,11 @@ from hilctl.commands.run import add_rig_arguments, coupling_from_args, limits_fr
 from hilctl.loop_daemon import run_daemon
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "loop", help="the loop process: one rig, trials on command (started by hilctl serve)",
-        description="Own one rig and run trials on command over a Unix socket (newline-"
-                    "delimited JSON: status, start_trial, set_params, estop, recover, stop_trial, "
-                    "shutdown).")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Own one rig and run trials on command over a Unix socket (newline-"
+        "delimited JSON: status, start_trial, set_params, estop, recover, stop_trial, "
+        "shutdown).")
     p.add_argument("--socket", required=True, metavar="PATH", help="command socket to create")
     p.add_argument("--data-dir", default="data", metavar="DIR",
                    help="trial files must lie inside it (default ./data)")

@@ -66,9 +66,8 @@ def _executor(args: argparse.Namespace) -> TrialExecutor:
                     f"CONFIG.toml file")
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("protocol", help="list, validate, plan and run experiment protocols",
-                              description=__doc__.splitlines()[0])
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = __doc__.splitlines()[0]
     sub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
 
     ls = sub.add_parser("list", help="the shipped protocol library")

@@ -9,13 +9,12 @@ from hilctl.errors import UserError
 from hilctl.recovery import recover_trial_log
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "recover", help="rebuild the index of a trial file cut short by a crash",
-        description="Rebuild a trial MCAP that a killed recorder left without its summary and "
-                    "index: keeps every complete chunk (all but the last fraction of a second). "
-                    "In place by default, keeping the original as TRIAL.mcap.bak; a complete "
-                    "file is left alone.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Rebuild a trial MCAP that a killed recorder left without its summary and "
+        "index: keeps every complete chunk (all but the last fraction of a second). "
+        "In place by default, keeping the original as TRIAL.mcap.bak; a complete "
+        "file is left alone.")
     p.add_argument("path", metavar="TRIAL.mcap")
     p.add_argument("--out", metavar="FIXED.mcap",
                    help="write the rebuilt file here and leave TRIAL.mcap untouched")

@@ -8,12 +8,11 @@ import json
 from hilctl.replay import replay
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "replay", help="re-run a real-time trial from its log and compare every output",
-        description="Re-run the controller tick on a trial's logged force samples and "
-                    "parameter changes, as fast as the CPU allows, and compare every logged "
-                    "output bit for bit.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Re-run the controller tick on a trial's logged force samples and "
+        "parameter changes, as fast as the CPU allows, and compare every logged "
+        "output bit for bit.")
     p.add_argument("trial", metavar="TRIAL.mcap")
     p.add_argument("--verify", action="store_true",
                    help="exit 1 if any tick differs (the comparison always runs)")

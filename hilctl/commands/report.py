@@ -12,13 +12,12 @@ _DEFAULT_DATA_DIR = Path("data")
 _RUNS_SUBDIR = "protocol_runs"
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "report", help="write an HTML report (figures and tables) of a trial or a run",
-        description="Write one self-contained HTML file (PNG figures inlined) for TARGET: a "
-                    "trial's .mcap file, a directory of .mcap files (a run: reported together, "
-                    "with convergence across their initial heights), or the RUN_ID of a "
-                    "protocol run under DATA_DIR/protocol_runs/.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Write one self-contained HTML file (PNG figures inlined) for TARGET: a "
+        "trial's .mcap file, a directory of .mcap files (a run: reported together, "
+        "with convergence across their initial heights), or the RUN_ID of a "
+        "protocol run under DATA_DIR/protocol_runs/.")
     p.add_argument("target", metavar="TRIAL.mcap|DIR|RUN_ID")
     p.add_argument("--out", metavar="REPORT.html",
                    help="output file (default: report.html beside the trial, or in the run "

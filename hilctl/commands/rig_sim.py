@@ -10,12 +10,11 @@ from drivers.sim.process import serve
 from hilctl.errors import UserError
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "rig-sim", help="simulated rig on pseudo-terminals (SLCAN + stimulator)",
-        description="Open pseudo-terminals that behave like the rig's SLCAN adapter (VCM drive, "
-                    "encoder, load cell) and its stimulator; print one JSON line with their paths "
-                    "and run until SIGINT/SIGTERM.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Open pseudo-terminals that behave like the rig's SLCAN adapter (VCM drive, "
+        "encoder, load cell) and its stimulator; print one JSON line with their paths "
+        "and run until SIGINT/SIGTERM.")
     p.add_argument("--seed", type=int, default=0, help="seed of noise and faults (default 0)")
     p.add_argument("--faults", default="", metavar="SPEC",
                    help="e.g. drop=0.01,corrupt=0.001,latency_ms=2,stuck_loadcell_after_s=1,"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from functools import partial
 from pathlib import Path
 
 from pydantic import ValidationError
@@ -16,10 +17,12 @@ from drivers.sim.faults import FaultSpec
 from hilctl.commands.simulate import add_trial_arguments, trial_from_args
 from hilctl.control import CommandServer
 from hilctl.errors import UserError
-from hilctl.loop import LoopRuntime, TrialSummary
 from hilctl.recorder import recording
 from hilctl.rigs import LOCKSTEP, LockstepRing, bench_file, lockstep_rig, rig_configuration
 from hilctl.rt import VirtualClock
+from hilctl.runtime.commands import serve_command
+from hilctl.runtime.manager import LoopRuntime
+from hilctl.runtime.status import TrialSummary
 from hilctl.safety import OverrunMode, SafetyLimits
 from virtual_env.calibration_data import default_calibration
 from virtual_env.hil import CouplingParams, SeriesElastic, VirtualCoupling
@@ -27,11 +30,10 @@ from virtual_env.params import Trial, describe_validation_error
 from virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode, StimulationMap
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "run", help="run one real-time trial on a rig",
-        description="Run one trial at 2 kHz on the simulated rig (--rig sim starts hilctl "
-                    "rig-sim) or a bench (--rig CONFIG.toml), recorded to one MCAP file.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Run one trial at 2 kHz on the simulated rig (--rig sim starts hilctl "
+        "rig-sim) or a bench (--rig CONFIG.toml), recorded to one MCAP file.")
     add_trial_arguments(p)
     add_rig_arguments(p)
     p.add_argument("--out", metavar="TRIAL.mcap",
@@ -191,7 +193,7 @@ def run_realtime_trial(trial: Trial, args: argparse.Namespace, out: Path | None
         try:
             runtime.configure()
             if args.control_socket:
-                server = CommandServer(args.control_socket, runtime.handle_command)
+                server = CommandServer(args.control_socket, partial(serve_command, runtime))
                 runtime.idle_hook = server.poll
             if out is None:
                 return runtime.run_trial(trial, None)

@@ -14,13 +14,12 @@ from hilctl.safety import OverrunMode
 from virtual_env.hil import CouplingParams
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "serve", help="run the operator service (API, web page) with the loop under it",
-        description="Start the API process and, under it, the real-time loop (which starts its "
-                    "recorder, and rig-sim with --sim). Binds loopback unless told otherwise. "
-                    "Without --sim or --rig no loop is started: the service attaches to a loop "
-                    "already listening on the data dir's socket, or serves the registry alone.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Start the API process and, under it, the real-time loop (which starts its "
+        "recorder, and rig-sim with --sim). Binds loopback unless told otherwise. "
+        "Without --sim or --rig no loop is started: the service attaches to a loop "
+        "already listening on the data dir's socket, or serves the registry alone.")
     rig = p.add_mutually_exclusive_group()
     rig.add_argument("--sim", action="store_true",
                      help="simulated rig: rig-sim on pseudo-terminals, same wire protocols")

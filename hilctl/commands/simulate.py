@@ -4,20 +4,23 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import TYPE_CHECKING
 
-from hilctl.errors import UserError, trial_problems
-from hilctl.offline import run_offline, write_offline_log
-from hilctl.trial_log import json_safe
-from virtual_env.params import ModelParams, Trial
-from virtual_env.preparation import PreparationParams
-from virtual_env.stimulation import StimulationMap
+if TYPE_CHECKING:
+    from virtual_env.params import Trial
+    from virtual_env.preparation import PreparationParams
+    from virtual_env.stimulation import StimulationMap
+
+#: The trial flags' defaults: ``ModelParams()``'s and ``Trial()``'s, written out so that building
+#: the parser loads no pydantic (tests/test_cli_imports.py checks that they are the models').
+TRIAL_DEFAULTS = {"gain": 4.0, "offset": 0.1, "delay_ms": 20.0, "t_ext_s": 0.0,
+                  "initial_height_m": 1.2, "duration_s": 15.0}
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "simulate", help="run one trial offline (the thesis's simulation study)",
-        description="Run one trial of the virtual hopper against the software muscle, as fast "
-                    "as the CPU allows, and print its metrics (docs/design/model.md §9).")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Run one trial of the virtual hopper against the software muscle, as fast "
+        "as the CPU allows, and print its metrics (docs/design/model.md §9).")
     add_trial_arguments(p)
     p.add_argument("--n-sub", type=int, metavar="N",
                    help="use the monolithic ode5 reference with N sub-steps per tick")
@@ -35,16 +38,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def add_trial_arguments(p: argparse.ArgumentParser) -> None:
     """The trial's knobs, named as in the API (shared by simulate, run and sweep-like commands)."""
-    defaults = ModelParams()
+    defaults = argparse.Namespace(**TRIAL_DEFAULTS)
     p.add_argument("--gain", type=float, default=defaults.gain, metavar="G",
                    help="normalised feedback gain G_n = G·F_max (default %(default)s)")
     p.add_argument("--offset", type=float, default=defaults.offset, metavar="B",
                    help="stimulation offset in [0, 1] (default %(default)s)")
-    p.add_argument("--initial-height-m", type=float, default=Trial().initial_height_m,
+    p.add_argument("--initial-height-m", type=float, default=defaults.initial_height_m,
                    metavar="Y0", help="drop height (default %(default)s)")
     p.add_argument("--delay-ms", type=float, default=defaults.delay_ms, metavar="D",
                    help="reflex delay, a multiple of 0.5 ms (default %(default)s)")
-    p.add_argument("--duration-s", type=float, default=Trial().duration_s, metavar="S",
+    p.add_argument("--duration-s", type=float, default=defaults.duration_s, metavar="S",
                    help="trial length (default %(default)s)")
     p.add_argument("--t-ext-s", type=float, default=defaults.t_ext_s, metavar="T",
                    help="extended flight after each touchdown (default %(default)s)")
@@ -54,6 +57,8 @@ def add_trial_arguments(p: argparse.ArgumentParser) -> None:
 
 def trial_from_args(args: argparse.Namespace) -> Trial:
     """The trial the flags describe; every problem of theirs in one :class:`UserError`."""
+    from hilctl.errors import UserError, trial_problems
+
     changes = {"gain": args.gain, "offset": args.offset, "delay_ms": args.delay_ms,
                "t_ext_s": args.t_ext_s, **parse_overrides(args.set)}
     trial, problems = trial_problems(changes, args.initial_height_m, args.duration_s)
@@ -64,6 +69,9 @@ def trial_from_args(args: argparse.Namespace) -> Trial:
 
 def parse_overrides(items: list[str]) -> dict[str, object]:
     """``NAME=VALUE`` pairs; values are read as JSON numbers or taken as text."""
+    from hilctl.errors import UserError
+    from virtual_env.params import ModelParams
+
     known = ModelParams.model_fields
     changes: dict[str, object] = {}
     for item in items:
@@ -81,6 +89,10 @@ def parse_overrides(items: list[str]) -> dict[str, object]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from hilctl.errors import UserError
+    from hilctl.offline import run_offline, write_offline_log
+    from hilctl.trial_log import json_safe
+
     trial = trial_from_args(args)
     if args.n_sub is not None and args.n_sub < 1:
         raise UserError(f"--n-sub = {args.n_sub}: must be a whole number ≥ 1")
@@ -99,8 +111,6 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-
-
 def _prediction(args: argparse.Namespace) -> tuple[PreparationParams, StimulationMap] | None:
     """The fitted preparation and stimulation map of ``--calibration``, if given."""
     if args.calibration is None:
@@ -108,6 +118,8 @@ def _prediction(args: argparse.Namespace) -> tuple[PreparationParams, Stimulatio
     from pathlib import Path
 
     from hilctl.calibration import resolve_calibration
+    from hilctl.errors import UserError
+    from virtual_env.preparation import PreparationParams
     from virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode
 
     calibration = resolve_calibration(args.calibration, Path(args.data_dir))

@@ -9,33 +9,29 @@ import sys
 from importlib.util import find_spec
 from pathlib import Path
 
-from hilctl.commands.simulate import parse_overrides
-from hilctl.errors import UserError
-from hilctl.trial_log import json_safe
-from virtual_env.params import ModelParams, Trial
+from hilctl.commands.simulate import TRIAL_DEFAULTS, parse_overrides
 
 _ENGINE = "compiled (numba)" if find_spec("numba") else "interpreted (numba not installed)"
 _LIST = "LIST"
 _LIST_HELP = "values as a,b,c or start:stop:count"
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    defaults = ModelParams()
-    p = subparsers.add_parser(
-        "sweep", help="run a grid of offline trials (thesis Figs 4-4, 4-5, D-1 – D-4)",
-        description="Run one offline trial per cell of the gain × offset × delay × initial "
-                    "height grid, in parallel, and write cells.csv, cells.json, one JSON per "
-                    "cell (a rerun with the same --out skips finished cells) and contour maps. "
-                    f"Engine: {_ENGINE}.")
+def configure(p: argparse.ArgumentParser) -> None:
+    defaults = argparse.Namespace(**TRIAL_DEFAULTS)
+    p.description = (
+        "Run one offline trial per cell of the gain × offset × delay × initial "
+        "height grid, in parallel, and write cells.csv, cells.json, one JSON per "
+        "cell (a rerun with the same --out skips finished cells) and contour maps. "
+        f"Engine: {_ENGINE}.")
     p.add_argument("--gain", default=str(defaults.gain), metavar=_LIST,
                    help=f"normalised gains: {_LIST_HELP} (default %(default)s)")
     p.add_argument("--offset", default=str(defaults.offset), metavar=_LIST,
                    help=f"stimulation offsets: {_LIST_HELP} (default %(default)s)")
     p.add_argument("--delay-ms", default=str(defaults.delay_ms), metavar=_LIST,
                    help=f"reflex delays, multiples of 0.5 ms: {_LIST_HELP} (default %(default)s)")
-    p.add_argument("--initial-height-m", default=str(Trial().initial_height_m), metavar=_LIST,
+    p.add_argument("--initial-height-m", default=str(defaults.initial_height_m), metavar=_LIST,
                    help=f"drop heights: {_LIST_HELP} (default %(default)s)")
-    p.add_argument("--duration-s", type=float, default=Trial().duration_s, metavar="S",
+    p.add_argument("--duration-s", type=float, default=defaults.duration_s, metavar="S",
                    help="length of every trial (default %(default)s)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override any other model parameter for every cell (repeatable)")
@@ -55,8 +51,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    # imported here, not at the top: numba and matplotlib would slow every `hilctl` start
+    from hilctl.errors import UserError
     from hilctl.sweep import SweepSpec, parse_values, run_sweep
+    from hilctl.trial_log import json_safe
 
     overrides = parse_overrides(args.set)
     swept = {"gain", "offset", "delay_ms"} & set(overrides)

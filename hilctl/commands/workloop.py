@@ -10,12 +10,11 @@ from hilctl.aurora import read_ddf
 from hilctl.workloop import CYCLE_DEFINITIONS, analyze_cycles, parse_cycle_range, select_cycles
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "workloop", help="work and power per cycle of an Aurora .ddf work-loop trial",
-        description="Split a sinusoidal work-loop trial into position cycles, correct the gear "
-                    "ratio and compute net work (-∮F dx) and net power per kept cycle, as "
-                    "rOpenSci's workloopR does (select_cycles + analyze_workloop).")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Split a sinusoidal work-loop trial into position cycles, correct the gear "
+        "ratio and compute net work (-∮F dx) and net power per kept cycle, as "
+        "rOpenSci's workloopR does (select_cycles + analyze_workloop).")
     p.add_argument("file", metavar="FILE.ddf", help="a work-loop .ddf file")
     p.add_argument("--cycle-def", choices=CYCLE_DEFINITIONS, default="lo",
                    help="cycle boundaries: lo = L0-to-L0, p2p = peak-to-peak, "
