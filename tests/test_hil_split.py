@@ -12,11 +12,16 @@ from __future__ import annotations
 import pytest
 from loop_helpers import run_split_trial
 
+from drivers.sim.plant import Plant, PlantConfig
 from hilctl.offline import run_offline
 from virtual_env.calibration_data import default_calibration
 from virtual_env.hil import CouplingParams, HilController
+from virtual_env.metrics import trial_metrics
 from virtual_env.params import ModelParams, Trial
-from virtual_env.preparation import PreparationParams
+from virtual_env.preparation import PreparationParams, draw_preparation
+from virtual_env.servo import ServoParams
+from virtual_env.simulation import PulsedPreparation, simulate
+from virtual_env.stimulation import NO_TRAIN, StimulationCode
 
 TRIAL = Trial(params=ModelParams(gain=4.0, offset=0.1), duration_s=6.0)
 
@@ -79,3 +84,35 @@ def test_the_implicit_command_balances_fibre_and_tendon() -> None:
         assert out.l_cmd_m == x_m + v * m.dt_s  # no servo lead by default
     s, out = hil.update(s, 0.0, 2500.0)  # fibre far beyond the tendon's slack length, no force
     assert out.l_cmd_m == pytest.approx(out.tick.l_mtc_cmd_m - m.l_slack_m, abs=1e-15)
+
+
+
+def test_the_prediction_moves_the_muscle_as_the_rigs_drive_does() -> None:
+    """Between two setpoints the prediction's muscle takes the path the plant's VCM servo gives
+    it, not a straight line (which put the prediction 4–12 % below the rig's apex): the same
+    setpoints and pulses, the same force at every tick."""
+    prep, dt_s = draw_preparation(2), TRIAL.params.dt_s
+    zero_m = PlantConfig().zero_m
+    plant = Plant(PlantConfig(preparation=prep), seed=0)
+    stimulation = default_calibration().stimulation_map()
+    predicted = PulsedPreparation(TRIAL.params, zero_m, prep, stimulation, ServoParams())
+    code, phase = StimulationCode(stimulation, dt_s), NO_TRAIN
+    for k in range(300):  # a stance's stretch within the travel, stimulated from its 10th tick
+        target_m, stim = 8e-6 * k, (0.5 if k >= 10 else 0.0)
+        phase, fire, amplitude_mv = code.pulse(phase, stim)
+        if fire:
+            plant.pulse(amplitude_mv * 1e-3, stimulation.pulse_width_us * 1e-6)
+        plant.command(target_m, True)
+        plant.advance(dt_s)
+        predicted.write(zero_m + target_m, stim)
+        assert predicted.read() == pytest.approx(plant.force_n, rel=1e-9, abs=1e-12)
+    assert plant.force_n > 0.1  # stretched and stimulated: the comparison means something
+
+
+def test_the_true_preparation_predicts_the_lockstep_trial() -> None:
+    """With the preparation's own parameters (no fit) the prediction is the HIL trial's apex:
+    nothing between the tick and the muscle is left out of it."""
+    _, _, metrics = run_split_trial(TRIAL, CouplingParams(), seed=2)
+    series = simulate(TRIAL, draw_preparation(2), CouplingParams().stimulation)
+    predicted = trial_metrics(series.columns, TRIAL.params, series.collapsed)["steady_apex_m"]
+    assert metrics["steady_apex_m"] == pytest.approx(predicted, rel=0.01)  # 4 % apart before

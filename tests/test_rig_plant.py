@@ -45,7 +45,7 @@ def test_servo_tracks_steps_within_travel_and_slew() -> None:
         plant.advance(TICK_S)
         speeds.append(abs(plant.velocity_m_per_s))
     assert plant.position_m == pytest.approx(1e-3, abs=2e-6)
-    assert max(speeds) <= plant.config.slew_m_per_s
+    assert max(speeds) <= plant.config.servo.slew_m_per_s
     plant.command(5e-3, True)  # beyond the stop
     for _ in range(100):
         plant.advance(TICK_S)

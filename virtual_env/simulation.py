@@ -21,6 +21,7 @@ from virtual_env.muscle import HillMuscle
 from virtual_env.ode5 import DormandPrince5
 from virtual_env.params import FlightMuscle, ModelParams, Trial
 from virtual_env.preparation import Preparation, PreparationParams
+from virtual_env.servo import PositionServo, ServoParams
 from virtual_env.stimulation import NO_TRAIN, StimulationCode, StimulationMap
 
 #: Columns of a trial's time series, one row per tick, in the units their names give.
@@ -84,19 +85,26 @@ class SoftwareMuscle:
 
 class PulsedPreparation:
     """A simulated preparation as the hopper's plant: u through a stimulation code into pulses,
-    the preparation advanced in the rig's sub-steps with the MTC moving linearly over the tick.
+    the preparation advanced in the rig's sub-steps with the MTC where the VCM drive's position
+    loop takes it toward each tick's setpoint.
 
-    It is the prediction of a HIL trial (``hilctl simulate --calibration``): the same code and
-    the same kind of muscle as on the rig, without the rig's servo, load cell and latencies.
+    It is the prediction of a HIL trial (``hilctl simulate --calibration``): the same code, the
+    same kind of muscle and the same drive as on the rig, without the rig's load-cell noise and
+    the setpoint's 1 µm quantisation (0.2 % of apex, bench/probe_prediction_gap.py).
     """
 
-    __slots__ = ("_pulse_width_s", "_substeps", "code", "l_mtc_m", "phase", "preparation")
+    __slots__ = ("_pulse_width_s", "_substep_s", "_substeps", "code", "l_mtc_m", "phase",
+                 "preparation", "servo")
 
     def __init__(self, params: ModelParams, l_mtc_m: float, preparation: PreparationParams,
-                 stimulation: StimulationMap, substep_s: float = 0.25e-3) -> None:
+                 stimulation: StimulationMap, servo: ServoParams,
+                 substep_s: float = 0.25e-3) -> None:
         self._substeps = max(1, round(params.dt_s / substep_s))
-        self.preparation = Preparation(preparation, params.dt_s / self._substeps,
+        self._substep_s = params.dt_s / self._substeps
+        self.preparation = Preparation(preparation, self._substep_s,
                                        l_mtc_m - params.l_slack_m, base=params)
+        # the loop's approach leaves the drive at rest at the first length
+        self.servo = PositionServo(servo, l_mtc_m)
         self.code = StimulationCode(stimulation, params.dt_s)
         self._pulse_width_s = stimulation.pulse_width_us * 1e-6
         self.phase = NO_TRAIN
@@ -120,16 +128,18 @@ class PulsedPreparation:
         self.phase, pulse, amplitude_mv = self.code.pulse(self.phase, stim)
         if pulse:
             self.preparation.pulse(amplitude_mv * 1e-3, self._pulse_width_s)
-        start, n = self.l_mtc_m, self._substeps
-        for i in range(1, n + 1):
-            self.preparation.advance(start + (l_mtc_next_m - start) * i / n)
+        advance, servo, h = self.preparation.advance, self.servo.advance, self._substep_s
+        for _ in range(self._substeps):
+            advance(servo(l_mtc_next_m, h))
         self.l_mtc_m = l_mtc_next_m
 
 
 def simulate(trial: Trial, preparation: PreparationParams | None = None,
-             stimulation: StimulationMap | None = None) -> TrialSeries:
+             stimulation: StimulationMap | None = None,
+             servo: ServoParams | None = None) -> TrialSeries:
     """Run ``trial`` offline with the default (per-tick implicit muscle) scheme; with a
-    ``preparation`` and its ``stimulation`` map, on that pulse-driven muscle instead."""
+    ``preparation`` and its ``stimulation`` map, on that pulse-driven muscle instead, its length
+    moved by ``servo`` (default: the simulated rigs' drive)."""
     p = trial.params
     controller = HopperController(p)
     state = controller.initial_state(trial)
@@ -138,7 +148,7 @@ def simulate(trial: Trial, preparation: PreparationParams | None = None,
             raise ValueError(f"flight_muscle = {p.flight_muscle.value!r}: a preparation relaxes "
                              f"by itself; only 'relax' applies")
         plant: SoftwareMuscle | PulsedPreparation = PulsedPreparation(
-            p, state.l_mtc_frozen_m, preparation, stimulation)
+            p, state.l_mtc_frozen_m, preparation, stimulation, servo or ServoParams())
     else:
         plant = SoftwareMuscle(p, state.l_mtc_frozen_m)
     flight_mode = p.flight_muscle

@@ -20,7 +20,6 @@ it on its own clock, an in-process rig when it is stepped or told to :meth:`Plan
 
 from __future__ import annotations
 
-import math
 import random
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -28,10 +27,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from virtual_env.hil import DEFAULT_VCM_ZERO_M, SeriesElastic
 from virtual_env.params import ModelParams
 from virtual_env.preparation import Preparation, PreparationParams, draw_preparation
+from virtual_env.servo import PositionServo, ServoParams
 
 ADC_MIN, ADC_MAX = -(1 << 23), (1 << 23) - 1
-
-
 
 
 class PlantConfig(BaseModel):
@@ -40,10 +38,8 @@ class PlantConfig(BaseModel):
     series_elastic: SeriesElastic = SeriesElastic.PHYSICAL
     vcm_zero_m: float | None = Field(None, gt=0.0, le=1.0, description="default by SE mode")
     substep_s: float = Field(0.25e-3, gt=0.0, le=0.5e-3, description="muscle sub-step")
-    servo_substeps: int = Field(5, ge=1, le=100, description="servo steps per muscle sub-step")
-    servo_bandwidth_hz: float = Field(150.0, gt=0.0, le=5000.0)
-    servo_damping: float = Field(0.7, gt=0.0, le=10.0)
-    slew_m_per_s: float = Field(0.5, gt=0.0, le=10.0)
+    servo: ServoParams = Field(default_factory=ServoParams, description="the VCM drive's "
+                                                                        "position loop")
     travel_m: float = Field(3e-3, gt=0.0, le=0.05)
     f_max_pps: float = Field(120.0, gt=0.0, le=1000.0, description="top pulse rate the "
                                                                     "stimulator link carries")
@@ -74,14 +70,11 @@ class Plant:
         self.config = config
         params = params or ModelParams()
         self._rng = random.Random(seed)
-        self._omega = 2.0 * math.pi * config.servo_bandwidth_hz
         self._physical = config.series_elastic is SeriesElastic.PHYSICAL
         self._zero_m = config.zero_m
-        self.position_m = 0.0
-        self.velocity_m_per_s = 0.0
+        self.servo = PositionServo(config.servo, travel_m=config.travel_m)
         self.target_m = 0.0
         self.enabled = False
-        self.slew_limited = False
         l_ce_m = self._zero_m - (params.l_slack_m if self._physical else 0.0)
         self.preparation = Preparation(config.preparation or draw_preparation(seed),
                                        config.substep_s, l_ce_m, base=params)
@@ -113,33 +106,28 @@ class Plant:
             self._substep()
 
     def _substep(self) -> None:
-        cfg = self.config
+        servo = self.servo
         if self.enabled:
-            self._servo(cfg.substep_s / cfg.servo_substeps, cfg.servo_substeps)
+            servo.advance(self.target_m, self.config.substep_s)
         else:
-            self.velocity_m_per_s = 0.0  # coil off: the model has no passive VCM dynamics
-        length_m = self._zero_m + self.position_m
+            servo.hold()
+        length_m = self._zero_m + servo.position_m
         if self._physical:
             self.force_n = self.preparation.advance(length_m)
         else:
-            self.force_n = self.preparation.advance_fibre(length_m, self.velocity_m_per_s)
+            self.force_n = self.preparation.advance_fibre(length_m, servo.velocity_m_per_s)
 
-    def _servo(self, h: float, steps: int) -> None:
-        """Second-order position servo, semi-implicit Euler, slew limit and hard stops."""
-        w2, two_zw = self._omega * self._omega, 2.0 * self.config.servo_damping * self._omega
-        slew, travel = self.config.slew_m_per_s, self.config.travel_m
-        x, v, u = self.position_m, self.velocity_m_per_s, self.target_m
-        limited = False
-        for _ in range(steps):
-            v += (w2 * (u - x) - two_zw * v) * h
-            if v > slew or v < -slew:
-                v = slew if v > 0 else -slew
-                limited = True
-            x += v * h
-            if x > travel or x < -travel:
-                x = travel if x > 0 else -travel
-                v = 0.0
-        self.position_m, self.velocity_m_per_s, self.slew_limited = x, v, limited
+    @property
+    def position_m(self) -> float:
+        return self.servo.position_m
+
+    @property
+    def velocity_m_per_s(self) -> float:
+        return self.servo.velocity_m_per_s
+
+    @property
+    def slew_limited(self) -> bool:
+        return self.servo.slew_limited
 
     # -- sensors -----------------------------------------------------------------------------------
 
