@@ -1,7 +1,7 @@
 # hilctl: the operator service with the real-time loop under it.
 # Build from the repository root:  docker build -f docker/Dockerfile -t hilctl .
 # Simulated rig:                   docker compose -f docker/compose.yaml up
-# Real rig: see docker/README.md (device pass-through, host network, SYS_NICE, rtprio, memlock).
+# Real rig: see docker/README.md (init, device pass-through, host network, rtprio, memlock).
 
 FROM python:3.11-slim AS build
 WORKDIR /src
@@ -21,17 +21,19 @@ RUN groupadd --system --gid 10001 hilctl \
        hilctl \
     && install -d -o hilctl -g hilctl -m 0700 /var/lib/hilctl/data
 COPY --from=build /opt/hilctl /opt/hilctl
+COPY docker/healthcheck.py /opt/hilctl/healthcheck.py
 ENV PATH=/opt/hilctl/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
-    HILCTL_DATA_DIR=/var/lib/hilctl/data \
-    HILCTL_PORT=8000
+    HILCTL_DATA_DIR=/var/lib/hilctl/data
 USER 10001
 WORKDIR /var/lib/hilctl
 VOLUME ["/var/lib/hilctl/data"]
 EXPOSE 8000
+# on the address the running service was given (--host/--port, else HILCTL_HOST/HILCTL_PORT)
 HEALTHCHECK --interval=15s --timeout=3s --start-period=60s --retries=3 \
-    CMD ["python", "-c", "import os, sys, urllib.request; url = f\"http://127.0.0.1:{os.environ['HILCTL_PORT']}/api/v1/health\"; sys.exit(urllib.request.urlopen(url, timeout=2).status != 200)"]
+    CMD ["python", "-I", "/opt/hilctl/healthcheck.py"]
+# PID 1 is an init (compose: init: true; docker run --init): see docker/README.md
 ENTRYPOINT ["hilctl"]
 # 0.0.0.0 inside the container only: compose publishes the port on the host's loopback
 CMD ["serve", "--sim", "--host", "0.0.0.0"]

@@ -4,9 +4,20 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 hadolint docker/Dockerfile
-python3 -c 'import sys, yaml; doc = yaml.safe_load(open("docker/compose.yaml")); \
-    assert "hilctl" in doc["services"], "compose.yaml: no hilctl service"; \
-    assert doc["services"]["hilctl"].get("init") is True, "compose.yaml: init: true (PID 1 reaps)"'
+python3 - <<'PY'
+import re, yaml
+service = yaml.safe_load(open("docker/compose.yaml"))["services"]["hilctl"]
+assert service.get("init") is True, "compose.yaml: init: true (PID 1 reaps)"
+assert service.get("ulimits") == {"rtprio": 99, "memlock": -1}, \
+    "compose.yaml: ulimits rtprio 99 and memlock -1 (SCHED_FIFO and mlockall for uid 10001)"
+assert "cap_add" not in service, "compose.yaml: cap_add gives a non-root user nothing"
+let_in = {line[1:].rstrip("/") for line in open(".dockerignore").read().splitlines()
+          if line.startswith("!")}
+copied = {src.rstrip("/") for line in open("docker/Dockerfile").read().splitlines()
+          if (m := re.match(r"COPY (?!--from)(.+) \S+$", line)) for src in m.group(1).split()}
+assert copied <= let_in, f".dockerignore leaves out what the Dockerfile copies: {copied - let_in}"
+PY
+python3 docker/healthcheck.py --target > /dev/null
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 prefix=$work/hilctl

@@ -15,13 +15,14 @@ services:
       - "127.0.0.1:8000:8000"   # loopback on the host: put a TLS proxy in front to expose it
     environment:
       HILCTL_API_TOKEN: ${HILCTL_API_TOKEN:-}
-      HILCTL_PORT: "8000"
     volumes:
       - hilctl-data:/var/lib/hilctl/data
-    cap_add: [SYS_NICE]          # SCHED_FIFO for the loop when the host allows it
+    # The loop runs as the image's user (uid 10001), not root: these limits are what let it
+    # take SCHED_FIFO (priority up to rtprio; it asks for 80) and mlockall. A cap_add SYS_NICE
+    # would not: capabilities added to a container reach root's processes, not a user's.
     ulimits:
       rtprio: 99
-      memlock: -1                # mlockall
+      memlock: -1                # unlimited: mlockall of the loop's whole address space
     shm_size: 64m                # the tick ring lives in /dev/shm
     stop_grace_period: 15s       # the loop makes the rig safe before it exits
     restart: unless-stopped

@@ -5,5 +5,5 @@ set -eu
 prefix=${1:?usage: docker/install.sh PREFIX}
 python3 -m venv "$prefix"
 "$prefix/bin/pip" install --no-cache-dir --upgrade "pip>=24"
-"$prefix/bin/pip" install --no-cache-dir .
+"$prefix/bin/pip" install --no-cache-dir ".[fast]"
 "$prefix/bin/hilctl" --version
