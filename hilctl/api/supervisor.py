@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import os
 import threading
@@ -54,6 +55,9 @@ _START_GUARD_S = 30.0
 _LOOP_LOST_S = 10.0
 #: How long a start waits for a protocol run to wind down (its calibration fit takes seconds).
 _SETTLE_S = 60.0
+#: How long a start waits for a trial that is ending (its recorder closing the file) instead of
+#: refusing it.
+_WIND_DOWN_S = 10.0
 _MAX_LOOP_EVENTS = 50
 #: Why an e-stop needs no loop: the rig's own fail-safes once nothing commands it.
 RIG_SAFE_WITHOUT_LOOP = (
@@ -87,6 +91,8 @@ class Supervisor:
         self._active: str | None = None  # the trial this service started and the loop runs
         self._active_seen = False  # the loop has reported it running (it starts asynchronously)
         self._active_since = 0.0
+        self._stopping: str | None = None  # the trial the operator asked the loop to stop
+        self._refreshed = asyncio.Event()  # set, and replaced, by each status the loop gives
         self._ended: dict[str, asyncio.Event] = {}
         self._runs: dict[str, threading.Event] = {}  # protocol run id -> cancel flag
         self._run_trials: dict[str, list[str]] = {}  # protocol run id -> its trials
@@ -157,6 +163,51 @@ class Supervisor:
         if ending:
             await asyncio.wait(ending, timeout=_SETTLE_S)
 
+    async def ready_for_start(self) -> None:
+        """Wait out what is only ending, then refuse (409, before anything is recorded) a start
+        the loop would refuse: a trial still running, or the loop in ``fault``.
+
+        A client that starts the next trial as soon as it learns the last one ended (its end
+        record on the telemetry, its own stop, a protocol run's last trial) is not refused
+        because the loop is still closing that trial's file or the status held here is a poll
+        old: the status is asked for afresh, and a trial whose ticks are over or that was told
+        to stop is waited for (up to ``_WIND_DOWN_S``). One still running is refused at once.
+        """
+        await self.settle()
+        await self.refresh()
+        deadline = time.monotonic() + _WIND_DOWN_S
+        while (busy := self._busy()) is not None:
+            left_s = deadline - time.monotonic()
+            if not self._ending() or left_s <= 0:
+                raise TrialConflict(busy)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._refreshed.wait(), left_s)
+
+    def _busy(self) -> str | None:
+        """Why the loop would refuse a start now (None: it would not, or it cannot be asked,
+        which the start itself answers with 503)."""
+        status = self.status
+        if status is None:
+            return None
+        running = status.get("trial")
+        if isinstance(running, dict) or self._active is not None:
+            trial_id = running.get("id") if isinstance(running, dict) else self._active
+            return f"trial {trial_id} is running; stop it first"
+        if status.get("state") != "inactive":
+            return f"start_trial: the loop is {status.get('state')}; recover it first"
+        return None
+
+    def _ending(self) -> bool:
+        """The trial the loop reports will end without the operator: its ticks are over (the
+        loop is back to ``inactive`` while its recorder closes the file), or it was told to
+        stop. One ending in ``fault`` is not waited for: a start would be refused after it."""
+        status = self.status or {}
+        running = status.get("trial")
+        if not isinstance(running, dict):
+            return False
+        return status.get("state") == "inactive" or (
+            status.get("state") == "active" and running.get("id") == self._stopping)
+
     # -- status ------------------------------------------------------------------------------------
 
     async def _poll(self) -> None:
@@ -183,10 +234,14 @@ class Supervisor:
             return None
         self.status, self.status_error, self.status_at = status, None, time.monotonic()
         self._check_trial_end(status)
+        self._refreshed.set()
+        self._refreshed = asyncio.Event()
         return status
 
     def _activate(self, trial_id: str | None, seen: bool = False) -> None:
         self._active, self._active_seen, self._active_since = trial_id, seen, time.monotonic()
+        if trial_id is None:
+            self._stopping = None
 
     def _check_trial_end(self, status: dict[str, Any]) -> None:
         """The loop answers ``start_trial`` before the trial begins, so a trial has ended only
@@ -346,7 +401,7 @@ class Supervisor:
         exited = f"the loop process exited during the trial ({self.last_exit})"
         row = self.registry.get(trial_id)
         with contextlib.suppress(Exception):  # no file yet, or one that recovery must mend
-            faults = [e["detail"] for e in read_trial_log(row["mcap_path"]).events
+            faults = [json.loads(e["detail"]) for e in read_trial_log(row["mcap_path"]).events
                       if e["kind"] == "fault"]
             if faults:
                 return f"{_fault_text(faults[-1])}; then {exited}"
@@ -391,35 +446,47 @@ class Supervisor:
                           out: Path | None = None, pulse_ticks: list[int] | None = None,
                           pulse_amplitude_mv: int | None = None,
                           **protocol: Any) -> tuple[str, int | None]:
-        """Create the trial (unless a protocol run pre-created it) and start it on the loop."""
+        """Start the trial on the loop and record it (unless a protocol run pre-created it).
+
+        A new trial's row is written once the loop has accepted it, so a start the loop refuses
+        (409) leaves none; one whose answer never came (503) is recorded failed, as the loop may
+        have started it. The row is written before anything else runs on the event loop, so the
+        poller cannot see the trial's end first.
+        """
         client = self._require_client()
         self._require_loop_up("start_trial")
         if self.status is None:  # known down: refuse before anything is recorded
             raise LoopUnavailable(self.status_error or "loop not answering")
         if self._active is not None:
             raise TrialConflict(f"trial {self._active} is running; stop it first")
-        if trial_id is None:
-            trial_id = new_id()
-            self.registry.create_trial(trial_id, trial.model_dump(mode="json"), **protocol)
+        fresh = trial_id is None
+        trial_id = trial_id or new_id()
         out = (out or self.settings.trials_dir / f"{trial_id}.mcap").resolve()
         out.parent.mkdir(parents=True, exist_ok=True)
         self._ended.setdefault(trial_id, asyncio.Event())
         self._activate(trial_id)
-        self.registry.mark_running(trial_id, str(out), None)  # before the poller can see its end
+        extra: dict[str, Any] = {} if pulse_ticks is None else {"pulse_ticks": pulse_ticks}
+        if pulse_amplitude_mv is not None:
+            extra["pulse_amplitude_mv"] = pulse_amplitude_mv
         try:
-            extra: dict[str, Any] = {} if pulse_ticks is None else {"pulse_ticks": pulse_ticks}
-            if pulse_amplitude_mv is not None:
-                extra["pulse_amplitude_mv"] = pulse_amplitude_mv
             answer = await client.request("start_trial", trial_id=trial_id,
                                           trial=trial.model_dump(mode="json"), out=str(out),
                                           **extra)
         except (LoopUnavailable, LoopRefused) as exc:
             self._activate(None)
-            self.registry.finish(trial_id, "failed", error=f"the loop refused to start: {exc}")
+            if not (fresh and isinstance(exc, LoopRefused)):
+                if fresh:
+                    self.registry.create_trial(trial_id, trial.model_dump(mode="json"),
+                                               **protocol)
+                self.registry.mark_running(trial_id, str(out), None)
+                self.registry.finish(trial_id, "failed",
+                                     error=f"the loop refused to start: {exc}")
             self._signal_end(trial_id)
             raise
         tick = answer.get("tick")
-        self.registry.set_start_tick(trial_id, tick)
+        if fresh:
+            self.registry.create_trial(trial_id, trial.model_dump(mode="json"), **protocol)
+        self.registry.mark_running(trial_id, str(out), tick)
         return trial_id, tick
 
     async def wait_trial(self, trial_id: str) -> None:
@@ -439,6 +506,7 @@ class Supervisor:
         if row["status"] != "running" or trial_id != self._active:
             raise TrialConflict(f"trial {trial_id} is {row['status']}, not running")
         answer = await self._require_client().request("stop_trial")
+        self._stopping = trial_id
         await self.refresh()
         return answer.get("tick")
 

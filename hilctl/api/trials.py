@@ -27,7 +27,7 @@ from hilctl.api.models import (
 from hilctl.api.params import known_params
 from hilctl.api.problems import Problem, check_trial_request, judged_by, refuse, value_problem
 from hilctl.api.protocol_store import ProtocolNotFound, ProtocolStore, StoredProtocol
-from hilctl.api.supervisor import Supervisor, TrialConflict
+from hilctl.api.supervisor import Supervisor
 from hilctl.registry import Registry
 from protocols.schema import ProtocolError
 from virtual_env.params import Trial
@@ -49,17 +49,6 @@ def _row(reg: Registry, trial_id: str) -> dict[str, Any]:
     if row is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no trial {trial_id}")
     return row
-
-
-def _refuse_unless_ready(sup: Supervisor) -> None:
-    """409 before anything is recorded when the loop's last status says it would refuse the
-    start (in ``fault``, or running a trial of its own): a refused start leaves no trial row."""
-    status = sup.status or {}
-    state, running = status.get("state"), status.get("trial")
-    if isinstance(running, dict):
-        raise TrialConflict(f"trial {running.get('id')} is running; stop it first")
-    if state is not None and state != "inactive":
-        raise TrialConflict(f"start_trial: the loop is {state}; recover it first")
 
 
 def _check(body: dict[str, Any], sup: Supervisor, store: ProtocolStore
@@ -98,8 +87,7 @@ async def start_trial(req: TrialRequest, sup: Sup,
     protocol's trials and run them in order."""
     trial, stored, problems = _check(req.model_dump(exclude_unset=True), sup, store)
     refuse(problems)
-    await sup.settle()
-    _refuse_unless_ready(sup)
+    await sup.ready_for_start()
     if stored is not None:
         run_id, ids = sup.start_protocol(stored.schedule)
         return TrialCreated(id=ids[0], status="queued", protocol_run_id=run_id, trial_ids=ids)
