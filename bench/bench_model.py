@@ -1,7 +1,10 @@
 """µs per tick of ``update()`` plus the software muscle, and simulated seconds per wall second.
 
-Compares the production tick with the straightforward transcription in tests/straightforward.py
-(same numbers, checked bit for bit by the tests). Prints figures; never fails on time.
+Compares the production tick, and the compiled engine that ``hilctl simulate`` runs (its
+``wall_s``: issue 17 item 2, ≥ 20×), with the straightforward transcription in
+tests/straightforward.py, the plain reference model (same numbers, checked bit for bit by the
+tests), all in this run; and times writing the trial's MCAP (``simulate --out``) against the
+model. Prints figures; never fails on time.
 
     python bench/bench_model.py [--duration-s 15] [--repeats 5]
 """
@@ -13,6 +16,7 @@ import json
 import platform
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -20,6 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from straightforward import simulate_straightforward
 
+from hilctl.offline import run_offline, write_offline_log
+from hilctl.sweep_engine import COMPILED
 from virtual_env.controller import HopperController
 from virtual_env.params import ModelParams, Trial
 from virtual_env.simulation import SoftwareMuscle, simulate
@@ -63,6 +69,17 @@ def main() -> None:
         "simulate_us_per_tick": best_of(timed(simulate), args.repeats),
         "straightforward_us_per_tick": best_of(timed(simulate_straightforward), args.repeats),
     }
+    results["engine_wall_s"] = min(run_offline(trial).wall_s for _ in range(args.repeats))
+    results["engine_us_per_tick"] = results["engine_wall_s"] / trial.ticks * 1e6
+    results["engine_x_straightforward"] = (
+        results["straightforward_us_per_tick"] / results["engine_us_per_tick"])
+    series = run_offline(trial).series
+    with tempfile.TemporaryDirectory() as tmp:
+        def write() -> float:
+            start = time.perf_counter()
+            write_offline_log(Path(tmp) / "trial.mcap", trial, series, "simulate")
+            return time.perf_counter() - start
+        results["write_mcap_s"] = best_of(write, min(args.repeats, 3))
     results["tick_x_real_time"] = trial.params.dt_s * 1e6 / results["tick_us"]
     results["simulate_x_real_time"] = trial.params.dt_s * 1e6 / results["simulate_us_per_tick"]
     results["speedup_vs_straightforward"] = (
@@ -82,6 +99,11 @@ def main() -> None:
           f"{results['simulate_x_real_time']:5.1f}× real time")
     print(f"  straightforward version     {results['straightforward_us_per_tick']:6.2f} µs/tick  "
           f"(×{results['speedup_vs_straightforward']:.2f} slower)")
+    print(f"  engine ({'compiled' if COMPILED else 'interpreted'}), `simulate` wall_s "
+          f"{results['engine_wall_s'] * 1e3:6.1f} ms = {results['engine_us_per_tick']:.3f} µs/tick"
+          f"  {results['engine_x_straightforward']:5.1f}× the straightforward version")
+    print(f"  writing its MCAP (`simulate --out`)  {results['write_mcap_s']:.3f} s "
+          f"({results['write_mcap_s'] / results['engine_wall_s']:.0f}× the model's time)")
 
 
 if __name__ == "__main__":

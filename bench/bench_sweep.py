@@ -1,10 +1,12 @@
-"""Sweep throughput: the 5 × 5 grid of 15 s trials (issue 7 item 5), against the baseline.
+"""Sweep throughput: the 5 × 5 grid of 15 s trials (issues 7 and 17), against the baseline.
 
 Times ``run_sweep`` (compiled batch engine, metrics and the cell files included) with 1 and 2
 jobs in fresh output directories, the first call's one-off kernel load or compile, the
-``hilctl sweep`` command end to end, and — as the measured baseline — ``simulate()`` on one cell.
-The issue's baseline figure is a pure-Python loop at 22,000 ticks/s per core (5 × 5 × 15 s in
-≈ 35 s on one core); the target is ≥ 10× that. Prints figures; never fails on time.
+``hilctl sweep`` command end to end (interpreter start included), the same grid on a Dask
+``LocalCluster`` when ``distributed`` is installed, and — as the baseline measured in the same
+run — the plain reference model (tests/straightforward.py) and ``simulate()`` on one cell. Issue
+17's target: end to end ≥ 20× the reference's throughput on the machine's cores (one cell per
+core at a time). Prints figures; never fails on time.
 
     python bench/bench_sweep.py [--repeats 3] [--json]
 """
@@ -19,6 +21,12 @@ import subprocess
 import sys
 import tempfile
 import time
+from importlib.util import find_spec
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from straightforward import simulate_straightforward
 
 from hilctl.children import python_argv
 from hilctl.sweep import SweepSpec, parse_values, run_sweep
@@ -63,6 +71,25 @@ def cli_s(jobs: int) -> float:
         return time.perf_counter() - start
 
 
+def dask_s() -> float | None:
+    """The grid on a 2-worker ``LocalCluster`` (cluster start excluded), or None without Dask."""
+    if find_spec("distributed") is None:
+        return None
+    from dask.distributed import LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1) as cluster, \
+            tempfile.TemporaryDirectory() as out:
+        start = time.perf_counter()
+        run_sweep(_spec(), out, jobs=2, scheduler=cluster.scheduler_address, progress=False)
+        return time.perf_counter() - start
+
+
+def ticks_per_s(simulate_fn, trial: Trial) -> float:
+    start = time.perf_counter()
+    simulate_fn(trial)
+    return trial.ticks / (time.perf_counter() - start)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
@@ -80,13 +107,17 @@ def main() -> None:
         res[f"jobs{jobs}"] = {"wall_s": wall, "ticks": ticks, "ticks_per_s": ticks / wall,
                               "x_baseline": ticks / wall / BASELINE_TICKS_PER_S}
     trial = Trial(params=ModelParams(gain=2.5, offset=0.105), duration_s=DURATION_S)
-    start = time.perf_counter()
-    simulate(trial)
-    res["simulate_ticks_per_s"] = trial.ticks / (time.perf_counter() - start)
+    res["simulate_ticks_per_s"] = ticks_per_s(simulate, trial)
+    res["reference_ticks_per_s"] = ticks_per_s(simulate_straightforward, trial)
     res["first_call_cached_s"] = first_call_s(None)
     with tempfile.TemporaryDirectory() as cache:
         res["first_call_compile_s"] = first_call_s(cache)
-    res["cli_jobs2_s"] = cli_s(2)
+    res["cli_jobs2_s"] = min(cli_s(2) for _ in range(args.repeats))
+    reference_s = res["jobs1"]["ticks"] / res["reference_ticks_per_s"]
+    res["reference_grid_s_one_core"] = reference_s
+    res["cli_jobs2_x_reference_per_core"] = reference_s / res["cli_jobs2_s"]
+    res["cli_jobs2_x_reference_on_cores"] = reference_s / min(2, res["cpus"]) / res["cli_jobs2_s"]
+    res["dask_local_s"] = dask_s()
     if args.json:
         print(json.dumps(res))
         return
@@ -104,6 +135,13 @@ def main() -> None:
           f"{res['first_call_compile_s']:.2f} s (compiling, empty cache)")
     print(f"  `hilctl sweep --jobs 2` end to end (interpreter start, imports): "
           f"{res['cli_jobs2_s']:.2f} s")
+    print(f"  the plain reference model here: {res['reference_ticks_per_s']:,.0f} ticks/s, the "
+          f"grid {res['reference_grid_s_one_core']:.1f} s on one core: end to end is "
+          f"{res['cli_jobs2_x_reference_per_core']:.1f}× its throughput on one core, "
+          f"{res['cli_jobs2_x_reference_on_cores']:.1f}× on {min(2, res['cpus'])} cores")
+    print("  Dask LocalCluster, 2 workers: " + (
+        "not measured (distributed is not installed)" if res["dask_local_s"] is None
+        else f"{res['dask_local_s']:.2f} s"))
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hilctl import __version__
-from hilctl.sweep_engine import simulate_fast
+from hilctl.sweep_engine import load_kernel, simulate_fast
 from hilctl.trial_log import EVENTS_TOPIC, TICK_FIELDS, TICK_TOPIC, TrialLogWriter
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import Trial
@@ -30,8 +30,11 @@ def run_offline(trial: Trial, n_sub: int | None = None,
     with ``prediction``, on that fitted preparation through that stimulation map.
 
     The default scheme runs on the compiled engine, which returns ``simulate``'s series bit for
-    bit at 40× its speed; the preparation and the reference have only their model code.
+    bit at 40× its speed; the preparation and the reference have only their model code. The
+    kernel is loaded before the clock starts: ``wall_s`` times the trial, not numba's cache.
     """
+    if prediction is None and n_sub is None:
+        load_kernel()
     start = time.perf_counter()
     if prediction is not None:
         series = simulate(trial, *prediction)

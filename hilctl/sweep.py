@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from hilctl.errors import UserError, trial_problems
-from hilctl.sweep_engine import batch_metrics, simulate_batch
+from hilctl.sweep_engine import batch_metrics, load_kernel
 from hilctl.trial_log import json_safe
 from virtual_env.params import Trial
 
@@ -193,7 +193,7 @@ def _pool_runner(jobs: int) -> Runner:
             for trials, chunk in zip(work, chunks, strict=True):
                 yield chunk, batch_metrics(trials)
             return
-        simulate_batch([Trial(duration_s=0.001)])  # load the compiled kernel once, before fork
+        load_kernel()  # once, before fork
         methods = multiprocessing.get_all_start_methods()
         ctx = multiprocessing.get_context("fork" if "fork" in methods else None)
         with ProcessPoolExecutor(max_workers=min(jobs, len(work)), mp_context=ctx) as pool:

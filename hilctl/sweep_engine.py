@@ -308,6 +308,12 @@ def simulate_fast(trial: Trial) -> TrialSeries:
     return TrialSeries(trial.params, columns, collapsed, events)
 
 
+def load_kernel() -> None:
+    """Compile the kernel, or load it from the cache (0.2-0.3 s in a new process), now rather
+    than inside the first trial timed or run after a fork."""
+    simulate_fast(Trial(duration_s=0.001))
+
+
 def simulate_batch(trials: Sequence[Trial]) -> list[TrialSeries]:
     """:func:`simulate_fast` of every trial."""
     return [simulate_fast(t) for t in trials]
