@@ -2,7 +2,9 @@
 
 Writes the trial with ``hilctl simulate --duration-s 60 --out``, then times, in this process,
 ``read_trial_log`` alone and ``analyze_file`` (read + metrics + hop table + return map), and the
-``hilctl analyze --json`` command end to end. Prints figures; never fails on time.
+``hilctl analyze --json`` command end to end, against the baseline measured in the same run:
+the ``mcap`` library's plain iteration with one ``json.loads`` per message (issue 17 item 5's
+target: analyse in at most 0.3× of it). Prints figures; never fails on time.
 
     python bench/bench_analyze.py [--repeats 5] [--json]
 """
@@ -16,6 +18,8 @@ import subprocess
 import tempfile
 import time
 from pathlib import Path
+
+from mcap.reader import make_reader
 
 from hilctl.analysis import analyze_file
 from hilctl.children import python_argv
@@ -31,6 +35,12 @@ def best_of(fn, repeats: int) -> float:
     return min(times)
 
 
+def plain_read(path: Path) -> list[dict]:
+    """The baseline: every message through the mcap reader, each decoded on its own."""
+    with path.open("rb") as f:
+        return [json.loads(message.data) for _, _, message in make_reader(f).iter_messages()]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
@@ -44,21 +54,25 @@ def main() -> None:
         res = {
             "ticks": int(read_trial_log(path).columns["tick"].size),
             "file_mb": path.stat().st_size / 1e6,
+            "plain_read_s": best_of(lambda: plain_read(path), args.repeats),
             "read_s": best_of(lambda: read_trial_log(path), args.repeats),
             "analyze_s": best_of(lambda: analyze_file(path), args.repeats),
             "cli_s": best_of(lambda: subprocess.run([*cli, "analyze", str(path), "--json"],
                                                     check=True, capture_output=True), 2),
             "machine": f"{platform.machine()}, Python {platform.python_version()}",
         }
+    res["analyze_x_plain"] = res["analyze_s"] / res["plain_read_s"]
     if args.json:
         print(json.dumps(res))
         return
     print(f"machine: {res['machine']}; 60 s trial: {res['ticks']} ticks, "
           f"{res['file_mb']:.1f} MB MCAP; best of {args.repeats}")
+    print(f"  mcap iteration + json.loads {res['plain_read_s']:.3f} s   (the baseline)")
     print(f"  read_trial_log              {res['read_s']:.3f} s")
-    print(f"  read + analyse              {res['analyze_s']:.3f} s   (target ≤ 2 s)")
+    print(f"  read + analyse              {res['analyze_s']:.3f} s   "
+          f"{res['analyze_x_plain']:.2f}× the baseline (target ≤ 0.3×)")
     print(f"  `hilctl analyze --json`     {res['cli_s']:.3f} s   (incl. interpreter start and "
-          "imports of every command)")
+          "imports)")
 
 
 if __name__ == "__main__":
