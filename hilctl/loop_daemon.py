@@ -18,9 +18,11 @@ from drivers.rig import open_rig
 from hilctl.calibration import uncalibrated_bench
 from hilctl.children import die_with_parent, lock_data_dir
 from hilctl.control import CommandServer
-from hilctl.loop import LoopRuntime, LoopState, TrialSummary
 from hilctl.recorder import RecorderStartError, recording
 from hilctl.rigs import rig_configuration
+from hilctl.runtime.commands import serve_command
+from hilctl.runtime.manager import LoopRuntime
+from hilctl.runtime.status import LoopState, TrialSummary
 from hilctl.safety import SafetyLimits
 from virtual_env.hil import CouplingParams
 from virtual_env.params import Trial, describe_validation_error
@@ -52,7 +54,7 @@ class LoopDaemon:
             answer({"ok": True, **self.runtime.status(), "trial": self.trial,
                     "last_trial": self.last_trial, "ring": self.ring_name})
         else:
-            self.runtime.handle_command(request, answer)
+            serve_command(self.runtime, request, answer)
 
     def _start(self, request: dict, answer) -> None:
         if self.trial is not None or self.pending is not None:

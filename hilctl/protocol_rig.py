@@ -16,7 +16,6 @@ from pathlib import Path
 from drivers.rig import open_rig
 from hilctl.calibration import uncalibrated_bench
 from hilctl.errors import UserError
-from hilctl.loop import LoopRuntime, TrialSummary
 from hilctl.recorder import recording
 from hilctl.rigs import (
     LOCKSTEP,
@@ -26,6 +25,8 @@ from hilctl.rigs import (
     rig_configuration,
 )
 from hilctl.rt import VirtualClock
+from hilctl.runtime.manager import LoopRuntime
+from hilctl.runtime.status import TrialSummary
 from hilctl.safety import SafetyLimits
 from hilctl.trial_log import read_trial_log
 from protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv

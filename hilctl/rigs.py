@@ -151,6 +151,10 @@ class LockstepRing:
         self.push_params, self.push_event = ring.push_params, ring.push_event
         self.push_end, self.push_last_tick = ring.push_end, ring.push_last_tick
 
+    @property
+    def drops(self) -> int:
+        return self._ring.drops
+
     def push_tick(self, values: tuple) -> bool:
         while self._ring.backlog >= self._ring.tick_capacity:
             time.sleep(0.001)  # the recorder is another process: nothing to wake on here

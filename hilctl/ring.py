@@ -45,7 +45,7 @@ from enum import IntEnum
 from multiprocessing import resource_tracker, shared_memory
 from typing import Any
 
-from hilctl.trial_log import REALTIME_TICK_FIELDS, TICK_FIELDS
+from virtual_env.tick_record import FIELDS, TickRecord
 
 MAGIC = 0x48494C52  # "HILR"
 VERSION = 1
@@ -69,10 +69,8 @@ class RecordKind(IntEnum):
 
 
 #: Every ``/hil/tick`` field, in the order a TICK payload packs them.
-TICK_RECORD_FIELDS: tuple[str, ...] = (*TICK_FIELDS, *REALTIME_TICK_FIELDS)
-_FIELD_TYPES = {**TICK_FIELDS, **REALTIME_TICK_FIELDS}
-_TICK_FORMAT = "".join("q" if _FIELD_TYPES[n]["type"] == "integer" else "d"
-                       for n in TICK_RECORD_FIELDS)
+TICK_RECORD_FIELDS: tuple[str, ...] = TickRecord._fields
+_TICK_FORMAT = "".join("q" if kind is int else "d" for kind, _ in FIELDS.values())
 #: The TICK payload: integers as int64, numbers as float64, little-endian.
 TICK_STRUCT = struct.Struct("<" + _TICK_FORMAT)
 #: Slot header and TICK payload in one struct, so a tick is one ``pack_into`` call.

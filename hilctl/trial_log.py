@@ -33,43 +33,23 @@ from mcap.stream_reader import get_chunk_data_stream
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from hilctl import __version__
+from virtual_env.tick_record import FIELDS, LOOP_FIELDS, MODEL_FIELDS
 
 TICK_TOPIC = "/hil/tick"
 PARAMS_TOPIC = "/hil/params"
 EVENTS_TOPIC = "/hil/events"
 
-_NUMBER = {"type": "number"}
 _INTEGER = {"type": "integer"}
 
-#: Fields every tick record carries, offline and real-time.
-TICK_FIELDS: dict[str, dict] = {
-    "tick": {**_INTEGER, "description": "tick index k"},
-    "time_s": {**_NUMBER, "description": "nominal time k·dt since trial start"},
-    "phase": {**_INTEGER, "description": "0 FLIGHT, 1 STANCE, 2 EXT_FLIGHT, 3 COLLAPSED"},
-    "y_m": {**_NUMBER, "description": "centre-of-mass height"},
-    "ydot_m_per_s": {**_NUMBER, "description": "centre-of-mass velocity"},
-    "force_n": {**_NUMBER, "description": "muscle force sample (calibrated load cell in HIL)"},
-    "l_mtc_m": {**_NUMBER, "description": "muscle-tendon length of the virtual leg"},
-    "l_ce_m": {**_NUMBER, "description": "fibre length (commanded/measured in HIL)"},
-    "activation": {**_NUMBER, "description": "activation (NaN-free; 0 when unknown in HIL)"},
-    "stim": {**_NUMBER, "description": "stimulation u in [0, 1]"},
-}
+def _schema(names: tuple[str, ...]) -> dict[str, dict]:
+    return {n: {"type": "integer" if FIELDS[n][0] is int else "number",
+                "description": FIELDS[n][1].description} for n in names}
 
-#: Fields only the real-time loop knows (docs/design/architecture.md, Logging).
-REALTIME_TICK_FIELDS: dict[str, dict] = {
-    "model_time_s": {**_NUMBER, "description": "model time (excludes extended flight)"},
-    "actual_time_s": {**_NUMBER, "description": "monotonic wake time since trial start"},
-    "lateness_us": {**_NUMBER, "description": "wake lateness against the deadline"},
-    "tet_us": {**_NUMBER, "description": "tick execution time"},
-    "force_raw_counts": {**_INTEGER, "description": "load-cell ADC counts"},
-    "encoder_um": {**_NUMBER, "description": "measured VCM position"},
-    "l_cmd_m": {**_NUMBER, "description": "commanded muscle length"},
-    "pulse": {**_INTEGER, "description": "1 when a stimulus pulse was triggered this tick"},
-    "fault_bits": {**_INTEGER, "description": "drive and sensor fault bits"},
-    "lag_ticks": {**_INTEGER, "description": "setpoints sent since the one the drive last "
-                  "applied (0: the sample went round the loop in one period)"},
-    "pulse_amplitude_v": {**_NUMBER, "description": "the pulse's amplitude (0 without one)"},
-}
+
+#: Fields every tick record carries, offline and real-time (virtual_env.tick_record).
+TICK_FIELDS: dict[str, dict] = _schema(MODEL_FIELDS)
+#: Fields only the real-time loop knows.
+REALTIME_TICK_FIELDS: dict[str, dict] = _schema(LOOP_FIELDS)
 
 TICK_SCHEMA = {
     "title": "hilctl.Tick",

@@ -6,9 +6,9 @@ import numpy as np
 
 from drivers.sim.faults import FaultSpec
 from drivers.sim.inprocess import LockstepRig
-from hilctl.loop import LoopRuntime
 from hilctl.rigs import lockstep_rig
 from hilctl.rt import VirtualClock
+from hilctl.runtime.manager import LoopRuntime
 from hilctl.safety import SafetyLimits
 from virtual_env.hil import CouplingParams
 from virtual_env.metrics import trial_metrics
@@ -45,6 +45,7 @@ class ListRecorder:
         self.params: list[dict] = []
         self.events: list[dict] = []
         self.end: dict | None = None
+        self.drops = 0  # a list never fills
 
     def push_tick(self, values: tuple) -> bool:
         self.ticks.append(values)

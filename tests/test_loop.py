@@ -7,7 +7,9 @@ import math
 import pytest
 from loop_helpers import ListRecorder, make_runtime
 
-from hilctl.loop import LoopState, ParamError
+from hilctl.runtime.commands import serve_command
+from hilctl.runtime.manager import ParamError
+from hilctl.runtime.status import LoopState
 from hilctl.safety import SafetyLimits
 from virtual_env.params import ModelParams, Trial
 
@@ -28,7 +30,8 @@ def _assert_made_safe_at(rec: ListRecorder, tick: int, reason: str) -> None:
     assert last[L_CMD] == rec.ticks[-2][L_CMD], "VCM held on the fault tick"
     assert last[FAULT_BITS] >= 1 << 8
     faults = [e for e in rec.events if e["kind"] == "fault"]
-    assert len(faults) == 1 and faults[0]["tick"] == tick and reason in faults[0]["detail"]
+    assert len(faults) == 1 and faults[0]["tick"] == tick
+    assert faults[0]["detail"]["reason"] == reason
 
 
 def _run(runtime, hook=None):
@@ -70,7 +73,6 @@ def test_a_fault_makes_the_rig_safe_on_the_next_tick_and_recovers(name, reason):
         rig.force_override = None
         if name in ("vcm_range", "over_range"):  # limits stay as set: put them back first
             runtime.request_change({"travel_um": 3000.0, "force_max_n": 4.5})
-            runtime._apply_pending(None, runtime.tick, None)
         _recovers(runtime)
     finally:
         runtime.close()
@@ -161,7 +163,7 @@ def test_an_invalid_change_is_refused_and_changes_nothing(changes, needle):
         before = (runtime.params, runtime.limits)
         with pytest.raises(ParamError, match=needle.replace("[", r"\[")):
             runtime.request_change(changes)
-        assert runtime._pending == [] and (runtime.params, runtime.limits) == before
+        assert runtime.pending == [] and (runtime.params, runtime.limits) == before
     finally:
         runtime.close()
 
@@ -191,7 +193,7 @@ def test_a_fault_during_the_approach_holds_the_vcm_and_ends_the_trial_before_its
             polls.append(len(rig.writes))
             if len(polls) == 50:
                 if name == "estop":
-                    runtime.handle_command({"op": "estop"}, answers.append)
+                    serve_command(runtime, {"op": "estop"}, answers.append)
                 else:
                     rig.force_override = lambda _tick, _force: 10.0
         runtime.idle_hook = idle_hook
@@ -214,8 +216,8 @@ def test_a_fault_during_the_approach_holds_the_vcm_and_ends_the_trial_before_its
 def test_a_stop_during_the_approach_aborts_the_trial_with_no_tick():
     runtime, rig = make_runtime()
     try:
-        runtime.idle_hook = lambda _slack_ns: runtime.handle_command({"op": "stop_trial"},
-                                                                      lambda _answer: None)
+        runtime.idle_hook = lambda _slack_ns: serve_command(runtime, {"op": "stop_trial"},
+                                                             lambda _answer: None)
         _approach_from(runtime, -3000.0)
         summary, rec = _run(runtime)
         assert summary.status == "aborted" and rec.ticks == []
@@ -241,9 +243,9 @@ def test_a_stall_during_the_approach_re_phases_instead_of_bursting():
         summary, _ = _run(runtime)
         assert summary.status == "done"
         gaps = [b - a for a, b in itertools.pairwise(read_ns)]
-        assert min(gaps) >= runtime.period_ns, "one read per period, even after the stall"
+        assert min(gaps) >= runtime.grid.period_ns, "one read per period, even after the stall"
         stall = gaps.index(max(gaps))
-        assert gaps[stall] >= 6 * runtime.period_ns, "the stall happened"
+        assert gaps[stall] >= 6 * runtime.grid.period_ns, "the stall happened"
         assert stall < len(read_ns) - TRIAL.ticks, "in the approach"
     finally:
         runtime.close()

@@ -3,12 +3,9 @@ then runs at a phase where every sample went round the loop in one period."""
 
 from __future__ import annotations
 
-import json
-
 import pytest
 from loop_helpers import ListRecorder, SteppedRig
 
-from hilctl.loop import LoopRuntime
 from hilctl.phase_lock import (
     CANDIDATES,
     TRACK_WINDOW_TICKS,
@@ -18,6 +15,7 @@ from hilctl.phase_lock import (
 from hilctl.rigs import lockstep_rig
 from hilctl.ring import TICK_RECORD_FIELDS
 from hilctl.rt import VirtualClock
+from hilctl.runtime.manager import LoopRuntime
 from hilctl.safety import SafetyLimits
 from virtual_env.hil import CouplingParams
 from virtual_env.params import Trial
@@ -105,7 +103,7 @@ def test_a_trial_runs_at_the_phase_where_samples_are_prompt():
     assert lock.prompt_pct == (0, 0, 0, 0, 100, 100, 100, 0, 0, 0)
     assert lock.shift_us == 225.0
     event = next(e for e in rec.events if e["kind"] == "phase_lock")
-    assert json.loads(event["detail"]) == lock.as_dict()
+    assert event["detail"] == lock.as_dict()
     lag = [values[LAG] for values in rec.ticks]
     assert len(lag) == 400 and set(lag) == {0}
 

@@ -1,0 +1,39 @@
+"""What the loop needs of the hardware and of the recorder: the two seams of the runtime."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Protocol
+
+if TYPE_CHECKING:
+    from drivers.rig import RigSample
+    from virtual_env.tick_record import TickRecord
+
+
+class Rig(Protocol):
+    """The rig behind ``read()``/``write()`` (drivers.rig.RigIO provides it)."""
+
+    def configure(self) -> None: ...
+    def activate(self) -> None: ...
+    def deactivate(self) -> None: ...
+    def close(self) -> None: ...
+    def read(self) -> RigSample: ...
+    def write(self, setpoint_um: float, enable: bool, pulse: bool,
+              amplitude_mv: int | None = None) -> None: ...
+
+    @property
+    def link_error(self) -> str | None:
+        """The I/O error that took a link down (reads then flag ``LINK_DOWN``), or None."""
+
+
+class Recorder(Protocol):
+    """Where a trial's records go (hilctl.ring.TickRing provides it)."""
+
+    @property
+    def drops(self) -> int:
+        """Records refused since the ring was made (a full ring)."""
+
+    def push_tick(self, values: TickRecord) -> bool: ...
+    def push_last_tick(self, values: TickRecord) -> bool: ...
+    def push_params(self, change: dict) -> bool: ...
+    def push_event(self, event: dict) -> bool: ...
+    def push_end(self, summary: dict) -> bool: ...
