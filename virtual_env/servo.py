@@ -3,9 +3,10 @@
 The loop sends one length setpoint per tick, a staircase; the drive's second-order position loop
 turns it into the length the muscle actually has between the ticks. The simulated rig's plant
 moves its VCM with it, and the prediction of a HIL trial (``simulate --calibration``) moves its
-muscle with it too, because the preparation's apex depends on that within-tick path: with the
-length moved linearly from one setpoint to the next instead, the prediction ran 4–12 % below the
-lock-step rig (bench/probe_prediction_gap.py).
+muscle with it too, because the preparation's apex depends on that within-tick path: moved
+linearly from one setpoint to the next, the prediction ran 4 % below the lock-step rig's 150 Hz
+drive, and an ideal drive (at each setpoint at once) hops 12 % higher than the linear path
+(seed 2 with its true parameters, G_n 4, offset 0.1: bench/probe_prediction_gap.py).
 """
 
 from __future__ import annotations

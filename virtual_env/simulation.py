@@ -90,7 +90,8 @@ class PulsedPreparation:
 
     It is the prediction of a HIL trial (``hilctl simulate --calibration``): the same code, the
     same kind of muscle and the same drive as on the rig, without the rig's load-cell noise and
-    the setpoint's 1 µm quantisation (0.2 % of apex, bench/probe_prediction_gap.py).
+    the setpoint's 1 µm steps: with a preparation's true parameters it is within 0.2 % of the
+    lock-step trial's apex (bench/probe_prediction_gap.py).
     """
 
     __slots__ = ("_pulse_width_s", "_substep_s", "_substeps", "code", "l_mtc_m", "phase",
