@@ -35,7 +35,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 from hilctl.children import python_argv
 from hilctl.errors import UserError
@@ -174,7 +174,7 @@ class Recorder:
 def start_recorder_process(ring_name: str, out_path: str | Path,
                            metadata: Mapping[str, Mapping[str, Any]],
                            dt_s: float = DEFAULT_DT_S, start_time_ns: int | None = None
-                           ) -> subprocess.Popen:
+                           ) -> subprocess.Popen[bytes]:
     """Start ``python -m hilctl.recorder`` for one trial; the metadata goes through its stdin.
     Without ``start_time_ns`` the file's time base is the recorder's clock when it opens it.
 
@@ -190,22 +190,24 @@ def start_recorder_process(ring_name: str, out_path: str | Path,
                     "--parent-pid", str(os.getpid()),
                     *([] if loop_cpu is None else ["--leave-cpu", str(loop_cpu)])),
         stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    assert proc.stdin is not None and proc.stdout is not None  # both piped
     proc.stdin.write(json.dumps(metadata, allow_nan=False).encode())
     proc.stdin.close()
-    _wait_ready(proc, out_path)
+    _wait_ready(proc, proc.stdout, out_path)
     return proc
 
 
-def _wait_ready(proc: subprocess.Popen, out_path: str | Path) -> None:
+def _wait_ready(proc: subprocess.Popen[bytes], stdout: IO[bytes],
+                out_path: str | Path) -> None:
     """Block until the recorder has attached the ring, opened the file and taken its signals.
 
     Before that a SIGTERM (the service stopping a dead loop's group) would kill it with nothing
     written, and a killed loop's resource tracker could unlink the ring before it is attached:
     the ticks of a trial that died in its first fraction of a second would be lost.
     """
-    ready, _, _ = select.select([proc.stdout], [], [], _READY_TIMEOUT_S)
-    line = proc.stdout.readline() if ready else b""
-    proc.stdout.close()
+    ready, _, _ = select.select([stdout], [], [], _READY_TIMEOUT_S)
+    line = stdout.readline() if ready else b""
+    stdout.close()
     if line == READY_LINE:
         return
     proc.kill()

@@ -113,10 +113,12 @@ def sim_rig_process(coupling: CouplingParams, seed: int = 0, faults: str = "",
                 proc.kill()
                 proc.wait()
         for stream in (proc.stdout, proc.stderr):
-            stream.close()
+            if stream is not None:
+                stream.close()
 
 
-def _ready_line(proc: subprocess.Popen) -> dict:
+def _ready_line(proc: subprocess.Popen[str]) -> dict:
+    assert proc.stdout is not None and proc.stderr is not None  # both piped
     with selectors.DefaultSelector() as sel:
         sel.register(proc.stdout, selectors.EVENT_READ)
         if not sel.select(_READY_TIMEOUT_S):

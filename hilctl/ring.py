@@ -88,14 +88,14 @@ class TickRing:
     def __init__(self, shm: shared_memory.SharedMemory, owner: bool) -> None:
         self._shm = shm
         self._owner = owner
-        self._buf = shm.buf
+        self._buf = _mapping(shm)
         magic, version, capacity, slot_bytes = _CONFIG.unpack_from(self._buf, 0)
         if magic != MAGIC or version != VERSION:
             shm.close()
             raise ValueError(f"shared memory {shm.name!r} is not a hilctl tick ring "
                              f"(magic {magic:#x}, version {version}; expected {MAGIC:#x}, "
                              f"{VERSION})")
-        self._counters = shm.buf[:_HEADER_BYTES].cast("Q")
+        self._counters = self._buf[:_HEADER_BYTES].cast("Q")
         self.capacity = capacity
         self.slot_bytes = slot_bytes
         self.max_payload_bytes = slot_bytes - _SLOT_HEADER.size
@@ -117,8 +117,9 @@ class TickRing:
                              f"{minimum} (one tick record)")
         shm = shared_memory.SharedMemory(name=name, create=True,
                                          size=_HEADER_BYTES + capacity * slot_bytes)
-        shm.buf[:_HEADER_BYTES] = bytes(_HEADER_BYTES)
-        _CONFIG.pack_into(shm.buf, 0, MAGIC, VERSION, capacity, slot_bytes)
+        buf = _mapping(shm)
+        buf[:_HEADER_BYTES] = bytes(_HEADER_BYTES)
+        _CONFIG.pack_into(buf, 0, MAGIC, VERSION, capacity, slot_bytes)
         return cls(shm, owner=True)
 
     @classmethod
@@ -250,7 +251,7 @@ class TickRing:
     def close(self) -> None:
         """Unmap the ring; the creator also removes it from the system."""
         self._counters.release()
-        self._counters = self._buf = None
+        del self._counters, self._buf  # the segment closes only once no view of it is left
         self._shm.close()
         if self._owner:
             self._shm.unlink()
@@ -306,6 +307,15 @@ def end_reserve_slots(capacity: int) -> int:
 class _TornSlot(Exception):
     def __init__(self, seq: int) -> None:
         super().__init__(f"ring slot of record {seq} was being rewritten")
+
+
+def _mapping(shm: shared_memory.SharedMemory) -> memoryview:
+    """The segment's bytes; ``shm.buf`` is None only once the segment is closed, which a ring
+    never hands out."""
+    buf = shm.buf
+    if buf is None:
+        raise ValueError(f"shared memory {shm.name!r} is closed")
+    return buf
 
 
 def _attach_untracked(name: str) -> shared_memory.SharedMemory:

@@ -26,6 +26,9 @@ import cantools
 #: The one DBC of the rig, shipped as package data.
 DEFAULT_DBC = Path(str(resources.files("drivers.can") / "hilrig.dbc"))
 
+#: A frame's payload: bytes on the fast SLCAN path, a bytearray in a python-can Message.
+FrameData = bytes | bytearray
+
 _WORD_FORMATS = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h",
                  (32, False): "I", (32, True): "i", (24, False): "HB", (24, True): "Hb"}
 
@@ -44,12 +47,14 @@ class MessageCodec:
     signal_names: tuple[str, ...]
     frames_per_tick: int
     encode: Callable[..., bytes]
-    decode: Callable[[bytes], tuple[int, ...]]
+    decode: Callable[[FrameData], tuple[int, ...]]
 
 
 def load_codecs(dbc_path: Path = DEFAULT_DBC) -> dict[str, MessageCodec]:
     """Compile every message of ``dbc_path``; keyed by message name."""
     db = cantools.database.load_file(str(dbc_path))
+    if not isinstance(db, cantools.database.can.Database):
+        raise DbcLayoutError(f"{dbc_path}: a diagnostics database, not a CAN one")
     return {m.name: compile_message(m) for m in db.messages}
 
 
@@ -74,7 +79,10 @@ def compile_message(message: cantools.database.Message) -> MessageCodec:
     args = [sig.name for sig in signals]
     # generated code names the values v0, v1, ... so no DBC name can shadow or inject anything
     var = {name: f"v{i}" for i, name in enumerate(args)}
-    fmt, pack_args, unpack_names, decode_exprs = "<", [], [], {}
+    fmt = "<"
+    pack_args: list[str] = []
+    unpack_names: list[str] = []
+    decode_exprs: dict[str, str] = {}
     byte = 0
     while byte < message.length:
         whole = [s for s in signals

@@ -9,12 +9,14 @@ and the round-trip lag given by the drive's echo of our setpoint sequence.
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import can
 
 from drivers.calibration import EncoderCalibration, LoadCellCalibration
-from drivers.can.codec import default_codecs
+from drivers.can.codec import FrameData, default_codecs
 from drivers.can.slcan_fast import FastSlcanBus
 from drivers.config import CanConfig, RigConfig
 from drivers.interfaces import ConfigurationError, LifecycleError, LifecycleState
@@ -38,6 +40,22 @@ def open_bus(config: CanConfig) -> can.BusABC:
     except (can.CanError, OSError, ValueError) as exc:
         raise ConfigurationError(f"can.channel = {config.channel!r} "
                                  f"(interface {config.interface}): {exc}") from None
+
+
+#: One received frame: (id, data, extended).
+Frame = tuple[int, FrameData, bool]
+
+
+def _send_message(bus: can.BusABC, frame_id: int, data: bytes) -> None:
+    bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, check=False))
+
+
+def _recv_messages(bus: can.BusABC) -> list[Frame]:
+    frames: list[Frame] = []
+    recv = bus.recv
+    while (msg := recv(0.0)) is not None:
+        frames.append((msg.arbitration_id, msg.data, msg.is_extended_id))
+    return frames
 
 
 class CanRig(Lifecycle):
@@ -78,20 +96,13 @@ class CanRig(Lifecycle):
 
     def _on_configure(self) -> None:
         self.bus = bus = open_bus(self._can_config)
+        self._send_frame: Callable[[int, bytes], None]
+        self._recv_frames: Callable[[], Sequence[Frame]]
         if isinstance(bus, FastSlcanBus):  # its raw hot path: no Message objects, one syscall
             self._send_frame, self._recv_frames = bus.send_frame, bus.recv_frames
         else:
-            self._send_frame, self._recv_frames = self._send_message, self._recv_messages
-
-    def _send_message(self, frame_id: int, data: bytes) -> None:
-        self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False,
-                                  check=False))
-
-    def _recv_messages(self) -> list[tuple[int, bytes, bool]]:
-        frames, recv = [], self.bus.recv
-        while (msg := recv(0.0)) is not None:
-            frames.append((msg.arbitration_id, msg.data, msg.is_extended_id))
-        return frames
+            self._send_frame = functools.partial(_send_message, bus)
+            self._recv_frames = functools.partial(_recv_messages, bus)
 
     def _on_deactivate(self) -> None:
         self.write_setpoint(self.encoder_cal.position_um(self.encoder_counts), enable=False)
