@@ -96,6 +96,7 @@ def _user_message(exc: Exception) -> str | None:
 
     from drivers.interfaces import ConfigurationError
     from hilctl.errors import UserError
+    from protocols.errors import ProtocolInputError
 
     if isinstance(exc, ValidationError):
         from hilctl.safety import SafetyLimits
@@ -105,7 +106,8 @@ def _user_message(exc: Exception) -> str | None:
         # the models commands build from flags, so each message gives the allowed range
         return "invalid parameters:\n" + describe_validation_error(
             exc, (CouplingParams, SafetyLimits))
-    if isinstance(exc, UserError | ConfigurationError):  # a rig file's problems, one line each
+    # a rig file's or a protocol's problems, one line each
+    if isinstance(exc, UserError | ConfigurationError | ProtocolInputError):
         return str(exc)
     return None
 

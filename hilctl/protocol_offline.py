@@ -12,21 +12,20 @@ the rests, which pass for it in model time while the runner waits them out in wa
 
 from __future__ import annotations
 
+import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from mcap.writer import CompressionType, Writer
 
 from drivers.sim.plant import Plant, PlantConfig
+from hilctl import __version__
 from hilctl.offline import write_offline_log
 from hilctl.sweep_engine import simulate_fast
-from protocols.isometric import (
-    PRE_STIMULUS_S,
-    isometric_results,
-    pulse_times,
-    write_isometric_log,
-)
+from protocols.isometric import PRE_STIMULUS_S, isometric_results, pulse_times
 from protocols.plan import PlannedIsometric, PlannedTrial
 from protocols.runner import Provenance, TrialOutcome
 from virtual_env.calibration_data import default_calibration
@@ -35,6 +34,18 @@ from virtual_env.metrics import trial_metrics
 from virtual_env.params import ModelParams
 from virtual_env.simulation import TrialSeries
 
+ISOMETRIC_TOPIC = "/hil/isometric"
+ISOMETRIC_SCHEMA = {
+    "title": "hilctl.IsometricSample",
+    "type": "object",
+    "properties": {
+        "tick": {"type": "integer", "description": "tick index k"},
+        "time_s": {"type": "number", "description": "k·dt since the recording started"},
+        "force_n": {"type": "number", "description": "calibrated load-cell force"},
+        "pulses": {"type": "integer", "description": "stimulus pulses triggered this tick"},
+    },
+    "required": ["tick", "time_s", "force_n", "pulses"],
+}
 
 class OfflineExecutor:
     """:class:`protocols.runner.TrialExecutor` on the pure model; deterministic given ``seed``."""
@@ -113,3 +124,24 @@ def first_hops(series: TrialSeries, n_hops: int) -> TrialSeries:
     cut = touchdowns[n_hops]
     return TrialSeries(series.params, {k: v[:cut] for k, v in series.columns.items()},
                        collapsed=False, events=[(k, e) for k, e in series.events if k < cut])
+
+
+def write_isometric_log(path: str | Path, dt_s: float, force_n: np.ndarray, pulses: np.ndarray,
+                        metadata: Mapping[str, Mapping[str, Any]]) -> None:
+    """One message per tick on ``/hil/isometric``, and metadata records stored as JSON text."""
+    with Path(path).open("wb") as f:
+        writer = Writer(f, chunk_size=64 * 1024, compression=CompressionType.ZSTD,
+                        enable_data_crcs=True)
+        writer.start(profile="", library=f"hilctl {__version__}")
+        schema = writer.register_schema(name=ISOMETRIC_SCHEMA["title"], encoding="jsonschema",
+                                        data=json.dumps(ISOMETRIC_SCHEMA).encode())
+        channel = writer.register_channel(topic=ISOMETRIC_TOPIC, message_encoding="json",
+                                          schema_id=schema)
+        for name, values in metadata.items():
+            writer.add_metadata(name, {k: json.dumps(v) for k, v in values.items()})
+        dt_ns = round(dt_s * 1e9)
+        for k, (force, count) in enumerate(zip(force_n.tolist(), pulses.tolist(), strict=True)):
+            record = {"tick": k, "time_s": k * dt_s, "force_n": force, "pulses": int(count)}
+            writer.add_message(channel, log_time=k * dt_ns, publish_time=k * dt_ns, sequence=k,
+                               data=json.dumps(record, allow_nan=False).encode())
+        writer.finish()

@@ -1,4 +1,4 @@
-"""Isometric contractions (twitch, tetanus): their metrics and their MCAP file.
+"""Isometric contractions (twitch, tetanus): their schedule and their metrics.
 
 The same functions score an offline contraction and one recorded on the rig, so the registry
 holds comparable numbers: peak force above the pre-stimulus baseline, time to peak from the first
@@ -10,29 +10,9 @@ there), the figures a force–frequency curve is made of.
 
 from __future__ import annotations
 
-import json
 import math
-from collections.abc import Mapping
-from pathlib import Path
-from typing import Any
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
-
-from hilctl import __version__
-
-ISOMETRIC_TOPIC = "/hil/isometric"
-ISOMETRIC_SCHEMA = {
-    "title": "hilctl.IsometricSample",
-    "type": "object",
-    "properties": {
-        "tick": {"type": "integer", "description": "tick index k"},
-        "time_s": {"type": "number", "description": "k·dt since the recording started"},
-        "force_n": {"type": "number", "description": "calibrated load-cell force"},
-        "pulses": {"type": "integer", "description": "stimulus pulses triggered this tick"},
-    },
-    "required": ["tick", "time_s", "force_n", "pulses"],
-}
 
 #: Quiet recording before the first pulse, for the force baseline.
 PRE_STIMULUS_S = 0.02
@@ -107,27 +87,6 @@ def _interpolate(t: np.ndarray, f: np.ndarray, j: int, level: float) -> float:
     """Where the segment from sample ``j`` to ``j + 1`` crosses ``level``."""
     f0, f1 = f[j], f[j + 1]
     return float(t[j] + (level - f0) / (f1 - f0) * (t[j + 1] - t[j]))
-
-
-def write_isometric_log(path: str | Path, dt_s: float, force_n: np.ndarray, pulses: np.ndarray,
-                        metadata: Mapping[str, Mapping[str, Any]]) -> None:
-    """One message per tick on ``/hil/isometric``, and metadata records stored as JSON text."""
-    with Path(path).open("wb") as f:
-        writer = Writer(f, chunk_size=64 * 1024, compression=CompressionType.ZSTD,
-                        enable_data_crcs=True)
-        writer.start(profile="", library=f"hilctl {__version__}")
-        schema = writer.register_schema(name=ISOMETRIC_SCHEMA["title"], encoding="jsonschema",
-                                        data=json.dumps(ISOMETRIC_SCHEMA).encode())
-        channel = writer.register_channel(topic=ISOMETRIC_TOPIC, message_encoding="json",
-                                          schema_id=schema)
-        for name, values in metadata.items():
-            writer.add_metadata(name, {k: json.dumps(v) for k, v in values.items()})
-        dt_ns = round(dt_s * 1e9)
-        for k, (force, count) in enumerate(zip(force_n.tolist(), pulses.tolist(), strict=True)):
-            record = {"tick": k, "time_s": k * dt_s, "force_n": force, "pulses": int(count)}
-            writer.add_message(channel, log_time=k * dt_ns, publish_time=k * dt_ns, sequence=k,
-                               data=json.dumps(record, allow_nan=False).encode())
-        writer.finish()
 
 
 def isometric_recording(rate_pps: float | None, train_s: float | None, duration_s: float,

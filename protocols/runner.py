@@ -28,7 +28,7 @@ from typing import Any, Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict
 
-from hilctl.errors import UserError
+from protocols.errors import ProtocolInputError
 from protocols.plan import PlannedIsometric, PlannedRest, PlannedTrial, Schedule
 
 JOURNAL = "journal.jsonl"
@@ -142,10 +142,10 @@ class ProtocolRunner:
                  time_scale: float = 1.0, on_progress: Callable[[Progress], None] | None = None
                  ) -> None:
         if not time_scale > 0.0:
-            raise UserError(f"--time-scale = {time_scale!r}: must be > 0")
+            raise ProtocolInputError(f"--time-scale = {time_scale!r}: must be > 0")
         if time_scale != 1.0 and not executor.simulated:
-            raise UserError(f"--time-scale = {time_scale!r}: rests can be shortened only on a "
-                            "simulated rig (the tissue needs its full rest)")
+            raise ProtocolInputError(f"--time-scale = {time_scale!r}: rests can be shortened "
+                                     "only on a simulated rig (the tissue needs its full rest)")
         self.schedule = schedule
         self.executor = executor
         self.runs_dir = Path(runs_dir)
@@ -260,11 +260,12 @@ class ProtocolRunner:
         if resume is not None:
             run_dir = self.runs_dir / resume
             if not _RUN_ID.match(resume) or not (run_dir / JOURNAL).exists():
-                raise UserError(f"--resume {resume}: no run journal at {run_dir / JOURNAL}")
+                raise ProtocolInputError(
+                    f"--resume {resume}: no run journal at {run_dir / JOURNAL}")
             runs = [r for r in Journal(run_dir / JOURNAL).records() if r["event"] == "run"]
             if runs and runs[0]["protocol_name"] != meta.name:
-                raise UserError(f"--resume {resume}: that run is of protocol "
-                                f"{runs[0]['protocol_name']!r}, not {meta.name!r}")
+                raise ProtocolInputError(f"--resume {resume}: that run is of protocol "
+                                         f"{runs[0]['protocol_name']!r}, not {meta.name!r}")
             run_id = resume
         else:
             stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")

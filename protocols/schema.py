@@ -26,7 +26,7 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
-from hilctl.errors import UserError
+from protocols.errors import ProtocolError, ProtocolInputError
 from virtual_env.params import ModelParams, Trial, with_overrides
 
 #: Trial fields that are not model parameters; everything else must be a ModelParams name.
@@ -42,15 +42,6 @@ MAX_EXPANDED_STEPS = 10_000  # planned steps after expansion (a 12 h day has a f
 #: Keys of a step that are not trial fields.
 _STEP_KEYS = ("kind", "label")
 _SET_KEYS = (*_STEP_KEYS, "mode", "values", "between")
-
-
-class ProtocolError(UserError):
-    """A protocol file that cannot run; ``errors`` holds one path-qualified line per problem."""
-
-    def __init__(self, source: str, errors: Iterable[str]) -> None:
-        self.errors = list(dict.fromkeys(errors))  # ordered, without duplicates
-        lines = "\n".join(f"  {e}" for e in self.errors)
-        super().__init__(f"{source}: {len(self.errors)} error(s):\n{lines}")
 
 
 # -- building blocks -------------------------------------------------------------------------------
@@ -304,7 +295,7 @@ def load_protocol(path: str | Path) -> LoadedProtocol:
         with path.open("rb") as f:
             raw = f.read(MAX_PROTOCOL_BYTES + 1)  # never more than the limit, whatever the file
     except OSError as exc:
-        raise UserError(f"{path}: cannot read: {exc.strerror}") from exc
+        raise ProtocolInputError(f"{path}: cannot read: {exc.strerror}") from exc
     return parse_protocol(raw, source=str(path), path=path)
 
 
@@ -518,7 +509,7 @@ def describe_errors(exc: ValidationError, field_paths: Mapping[str, str] | None 
             continue
         if kind == "value_error" and (sub := _FIELD_MESSAGE.match(msg)):
             loc, msg = (*loc, sub[1]), sub[2]
-        if loc and loc[0] in paths:
+        if loc and isinstance(loc[0], str) and loc[0] in paths:
             rest = loc_path(loc[1:])
             path = paths[loc[0]] + (rest if rest[:1] in ("", "[") else f".{rest}")
         else:

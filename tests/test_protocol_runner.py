@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 
 from hilctl.commands.protocol import LIBRARY
-from hilctl.errors import UserError
+from hilctl.protocol_offline import OfflineExecutor, first_hops
 from hilctl.registry import Registry
 from hilctl.trial_log import read_trial_log
+from protocols.errors import ProtocolInputError
 from protocols.isometric import contraction_metrics
-from protocols.offline import OfflineExecutor, first_hops
 from protocols.plan import PlannedIsometric, PlannedTrial, plan_protocol
 from protocols.runner import JOURNAL, Progress, ProtocolRunner, TrialOutcome
 from protocols.schema import load_protocol, parse_protocol
@@ -150,9 +150,9 @@ def test_rests_are_time_scaled_only_on_a_simulated_rig(schedule, tmp_path):
     rig = ScriptedExecutor()
     ProtocolRunner(schedule, rig, tmp_path, time_scale=100.0).run()
     assert rig.rests == [3.0, 3.0, 3.0]
-    with pytest.raises(UserError, match="only on a simulated rig"):
+    with pytest.raises(ProtocolInputError, match="only on a simulated rig"):
         ProtocolRunner(schedule, ScriptedExecutor(simulated=False), tmp_path, time_scale=10.0)
-    with pytest.raises(UserError, match="must be > 0"):
+    with pytest.raises(ProtocolInputError, match="must be > 0"):
         ProtocolRunner(schedule, rig, tmp_path, time_scale=0.0)
 
 
@@ -178,11 +178,11 @@ def test_a_torn_last_journal_line_is_ignored_on_resume(schedule, tmp_path):
 
 
 def test_resume_refuses_an_unknown_run_or_another_protocol(schedule, tmp_path):
-    with pytest.raises(UserError, match="no run journal"):
+    with pytest.raises(ProtocolInputError, match="no run journal"):
         ProtocolRunner(schedule, ScriptedExecutor(), tmp_path).run(resume="nope")
     result = ProtocolRunner(schedule, ScriptedExecutor(), tmp_path).run()
     other = plan_protocol(parse_protocol(PROTOCOL.replace("fake_set", "other_set")))
-    with pytest.raises(UserError, match="is of protocol 'fake_set'"):
+    with pytest.raises(ProtocolInputError, match="is of protocol 'fake_set'"):
         ProtocolRunner(other, ScriptedExecutor(), tmp_path).run(resume=result.run_id)
 
 

@@ -13,7 +13,8 @@ import os
 import signal
 import sys
 import time
-from typing import TextIO
+from collections.abc import Callable
+from typing import Protocol, TextIO
 
 from drivers.sim.emulator import TICK_S, RigEmulator
 from drivers.sim.faults import FaultSpec
@@ -21,8 +22,6 @@ from drivers.sim.plant import PlantConfig
 from drivers.sim.ports import RigRunner, SlcanPtyPort
 from drivers.sim.pty import Pty
 from drivers.stimulator.protocol import slowest_baudrate
-from hilctl.children import die_with_parent
-from hilctl.rt import CpuAwake
 
 BITRATE = 1_000_000
 #: Lateness (in ticks) after which the clock re-phases rather than catching up.
@@ -32,8 +31,23 @@ _REPHASE_TICKS = 20
 _PARENT_CHECK_TICKS = 2000  # once a second
 
 
-def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.stdout,
-          keep_cpu_awake: bool = False) -> int:
+class KeepsAwake(Protocol):
+    """Keeps a CPU from idling between ``resume`` and ``pause`` (hilctl.rt.CpuAwake)."""
+
+    def resume(self) -> None: ...
+    def pause(self) -> None: ...
+    def close(self) -> None: ...
+
+
+Handler = Callable[[int, object], None]
+
+
+def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.stdout, *,
+          die_with_parent: Callable[[Handler], None],
+          keep_awake: Callable[[int], KeepsAwake] | None = None) -> int:
+    """Run the rig until a signal or the parent's death (``die_with_parent`` asks the kernel to
+    call the handler then); with ``keep_awake``, its CPU is kept from idling while driven.
+    The caller hands both in: they are the host's process controls, not the rig's."""
     stim_baudrate = slowest_baudrate(plant.f_max_pps)
     stopping = []
 
@@ -49,7 +63,7 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
              "stimulator": {"port": stim_port.path, "baudrate": stim_baudrate}}
     out.write(json.dumps(ready) + "\n")
     out.flush()
-    awake = _like_hardware(keep_cpu_awake)
+    awake = _like_hardware(keep_awake)
     period_ns = round(TICK_S * 1e9)
     deadline = time.monotonic_ns()
     rephased = 0
@@ -85,10 +99,11 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
     return 0
 
 
-def _like_hardware(keep_cpu_awake: bool, priority: int = 60) -> CpuAwake | None:
+def _like_hardware(keep_awake: Callable[[int], KeepsAwake] | None, priority: int = 60
+                   ) -> KeepsAwake | None:
     """Run like the rig's own controller, not like a background job: real-time priority below
     the loop's, on the first CPU (the loop takes the last), when the system allows it; with
-    ``keep_cpu_awake``, that CPU kept from idling while a master drives the rig, so that the
+    ``keep_awake``, that CPU kept from idling while a master drives the rig, so that the
     rig's clock wakes on time as hardware's does (an idle vCPU wakes late:
     :class:`hilctl.rt.CpuAwake`). Returns what keeps it awake (paused), to resume and close."""
     try:
@@ -98,10 +113,10 @@ def _like_hardware(keep_cpu_awake: bool, priority: int = 60) -> CpuAwake | None:
     except (OSError, AttributeError) as exc:
         print(f"rig-sim: running at normal priority ({exc})", file=sys.stderr)
         return None
-    if not keep_cpu_awake:
+    if keep_awake is None:
         return None
     try:
-        awake = CpuAwake(cpu)
+        awake = keep_awake(cpu)
     except OSError as exc:
         print(f"rig-sim: cannot keep CPU {cpu} awake ({exc})", file=sys.stderr)
         return None

@@ -16,7 +16,7 @@ from hilctl.api.models import ParamsPatch, TrialRequest
 from hilctl.api.problems import all_problems
 from hilctl.api.supervisor import TrialConflict
 from hilctl.safety import SafetyLimits
-from protocols.schema import ProtocolError
+from protocols.errors import ProtocolError
 from virtual_env.params import ModelParams, Trial, allowed_range
 
 _RANGE_MODELS = (TrialRequest, ParamsPatch, ModelParams, Trial, SafetyLimits)

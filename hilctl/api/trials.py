@@ -29,7 +29,7 @@ from hilctl.api.problems import Problem, check_trial_request, judged_by, refuse,
 from hilctl.api.protocol_store import ProtocolNotFound, ProtocolStore, StoredProtocol
 from hilctl.api.supervisor import Supervisor
 from hilctl.registry import Registry
-from protocols.schema import ProtocolError
+from protocols.errors import ProtocolError
 from virtual_env.params import Trial
 
 router = APIRouter(tags=["trials"])

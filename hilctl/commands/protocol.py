@@ -15,7 +15,9 @@ from pydantic import ValidationError
 import protocols
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
 from hilctl.errors import UserError
+from hilctl.protocol_registered import RegisteredExecutor
 from hilctl.registry import Registry
+from protocols.errors import ProtocolInputError
 from protocols.plan import (
     PlannedIsometric,
     PlannedTrial,
@@ -26,7 +28,6 @@ from protocols.plan import (
     format_schedule,
     plan_protocol,
 )
-from protocols.registered import RegisteredExecutor
 from protocols.runner import Progress, ProtocolRunner, TrialExecutor
 from protocols.schema import (
     LoadedProtocol,
@@ -42,7 +43,7 @@ DEFAULT_DATA_DIR = Path("data")  # as the service's data_dir: protocol_runs/, re
 
 
 def _offline(args: argparse.Namespace) -> TrialExecutor:
-    from protocols.offline import OfflineExecutor
+    from hilctl.protocol_offline import OfflineExecutor
 
     return OfflineExecutor(seed=args.seed)
 
@@ -123,7 +124,7 @@ def run_validate(args: argparse.Namespace) -> int:
     for name in args.files:
         try:
             schedule = expand(resolve(name))
-        except UserError as exc:  # ProtocolError lists every problem of the file
+        except (UserError, ProtocolInputError) as exc:  # ProtocolError lists every problem
             print(exc, file=sys.stderr)
             failed += 1
             continue

@@ -7,7 +7,9 @@ import argparse
 from drivers.sim.faults import FaultSpec
 from drivers.sim.plant import PlantConfig, SeriesElastic
 from drivers.sim.process import serve
+from hilctl.children import die_with_parent
 from hilctl.errors import UserError
+from hilctl.rt import CpuAwake
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -41,4 +43,5 @@ def run(args: argparse.Namespace) -> int:
     zero_m = None if args.vcm_zero_mm is None else args.vcm_zero_mm * 1e-3
     plant = PlantConfig(series_elastic=SeriesElastic(args.series_elastic), vcm_zero_m=zero_m,
                         f_max_pps=args.f_max_pps)
-    return serve(args.seed, faults, plant, keep_cpu_awake=args.keep_cpu_awake)
+    return serve(args.seed, faults, plant, die_with_parent=die_with_parent,
+                 keep_awake=CpuAwake if args.keep_cpu_awake else None)
