@@ -22,7 +22,7 @@ from hilctl.recorder import RecorderStartError, recording
 from hilctl.rigs import rig_configuration
 from hilctl.runtime.commands import serve_command
 from hilctl.runtime.manager import LoopRuntime
-from hilctl.runtime.status import LoopState, TrialSummary
+from hilctl.runtime.status import LoopState, TrialStatus, TrialSummary
 from hilctl.safety import SafetyLimits
 from virtual_env.hil import CouplingParams
 from virtual_env.params import Trial, describe_validation_error
@@ -124,7 +124,7 @@ class LoopDaemon:
                 finally:
                     self.ring_name = None
         except RecorderStartError as exc:  # no tick ran: the rig was never activated
-            summary = TrialSummary(status="failed", faults=[
+            summary = TrialSummary(status=TrialStatus.FAILED, faults=[
                 {"tick": 0, "reason": "recorder", "detail": str(exc)}])
         self.last_trial = {"id": pending["id"], "out": str(out), **summary.as_json(str(out))}
         self.trial = None

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from hilctl import __version__
 from hilctl.sweep_engine import load_kernel, simulate_fast
-from hilctl.trial_log import EVENTS_TOPIC, TICK_FIELDS, TICK_TOPIC, TrialLogWriter
+from hilctl.trial_log import EVENTS_TOPIC, TICK_FIELDS, TrialLogWriter
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import Trial
 from virtual_env.preparation import PreparationParams
@@ -60,12 +60,9 @@ def trial_metadata(trial: Trial, mode: str, **extra: object) -> dict[str, dict]:
 def write_offline_log(path: str | Path, trial: Trial, series: TrialSeries, mode: str,
                       **extra: object) -> None:
     """Write ``series`` as a trial MCAP: one ``/hil/tick`` message per tick, events, metadata."""
-    columns = [(name, series.columns[name].tolist()) for name in TICK_FIELDS]
     with TrialLogWriter(path, trial.params.dt_s) as log:
         for name, values in trial_metadata(trial, mode, **extra).items():
             log.write_metadata(name, values)
-        for row in zip(*(values for _, values in columns), strict=True):
-            record = dict(zip(TICK_FIELDS, row, strict=True))
-            log.write(TICK_TOPIC, record["tick"], record)
+        log.write_ticks({name: series.columns[name] for name in TICK_FIELDS})
         for tick, kind in series.events:
             log.write(EVENTS_TOPIC, tick, {"tick": tick, "kind": kind})

@@ -30,9 +30,10 @@ from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Metadata
 from mcap.stream_reader import get_chunk_data_stream
-from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
+from mcap.writer import MCAP0_MAGIC
 
 from hilctl import __version__
+from hilctl.mcap_writer import ChunkedWriter
 from virtual_env.tick_record import FIELDS, LOOP_FIELDS, MODEL_FIELDS
 
 TICK_TOPIC = "/hil/tick"
@@ -112,6 +113,30 @@ def parameter_hash(params: Mapping[str, Any]) -> str:
     return hashlib.sha256(canonical.encode()).hexdigest()
 
 
+def tick_messages(columns: Mapping[str, np.ndarray]) -> list[bytes]:
+    """Each row of ``columns`` (the tick fields it has, in record order) as the bytes
+    ``json.dumps(record, allow_nan=False)`` gives for it, a non-finite value as null.
+
+    One string per value and one ``%`` per row, not a dict and an encoder walk per row: JSON
+    writes an int or a finite float as its ``repr``, which is what the template is filled with.
+    """
+    names = [n for n in FIELDS if n in columns]
+    if not len(columns["tick"]):
+        return []
+    template = "{" + ", ".join(f"{json.dumps(n)}: %s" for n in names) + "}"
+    texts = []
+    for name in names:
+        values = np.asarray(columns[name])
+        if values.dtype.kind not in "iuf":
+            raise TypeError(f"tick column {name!r}: numbers expected, not {values.dtype}")
+        strings = list(map(repr, values.tolist()))
+        if values.dtype.kind == "f":
+            for i in np.flatnonzero(~np.isfinite(values)).tolist():
+                strings[i] = "null"
+        texts.append(strings)
+    return "\n".join(map(template.__mod__, zip(*texts, strict=True))).encode().split(b"\n")
+
+
 class TrialLogWriter:
     """Writes one trial's channels and metadata to an MCAP file.
 
@@ -123,9 +148,7 @@ class TrialLogWriter:
     def __init__(self, path: str | Path, dt_s: float, start_time_ns: int | None = None) -> None:
         self.path = Path(path)
         self._file = self.path.open("wb")
-        self._writer = Writer(self._file, chunk_size=_CHUNK_BYTES,
-                              compression=CompressionType.ZSTD, enable_data_crcs=True)
-        self._writer.start(profile="", library=f"hilctl {__version__}")
+        self._writer = ChunkedWriter(self._file, _CHUNK_BYTES, library=f"hilctl {__version__}")
         self._dt_ns = round(dt_s * 1e9)
         self.start_time_ns = time_ns() if start_time_ns is None else start_time_ns
         self._channels = {
@@ -143,7 +166,7 @@ class TrialLogWriter:
         self.write_metadata(TIME_METADATA, {"start_time_ns": self.start_time_ns,
                                             "dt_ns": self._dt_ns})
 
-    def _stamp(self, tick: int) -> int:
+    def _stamp(self, tick: Any) -> Any:
         return self.start_time_ns + tick * self._dt_ns
 
     def write(self, topic: str, tick: int, record: Mapping[str, Any]) -> None:
@@ -152,6 +175,15 @@ class TrialLogWriter:
         t = self._stamp(tick)
         self._writer.add_message(self._channels[topic], log_time=t, publish_time=t,
                                  data=json.dumps(record, allow_nan=False).encode(), sequence=tick)
+
+    def write_ticks(self, columns: Mapping[str, np.ndarray]) -> None:
+        """A whole trial's ``/hil/tick`` messages from its columns, in their order: the file
+        :meth:`write` gives once per tick, with non-finite values as null (as the recorder logs
+        them), in a fraction of the time."""
+        self._writer.add_messages(self._channels[TICK_TOPIC],
+                                  self._stamp(np.asarray(columns["tick"], dtype=np.int64)),
+                                  tick_messages(columns),
+                                  np.asarray(columns["tick"], dtype=np.int64))
 
     def write_metadata(self, name: str, values: Mapping[str, Any]) -> None:
         """A metadata record; values are stored as JSON text so they round-trip exactly."""
