@@ -94,9 +94,9 @@ FAULT_ERRORS: dict[Fault, type[DriverError]] = {
 
 def error_for(faults: Fault) -> DriverError | None:
     """The typed error for the first fault flag set, or None."""
-    for flag, cls in FAULT_ERRORS.items():
-        if faults & flag:
-            return cls(f"{flag.name.lower()} ({faults!r})")
+    for name, flag in Fault.__members__.items():  # by name: a Flag's own .name may be None
+        if faults & flag and flag in FAULT_ERRORS:
+            return FAULT_ERRORS[flag](f"{name.lower()} ({faults!r})")
     return None
 
 

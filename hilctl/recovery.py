@@ -242,12 +242,12 @@ def _write_recovered(tmp: Path, contents: _Contents, source: Path) -> RecoveryRe
         for m in contents.metadata:
             writer.add_metadata(m.name, m.metadata)
             report.metadata.append(m.name)
-        for m in contents.messages:
-            if m.channel_id not in channel_ids:
+        for msg in contents.messages:
+            if msg.channel_id not in channel_ids:
                 continue  # its channel was in a chunk that did not survive
-            writer.add_message(channel_ids[m.channel_id], m.log_time, m.data, m.publish_time,
-                               m.sequence)
-            _tally(report, topics[m.channel_id], m)
+            writer.add_message(channel_ids[msg.channel_id], msg.log_time, msg.data,
+                               msg.publish_time, msg.sequence)
+            _tally(report, topics[msg.channel_id], msg)
         writer.add_metadata(RECOVERY_METADATA, {k: json.dumps(v) for k, v in {
             "source_bytes": contents.size, "kept_bytes": contents.kept_bytes,
             "ticks": report.ticks, "last_tick": report.last_tick,

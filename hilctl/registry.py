@@ -7,6 +7,7 @@ open the file while a trial runs. A trial left ``running`` by a crashed service 
 
 from __future__ import annotations
 
+import builtins
 import importlib
 import json
 import sqlite3
@@ -209,7 +210,7 @@ class Registry:
         return TrialPage([_trial_row(r) for r in rows], total)
 
     def recover_interrupted(self, recover: Callable[[Path], Any] | None = None,
-                            keep: frozenset[str] = frozenset()) -> list[str]:
+                            keep: frozenset[str] = frozenset()) -> builtins.list[str]:
         """Mark trials a crash left ``running`` or ``queued`` as failed; recover their files.
 
         ``keep``: trials the loop still reports as running (the service restarted, the loop did

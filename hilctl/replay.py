@@ -76,7 +76,8 @@ def replay_log(log: TrialLog, name: str = "trial") -> ReplayReport:
     faults = cols["fault_bits"].tolist()
     logged = {name: cols[name].tolist() for name in COMPARED}
     changes = _changes_by_tick(log.param_changes)
-    mismatched, first, first_fields = 0, None, ()
+    mismatched, first = 0, None
+    first_fields: tuple[str, ...] = ()
     for i, k in enumerate(ticks):
         if k != i:
             raise UserError(f"{name}: ticks are not contiguous (tick {i} missing); "

@@ -182,9 +182,9 @@ def _expand_step(step: Any, path: str, defaults: Mapping[str, Sourced],
         for n, amplitude in enumerate(step.amplitudes_v):
             if n and step.rest_s:
                 yield PlannedRest(index=0, source=path, duration_s=step.rest_s)
-            rate = {"rate_pps": (step.rate_pps, f"{path}.rate_pps")} if step.rate_pps else {}
+            train = {"rate_pps": (step.rate_pps, f"{path}.rate_pps")} if step.rate_pps else {}
             yield _isometric(path, step.label,
-                             {**own_stim, **rate,
+                             {**own_stim, **train,
                               "amplitude_v": (amplitude, f"{path}.amplitudes_v[{n}]")},
                              train_s=step.train_s if step.rate_pps else None,
                              record_s=step.record_s)

@@ -31,7 +31,9 @@ class TickController(Protocol):
     """One trial's controller: its first setpoint, its update, and what it holds on a fault."""
 
     hil: HilController
-    model_time_s: float
+
+    @property
+    def model_time_s(self) -> float: ...
 
     def first_setpoint_um(self) -> float: ...
     def update(self, k: int, sample: RigSample) -> Command: ...

@@ -281,7 +281,7 @@ class LoopRuntime:
         """Latch FAULT; the fault as the summary, the status and the event name it."""
         if detail is None and reason & FaultReason.RECORDER:
             detail = RECORDER_FAULT_DETAIL
-        names = [r.name.lower() for r in FaultReason if r and r & reason]
+        names = [name.lower() for name, r in FaultReason.__members__.items() if r and r & reason]
         fault: dict[str, Any] = {"tick": tick, "reason": names[0] if names else "unknown",
                                  "driver_faults": int(sample.faults)}
         if self.rig.link_error is not None:
