@@ -12,7 +12,7 @@ import os
 import sys
 from pathlib import Path
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from drivers.rig import open_rig
 from hilctl.calibration import uncalibrated_bench
@@ -28,6 +28,25 @@ from virtual_env.hil import CouplingParams
 from virtual_env.params import Trial, describe_validation_error
 
 _IDLE_POLL_S = 0.005
+
+
+class LoopConfig(BaseModel):
+    """Everything the loop process is given, handed over whole as JSON (``hilctl loop
+    --config-json``): the service builds it once, so nothing is rebuilt flag by flag."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    socket_path: Path = Field(description="the command socket to create")
+    data_dir: Path = Field(description="trial files must lie inside it")
+    rig: str = Field("sim", description="'sim' or a bench configuration file")
+    coupling: CouplingParams = Field(default_factory=CouplingParams)
+    limits: SafetyLimits = Field(default_factory=SafetyLimits)
+    seed: int = Field(0, description="the simulated rig's preparation and noise")
+    faults: str = Field("", description="the simulated rig's fault injection")
+    realtime: bool = True
+    sample_timeout_ticks: int | None = Field(None, ge=1, le=100_000)
+    lock_phase: bool = True
+    keep_cpu_awake: bool = False
 
 
 class LoopDaemon:
@@ -50,6 +69,8 @@ class LoopDaemon:
             self.stopping = True
             self.runtime.request_stop()
             answer({"ok": True})
+        elif op == "stop_trial" and self.trial is None and self.pending is None:
+            answer({"ok": True, "tick": self.runtime.tick})  # nothing to stop: no stale stop
         elif op == "status":
             answer({"ok": True, **self.runtime.status(), "trial": self.trial,
                     "last_trial": self.last_trial, "ring": self.ring_name})
@@ -133,21 +154,20 @@ class LoopDaemon:
             self.stopping = True
 
 
-def run_daemon(socket_path: Path, data_dir: Path, rig: str, coupling: CouplingParams,
-               limits: SafetyLimits, seed: int = 0, faults: str = "", realtime: bool = True,
-               sample_timeout_ticks: int | None = None, lock_phase: bool = True,
-               keep_cpu_awake: bool = False) -> int:
+def run_daemon(config: LoopConfig) -> int:
     die_with_parent()  # the service died, even by SIGKILL: the rig made safe, the trial finished
-    data_dir.mkdir(parents=True, exist_ok=True)
-    lock_fd = lock_data_dir(data_dir)  # one loop per data directory, rig-sim's life included
+    config.data_dir.mkdir(parents=True, exist_ok=True)
+    lock_fd = lock_data_dir(config.data_dir)  # one loop per data directory, rig-sim's too
     try:
-        with rig_configuration(rig, coupling, seed, faults, sample_timeout_ticks,
-                               keep_cpu_awake) as (config, rig_meta):
-            runtime = LoopRuntime(open_rig(config), coupling, limits, realtime=realtime,
-                                  lock_phase=lock_phase, keep_cpu_awake=keep_cpu_awake)
+        with rig_configuration(config.rig, config.coupling, config.seed, config.faults,
+                               config.sample_timeout_ticks,
+                               config.keep_cpu_awake) as (rig_config, rig_meta):
+            runtime = LoopRuntime(open_rig(rig_config), config.coupling, config.limits,
+                                  realtime=config.realtime, lock_phase=config.lock_phase,
+                                  keep_cpu_awake=config.keep_cpu_awake)
             runtime.configure()
-            daemon = LoopDaemon(runtime, data_dir, rig_meta)
-            server = CommandServer(socket_path, daemon.handle)
+            daemon = LoopDaemon(runtime, config.data_dir, rig_meta)
+            server = CommandServer(config.socket_path, daemon.handle)
             runtime.idle_hook = server.poll
             try:
                 daemon.serve(server)

@@ -86,14 +86,19 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
                        **config.model_dump(mode="json")}
 
 
+def plant_for(coupling: CouplingParams) -> PlantConfig:
+    """The simulated rig's plant as the loop's coupling expects it: the tendon where the
+    coupling puts it, the same VCM zero, a stimulator link sized for the top pulse rate."""
+    return PlantConfig(series_elastic=coupling.series_elastic.value, vcm_zero_m=coupling.zero_m,
+                       f_max_pps=coupling.f_max_pps)
+
+
 @contextlib.contextmanager
 def sim_rig_process(coupling: CouplingParams, seed: int = 0, faults: str = "",
                     keep_cpu_awake: bool = False) -> Iterator[dict]:
     """Start ``hilctl rig-sim``, yield its ready line, stop it with SIGTERM."""
     cmd = python_argv("hilctl.cli", "rig-sim", "--seed", str(seed),
-                      "--series-elastic", coupling.series_elastic.value,
-                      "--vcm-zero-mm", repr(coupling.zero_m * 1e3),
-                      "--f-max-pps", repr(coupling.f_max_pps))
+                      "--plant-json", plant_for(coupling).model_dump_json())
     if faults:
         cmd += ["--faults", faults]
     if keep_cpu_awake:
@@ -135,8 +140,7 @@ def lockstep_rig(coupling: CouplingParams, seed: int = 0, faults: FaultSpec | No
                  rig_cls: type[LockstepRig] = LockstepRig) -> tuple[LockstepRig, dict]:
     """The rig emulator in this process, one rig tick per loop tick (run the loop on a
     :class:`~hilctl.rt.VirtualClock`), its plant matching ``coupling``; and its description."""
-    plant = PlantConfig(series_elastic=coupling.series_elastic.value, vcm_zero_m=coupling.zero_m,
-                        f_max_pps=coupling.f_max_pps)
+    plant = plant_for(coupling)
     # in-process the serial link has no real baud rate: size it for the pulse rate
     rig = rig_cls(InProcessRig(seed, faults, plant), stimulator={
         "max_pulse_rate_pps": coupling.f_max_pps, "baudrate": 2_000_000,

@@ -14,7 +14,6 @@ from hilctl.safety import SafetyLimits
 from virtual_env.params import ModelParams, Trial
 
 TRIAL = Trial(params=ModelParams(), duration_s=1.0)
-TICK, STIM, PULSE, L_CMD, FAULT_BITS = 0, 9, 17, 16, 18
 
 
 def _stall(runtime, us: float) -> None:
@@ -24,11 +23,11 @@ def _stall(runtime, us: float) -> None:
 
 def _assert_made_safe_at(rec: ListRecorder, tick: int, reason: str) -> None:
     last = rec.ticks[-1]
-    assert last[TICK] == tick, "the trial ends on the fault tick"
-    assert [r[TICK] for r in rec.ticks] == list(range(tick + 1)), "every tick up to it is kept"
-    assert last[STIM] == 0.0 and last[PULSE] == 0, "stimulation off on the fault tick"
-    assert last[L_CMD] == rec.ticks[-2][L_CMD], "VCM held on the fault tick"
-    assert last[FAULT_BITS] >= 1 << 8
+    assert last.tick == tick, "the trial ends on the fault tick"
+    assert [r.tick for r in rec.ticks] == list(range(tick + 1)), "every tick up to it is kept"
+    assert last.stim == 0.0 and last.pulse == 0, "stimulation off on the fault tick"
+    assert last.l_cmd_m == rec.ticks[-2].l_cmd_m, "VCM held on the fault tick"
+    assert last.fault_bits >= 1 << 8
     faults = [e for e in rec.events if e["kind"] == "fault"]
     assert len(faults) == 1 and faults[0]["tick"] == tick
     assert faults[0]["detail"]["reason"] == reason
@@ -84,7 +83,7 @@ def test_a_sensor_fault_stops_the_trial_safely(faults):
     try:
         summary, rec = _run(runtime)
         assert summary.status == "failed"
-        fault_tick = rec.ticks[-1][TICK]
+        fault_tick = rec.ticks[-1].tick
         assert fault_tick < TRIAL.ticks - 1
         _assert_made_safe_at(rec, fault_tick, "sensor")
     finally:
@@ -96,7 +95,7 @@ def test_halt_policy_faults_on_the_first_overrun():
     try:
         summary, rec = _run(runtime, lambda k: _stall(runtime, 2000) if k == 300 else None)
         assert summary.faults[-1]["reason"] == "overruns"
-        assert rec.ticks[-1][TICK] == 300 and summary.overruns == 1
+        assert rec.ticks[-1].tick == 300 and summary.overruns == 1
     finally:
         runtime.close()
 
@@ -124,7 +123,7 @@ def test_skip_policy_counts_overruns_and_keeps_every_tick():
         summary, rec = _run(runtime, lambda k: _stall(runtime, 3000) if k in (100, 900) else None)
         assert summary.status == "done"
         assert summary.overruns == 2
-        assert [r[TICK] for r in rec.ticks] == list(range(TRIAL.ticks))
+        assert [r.tick for r in rec.ticks] == list(range(TRIAL.ticks))
         overruns = {e["tick"] for e in rec.events if e["kind"] == "overrun"}
         assert overruns == {100, 900}
         dt = TRIAL.params.dt_s
@@ -144,8 +143,8 @@ def test_a_live_change_lands_on_one_tick_boundary():
         assert rec.params == [{"tick": 701, "changes": {"offset": 0.6, "gain": 0.0},
                                "source": "live"}]
         stance = [r for r in rec.ticks if r[2] == 1]
-        assert all(r[STIM] == 0.6 for r in stance if r[TICK] >= 701)
-        assert all(r[STIM] != 0.6 for r in stance if r[TICK] < 701)
+        assert all(r.stim == 0.6 for r in stance if r.tick >= 701)
+        assert all(r.stim != 0.6 for r in stance if r.tick < 701)
     finally:
         runtime.close()
 
@@ -247,5 +246,19 @@ def test_a_stall_during_the_approach_re_phases_instead_of_bursting():
         stall = gaps.index(max(gaps))
         assert gaps[stall] >= 6 * runtime.grid.period_ns, "the stall happened"
         assert stall < len(read_ns) - TRIAL.ticks, "in the approach"
+    finally:
+        runtime.close()
+
+
+def test_a_stop_asked_for_before_the_trial_begins_stops_it_in_the_approach():
+    """The loop accepts a start before the trial runs: a stop in between is not lost."""
+    runtime, _ = make_runtime()
+    try:
+        serve_command(runtime, {"op": "stop_trial"}, lambda _answer: None)
+        summary, rec = _run(runtime)
+        assert summary.status == "aborted" and summary.ticks == 0 and rec.ticks == []
+        assert rec.events[-1]["kind"] == "stop" and runtime.state == LoopState.INACTIVE
+        summary, rec = _run(runtime)  # the stop was for that trial only
+        assert summary.status == "done" and len(rec.ticks) == TRIAL.ticks
     finally:
         runtime.close()

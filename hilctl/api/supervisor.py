@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import os
 import threading
@@ -401,7 +400,7 @@ class Supervisor:
         exited = f"the loop process exited during the trial ({self.last_exit})"
         row = self.registry.get(trial_id)
         with contextlib.suppress(Exception):  # no file yet, or one that recovery must mend
-            faults = [json.loads(e["detail"]) for e in read_trial_log(row["mcap_path"]).events
+            faults = [e["detail"] for e in read_trial_log(row["mcap_path"]).events
                       if e["kind"] == "fault"]
             if faults:
                 return f"{_fault_text(faults[-1])}; then {exited}"

@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from hilctl.commands.run import add_rig_arguments, coupling_from_args, limits_from_args
-from hilctl.loop_daemon import run_daemon
+from hilctl.errors import UserError
+
+if TYPE_CHECKING:
+    from hilctl.loop_daemon import LoopConfig
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -14,15 +18,32 @@ def configure(p: argparse.ArgumentParser) -> None:
         "Own one rig and run trials on command over a Unix socket (newline-"
         "delimited JSON: status, start_trial, set_params, estop, recover, stop_trial, "
         "shutdown).")
-    p.add_argument("--socket", required=True, metavar="PATH", help="command socket to create")
+    p.add_argument("--socket", metavar="PATH", help="command socket to create")
     p.add_argument("--data-dir", default="data", metavar="DIR",
                    help="trial files must lie inside it (default ./data)")
+    p.add_argument("--config-json", metavar="JSON",
+                   help="the whole configuration as one JSON object (how hilctl serve starts "
+                        "the loop); replaces every other flag")
     add_rig_arguments(p)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    return run_daemon(Path(args.socket), Path(args.data_dir), args.rig, coupling_from_args(args),
-                      limits_from_args(args), args.seed, args.faults, not args.no_realtime,
-                      args.sample_timeout_ticks, lock_phase=not args.no_phase_lock,
-                      keep_cpu_awake=args.keep_cpu_awake)
+    from hilctl.loop_daemon import run_daemon
+
+    return run_daemon(loop_config(args))
+
+
+def loop_config(args: argparse.Namespace) -> LoopConfig:
+    """The loop's configuration: the JSON given whole, or built from the flags."""
+    from hilctl.loop_daemon import LoopConfig
+
+    if args.config_json is not None:
+        return LoopConfig.model_validate_json(args.config_json)
+    if args.socket is None:
+        raise UserError("--socket is required (or --config-json)")
+    return LoopConfig(socket_path=Path(args.socket), data_dir=Path(args.data_dir), rig=args.rig,
+                      coupling=coupling_from_args(args), limits=limits_from_args(args),
+                      seed=args.seed, faults=args.faults, realtime=not args.no_realtime,
+                      sample_timeout_ticks=args.sample_timeout_ticks,
+                      lock_phase=not args.no_phase_lock, keep_cpu_awake=args.keep_cpu_awake)

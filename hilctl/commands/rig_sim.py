@@ -29,6 +29,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--f-max-pps", type=float, default=PlantConfig().f_max_pps, metavar="PPS",
                    help="pulse rate that means full activation (default %(default)g); the "
                         "stimulator link's baud rate is sized for it")
+    p.add_argument("--plant-json", default=None, metavar="JSON",
+                   help="the whole plant configuration as JSON (how hilctl starts rig-sim); "
+                        "replaces --series-elastic, --vcm-zero-mm and --f-max-pps")
     p.add_argument("--keep-cpu-awake", action="store_true",
                    help="keep the rig's CPU from idling while a master drives it (a SCHED_IDLE "
                         "spinner), so that its clock wakes on time on a VM guest")
@@ -40,8 +43,11 @@ def run(args: argparse.Namespace) -> int:
         faults = FaultSpec.parse(args.faults)
     except ValueError as exc:
         raise UserError(str(exc)) from None
-    zero_m = None if args.vcm_zero_mm is None else args.vcm_zero_mm * 1e-3
-    plant = PlantConfig(series_elastic=SeriesElastic(args.series_elastic), vcm_zero_m=zero_m,
-                        f_max_pps=args.f_max_pps)
+    if args.plant_json is not None:
+        plant = PlantConfig.model_validate_json(args.plant_json)
+    else:
+        zero_m = None if args.vcm_zero_mm is None else args.vcm_zero_mm * 1e-3
+        plant = PlantConfig(series_elastic=SeriesElastic(args.series_elastic),
+                            vcm_zero_m=zero_m, f_max_pps=args.f_max_pps)
     return serve(args.seed, faults, plant, die_with_parent=die_with_parent,
                  keep_awake=CpuAwake if args.keep_cpu_awake else None)

@@ -6,12 +6,15 @@ import argparse
 import os
 import socket
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from hilctl.children import check_data_dir_free, python_argv
-from hilctl.commands.run import add_coupling_arguments, coupling_argv, coupling_from_args
+from hilctl.commands.run import add_coupling_arguments, coupling_from_args
 from hilctl.errors import UserError
 from hilctl.safety import OverrunMode
-from virtual_env.hil import CouplingParams
+
+if TYPE_CHECKING:
+    from hilctl.loop_daemon import LoopConfig
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -47,19 +50,23 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.set_defaults(run=run)
 
 
-def loop_command(rig: str, data_dir: Path, socket: Path, coupling: CouplingParams,
-                 overrun_policy: str | None = None, sample_timeout_ticks: int | None = None,
-                 keep_cpu_awake: bool = False, seed: int = 0) -> list[str]:
-    """``hilctl loop`` for this service (it starts its recorder, and rig-sim for ``sim``)."""
-    extra = [*coupling_argv(coupling), "--seed", str(seed)]
-    if overrun_policy:
-        extra += ["--overrun-policy", overrun_policy]
-    if sample_timeout_ticks is not None:
-        extra += ["--sample-timeout-ticks", str(sample_timeout_ticks)]
-    if keep_cpu_awake:
-        extra.append("--keep-cpu-awake")
-    return python_argv("hilctl.cli", "loop", "--socket", str(socket), "--data-dir",
-                       str(data_dir), "--rig", rig, *extra)
+def loop_command(config: LoopConfig) -> list[str]:
+    """``hilctl loop`` for this service (it starts its recorder, and rig-sim for ``sim``),
+    its configuration handed over whole."""
+    return python_argv("hilctl.cli", "loop", "--config-json", config.model_dump_json())
+
+
+def service_loop_config(args: argparse.Namespace, rig: str, data_dir: Path, socket_path: Path
+                        ) -> LoopConfig:
+    from hilctl.loop_daemon import LoopConfig
+    from hilctl.safety import SafetyLimits
+
+    limits = SafetyLimits() if args.overrun_policy is None else SafetyLimits(
+        overrun_mode=args.overrun_policy)
+    return LoopConfig(socket_path=socket_path, data_dir=data_dir, rig=rig,
+                      coupling=coupling_from_args(args), limits=limits, seed=args.seed,
+                      sample_timeout_ticks=args.sample_timeout_ticks,
+                      keep_cpu_awake=args.keep_cpu_awake)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -79,10 +86,8 @@ def run(args: argparse.Namespace) -> int:
     rig = "sim" if args.sim else str(Path(args.rig).resolve()) if args.rig else None
     if rig is not None:
         settings = settings.model_copy(update={
-            "loop_command": loop_command(rig, settings.data_dir, settings.socket_path,
-                                         coupling_from_args(args), args.overrun_policy,
-                                         args.sample_timeout_ticks, args.keep_cpu_awake,
-                                         args.seed)})
+            "loop_command": loop_command(service_loop_config(
+                args, rig, settings.data_dir, settings.socket_path))})
     _check_can_listen(settings.host, settings.port)  # before the loop and the rig are started
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     if rig is not None:  # one loop per data directory (the loop holds the lock)

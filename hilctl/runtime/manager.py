@@ -233,8 +233,7 @@ class LoopRuntime:
         ``interrupted`` event and finishes the trial file like any other end, then is raised
         again so the process still stops.
         """
-        self.stop_requested = False
-        self._run = run
+        self._run = run  # a stop requested since the start was accepted stops it in the approach
         interrupted = False
         try:
             self.rig.activate()
