@@ -176,3 +176,30 @@ def test_back_to_back_trials_each_start(c):
         r = c.post("/trials", json={"duration_s": 0.5})
         assert r.status_code == 201, r.text
         assert _ended(c, r.json()["id"])["status"] == "done"
+
+
+class _AliveProcess:
+    pid, exited = 12345, False
+
+
+@pytest.mark.parametrize(("process", "silent_s", "lost"), [
+    (None, 11.0, True),  # attached: nobody to ask whether it still runs
+    (_AliveProcess(), 11.0, False),  # ours and alive: a starved machine, not a lost loop
+    (_AliveProcess(), 121.0, True),
+])
+def test_a_silent_loop_is_called_lost_only_when_it_is_gone_or_silent_for_long(
+        tmp_path, monkeypatch, process, silent_s, lost):
+    loop = ScriptedLoop([_status("active", trial="b" * 32)])
+    loop.process = process
+    sup = _supervisor(tmp_path, loop)
+    sup.registry.create_trial("b" * 32, Trial().model_dump(mode="json"))
+    sup.registry.mark_running("b" * 32, str(tmp_path / "b.mcap"), None)
+    sup._activate("b" * 32, seen=True)
+    sup.status_at = sup._active_since = 1000.0
+    monkeypatch.setattr("hilctl.api.supervisor.time.monotonic", lambda: 1000.0 + silent_s)
+    spawned = []
+    monkeypatch.setattr(sup, "_spawn", spawned.append)
+    sup._check_loop_lost("timed out")
+    assert (sup.registry.get("b" * 32)["status"] == "failed") is lost
+    for coro in spawned:
+        coro.close()

@@ -50,8 +50,11 @@ _MAX_EVENTS = 2000
 _LOOP_STATUSES = {"done": "done", "collapsed": "done", "failed": "failed", "aborted": "aborted"}
 #: A started trial the loop has not reported running by then is marked failed.
 _START_GUARD_S = 30.0
-#: A running trial whose loop has not answered for this long is marked failed.
+#: A running trial whose loop has not answered for this long is marked failed; a loop this
+#: service started and that is still alive is given longer (a starved machine answers late, and
+#: the loop's own safety ends a trial that goes wrong), so a trial it finishes is not called lost.
 _LOOP_LOST_S = 10.0
+_LIVE_LOOP_LOST_S = 120.0
 #: How long a start waits for a protocol run to wind down (its calibration fit takes seconds).
 _SETTLE_S = 60.0
 #: How long a start waits for a trial that is ending (its recorder closing the file) instead of
@@ -270,7 +273,9 @@ class Supervisor:
         if self._active is None:
             return
         silent_s = time.monotonic() - max(self.status_at, self._active_since)
-        if silent_s > _LOOP_LOST_S:
+        process = self.process
+        alive = process is not None and process.pid is not None and not process.exited
+        if silent_s > (_LIVE_LOOP_LOST_S if alive else _LOOP_LOST_S):
             self._end(self._active, "failed", f"the loop stopped answering during the trial "
                                               f"({why})")
 
