@@ -58,7 +58,7 @@ def _ticking(sock: Path, ticks: int) -> bool:
     """Has the loop on ``sock`` run ``ticks`` ticks of a trial?"""
     try:
         status = request(sock, {"id": 0, "op": "status"})
-    except (FileNotFoundError, ConnectionRefusedError):
+    except (FileNotFoundError, ConnectionRefusedError, TimeoutError):  # busy: ask again
         return False
     return status["state"] == "active" and status["tick"] >= ticks
 

@@ -44,8 +44,9 @@ def _state(pid: int) -> str:
         return f.read().rsplit(")", 1)[1].split()[0]
 
 
-def _until(condition, what: str, timeout_s: float = 10.0) -> None:
-    """Wait for a condition another process brings about (bounded: a hang fails the test)."""
+def _until(condition, what: str, timeout_s: float = 60.0) -> None:
+    """Wait for a condition another process brings about (bounded: a hang fails the test; the
+    spinner runs at SCHED_IDLE, so on a loaded machine it may take seconds to be scheduled)."""
     end = time.monotonic() + timeout_s
     while not condition():
         assert time.monotonic() < end, f"timed out waiting for {what}"

@@ -126,7 +126,7 @@ def test_start_a_trial_see_it_move_and_finish(page, tmp_path):
         page.wait_for_selector(f"#plot-height:not([data-samples='{first}'])",
                                timeout=GUARD_MS)  # the live trace moves
         assert int(page.get_attribute("#plot-height", "data-samples")) > first
-        ended = "#trials tr:not([data-status='running']):not([data-status='queued'])"
+        ended = "#trials tbody tr:not([data-status='running']):not([data-status='queued'])"
         page.wait_for_selector(ended, timeout=GUARD_MS)
         outcome = page.get_attribute(ended, "data-status")
         assert outcome == "done", (outcome, page.get_attribute(ended + " td", "title"))
