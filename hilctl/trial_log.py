@@ -14,11 +14,12 @@ which Foxglove can open and plot; chunk, data-section and summary CRCs are all w
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
 import struct
 import zlib
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
@@ -326,7 +327,7 @@ def read_trial_log(path: str | Path) -> TrialLog:
     for channel_id, messages in payloads.items():
         by_topic.setdefault(topics.get(channel_id, ""), []).extend(messages)
     try:
-        ticks = _columns(_decode_all(by_topic.get(TICK_TOPIC, [])))
+        ticks = _tick_columns(by_topic.get(TICK_TOPIC, []))
         changes = _by_tick(_decode_all(by_topic.get(PARAMS_TOPIC, [])))
         events = _by_tick([with_detail_object(e)
                            for e in _decode_all(by_topic.get(EVENTS_TOPIC, []))])
@@ -344,8 +345,7 @@ def _read_record(opcode: int, body: bytes, payloads: dict[int, list[bytes]],
         if chunk.uncompressed_size > _MAX_CHUNK_BYTES:
             raise ValueError(f"it claims {chunk.uncompressed_size} bytes uncompressed")
         stream, size = get_chunk_data_stream(chunk, validate_crc=True)
-        for inner, content, _ in _records(stream.read(size), 0):
-            _take(inner, content, payloads, topics)
+        _take_chunk(stream.read(size), payloads, topics)
     elif opcode == Opcode.METADATA:
         m = Metadata.read(ReadDataStream(BytesIO(body)))
         metadata[m.name] = {k: json.loads(v) for k, v in m.metadata.items()}
@@ -396,6 +396,31 @@ def _records(data: bytes, pos: int):
         pos = body + length
 
 
+def _take_chunk(data: bytes, payloads: dict[int, list[bytes]], topics: dict[int, str]) -> None:
+    """The messages and channels of one decompressed chunk (a truncated tail is dropped).
+
+    :func:`_records` and :func:`_take` once per message, inlined: this loop runs once per tick.
+    """
+    pos, size = 0, len(data)
+    header, message = _RECORD_HEADER.size, int(Opcode.MESSAGE)
+    unpack_header, unpack_channel = _RECORD_HEADER.unpack_from, _MESSAGE_CHANNEL.unpack_from
+    while pos + header <= size:
+        opcode, length = unpack_header(data, pos)
+        body = pos + header
+        end = body + length
+        if end > size:
+            return
+        if opcode == message:
+            (channel_id,) = unpack_channel(data, body)
+            messages = payloads.get(channel_id)
+            if messages is None:
+                messages = payloads[channel_id] = []
+            messages.append(data[body + _MESSAGE_HEADER_BYTES:end])
+        else:
+            _take(opcode, data[body:end], payloads, topics)
+        pos = end
+
+
 def _take(opcode: int, content: bytes, payloads: dict[int, list[bytes]],
           topics: dict[int, str]) -> None:
     if opcode == Opcode.MESSAGE:
@@ -411,12 +436,69 @@ def _decode_all(messages: list[bytes]) -> list[dict]:
     return json.loads(b"[" + b",".join(messages) + b"]") if messages else []
 
 
-def _columns(records: Iterable[dict]) -> dict[str, np.ndarray]:
-    records = list(records)
-    if not records:
+def _tick_columns(messages: list[bytes]) -> dict[str, np.ndarray]:
+    """The tick columns of ``messages``, decoded as :func:`_decode_all` decodes them, by
+    :func:`_tick_values` when their layout allows, else record by record."""
+    if not messages:
         return {name: np.empty(0) for name in TICK_FIELDS}
-    names = [n for n in (*TICK_FIELDS, *REALTIME_TICK_FIELDS) if n in records[0]]
-    columns = {n: np.array([r[n] for r in records]) for n in names}
+    values = _tick_values(messages)
+    if values is None:
+        records = _decode_all(messages)
+        values = {n: [r[n] for r in records] for n in _TICK_NAMES if n in records[0]}
+    return _columns(values)
+
+
+#: Tick messages as one table of text: a record's separators become spaces, its end a new line.
+_AS_TABLE = bytes.maketrans(b",{}", b"  \n")
+
+
+def _tick_values(messages: list[bytes]) -> dict[str, np.ndarray] | None:
+    """Each key's values, in message order, if every message holds the first one's keys in its
+    order, with ``json.dumps``'s separators and the same kind of number (int or float) under
+    each key as the first, as every hilctl writer writes them; None otherwise.
+
+    One ``json.loads`` of all messages spends most of its time on the numbers, one Python
+    object each; here numpy's text reader parses them straight into columns, with the same
+    correctly rounded conversion (floats) and the same types (int64 where the values are
+    integers, float64) as ``np.array`` of the decoded values. Each record becomes a line of
+    ``"key": value`` tokens; the key tokens are read too and compared with the first record's,
+    so a record with other keys, another order, strings, objects, arrays or ``null`` sends the
+    file down the general path. What it accepts beyond JSON are number spellings no JSON
+    writer produces (``01``, ``.5``, ``+1``), read as Python's ``float()`` reads them.
+    """
+    try:
+        first = json.loads(messages[0])
+    except ValueError:
+        return None
+    if not isinstance(first, dict) or not first:
+        return None
+    layout = []
+    for key, value in first.items():
+        token = f"{json.dumps(key)}:".encode()
+        if type(value) not in (int, float) or token.translate(_AS_TABLE) != token or (
+                not token.isascii() or b" " in token):
+            return None
+        layout.append((key, token, np.int64 if type(value) is int else np.float64))
+    # a key column one byte wider than its token: a longer token cannot compare equal
+    dtype = np.dtype([field for i, (_, token, kind) in enumerate(layout)
+                      for field in ((f"k{i}", f"S{len(token) + 1}"), (f"v{i}", kind))])
+    try:
+        text = b"".join(messages).translate(_AS_TABLE).decode("ascii")
+        table = np.loadtxt(io.StringIO(text), dtype=dtype, comments=None, ndmin=1)
+    except ValueError:  # not numbers of the first record's kinds, a ragged line, not ASCII
+        return None
+    if len(table) != len(messages) or any(
+            not np.all(table[f"k{i}"] == token) for i, (_, token, _) in enumerate(layout)):
+        return None
+    return {key: np.ascontiguousarray(table[f"v{i}"]) for i, (key, _, _) in enumerate(layout)}
+
+
+_TICK_NAMES = (*TICK_FIELDS, *REALTIME_TICK_FIELDS)
+
+
+def _columns(values: Mapping[str, Sequence | np.ndarray]) -> dict[str, np.ndarray]:
+    """The schema's columns among ``values``, with numpy's types for the values JSON gave."""
+    columns = {n: np.array(values[n]) for n in _TICK_NAMES if n in values}
     for name in ("tick", "phase"):
         columns[name] = columns[name].astype(np.int64 if name == "tick" else np.int8)
     if np.any(np.diff(columns["tick"]) < 0):
