@@ -1,10 +1,11 @@
 """The ``hilctl`` command: one sub-command per module in :mod:`hilctl.commands`.
 
 Each command module exposes ``configure(parser)``, which adds its arguments and sets ``run`` to a
-function of the parsed arguments returning the exit status. Only the module of the command being
-run is imported: the others would load pydantic, numpy, numba, matplotlib, scipy or FastAPI for
-nothing, and ``hilctl --help`` would take seconds instead of a few tens of milliseconds. Errors
-the user can fix are printed as one message, never a traceback.
+function of the parsed arguments returning the exit status (and may set ``log_prefix``, the name
+its process's log lines start with, ``hilctl COMMAND`` by default: :mod:`hilctl.logs`). Only the
+module of the command being run is imported: the others would load pydantic, numpy, numba,
+matplotlib, scipy or FastAPI for nothing, and ``hilctl --help`` would take seconds instead of a
+few tens of milliseconds. Errors the user can fix are printed as one message, never a traceback.
 """
 
 from __future__ import annotations
@@ -72,6 +73,9 @@ def _command_in(argv: Sequence[str]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser(_command_in(argv)).parse_args(argv)
+    from hilctl import logs
+
+    logs.configure(getattr(args, "log_prefix", f"hilctl {args.command}"))
     # SIGTERM (docker stop, systemd, the service) stops a command like Ctrl-C: its finally
     # blocks make the rig safe and finish the trial file (uvicorn and rig-sim install their own)
     if threading.current_thread() is threading.main_thread():

@@ -8,8 +8,8 @@ shared-memory ring and recorder process, so a crashed trial never corrupts the n
 
 from __future__ import annotations
 
+import logging
 import os
-import sys
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -19,7 +19,7 @@ from hilctl.calibration import uncalibrated_bench
 from hilctl.children import die_with_parent, lock_data_dir
 from hilctl.control import CommandServer
 from hilctl.recorder import RecorderStartError, recording
-from hilctl.rigs import rig_configuration
+from hilctl.rigs import DEFAULT_SIM_TRANSPORT, Transport, rig_configuration
 from hilctl.runtime.commands import serve_command
 from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.status import LoopState, TrialStatus, TrialSummary
@@ -28,6 +28,7 @@ from virtual_env.hil import CouplingParams
 from virtual_env.params import Trial, describe_validation_error
 
 _IDLE_POLL_S = 0.005
+log = logging.getLogger(__name__)
 
 
 class LoopConfig(BaseModel):
@@ -47,6 +48,8 @@ class LoopConfig(BaseModel):
     sample_timeout_ticks: int | None = Field(None, ge=1, le=100_000)
     lock_phase: bool = True
     keep_cpu_awake: bool = False
+    sim_transport: Transport = Field(DEFAULT_SIM_TRANSPORT,
+                                     description="what carries the simulated rig's links")
 
 
 class LoopDaemon:
@@ -161,7 +164,8 @@ def run_daemon(config: LoopConfig) -> int:
     try:
         with rig_configuration(config.rig, config.coupling, config.seed, config.faults,
                                config.sample_timeout_ticks,
-                               config.keep_cpu_awake) as (rig_config, rig_meta):
+                               config.keep_cpu_awake,
+                               config.sim_transport) as (rig_config, rig_meta):
             runtime = LoopRuntime(open_rig(rig_config), config.coupling, config.limits,
                                   realtime=config.realtime, lock_phase=config.lock_phase,
                                   keep_cpu_awake=config.keep_cpu_awake)
@@ -177,6 +181,6 @@ def run_daemon(config: LoopConfig) -> int:
     finally:
         os.close(lock_fd)
     if daemon.exit_reason is not None:
-        print(f"hilctl loop: exiting: {daemon.exit_reason}", file=sys.stderr)
+        log.warning("exiting: %s", daemon.exit_reason)
         return 1
     return 0

@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import logging
 import math
 import os
 import select
@@ -37,6 +38,7 @@ from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import IO, Any
 
+from hilctl import logs
 from hilctl.children import python_argv
 from hilctl.errors import UserError
 from hilctl.ring import TICK_RECORD_FIELDS, RecordKind, TickRing
@@ -59,6 +61,7 @@ _READY_TIMEOUT_S = 30.0
 #: What the recorder prints on stdout once it can no longer lose a record.
 READY_LINE = b"recording\n"
 _ERROR_PREFIX = b"error: "
+log = logging.getLogger(__name__)
 
 
 class RecorderStartError(UserError):
@@ -244,8 +247,7 @@ def recording(out_path: str | Path, metadata: Mapping[str, Mapping[str, Any]],
                 proc.terminate()
                 proc.wait(timeout=_FINISH_TIMEOUT_S)
             if proc.returncode != 0:
-                print(f"recorder: exited with status {proc.returncode} ({out_path})",
-                      file=sys.stderr)
+                log.warning("the recorder exited with status %d (%s)", proc.returncode, out_path)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -263,6 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--leave-cpu", type=int, default=None, metavar="CPU",
                         help="the loop's CPU, to run elsewhere")
     args = parser.parse_args(argv)
+    logs.configure("recorder")
     if args.leave_cpu is not None:
         leave_cpu(args.leave_cpu)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -282,8 +285,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     _answer_start(READY_LINE)
     recorder.run(should_stop)
-    print(f"recorder: {recorder.ticks_written} ticks to {args.out}, ring drops {ring.drops}",
-          file=sys.stderr)
+    log.info("%d ticks to %s, ring drops %d", recorder.ticks_written, args.out, ring.drops)
     ring.close()
     return 0
 

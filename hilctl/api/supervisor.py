@@ -67,7 +67,7 @@ RIG_SAFE_WITHOUT_LOOP = (
     "VCM drive holds its position once setpoints stop (its setpoint timeout); a loop that "
     "starts comes up inactive, outputs safe")
 
-log = logging.getLogger("hilctl.api")
+log = logging.getLogger(__name__)
 
 
 class TrialConflict(Exception):

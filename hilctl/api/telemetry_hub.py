@@ -22,7 +22,7 @@ from typing import Any
 
 from hilctl.ring import TICK_RECORD_FIELDS, RecordKind, RingReader, TickRing
 
-log = logging.getLogger("hilctl.api")
+log = logging.getLogger(__name__)
 
 TICK_HZ = 2000
 DEFAULT_HZ = 100
