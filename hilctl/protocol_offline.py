@@ -27,7 +27,7 @@ from hilctl.offline import write_offline_log
 from hilctl.sweep_engine import simulate_fast
 from protocols.isometric import PRE_STIMULUS_S, isometric_results, pulse_times
 from protocols.plan import PlannedIsometric, PlannedTrial
-from protocols.runner import Provenance, TrialOutcome
+from protocols.runner import Provenance, StepOutcome, TrialOutcome
 from virtual_env.calibration_data import default_calibration
 from virtual_env.leg import Leg
 from virtual_env.metrics import trial_metrics
@@ -76,7 +76,8 @@ class OfflineExecutor:
         metrics["peak_force_n"] = float(series["force_n"].max()) if len(series) else 0.0
         write_offline_log(out_path, trial, series, "protocol-offline", n_hops=step.n_hops,
                           **{"protocol": provenance.model_dump(mode="json")})
-        return TrialOutcome(status="collapsed" if series.collapsed else "completed",
+        return TrialOutcome(status=StepOutcome.COLLAPSED if series.collapsed
+                            else StepOutcome.COMPLETED,
                             metrics=metrics, mcap_path=out_path)
 
     def run_isometric(self, step: PlannedIsometric, out_path: Path, provenance: Provenance
@@ -109,7 +110,7 @@ class OfflineExecutor:
             "hilctl.protocol": provenance.model_dump(mode="json"),
         }
         write_isometric_log(out_path, dt, force, pulses, metadata)
-        return TrialOutcome(status="completed", metrics=metrics, mcap_path=out_path)
+        return TrialOutcome(status=StepOutcome.COMPLETED, metrics=metrics, mcap_path=out_path)
 
     def rest(self, duration_s: float, wait_s: float) -> None:
         self.plant.rest(duration_s)

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from hilctl.registry import Registry
+from hilctl.runtime.status import record_of_outcome
 from protocols.plan import PlannedIsometric, PlannedTrial
 from protocols.runner import Provenance, TrialExecutor, TrialOutcome
 
@@ -56,7 +57,7 @@ class RegisteredExecutor:
         except BaseException as exc:
             reg.finish(trial_id, "failed", error=f"{type(exc).__name__}: {exc}")
             raise
-        reg.finish(trial_id, "failed" if outcome.status == "fault" else "done",
+        reg.finish(trial_id, record_of_outcome(outcome.status),
                    metrics=finite(outcome.metrics))
         return outcome
 

@@ -87,7 +87,7 @@ class RealtimeExecutor:
         metrics = trial_metrics(log.columns, step.trial.params, summary.status == "collapsed")
         metrics["peak_force_n"] = float(log.columns["force_n"].max()) if summary.ticks else 0.0
         metrics["timing"] = summary.timing
-        return TrialOutcome(status=_outcome(summary), metrics=metrics, mcap_path=out_path)
+        return TrialOutcome(status=summary.status.outcome, metrics=metrics, mcap_path=out_path)
 
     def run_isometric(self, step: PlannedIsometric, out_path: Path, provenance: Provenance
                       ) -> TrialOutcome:
@@ -100,7 +100,7 @@ class RealtimeExecutor:
                                                                    amplitude_mv))
         cols = read_trial_log(out_path).columns
         metrics = isometric_results(cols["time_s"], cols["force_n"], last_pulse_s, step.rate_pps)
-        return TrialOutcome(status=_outcome(summary), metrics=metrics, mcap_path=out_path)
+        return TrialOutcome(status=summary.status.outcome, metrics=metrics, mcap_path=out_path)
 
     def use_stimulation(self, stimulation: StimulationMap) -> None:
         """The run's later trials code their stimulation with ``stimulation`` (a calibration
@@ -120,6 +120,3 @@ class RealtimeExecutor:
         self._stack.close()
         self._runtime = None
 
-
-def _outcome(summary: TrialSummary) -> str:
-    return {"done": "completed", "collapsed": "collapsed"}.get(summary.status, "fault")

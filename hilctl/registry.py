@@ -16,11 +16,23 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
-STATUSES = ("queued", "running", "done", "failed", "aborted")
-FINISHED = ("done", "failed", "aborted")
+
+class RecordStatus(StrEnum):
+    """A trial's (and a protocol run's) row: where it is in its life, as the registry keeps it."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    DONE = "done"
+    FAILED = "failed"
+    ABORTED = "aborted"
+
+
+STATUSES = tuple(s.value for s in RecordStatus)
+FINISHED = tuple(s.value for s in (RecordStatus.DONE, RecordStatus.FAILED, RecordStatus.ABORTED))
 CRASH_ERROR = "interrupted by a crash"
 
 _SCHEMA = f"""

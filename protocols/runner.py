@@ -23,6 +23,7 @@ import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from enum import StrEnum
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
@@ -52,6 +53,12 @@ class Provenance(BaseModel):
     attempt: int
 
 
+class StepOutcome(StrEnum):
+    COMPLETED = "completed"  # data valid
+    COLLAPSED = "collapsed"  # a trial the hopper ended by collapsing: its data is valid too
+    FAULT = "fault"  # the rig faulted: the run aborts
+
+
 class TrialOutcome(BaseModel):
     """What an executor reports for one trial or isometric contraction.
 
@@ -62,7 +69,7 @@ class TrialOutcome(BaseModel):
 
     model_config = ConfigDict(frozen=True)
 
-    status: Literal["completed", "collapsed", "fault"]
+    status: StepOutcome
     metrics: dict[str, Any] = {}
     mcap_path: Path | None = None
 
@@ -198,7 +205,7 @@ class ProtocolRunner:
         if isinstance(step, PlannedRest):
             journal.append("step_started", **key, attempt=1)
             self.executor.rest(step.duration_s, step.duration_s / self.time_scale)
-            outcome = TrialOutcome(status="completed")
+            outcome = TrialOutcome(status=StepOutcome.COMPLETED)
         else:
             attempt = 1 + sum(1 for r in journal.records() if r["event"] == "step_started"
                               and (r["index"], r["hash"]) == (key["index"], key["hash"]))
@@ -233,7 +240,7 @@ class ProtocolRunner:
         """Check the protocol's abort rules after a step; returns (reason or '', reference)."""
         abort = self.schedule.loaded.protocol.abort
         where = f"step {step.index} ({step.source})"
-        if outcome.status == "fault":
+        if outcome.status == StepOutcome.FAULT:
             detail = outcome.metrics.get("fault")
             suffix = f": {detail}" if detail else ""
             return f"{where}: the rig faulted{suffix}", first_reference

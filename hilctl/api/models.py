@@ -6,12 +6,12 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
+from hilctl.registry import RecordStatus
 from hilctl.runtime.manager import LIVE_LIMIT_FIELDS, LIVE_MODEL_FIELDS
 from hilctl.safety import SafetyLimits
 from virtual_env.params import ModelParams, Trial
 from virtual_env.stimulation import Calibration, StimCode
 
-TrialStatus = Literal["queued", "running", "done", "failed", "aborted"]
 LoopState = Literal["unconfigured", "inactive", "active", "fault", "unavailable"]
 #: Trial ids are generated hex; the pattern keeps any path built from one inside the data dir.
 TRIAL_ID_PATTERN = r"^[0-9a-f]{32}$"
@@ -81,7 +81,7 @@ class Timing(BaseModel):
 
 class TrialOut(BaseModel):
     id: str
-    status: TrialStatus
+    status: RecordStatus
     created_at: str
     started_at: str | None
     finished_at: str | None
@@ -146,7 +146,7 @@ class Status(BaseModel):
 
 class TrialCreated(BaseModel):
     id: str = Field(description="the (first) trial's id")
-    status: TrialStatus
+    status: RecordStatus
     tick: int | None = Field(None, description="the loop tick the trial started at")
     protocol_run_id: str | None = None
     trial_ids: list[str] = Field(description="every trial created (one unless a protocol)")

@@ -33,11 +33,12 @@ from hilctl.api.loop_process import LoopProcess, RestartPolicy, reap_orphans
 from hilctl.api.settings import Settings
 from hilctl.calibration import keep_run_calibration
 from hilctl.errors import UserError
-from hilctl.registry import Registry, default_recovery
+from hilctl.registry import RecordStatus, Registry, default_recovery
+from hilctl.runtime.status import TrialStatus, outcome_of_record
 from hilctl.trial_log import TrialFileError, json_safe, read_trial_log
 from protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv
 from protocols.plan import PlannedIsometric, PlannedTrial, Schedule
-from protocols.runner import ProtocolRunner, Provenance, TrialOutcome
+from protocols.runner import ProtocolRunner, Provenance, StepOutcome, TrialOutcome
 from virtual_env.controller import Phase
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import Trial
@@ -47,7 +48,6 @@ SHUTDOWN_ERROR = "the service stopped during the trial"
 _RESULTS_WAIT_S = 30.0
 _MAX_EVENTS = 2000
 #: The loop's trial outcomes; a collapse ends a valid trial (its metrics say ``collapsed``).
-_LOOP_STATUSES = {"done": "done", "collapsed": "done", "failed": "failed", "aborted": "aborted"}
 #: A started trial the loop has not reported running by then is marked failed.
 _START_GUARD_S = 30.0
 #: A running trial whose loop has not answered for this long is marked failed; a loop this
@@ -256,7 +256,7 @@ class Supervisor:
             self._active_seen = True
             return
         if last.get("id") == trial_id:
-            outcome = _LOOP_STATUSES.get(last.get("status"), "failed")
+            outcome = _recorded(last.get("status"))
             faults = last.get("faults") or []
             error = "; ".join(map(_fault_text, faults)) or None
             if error is None and outcome == "failed":
@@ -605,9 +605,8 @@ class LoopExecutor:
         if row.get("status") == "aborted" and self.cancel.is_set():
             raise RunCancelled
         metrics = row.get("metrics") or {}
-        status = ("fault" if row.get("status") != "done"
-                  else "collapsed" if metrics.get("collapsed") else "completed")
-        if status == "fault":
+        status = outcome_of_record(row.get("status"), bool(metrics.get("collapsed")))
+        if status == StepOutcome.FAULT:
             metrics = {**metrics, "fault": row.get("error")}
         return TrialOutcome(status=status, metrics=metrics, mcap_path=out_path)
 
@@ -627,12 +626,21 @@ class LoopExecutor:
         if row.get("status") == "aborted" and self.cancel.is_set():
             raise RunCancelled
         metrics = row.get("metrics") or {}
-        return TrialOutcome(status="completed" if row.get("status") == "done" else "fault",
+        return TrialOutcome(status=outcome_of_record(row.get("status"), False),
                             metrics=metrics, mcap_path=out_path)
 
     def rest(self, duration_s: float, wait_s: float) -> None:
         if self.cancel.wait(wait_s):  # rig-sim's preparation rests in real time
             raise RunCancelled
+
+
+def _recorded(loop_status: Any) -> RecordStatus:
+    """The registry's status for the loop's report of how a trial ended (an unknown one: it
+    failed)."""
+    try:
+        return TrialStatus(loop_status).recorded
+    except ValueError:
+        return RecordStatus.FAILED
 
 
 def _fault_text(fault: Any) -> str:

@@ -21,14 +21,13 @@ from hilctl.api.models import (
     TrialList,
     TrialOut,
     TrialRequest,
-    TrialStatus,
     refusals,
 )
 from hilctl.api.params import known_params
 from hilctl.api.problems import Problem, check_trial_request, judged_by, refuse, value_problem
 from hilctl.api.protocol_store import ProtocolNotFound, ProtocolStore, StoredProtocol
 from hilctl.api.supervisor import Supervisor
-from hilctl.registry import Registry
+from hilctl.registry import RecordStatus, Registry
 from protocols.errors import ProtocolError
 from virtual_env.params import Trial
 
@@ -107,7 +106,7 @@ async def stop_trial(trial_id: TrialId, sup: Sup, reg: Reg) -> CommandResult:
 @router.get("/trials", response_model=TrialList, responses=refusals(422))
 async def list_trials(
     reg: Reg,
-    status_: Annotated[TrialStatus | None, Query(alias="status")] = None,
+    status_: Annotated[RecordStatus | None, Query(alias="status")] = None,
     protocol: Annotated[str | None, Query(max_length=80)] = None,
     protocol_run_id: Annotated[str | None, Query(pattern=TRIAL_ID_PATTERN)] = None,
     since: Annotated[datetime | None, Query(description="created at or after (ISO 8601)")] = None,

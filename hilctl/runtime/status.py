@@ -1,13 +1,19 @@
-"""The loop's states and a trial's outcomes, each defined once, and a trial's summary.
+"""The loop's states and a trial's outcomes, each defined once, the one mapping between the
+three vocabularies a trial's end is told in, and a trial's summary.
 
-Both are ``StrEnum``: the command channel, the summary metadata and the service carry their
-values as the strings they are.
+A trial ends on the loop as a :class:`TrialStatus`; the registry keeps it as a
+:class:`~hilctl.registry.RecordStatus`; a protocol run judges it as a
+:class:`~protocols.runner.StepOutcome`. All are ``StrEnum``: the command channel, the summary
+metadata and the service carry their values as the strings they are.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import StrEnum
+
+from hilctl.registry import RecordStatus
+from protocols.runner import StepOutcome
 
 
 class LoopState(StrEnum):
@@ -28,6 +34,32 @@ class TrialStatus(StrEnum):
     ABORTED = "aborted"  # the operator stopped it
     FAILED = "failed"  # a fault ended it
     INTERRUPTED = "interrupted"  # a signal stopped the process
+
+    @property
+    def recorded(self) -> RecordStatus:
+        """The registry's status for a trial that ended so (a collapse is a valid trial)."""
+        return _RECORDED[self]
+
+    @property
+    def outcome(self) -> StepOutcome:
+        return _OUTCOMES.get(self, StepOutcome.FAULT)
+
+
+_RECORDED = {TrialStatus.RUNNING: RecordStatus.RUNNING, TrialStatus.DONE: RecordStatus.DONE,
+             TrialStatus.COLLAPSED: RecordStatus.DONE, TrialStatus.ABORTED: RecordStatus.ABORTED,
+             TrialStatus.FAILED: RecordStatus.FAILED, TrialStatus.INTERRUPTED: RecordStatus.FAILED}
+_OUTCOMES = {TrialStatus.DONE: StepOutcome.COMPLETED, TrialStatus.COLLAPSED: StepOutcome.COLLAPSED}
+
+
+def outcome_of_record(status: RecordStatus | str | None, collapsed: bool) -> StepOutcome:
+    """A protocol step's outcome from its registry row (where a collapse is ``done``)."""
+    if status != RecordStatus.DONE:
+        return StepOutcome.FAULT
+    return StepOutcome.COLLAPSED if collapsed else StepOutcome.COMPLETED
+
+
+def record_of_outcome(outcome: StepOutcome) -> RecordStatus:
+    return RecordStatus.FAILED if outcome == StepOutcome.FAULT else RecordStatus.DONE
 
 
 @dataclass
