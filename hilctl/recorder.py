@@ -50,8 +50,8 @@ from hilctl.trial_log import (
     TICK_TOPIC,
     TrialLogWriter,
 )
+from virtual_env.params import TICK_S
 
-DEFAULT_DT_S = 0.0005
 BATCH_RECORDS = 256
 FLUSH_EVERY_TICKS = 500
 FLUSH_EVERY_S = 0.25
@@ -72,7 +72,7 @@ class Recorder:
     """Drains one ring into one trial file. Use :meth:`run`, or :meth:`poll` to step it."""
 
     def __init__(self, ring: TickRing, out_path: str | Path,
-                 metadata: Mapping[str, Mapping[str, Any]], dt_s: float = DEFAULT_DT_S,
+                 metadata: Mapping[str, Mapping[str, Any]], dt_s: float = TICK_S,
                  start_time_ns: int | None = None,
                  flush_every_ticks: int = FLUSH_EVERY_TICKS) -> None:
         self._ring = ring
@@ -176,7 +176,7 @@ class Recorder:
 
 def start_recorder_process(ring_name: str, out_path: str | Path,
                            metadata: Mapping[str, Mapping[str, Any]],
-                           dt_s: float = DEFAULT_DT_S, start_time_ns: int | None = None
+                           dt_s: float = TICK_S, start_time_ns: int | None = None
                            ) -> subprocess.Popen[bytes]:
     """Start ``python -m hilctl.recorder`` for one trial; the metadata goes through its stdin.
     Without ``start_time_ns`` the file's time base is the recorder's clock when it opens it.
@@ -226,7 +226,7 @@ def _wait_ready(proc: subprocess.Popen[bytes], stdout: IO[bytes],
 
 @contextlib.contextmanager
 def recording(out_path: str | Path, metadata: Mapping[str, Mapping[str, Any]],
-              dt_s: float = DEFAULT_DT_S) -> Iterator[TickRing]:
+              dt_s: float = TICK_S) -> Iterator[TickRing]:
     """A fresh ring with a recorder process draining it into ``out_path``, for one trial.
 
     On exit the recorder is given the time to drain the ring and finish the file (it stops at
@@ -257,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, metavar="TRIAL.mcap")
     parser.add_argument("--metadata-json", required=True, metavar="FILE",
                         help="JSON object: metadata record name -> object ('-' for stdin)")
-    parser.add_argument("--dt-s", type=float, default=DEFAULT_DT_S, help="tick period")
+    parser.add_argument("--dt-s", type=float, default=TICK_S, help="tick period")
     parser.add_argument("--start-time-ns", type=int, default=None,
                         help="log time of tick 0, ns since the Unix epoch (default: now)")
     parser.add_argument("--parent-pid", type=int, default=os.getppid(),

@@ -14,8 +14,7 @@ from drivers.sim.can_node import RigCanNode
 from drivers.sim.faults import DelayLine, FaultSpec, corrupt_bytes
 from drivers.sim.plant import Plant, PlantConfig
 from drivers.sim.stim_node import StimNode
-
-TICK_S = 0.5e-3
+from virtual_env.params import TICK_S
 
 
 class RigEmulator:

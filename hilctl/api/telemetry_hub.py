@@ -21,10 +21,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from hilctl.ring import TICK_RECORD_FIELDS, RecordKind, RingReader, TickRing
+from virtual_env.params import TICK_S
 
 log = logging.getLogger(__name__)
 
-TICK_HZ = 2000
+TICK_HZ = round(1.0 / TICK_S)
 DEFAULT_HZ = 100
 MAX_HZ = 500
 #: The fields sent to the page: traces and enough to place them in time.
