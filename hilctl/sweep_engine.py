@@ -21,6 +21,7 @@ loop calls it, so no trial on the rig ever waits for a compile.
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Sequence
 
 import numpy as np
@@ -310,8 +311,22 @@ def simulate_fast(trial: Trial) -> TrialSeries:
 
 def load_kernel() -> None:
     """Compile the kernel, or load it from the cache (0.2-0.3 s in a new process), now rather
-    than inside the first trial timed or run after a fork."""
-    simulate_fast(Trial(duration_s=0.001))
+    than inside the first trial timed or run after a fork.
+
+    numba's CPU target, started by the first call, looks for BLAS by importing
+    ``scipy.linalg``: 0.2 s of every ``hilctl simulate`` and sweep start (issue 17), for a
+    kernel that does no linear algebra. It is kept out while the target starts, unless this
+    process already has it; ``scipy.linalg`` imports normally afterwards, and only numba code
+    calling BLAS (there is none in hilctl) would miss it.
+    """
+    keep_out = COMPILED and "scipy.linalg" not in sys.modules
+    if keep_out:
+        sys.modules["scipy.linalg"] = None  # type: ignore[assignment]  # import → ImportError
+    try:
+        simulate_fast(Trial(duration_s=0.001))
+    finally:
+        if keep_out and sys.modules.get("scipy.linalg", 0) is None:
+            del sys.modules["scipy.linalg"]
 
 
 def simulate_batch(trials: Sequence[Trial]) -> list[TrialSeries]:

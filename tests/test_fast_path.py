@@ -99,3 +99,14 @@ def test_the_interpreted_kernel_gives_the_compiled_bits(how):
         here = sweep_engine.simulate_fast(_trial(changes, height_m))
         _assert_same_bits(columns, here.columns)
         assert (events, collapsed) == (here.events, here.collapsed)
+
+
+def test_loading_the_kernel_leaves_scipy_linalg_out_and_importable():
+    """numba's BLAS probe would import scipy.linalg at every simulate and sweep start."""
+    code = ("import sys\n"
+            "from hilctl.sweep_engine import COMPILED, load_kernel\n"
+            "load_kernel()\n"
+            "assert not COMPILED or 'scipy.linalg' not in sys.modules, 'imported'\n"
+            "import scipy.linalg\n"
+            "assert scipy.linalg.norm([3.0, 4.0]) == 5.0\n")
+    subprocess.run([sys.executable, "-c", code], check=True)
