@@ -54,6 +54,7 @@ def operation_id(route: APIRoute) -> str:
 
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
 API_PREFIX = "/api/v1"
+OPENAPI_PATH = "/openapi.json"  # FastAPI's default, named for the docs page that loads it
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -92,7 +93,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             registry.close()
 
     app = FastAPI(title="hilctl", version=__version__, lifespan=lifespan, docs_url=None,
-                  redoc_url=None, generate_unique_id_function=operation_id,
+                  redoc_url=None, openapi_url=OPENAPI_PATH,
+                  generate_unique_id_function=operation_id,
                   description="Operator service of the hilctl real-time HIL controller. "
                               "Mutating calls need `Authorization: Bearer <token>`.")
     app.state.settings = settings
@@ -109,7 +111,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.get(DOCS_PATH, include_in_schema=False)
     async def docs() -> HTMLResponse:
         """Swagger UI from the vendored bundle: the docs work without internet access."""
-        return get_swagger_ui_html(openapi_url=app.openapi_url, title="hilctl API",
+        return get_swagger_ui_html(openapi_url=OPENAPI_PATH, title="hilctl API",
                                    swagger_js_url="/vendor/swagger-ui-bundle.js",
                                    swagger_css_url="/vendor/swagger-ui.css",
                                    swagger_favicon_url="data:,")

@@ -90,7 +90,8 @@ class LoopClient:
                     answer = json.loads(line)
                 except json.JSONDecodeError:
                     continue  # not ours to repair; the waiting request times out
-                future = self._pending.get(answer.get("id")) if isinstance(answer, dict) else None
+                future = (self._pending.get(answer["id"])
+                          if isinstance(answer, dict) and "id" in answer else None)
                 if future is not None and not future.done():
                     future.set_result(answer)
             await self._drop(ConnectionResetError("loop closed the connection"))

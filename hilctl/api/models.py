@@ -22,12 +22,18 @@ _TRIAL_FIELDS = ("gain", "offset", "delay_ms", "t_ext_s")  # the CLI's model kno
 START_FIELDS = ("initial_height_m", "duration_s")
 
 
-def _optional(model: type[BaseModel], name: str) -> tuple[Any, Any]:
-    """``model.name`` as an optional field with the same type, range and description."""
-    info = model.model_fields[name]
-    kind = info.annotation | None
-    return (Annotated[kind, *info.metadata] if info.metadata else kind,
-            Field(None, description=info.description))
+def _optional(model: type[BaseModel], names: tuple[str, ...]) -> dict[str, Any]:
+    """``create_model``'s definitions of ``model``'s fields ``names``, each optional with the same
+    type, range and description (typed Any: ``create_model`` takes them as ``**kwargs`` beside its
+    own ``__config__`` and ``__base__``)."""
+    fields: dict[str, Any] = {}
+    for name in names:
+        info = model.model_fields[name]
+        annotation: Any = info.annotation  # None only for a field without one: ours have one
+        kind = annotation | None
+        fields[name] = (Annotated[kind, *info.metadata] if info.metadata else kind,
+                        Field(None, description=info.description))
+    return fields
 
 
 class _Closed(BaseModel):
@@ -37,18 +43,16 @@ class _Closed(BaseModel):
 #: A live change: the model fields and safety limits the loop accepts during a trial.
 ParamsPatch = create_model(
     "ParamsPatch", __base__=_Closed,
-    **{name: _optional(ModelParams, name) for name in LIVE_MODEL_FIELDS},
-    **{name: _optional(SafetyLimits, name) for name in LIVE_LIMIT_FIELDS},
+    **_optional(ModelParams, LIVE_MODEL_FIELDS), **_optional(SafetyLimits, LIVE_LIMIT_FIELDS),
 )
 
 _TrialFields = create_model(
     "_TrialFields", __base__=_Closed,
-    **{name: _optional(ModelParams, name) for name in _TRIAL_FIELDS},
-    **{name: _optional(Trial, name) for name in START_FIELDS},
+    **_optional(ModelParams, _TRIAL_FIELDS), **_optional(Trial, START_FIELDS),
 )
 
 
-class TrialRequest(_TrialFields):  # type: ignore[misc, valid-type]
+class TrialRequest(_TrialFields):
     """An ad-hoc trial (CLI names plus ``overrides`` for any other model field), or a protocol."""
 
     overrides: dict[str, Any] = Field(

@@ -55,7 +55,7 @@ def _judge(request: Request, body: dict[str, Any]) -> list[Problem]:
 @router.patch("/params", response_model=ParamsOut, dependencies=MUTATING,
               responses=refusals(*MUTATING_REFUSALS, 413, 422, 503))
 @judged_by(_judge)
-async def set_params(patch: ParamsPatch, sup: Sup) -> ParamsOut:  # type: ignore[valid-type]
+async def set_params(patch: ParamsPatch, sup: Sup) -> ParamsOut:
     """Change live fields (reflex knobs, safety limits), validated as a whole set and applied
     at a tick boundary; ``tick`` is the first tick the change applies to."""
     checked = check_params_patch(patch.model_dump(exclude_unset=True), known_params(sup),

@@ -45,7 +45,8 @@ def judged_by(judge: Judge) -> Callable[[Callable[..., Any]], Callable[..., Any]
 def all_problems(request: Request, exc: RequestValidationError) -> list[Problem] | None:
     """Every problem of the body FastAPI refused, if its route has a judge and the refusal is
     about the body's fields (not JSON that does not parse, nor the path or the query)."""
-    judge = _JUDGES.get(getattr(request.scope.get("route"), "endpoint", None))
+    endpoint = getattr(request.scope.get("route"), "endpoint", None)
+    judge = _JUDGES.get(endpoint) if callable(endpoint) else None
     errors = exc.errors()
     if judge is None or not isinstance(exc.body, dict) or not errors or \
             any(tuple(e.get("loc", ()))[:1] != ("body",) for e in errors):

@@ -404,6 +404,8 @@ class Supervisor:
         leaves on purpose once its rig link is down), else the exit alone."""
         exited = f"the loop process exited during the trial ({self.last_exit})"
         row = self.registry.get(trial_id)
+        if row is None:
+            return exited
         with contextlib.suppress(Exception):  # no file yet, or one that recovery must mend
             faults = [e["detail"] for e in read_trial_log(row["mcap_path"]).events
                       if e["kind"] == "fault"]

@@ -118,7 +118,8 @@ class TelemetryHub:
 
     def pump(self) -> None:
         """Read what the loop published since the last call and hand it to every subscriber."""
-        records, lost = self._reader.read_new(_MAX_READ) if self._attach() else ([], 0)
+        reader = self._reader if self._attach() else None
+        records, lost = reader.read_new(_MAX_READ) if reader is not None else ([], 0)
         ticks = [values for kind, values in records if kind == RecordKind.TICK]
         others = [{"kind": kind.name.lower(), **values} for kind, values in records
                   if kind != RecordKind.TICK]
