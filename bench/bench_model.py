@@ -4,7 +4,8 @@ Compares the production tick, and the compiled engine that ``hilctl simulate`` r
 ``wall_s``: issue 17 item 2, ≥ 20×), with the straightforward transcription in
 tests/straightforward.py, the plain reference model (same numbers, checked bit for bit by the
 tests), all in this run; and times writing the trial's MCAP (``simulate --out``) against the
-model. Prints figures; never fails on time.
+model and against what the write was before (tests/library_mcap.py: the ``mcap`` library's
+writer, one ``json.dumps`` a tick; the same bytes). Prints figures; never fails on time.
 
     python bench/bench_model.py [--duration-s 15] [--repeats 5]
 """
@@ -22,10 +23,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
+from library_mcap import LibraryLog
 from straightforward import simulate_straightforward
 
-from hilctl.offline import run_offline, write_offline_log
+from hilctl.offline import run_offline, trial_metadata, write_offline_log
 from hilctl.sweep_engine import COMPILED
+from hilctl.trial_log import EVENTS_TOPIC, TICK_FIELDS, TICK_TOPIC
 from virtual_env.controller import HopperController
 from virtual_env.params import ModelParams, Trial
 from virtual_env.simulation import SoftwareMuscle, simulate
@@ -43,6 +46,18 @@ def tick_loop_us(trial: Trial) -> float:
         state, out = update(state, read())
         write(out.l_mtc_cmd_m, out.stim)
     return (time.perf_counter() - start) / ticks * 1e6
+
+
+def write_by_library(path: Path, trial: Trial, series) -> None:
+    """The write as it was before hilctl/mcap_writer.py: one record at a time."""
+    log = LibraryLog(path, trial.params.dt_s, 0)
+    for name, values in trial_metadata(trial, "simulate").items():
+        log.write_metadata(name, values)
+    for row in zip(*(series.columns[n].tolist() for n in TICK_FIELDS), strict=True):
+        log.write(TICK_TOPIC, row[0], dict(zip(TICK_FIELDS, row, strict=True)))
+    for tick, kind in series.events:
+        log.write(EVENTS_TOPIC, tick, {"tick": tick, "kind": kind})
+    log.close()
 
 
 def best_of(fn, repeats: int) -> float:
@@ -75,11 +90,14 @@ def main() -> None:
         results["straightforward_us_per_tick"] / results["engine_us_per_tick"])
     series = run_offline(trial).series
     with tempfile.TemporaryDirectory() as tmp:
-        def write() -> float:
+        def timed_write(write) -> float:
             start = time.perf_counter()
-            write_offline_log(Path(tmp) / "trial.mcap", trial, series, "simulate")
+            write(Path(tmp) / "trial.mcap", trial, series)
             return time.perf_counter() - start
-        results["write_mcap_s"] = best_of(write, min(args.repeats, 3))
+        results["write_mcap_s"] = best_of(lambda: timed_write(
+            lambda *a: write_offline_log(*a, "simulate")), min(args.repeats, 3))
+        results["write_mcap_before_s"] = best_of(lambda: timed_write(write_by_library),
+                                                 min(args.repeats, 3))
     results["tick_x_real_time"] = trial.params.dt_s * 1e6 / results["tick_us"]
     results["simulate_x_real_time"] = trial.params.dt_s * 1e6 / results["simulate_us_per_tick"]
     results["speedup_vs_straightforward"] = (
@@ -103,7 +121,9 @@ def main() -> None:
           f"{results['engine_wall_s'] * 1e3:6.1f} ms = {results['engine_us_per_tick']:.3f} µs/tick"
           f"  {results['engine_x_straightforward']:5.1f}× the straightforward version")
     print(f"  writing its MCAP (`simulate --out`)  {results['write_mcap_s']:.3f} s "
-          f"({results['write_mcap_s'] / results['engine_wall_s']:.0f}× the model's time)")
+          f"({results['write_mcap_s'] / results['engine_wall_s']:.0f}× the model's time); "
+          f"before, with the mcap library's writer: {results['write_mcap_before_s']:.3f} s "
+          f"({results['write_mcap_before_s'] / results['write_mcap_s']:.1f}× slower)")
 
 
 if __name__ == "__main__":

@@ -53,13 +53,13 @@ TICK_FIELDS: dict[str, dict] = _schema(MODEL_FIELDS)
 #: Fields only the real-time loop knows.
 REALTIME_TICK_FIELDS: dict[str, dict] = _schema(LOOP_FIELDS)
 
-TICK_SCHEMA = {
+TICK_SCHEMA: dict[str, Any] = {
     "title": "hilctl.Tick",
     "type": "object",
     "properties": {**TICK_FIELDS, **REALTIME_TICK_FIELDS},
     "required": list(TICK_FIELDS),
 }
-PARAMS_SCHEMA = {
+PARAMS_SCHEMA: dict[str, Any] = {
     "title": "hilctl.ParamChange",
     "type": "object",
     "properties": {
@@ -69,7 +69,7 @@ PARAMS_SCHEMA = {
     },
     "required": ["tick", "changes"],
 }
-EVENTS_SCHEMA = {
+EVENTS_SCHEMA: dict[str, Any] = {
     "title": "hilctl.Event",
     "type": "object",
     "properties": {
@@ -441,7 +441,7 @@ def _tick_columns(messages: list[bytes]) -> dict[str, np.ndarray]:
     :func:`_tick_values` when their layout allows, else record by record."""
     if not messages:
         return {name: np.empty(0) for name in TICK_FIELDS}
-    values = _tick_values(messages)
+    values: Mapping[str, Sequence | np.ndarray] | None = _tick_values(messages)
     if values is None:
         records = _decode_all(messages)
         values = {n: [r[n] for r in records] for n in _TICK_NAMES if n in records[0]}
