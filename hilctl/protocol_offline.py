@@ -35,7 +35,7 @@ from virtual_env.params import ModelParams
 from virtual_env.simulation import TrialSeries
 
 ISOMETRIC_TOPIC = "/hil/isometric"
-ISOMETRIC_SCHEMA = {
+ISOMETRIC_SCHEMA: dict[str, Any] = {
     "title": "hilctl.IsometricSample",
     "type": "object",
     "properties": {
