@@ -46,6 +46,9 @@ _FOOTER_PREFIX = struct.Struct("<BQQQ")
 class ChunkedWriter:
     """Writes one MCAP file to ``stream`` (opened for writing, at its start)."""
 
+    _chunk_start: int  # the chunk in progress's first and last log times (_reset_chunk)
+    _chunk_end: int
+
     def __init__(self, stream: BinaryIO, chunk_size: int, library: str, profile: str = "") -> None:
         self._stream = stream
         self._chunk_size = chunk_size
