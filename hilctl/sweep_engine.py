@@ -36,10 +36,11 @@ from virtual_env.simulation import TrialSeries
 try:
     import numba
 except ImportError:  # a platform without numba wheels: run the same kernel interpreted
-    numba = None
+    numba = None  # type: ignore[assignment]  # mypy's idiom for an optional import
 
 #: True when the kernel is compiled (numba installed and its JIT not disabled).
-COMPILED = numba is not None and not numba.config.DISABLE_JIT
+# numba.config sets DISABLE_JIT at import, from the environment: its types do not list it
+COMPILED = numba is not None and not numba.config.DISABLE_JIT  # type: ignore[attr-defined]
 
 _A = DormandPrince5.A
 _A21 = _A[1][0]
@@ -296,10 +297,10 @@ def simulate_fast(trial: Trial) -> TrialSeries:
     rec = np.zeros((len(_FLOAT_COLUMNS), ticks))
     codes = np.zeros((2, ticks), dtype=np.int8)
     if COMPILED:
-        args = (np.array(consts), np.array(ints, dtype=np.int64), np.zeros(max(1, n_buf)))
+        n = _run_cell(np.array(consts), np.array(ints, dtype=np.int64), np.zeros(max(1, n_buf)),
+                      rec, codes)
     else:  # interpreted, plain floats and lists avoid numpy-scalar arithmetic (5× faster)
-        args = (consts, ints, [0.0] * n_buf)
-    n = _run_cell(*args, rec, codes)
+        n = _run_cell(consts, ints, [0.0] * n_buf, rec, codes)
     columns = {"tick": np.arange(n, dtype=np.int64)}
     columns["time_s"] = columns["tick"] * trial.params.dt_s  # k·dt, as simulate computes it
     columns.update({name: rec[i, :n] for i, name in enumerate(_FLOAT_COLUMNS)})
