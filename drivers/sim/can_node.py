@@ -86,7 +86,9 @@ class RigCanNode:
             self._faults |= DriveFault.SETPOINT_TIMEOUT
         faults = self._faults | (DriveFault.SLEW_LIMIT if plant.slew_limited else 0)
         counts, over = plant.loadcell_counts()
-        if self.stuck_after_s is not None and now_s - self.stream_start_s >= self.stuck_after_s:
+        start_s = self.stream_start_s  # set once streaming
+        if self.stuck_after_s is not None and start_s is not None and \
+                now_s - start_s >= self.stuck_after_s:
             if self._stuck_counts is None:
                 self._stuck_counts = counts
             counts = self._stuck_counts
