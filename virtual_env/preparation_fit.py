@@ -111,7 +111,9 @@ def fit_preparation(calibration: Calibration, start: PreparationParams | None = 
     def solve(latency_s: float) -> ModelFit:
         latency["latency_s"] = latency_s
         result = least_squares(residuals, x0, bounds=(lo, hi), x_scale=np.maximum(x0, 1e-3),
-                               diff_step=1e-3, max_nfev=100)
+                               # scipy-stubs want an array for diff_step; a scalar is one too
+                               diff_step=1e-3,  # type: ignore[arg-type]
+                               max_nfev=100)
         fitted = PreparationParams.model_validate(candidate(result.x).model_dump())
         _, force_errors = _residuals(fitted, calibration, width_s)
         rms = float(np.sqrt(np.mean(np.square(force_errors))))
