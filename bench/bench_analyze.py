@@ -23,9 +23,9 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from hilctl.analysis import analyze_file
+from hilctl.analysis.scoring import analyze_file
 from hilctl.children import python_argv
-from hilctl.trial_log import read_trial_log
+from hilctl.recording.trial_log import read_trial_log
 
 
 def best_of(fn, repeats: int) -> float:

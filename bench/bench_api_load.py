@@ -30,7 +30,7 @@ import httpx
 import numpy as np
 
 from hilctl.children import python_argv
-from hilctl.trial_log import read_trial_log
+from hilctl.recording.trial_log import read_trial_log
 
 TOKEN = "bench-" + os.urandom(8).hex()
 MAX_REQUESTS_PER_CLIENT = 5000

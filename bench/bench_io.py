@@ -11,7 +11,7 @@ muscle is over-driven, which does not matter here), and stimulator replies are r
 
 ``--fifo`` takes the loop's guarantees and holds them as the loop does during a trial: the
 collector frozen and, with ``--keep-cpu-awake``, its CPU and rig-sim's kept from idling
-(``hilctl.rt.CpuAwake``).
+(``hilctl.runtime.rt.CpuAwake``).
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from drivers.config import rig_config
 from drivers.rig import RigIO, open_rig
 from drivers.sim.inprocess import InProcessRig
 from hilctl.children import python_argv
-from hilctl.rt import acquire_guarantees, collector_paused, cpu_kept_awake
+from hilctl.runtime.rt import acquire_guarantees, collector_paused, cpu_kept_awake
 
 PERIOD_NS = 500_000
 

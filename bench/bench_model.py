@@ -26,9 +26,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from library_mcap import LibraryLog
 from straightforward import simulate_straightforward
 
-from hilctl.offline import run_offline, trial_metadata, write_offline_log
-from hilctl.sweep_engine import COMPILED
-from hilctl.trial_log import EVENTS_TOPIC, TICK_FIELDS, TICK_TOPIC
+from hilctl.offline.sweep_engine import COMPILED
+from hilctl.offline.trials import run_offline, trial_metadata, write_offline_log
+from hilctl.recording.trial_log import EVENTS_TOPIC, TICK_FIELDS, TICK_TOPIC
 from virtual_env.controller import HopperController
 from virtual_env.params import ModelParams, Trial
 from virtual_env.simulation import SoftwareMuscle, simulate
@@ -49,7 +49,7 @@ def tick_loop_us(trial: Trial) -> float:
 
 
 def write_by_library(path: Path, trial: Trial, series) -> None:
-    """The write as it was before hilctl/mcap_writer.py: one record at a time."""
+    """The write as it was before hilctl/recording/mcap_writer.py: one record at a time."""
     log = LibraryLog(path, trial.params.dt_s, 0)
     for name, values in trial_metadata(trial, "simulate").items():
         log.write_metadata(name, values)

@@ -19,8 +19,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from test_ring import tick_values
 
-from hilctl.recorder import Recorder, start_recorder_process
-from hilctl.ring import RingReader, TickRing
+from hilctl.recording.recorder import Recorder, start_recorder_process
+from hilctl.recording.ring import RingReader, TickRing
 
 
 def push_us(ring: TickRing, n: int) -> list[float]:

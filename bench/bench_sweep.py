@@ -29,8 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from straightforward import simulate_straightforward
 
 from hilctl.children import python_argv
-from hilctl.sweep import SweepSpec, parse_values, run_sweep
-from hilctl.sweep_engine import COMPILED
+from hilctl.offline.sweep import SweepSpec, parse_values, run_sweep
+from hilctl.offline.sweep_engine import COMPILED
 from virtual_env.params import ModelParams, Trial
 from virtual_env.simulation import simulate
 
@@ -54,7 +54,7 @@ def timed_sweep(jobs: int) -> tuple[float, int]:
 def first_call_s(cache_dir: str | None) -> float:
     """A fresh interpreter's first batch call: kernel load from the cache, or compile without."""
     env = {**os.environ, **({"NUMBA_CACHE_DIR": cache_dir} if cache_dir else {})}
-    code = ("import time; from hilctl.sweep_engine import simulate_batch; "
+    code = ("import time; from hilctl.offline.sweep_engine import simulate_batch; "
             "from virtual_env.params import Trial; t = time.perf_counter(); "
             "simulate_batch([Trial(duration_s=0.01)]); print(time.perf_counter() - t)")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from hilctl.calibration import load_calibration_file
 from hilctl.children import python_argv
-from hilctl.offline import run_offline
+from hilctl.offline.trials import run_offline
 from virtual_env.calibration_data import default_calibration
 from virtual_env.params import ModelParams, Trial
 from virtual_env.preparation import PreparationParams

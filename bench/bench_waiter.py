@@ -2,8 +2,8 @@
 
 Each run waits for ``--seconds`` of 2 kHz deadlines under the loop's guarantees (SCHED_FIFO,
 pinned, ``mlockall``, the collector frozen) and prints the lateness; once with the loop's CPU left
-to idle between ticks and once kept awake by :class:`hilctl.rt.CpuAwake`, alternating, so both
-see the same hour of the host. A missed deadline is not re-phased here: what is printed is the
+to idle between ticks and once kept awake by :class:`hilctl.runtime.rt.CpuAwake`, alternating, so
+both see the same hour of the host. A missed deadline is not re-phased here: what is printed is the
 waiter, not the loop's overrun policy. Prints figures; never fails on time.
 
     python bench/bench_waiter.py [--seconds 20] [--runs 2] [--spin-us 100]
@@ -17,7 +17,7 @@ import platform
 
 import numpy as np
 
-from hilctl.rt import (
+from hilctl.runtime.rt import (
     DeadlineWaiter,
     acquire_guarantees,
     collector_paused,

@@ -34,7 +34,7 @@ import httpx
 from bench_api_load import RawHttp, free_port, percentiles
 
 from hilctl.children import python_argv
-from hilctl.trial_log import SUMMARY_METADATA, read_trial_log
+from hilctl.recording.trial_log import SUMMARY_METADATA, read_trial_log
 
 TOKEN = "soak-" + os.urandom(8).hex()
 #: Each load process: ``{parent}`` is this script's pid; it stops once that is gone.

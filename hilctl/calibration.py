@@ -182,7 +182,7 @@ def write_default_calibration() -> Calibration:
     import tempfile
 
     from hilctl.commands.protocol import resolve
-    from hilctl.protocol_offline import OfflineExecutor
+    from hilctl.runs.offline_executor import OfflineExecutor
     from protocols.runner import JOURNAL, Journal, ProtocolRunner
     from virtual_env.calibration_data import DEFAULT_CALIBRATION_ID, DEFAULT_CALIBRATION_PATH
 

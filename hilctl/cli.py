@@ -103,7 +103,7 @@ def _user_message(exc: Exception) -> str | None:
     from protocols.errors import ProtocolInputError
 
     if isinstance(exc, ValidationError):
-        from hilctl.safety import SafetyLimits
+        from hilctl.runtime.safety import SafetyLimits
         from virtual_env.hil import CouplingParams
         from virtual_env.params import describe_validation_error
 

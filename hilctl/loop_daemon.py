@@ -17,13 +17,13 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from drivers.rig import open_rig
 from hilctl.calibration import uncalibrated_bench
 from hilctl.children import die_with_parent, lock_data_dir
-from hilctl.control import CommandServer
-from hilctl.recorder import RecorderStartError, recording
+from hilctl.recording.recorder import RecorderStartError, recording
 from hilctl.rigs import rig_configuration
-from hilctl.runtime.commands import serve_command
+from hilctl.runtime.command_handlers import serve_command
+from hilctl.runtime.control import CommandServer
 from hilctl.runtime.manager import LoopRuntime
+from hilctl.runtime.safety import SafetyLimits
 from hilctl.runtime.status import LoopState, TrialStatus, TrialSummary
-from hilctl.safety import SafetyLimits
 from virtual_env.hil import CouplingParams
 from virtual_env.params import Trial, describe_validation_error
 

@@ -226,8 +226,9 @@ class Registry:
         """Mark trials a crash left ``running`` or ``queued`` as failed; recover their files.
 
         ``keep``: trials the loop still reports as running (the service restarted, the loop did
-        not). ``recover`` defaults to the recorder's ``hilctl.recovery.recover_trial_log`` when that
-        module is installed. A recovery error is kept in the trial's ``error``, never raised.
+        not). ``recover`` defaults to the recorder's ``hilctl.recording.recovery.recover_trial_log``
+        when that module is installed. A recovery error is kept in the trial's ``error``, never
+        raised.
         """
         recover = recover or default_recovery()
         with self._lock:
@@ -256,7 +257,7 @@ class Registry:
 
 def default_recovery() -> Callable[[Path], Any] | None:
     try:
-        return importlib.import_module("hilctl.recovery").recover_trial_log
+        return importlib.import_module("hilctl.recording.recovery").recover_trial_log
     except (ImportError, AttributeError):
         return None
 

@@ -23,7 +23,7 @@ from drivers.sim.inprocess import InProcessRig, LockstepRig
 from drivers.sim.plant import PlantConfig
 from hilctl.children import child_env, python_argv
 from hilctl.errors import UserError
-from hilctl.ring import TickRing
+from hilctl.recording.ring import TickRing
 from virtual_env.hil import CouplingParams
 
 #: ``--rig lockstep``: the rig emulator in-process, deterministic and faster than real time.
@@ -139,7 +139,8 @@ def _ready_line(proc: subprocess.Popen[str]) -> dict:
 def lockstep_rig(coupling: CouplingParams, seed: int = 0, faults: FaultSpec | None = None,
                  rig_cls: type[LockstepRig] = LockstepRig) -> tuple[LockstepRig, dict]:
     """The rig emulator in this process, one rig tick per loop tick (run the loop on a
-    :class:`~hilctl.rt.VirtualClock`), its plant matching ``coupling``; and its description."""
+    :class:`~hilctl.runtime.rt.VirtualClock`), its plant matching ``coupling``; and its
+    description."""
     plant = plant_for(coupling)
     # in-process the serial link has no real baud rate: size it for the pulse rate
     rig = rig_cls(InProcessRig(seed, faults, plant), stimulator={

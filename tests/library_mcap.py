@@ -10,7 +10,7 @@ import json
 from mcap.writer import CompressionType, Writer
 
 from hilctl import __version__
-from hilctl.trial_log import (
+from hilctl.recording.trial_log import (
     _CHUNK_BYTES,
     EVENTS_SCHEMA,
     EVENTS_TOPIC,

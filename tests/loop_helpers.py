@@ -7,9 +7,9 @@ import numpy as np
 from drivers.sim.faults import FaultSpec
 from drivers.sim.inprocess import LockstepRig
 from hilctl.rigs import lockstep_rig
-from hilctl.rt import VirtualClock
 from hilctl.runtime.manager import LoopRuntime
-from hilctl.safety import SafetyLimits
+from hilctl.runtime.rt import VirtualClock
+from hilctl.runtime.safety import SafetyLimits
 from virtual_env.hil import CouplingParams
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import Trial

@@ -6,10 +6,16 @@ import math
 import numpy as np
 import pytest
 
-from hilctl.analysis import analyze_file, hop_table, return_map, timing_summary
+from hilctl.analysis.scoring import analyze_file, hop_table, return_map, timing_summary
 from hilctl.cli import main
-from hilctl.offline import run_offline, write_offline_log
-from hilctl.trial_log import EVENTS_TOPIC, TICK_TOPIC, TrialLogWriter, json_safe, read_trial_log
+from hilctl.offline.trials import run_offline, write_offline_log
+from hilctl.recording.trial_log import (
+    EVENTS_TOPIC,
+    TICK_TOPIC,
+    TrialLogWriter,
+    json_safe,
+    read_trial_log,
+)
 from virtual_env.controller import Phase
 from virtual_env.params import ModelParams, Trial
 

@@ -16,7 +16,7 @@ import pytest
 from api_harness import Server, loop_available
 from websockets.sync.client import connect
 
-from hilctl.trial_log import read_trial_log
+from hilctl.recording.trial_log import read_trial_log
 
 pytestmark = pytest.mark.skipif(not loop_available(),
                                 reason="needs the real loop: `hilctl loop` is not available yet")

@@ -21,8 +21,8 @@ from drivers.interfaces import Fault
 from hilctl.api.loop_process import RestartPolicy
 from hilctl.api.settings import Settings
 from hilctl.api.supervisor import SHUTDOWN_ERROR
+from hilctl.recording.trial_log import read_trial_log
 from hilctl.registry import Registry
-from hilctl.trial_log import read_trial_log
 
 GUARD_S = 120.0
 #: Only paces the polling: /status is a cache the service refreshes every 0.1 s, and a busy poll

@@ -10,8 +10,8 @@ import sys
 
 from api_harness import Server
 
+from hilctl.recording.trial_log import TICK_FIELDS, TICK_TOPIC, TrialLogWriter, read_trial_log
 from hilctl.registry import CRASH_ERROR, Registry
-from hilctl.trial_log import TICK_FIELDS, TICK_TOPIC, TrialLogWriter, read_trial_log
 from virtual_env.params import Trial
 
 CRASHED = "c" * 32

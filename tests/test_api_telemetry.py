@@ -8,8 +8,8 @@ import asyncio
 import pytest
 
 from hilctl.api.telemetry_hub import _QUEUE_BATCHES, STREAM_FIELDS, TelemetryHub
-from hilctl.ring import TICK_RECORD_FIELDS, TickRing
-from hilctl.trial_log import TICK_SCHEMA
+from hilctl.recording.ring import TICK_RECORD_FIELDS, TickRing
+from hilctl.recording.trial_log import TICK_SCHEMA
 
 TICK = STREAM_FIELDS.index("tick")
 

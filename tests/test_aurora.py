@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from hilctl.aurora import read_ddf
+from hilctl.analysis.aurora import read_ddf
 from hilctl.cli import main
 from hilctl.errors import UserError
 

@@ -8,7 +8,7 @@ import pytest
 from mcap.reader import make_reader
 
 from hilctl.cli import main
-from hilctl.trial_log import read_trial_log
+from hilctl.recording.trial_log import read_trial_log
 from virtual_env.params import ModelParams
 
 KEYS = {"steady_apex_m", "apex_spread_m", "apex_heights_m", "cycle", "hop_frequency_hz",

@@ -10,7 +10,7 @@ from hilctl.commands.run import coupling_from_args
 from hilctl.commands.serve import loop_command, service_loop_config
 from hilctl.loop_daemon import LoopConfig
 from hilctl.rigs import plant_for
-from hilctl.safety import SafetyLimits
+from hilctl.runtime.safety import SafetyLimits
 from virtual_env.calibration_data import default_calibration
 from virtual_env.hil import CouplingParams
 from virtual_env.stimulation import StimCode

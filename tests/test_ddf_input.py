@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from hilctl.aurora import read_ddf
+from hilctl.analysis.aurora import read_ddf
 from hilctl.cli import main
 from hilctl.errors import UserError
 

@@ -10,9 +10,9 @@ import sys
 import numpy as np
 import pytest
 
-from hilctl import sweep_engine
-from hilctl.offline import run_offline
-from hilctl.trial_log import TICK_FIELDS, json_safe
+from hilctl.offline import sweep_engine
+from hilctl.offline.trials import run_offline
+from hilctl.recording.trial_log import TICK_FIELDS, json_safe
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import ModelParams, Trial
 from virtual_env.simulation import COLUMNS, simulate
@@ -66,7 +66,7 @@ def test_offline_trials_run_on_the_engine(monkeypatch):
     trial = _trial({"gain": 2.0, "offset": 0.1}, 1.2)
     calls = []
     real = sweep_engine.simulate_fast
-    monkeypatch.setattr("hilctl.offline.simulate_fast", lambda t: calls.append(t) or real(t))
+    monkeypatch.setattr("hilctl.offline.trials.simulate_fast", lambda t: calls.append(t) or real(t))
     result = run_offline(trial)
     assert calls == [trial]
     _assert_same_bits(result.series.columns, simulate(trial).columns)
@@ -74,7 +74,7 @@ def test_offline_trials_run_on_the_engine(monkeypatch):
 
 _CHILD = """
 import pickle, sys
-from hilctl import sweep_engine
+from hilctl.offline import sweep_engine
 from virtual_env.params import ModelParams, Trial
 cases = pickle.loads(sys.stdin.buffer.read())
 out = [sweep_engine.simulate_fast(Trial(params=ModelParams(**c), initial_height_m=h,
@@ -104,7 +104,7 @@ def test_the_interpreted_kernel_gives_the_compiled_bits(how):
 def test_loading_the_kernel_leaves_scipy_linalg_out_and_importable():
     """numba's BLAS probe would import scipy.linalg at every simulate and sweep start."""
     code = ("import sys\n"
-            "from hilctl.sweep_engine import COMPILED, load_kernel\n"
+            "from hilctl.offline.sweep_engine import COMPILED, load_kernel\n"
             "load_kernel()\n"
             "assert not COMPILED or 'scipy.linalg' not in sys.modules, 'imported'\n"
             "import scipy.linalg\n"

@@ -24,12 +24,12 @@ from hypothesis import strategies as st
 from loop_helpers import make_runtime
 from test_ring import tick_values
 
-from hilctl import trial_log
 from hilctl.cli import main
-from hilctl.offline import write_offline_log
-from hilctl.recorder import Recorder
-from hilctl.ring import TickRing
-from hilctl.trial_log import read_trial_log
+from hilctl.offline.trials import write_offline_log
+from hilctl.recording import trial_log
+from hilctl.recording.recorder import Recorder
+from hilctl.recording.ring import TickRing
+from hilctl.recording.trial_log import read_trial_log
 from virtual_env.params import ModelParams, Trial
 from virtual_env.simulation import simulate
 

@@ -13,7 +13,7 @@ import pytest
 from loop_helpers import run_split_trial
 
 from drivers.sim.plant import Plant, PlantConfig
-from hilctl.offline import run_offline
+from hilctl.offline.trials import run_offline
 from virtual_env.calibration_data import default_calibration
 from virtual_env.hil import CouplingParams, HilController
 from virtual_env.metrics import trial_metrics

@@ -34,7 +34,7 @@ def test_lines_carry_the_prefix_and_a_warning_its_level():
     text = _stderr_of(lambda: (
         logging.getLogger("hilctl.runtime.manager").warning("%s; running with reduced guarantees",
                                                             "mlockall refused"),
-        logging.getLogger("hilctl.recorder").info("%d ticks to %s", 3, "t.mcap")))
+        logging.getLogger("hilctl.recording.recorder").info("%d ticks to %s", 3, "t.mcap")))
     assert text.splitlines() == [
         "hilctl loop: warning: mlockall refused; running with reduced guarantees",
         "hilctl loop: 3 ticks to t.mcap"]

@@ -7,10 +7,10 @@ import math
 import pytest
 from loop_helpers import ListRecorder, make_runtime
 
-from hilctl.runtime.commands import serve_command
+from hilctl.runtime.command_handlers import serve_command
 from hilctl.runtime.manager import ParamError
+from hilctl.runtime.safety import SafetyLimits
 from hilctl.runtime.status import LoopState
-from hilctl.safety import SafetyLimits
 from virtual_env.params import ModelParams, Trial
 
 TRIAL = Trial(params=ModelParams(), duration_s=1.0)

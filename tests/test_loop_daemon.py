@@ -5,8 +5,8 @@ import sys
 
 import pytest
 
-from hilctl.control import request
-from hilctl.trial_log import read_trial_log
+from hilctl.recording.trial_log import read_trial_log
+from hilctl.runtime.control import request
 
 
 @pytest.fixture

@@ -15,10 +15,10 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 from test_fuzz_mcap import START_TIME_NS, TRIAL, write_realtime_trial
 
-from hilctl import trial_log
-from hilctl.offline import write_offline_log
-from hilctl.recovery import recover_trial_log
-from hilctl.trial_log import (
+from hilctl.offline.trials import write_offline_log
+from hilctl.recording import trial_log
+from hilctl.recording.recovery import recover_trial_log
+from hilctl.recording.trial_log import (
     EVENTS_SCHEMA,
     EVENTS_TOPIC,
     TIME_METADATA,

@@ -1,8 +1,8 @@
 """The trial writer against the ``mcap`` library's own writer: the same calls, the same bytes.
 
-hilctl writes MCAP with its own chunk builder (hilctl/mcap_writer.py) for speed; these tests hold
-it, tick by tick (the recorder) and in bulk (``simulate --out``), to the file the library writes
-for the same messages, so every MCAP tool that opens the library's files opens ours.
+hilctl writes MCAP with its own chunk builder (hilctl/recording/mcap_writer.py) for speed; these
+tests hold it, tick by tick (the recorder) and in bulk (``simulate --out``), to the file the library
+writes for the same messages, so every MCAP tool that opens the library's files opens ours.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from library_mcap import LibraryLog
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 
-from hilctl.offline import run_offline, trial_metadata
-from hilctl.trial_log import (
+from hilctl.offline.trials import run_offline, trial_metadata
+from hilctl.recording.trial_log import (
     _CHUNK_BYTES,
     EVENTS_TOPIC,
     PARAMS_TOPIC,

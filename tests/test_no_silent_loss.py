@@ -7,9 +7,9 @@ import pytest
 from loop_helpers import make_runtime
 from test_ring import tick_values
 
-from hilctl.recorder import Recorder
-from hilctl.ring import END_RESERVE_SLOTS, TickRing
-from hilctl.trial_log import read_trial_log
+from hilctl.recording.recorder import Recorder
+from hilctl.recording.ring import END_RESERVE_SLOTS, TickRing
+from hilctl.recording.trial_log import read_trial_log
 from virtual_env.params import ModelParams, Trial
 
 TICK_RATE_HZ = 2000

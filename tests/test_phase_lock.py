@@ -6,17 +6,17 @@ from __future__ import annotations
 import pytest
 from loop_helpers import ListRecorder, SteppedRig
 
-from hilctl.phase_lock import (
+from hilctl.recording.ring import TICK_RECORD_FIELDS
+from hilctl.rigs import lockstep_rig
+from hilctl.runtime.manager import LoopRuntime
+from hilctl.runtime.phase_lock import (
     CANDIDATES,
     TRACK_WINDOW_TICKS,
     PhaseTracker,
     best_position,
 )
-from hilctl.rigs import lockstep_rig
-from hilctl.ring import TICK_RECORD_FIELDS
-from hilctl.rt import VirtualClock
-from hilctl.runtime.manager import LoopRuntime
-from hilctl.safety import SafetyLimits
+from hilctl.runtime.rt import VirtualClock
+from hilctl.runtime.safety import SafetyLimits
 from virtual_env.hil import CouplingParams
 from virtual_env.params import Trial
 

@@ -184,7 +184,7 @@ def test_the_shipped_default_calibration_is_the_default_preparations() -> None:
     """What the simulated rigs use unless told otherwise is measured, not invented: the
     calibration protocol run offline on the default preparation makes it again."""
     from hilctl.commands.protocol import resolve
-    from hilctl.protocol_offline import OfflineExecutor
+    from hilctl.runs.offline_executor import OfflineExecutor
     from protocols.plan import expand
     from protocols.runner import JOURNAL, Journal, ProtocolRunner
 

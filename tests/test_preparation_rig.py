@@ -7,9 +7,9 @@ import json
 
 import pytest
 
+from hilctl.analysis.replay import replay
 from hilctl.cli import main
-from hilctl.replay import replay
-from hilctl.trial_log import read_trial_log
+from hilctl.recording.trial_log import read_trial_log
 from protocols.runner import JOURNAL
 
 

@@ -14,11 +14,11 @@ import pytest
 from api_harness import Server, free_port
 from proc_helpers import alive, descendants, wait_until, wait_until_gone
 
-from hilctl.control import request
-from hilctl.recorder import RecorderStartError, start_recorder_process
-from hilctl.recovery import is_complete
-from hilctl.ring import TickRing
-from hilctl.trial_log import read_trial_log
+from hilctl.recording.recorder import RecorderStartError, start_recorder_process
+from hilctl.recording.recovery import is_complete
+from hilctl.recording.ring import TickRing
+from hilctl.recording.trial_log import read_trial_log
+from hilctl.runtime.control import request
 
 
 def _hilctl(*args: str) -> list[str]:
@@ -88,7 +88,7 @@ def test_sigkill_of_the_service_leaves_no_process_and_a_complete_trial_file(tmp_
     try:
         wait_until(lambda: _ticking(data / "loop.sock", 1000), "the trial's 1000th tick")
         children = descendants(server.process.pid)
-        for name in (" loop ", " rig-sim ", "hilctl.recorder"):
+        for name in (" loop ", " rig-sim ", "hilctl.recording.recorder"):
             assert any(name in c for c in children.values()), (name, children)
         server.process.kill()
         server.process.wait()

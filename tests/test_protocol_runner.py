@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from hilctl.commands.protocol import LIBRARY
-from hilctl.protocol_offline import OfflineExecutor, first_hops
+from hilctl.recording.trial_log import read_trial_log
 from hilctl.registry import Registry
-from hilctl.trial_log import read_trial_log
+from hilctl.runs.offline_executor import OfflineExecutor, first_hops
 from protocols.errors import ProtocolInputError
 from protocols.isometric import contraction_metrics
 from protocols.plan import PlannedIsometric, PlannedTrial, plan_protocol

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import yaml
 
-from hilctl.protocol_rig import LOCKSTEP, RealtimeExecutor
-from hilctl.safety import SafetyLimits
-from hilctl.trial_log import read_trial_log
+from hilctl.recording.trial_log import read_trial_log
+from hilctl.runs.rig_executor import LOCKSTEP, RealtimeExecutor
+from hilctl.runtime.safety import SafetyLimits
 from protocols.plan import PlannedTrial, plan_protocol
 from protocols.runner import JOURNAL, ProtocolRunner
 from protocols.schema import parse_protocol

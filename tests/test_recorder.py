@@ -15,10 +15,10 @@ from mcap.reader import make_reader
 from test_ring import tick_values
 
 from hilctl.cli import main as hilctl_main
-from hilctl.recorder import Recorder, RecorderStartError, start_recorder_process
-from hilctl.recovery import RECOVERY_METADATA, is_complete, recover_trial_log
-from hilctl.ring import TICK_RECORD_FIELDS, TickRing
-from hilctl.trial_log import TIME_METADATA, parameter_hash, read_trial_log
+from hilctl.recording.recorder import Recorder, RecorderStartError, start_recorder_process
+from hilctl.recording.recovery import RECOVERY_METADATA, is_complete, recover_trial_log
+from hilctl.recording.ring import TICK_RECORD_FIELDS, TickRing
+from hilctl.recording.trial_log import TIME_METADATA, parameter_hash, read_trial_log
 
 PARAMS = {"gain": 1.5, "offset": 0.05, "delay_ms": 10.0}
 METADATA = {
@@ -190,7 +190,7 @@ def test_a_recorder_that_cannot_start_is_an_error_with_its_reason(tmp_path):
 
 _ORPHANING_PARENT = """
 import json, sys
-from hilctl.recorder import start_recorder_process
+from hilctl.recording.recorder import start_recorder_process
 p = start_recorder_process(sys.argv[1], sys.argv[2], json.loads(sys.argv[3]))
 print(p.pid, flush=True)
 """

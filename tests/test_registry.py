@@ -7,9 +7,9 @@ import sqlite3
 
 import pytest
 
-from hilctl.recovery import is_complete
+from hilctl.recording.recovery import is_complete
+from hilctl.recording.trial_log import TICK_FIELDS, TICK_TOPIC, TrialLogWriter, read_trial_log
 from hilctl.registry import CRASH_ERROR, Registry
-from hilctl.trial_log import TICK_FIELDS, TICK_TOPIC, TrialLogWriter, read_trial_log
 from virtual_env.params import Trial
 
 PARAMS = Trial().model_dump(mode="json")

@@ -9,8 +9,8 @@ from multiprocessing import shared_memory
 
 import pytest
 
-from hilctl.ring import TICK_RECORD_FIELDS, RecordKind, RingReader, TickRing
-from hilctl.trial_log import REALTIME_TICK_FIELDS, TICK_FIELDS
+from hilctl.recording.ring import TICK_RECORD_FIELDS, RecordKind, RingReader, TickRing
+from hilctl.recording.trial_log import REALTIME_TICK_FIELDS, TICK_FIELDS
 
 _INTEGER_FIELDS = {n for n, s in {**TICK_FIELDS, **REALTIME_TICK_FIELDS}.items()
                    if s["type"] == "integer"}

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from hilctl.rt import CpuAwake, acquire_guarantees, release_guarantees
+from hilctl.runtime.rt import CpuAwake, acquire_guarantees, release_guarantees
 
 
 def test_release_gives_back_the_cpus_and_the_scheduler():
@@ -72,7 +72,7 @@ def test_the_cpu_is_kept_awake_only_while_resumed_and_never_at_anyones_expense()
 
 def test_the_spinner_exits_with_the_process_that_started_it():
     parent = subprocess.run(
-        [sys.executable, "-c", "import os; from hilctl.rt import CpuAwake\n"
+        [sys.executable, "-c", "import os; from hilctl.runtime.rt import CpuAwake\n"
          "a = CpuAwake(min(os.sched_getaffinity(0))); a.resume(); print(a.pid)\n"
          "os._exit(0)"], capture_output=True, text=True, check=True)
     pidfd = os.pidfd_open(int(parent.stdout))

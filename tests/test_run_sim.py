@@ -14,11 +14,11 @@ from loop_helpers import stance_alternation_n
 from proc_helpers import descendants
 
 from drivers.interfaces import Fault
+from hilctl.analysis.replay import replay, replay_log
 from hilctl.api.loop_process import group_members
-from hilctl.control import request
-from hilctl.recovery import is_complete, recover_trial_log
-from hilctl.replay import replay, replay_log
-from hilctl.trial_log import read_trial_log
+from hilctl.recording.recovery import is_complete, recover_trial_log
+from hilctl.recording.trial_log import read_trial_log
+from hilctl.runtime.control import request
 
 RUN_KEYS = {"ticks", "overruns", "lateness_us", "tet_us", "ring_drops", "faults", "out"}
 

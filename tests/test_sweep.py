@@ -10,10 +10,10 @@ import pytest
 
 from hilctl.cli import main
 from hilctl.errors import UserError
-from hilctl.offline import run_offline
-from hilctl.sweep import AXES, SweepSpec, parse_values, run_sweep
-from hilctl.sweep_engine import simulate_batch
-from hilctl.trial_log import json_safe
+from hilctl.offline.sweep import AXES, SweepSpec, parse_values, run_sweep
+from hilctl.offline.sweep_engine import simulate_batch
+from hilctl.offline.trials import run_offline
+from hilctl.recording.trial_log import json_safe
 from virtual_env.params import ModelParams, Trial
 from virtual_env.simulation import simulate
 

@@ -7,7 +7,7 @@ import pytest
 
 from hilctl.cli import main
 from hilctl.errors import UserError
-from hilctl.sweep import SweepSpec, run_sweep, scheduler_address
+from hilctl.offline.sweep import SweepSpec, run_sweep, scheduler_address
 
 SPEC = SweepSpec({"gain": [1.0], "offset": [0.1], "delay_ms": [0.0], "initial_height_m": [1.3]},
                  0.2, {})

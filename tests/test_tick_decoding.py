@@ -1,7 +1,7 @@
 """Tick columns decoded by numpy's text reader are those of one ``json.loads`` per message.
 
-hilctl/trial_log.py reads ``/hil/tick`` messages that have the layout its writers give through
-``np.loadtxt`` and every other file through ``json.loads``; whichever path a file takes, its
+hilctl/recording/trial_log.py reads ``/hil/tick`` messages that have the layout its writers give
+through ``np.loadtxt`` and every other file through ``json.loads``; whichever path a file takes, its
 columns must be the same: names, dtypes and bits.
 """
 
@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from hilctl.trial_log import _tick_columns, _tick_values
+from hilctl.recording.trial_log import _tick_columns, _tick_values
 from virtual_env.tick_record import FIELDS, MODEL_FIELDS
 
 NAMES = tuple(FIELDS)

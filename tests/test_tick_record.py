@@ -4,8 +4,8 @@ their fields from virtual_env.tick_record, so a field added there appears everyw
 import struct
 
 from hilctl.api.telemetry_hub import STREAM_FIELDS
-from hilctl.ring import TICK_RECORD_FIELDS, TICK_STRUCT
-from hilctl.trial_log import TICK_SCHEMA
+from hilctl.recording.ring import TICK_RECORD_FIELDS, TICK_STRUCT
+from hilctl.recording.trial_log import TICK_SCHEMA
 from virtual_env.params import Trial
 from virtual_env.simulation import simulate
 from virtual_env.tick_record import FIELDS, LOOP_FIELDS, MODEL_FIELDS, TickRecord

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hilctl import workloop as wl
-from hilctl.aurora import read_ddf
+from hilctl.analysis import workloop as wl
+from hilctl.analysis.aurora import read_ddf
 from hilctl.cli import main
 from hilctl.errors import UserError
 

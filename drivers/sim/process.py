@@ -32,7 +32,7 @@ _PARENT_CHECK_TICKS = 2000  # once a second
 
 
 class KeepsAwake(Protocol):
-    """Keeps a CPU from idling between ``resume`` and ``pause`` (hilctl.rt.CpuAwake)."""
+    """Keeps a CPU from idling between ``resume`` and ``pause`` (hilctl.runtime.rt.CpuAwake)."""
 
     def resume(self) -> None: ...
     def pause(self) -> None: ...
@@ -105,7 +105,8 @@ def _like_hardware(keep_awake: Callable[[int], KeepsAwake] | None, priority: int
     the loop's, on the first CPU (the loop takes the last), when the system allows it; with
     ``keep_awake``, that CPU kept from idling while a master drives the rig, so that the
     rig's clock wakes on time as hardware's does (an idle vCPU wakes late:
-    :class:`hilctl.rt.CpuAwake`). Returns what keeps it awake (paused), to resume and close."""
+    :class:`hilctl.runtime.rt.CpuAwake`). Returns what keeps it awake (paused), to resume and
+    close."""
     try:
         cpu = min(os.sched_getaffinity(0))
         os.sched_setaffinity(0, {cpu})

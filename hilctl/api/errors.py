@@ -15,7 +15,7 @@ from hilctl.api.loop_client import LoopRefused, LoopUnavailable
 from hilctl.api.models import ParamsPatch, TrialRequest
 from hilctl.api.problems import all_problems
 from hilctl.api.supervisor import TrialConflict
-from hilctl.safety import SafetyLimits
+from hilctl.runtime.safety import SafetyLimits
 from protocols.errors import ProtocolError
 from virtual_env.params import ModelParams, Trial, allowed_range
 

@@ -8,7 +8,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from hilctl.registry import RecordStatus
 from hilctl.runtime.manager import LIVE_LIMIT_FIELDS, LIVE_MODEL_FIELDS
-from hilctl.safety import SafetyLimits
+from hilctl.runtime.safety import SafetyLimits
 from virtual_env.params import ModelParams, Trial
 from virtual_env.stimulation import Calibration, StimCode
 

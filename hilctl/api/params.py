@@ -12,7 +12,7 @@ from hilctl.api.loop_client import LoopRefused, LoopUnavailable
 from hilctl.api.models import MUTATING_REFUSALS, ParamsOut, ParamsPatch, refusals
 from hilctl.api.problems import Problem, check_params_patch, judged_by, refuse, value_problem
 from hilctl.api.supervisor import Supervisor
-from hilctl.safety import SafetyLimits
+from hilctl.runtime.safety import SafetyLimits
 from virtual_env.params import ModelParams
 
 router = APIRouter(tags=["params"])

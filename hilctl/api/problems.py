@@ -23,7 +23,7 @@ from pydantic import BaseModel, ValidationError
 
 from hilctl.api.models import START_FIELDS, ParamsPatch, TrialRequest
 from hilctl.errors import validate_all
-from hilctl.safety import SafetyLimits
+from hilctl.runtime.safety import SafetyLimits
 from virtual_env.params import ModelParams, Trial
 
 Problem = dict[str, Any]

@@ -33,9 +33,9 @@ from hilctl.api.loop_process import LoopProcess, RestartPolicy, reap_orphans
 from hilctl.api.settings import Settings
 from hilctl.calibration import keep_run_calibration
 from hilctl.errors import UserError
+from hilctl.recording.trial_log import TrialFileError, json_safe, read_trial_log
 from hilctl.registry import RecordStatus, Registry, default_recovery
 from hilctl.runtime.status import TrialStatus, outcome_of_record
-from hilctl.trial_log import TrialFileError, json_safe, read_trial_log
 from protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv
 from protocols.plan import PlannedIsometric, PlannedTrial, Schedule
 from protocols.runner import ProtocolRunner, Provenance, StepOutcome, TrialOutcome

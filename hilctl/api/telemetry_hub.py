@@ -1,9 +1,9 @@
 """Decimated tick data for WebSocket clients, read losslessly-or-not from the loop's ring.
 
-One reader task drains the shared-memory ring (a lossy :class:`~hilctl.ring.RingReader`, so the
-loop is never held back) and hands each subscriber the ticks its rate asks for. Every subscriber
-has a bounded queue of batches: when a client is too slow, its oldest batch is dropped and the
-samples lost are counted and sent with its next batch. Nobody waits for a slow client.
+One reader task drains the shared-memory ring (a lossy :class:`~hilctl.recording.ring.RingReader`,
+so the loop is never held back) and hands each subscriber the ticks its rate asks for. Every
+subscriber has a bounded queue of batches: when a client is too slow, its oldest batch is dropped
+and the samples lost are counted and sent with its next batch. Nobody waits for a slow client.
 
 With nothing to send (no trial running) a subscriber still gets an empty batch every
 :data:`_HEARTBEAT_READS` reads: its socket's handler only learns that the client is gone when a
@@ -20,7 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from hilctl.ring import TICK_RECORD_FIELDS, RecordKind, RingReader, TickRing
+from hilctl.recording.ring import TICK_RECORD_FIELDS, RecordKind, RingReader, TickRing
 from virtual_env.params import TICK_S
 
 log = logging.getLogger(__name__)

@@ -7,9 +7,9 @@ import json
 import time
 from pathlib import Path
 
-from hilctl.analysis import TrialAnalysis, analyze_file
+from hilctl.analysis.scoring import TrialAnalysis, analyze_file
 from hilctl.errors import UserError
-from hilctl.trial_log import TrialLog, json_safe
+from hilctl.recording.trial_log import TrialLog, json_safe
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -42,8 +42,8 @@ def run(args: argparse.Namespace) -> int:
     written = []
     if args.plots:
         # imported here, not at the top: matplotlib would slow every `hilctl` start
-        from hilctl import plots
-        from hilctl.report import trial_figures
+        from hilctl.analysis import plots
+        from hilctl.analysis.report import trial_figures
 
         out = Path(args.plots)
         out.mkdir(parents=True, exist_ok=True)

@@ -10,9 +10,9 @@ from typing import Any
 import numpy as np
 from mcap.writer import Writer
 
-from hilctl.aurora import FORCE_CHANNEL, POSITION_CHANNEL, DdfRecording, read_ddf
+from hilctl.analysis.aurora import FORCE_CHANNEL, POSITION_CHANNEL, DdfRecording, read_ddf
+from hilctl.analysis.workloop import IsometricTiming, isometric_timing
 from hilctl.errors import UserError
-from hilctl.workloop import IsometricTiming, isometric_timing
 
 SAMPLE_TOPIC = "/ddf/sample"
 

@@ -15,8 +15,8 @@ from pydantic import ValidationError
 import protocols
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
 from hilctl.errors import UserError
-from hilctl.protocol_registered import RegisteredExecutor
 from hilctl.registry import Registry
+from hilctl.runs.registered_executor import RegisteredExecutor
 from protocols.errors import ProtocolInputError
 from protocols.plan import (
     PlannedIsometric,
@@ -43,14 +43,14 @@ DEFAULT_DATA_DIR = Path("data")  # as the service's data_dir: protocol_runs/, re
 
 
 def _offline(args: argparse.Namespace) -> TrialExecutor:
-    from hilctl.protocol_offline import OfflineExecutor
+    from hilctl.runs.offline_executor import OfflineExecutor
 
     return OfflineExecutor(seed=args.seed)
 
 
 def _realtime(args: argparse.Namespace) -> TrialExecutor:
-    from hilctl.protocol_rig import RealtimeExecutor
-    from hilctl.safety import SafetyLimits
+    from hilctl.runs.rig_executor import RealtimeExecutor
+    from hilctl.runtime.safety import SafetyLimits
 
     return RealtimeExecutor(args.rig, coupling_from_args(args),
                             SafetyLimits(overrun_mode="skip"), args.seed)

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from hilctl.errors import UserError
-from hilctl.recovery import recover_trial_log
+from hilctl.recording.recovery import recover_trial_log
 
 
 def configure(p: argparse.ArgumentParser) -> None:

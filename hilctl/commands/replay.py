@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from hilctl.replay import replay
+from hilctl.analysis.replay import replay
 
 
 def configure(p: argparse.ArgumentParser) -> None:

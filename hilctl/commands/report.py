@@ -45,7 +45,7 @@ def resolve(target: str, data_dir: Path) -> tuple[list[Path], Path]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hilctl.report import build_report, load_trials  # matplotlib: only when reporting
+    from hilctl.analysis.report import build_report, load_trials  # matplotlib: only when reporting
 
     files, default_out = resolve(args.target, args.data_dir)
     trials, skipped = load_trials(files)

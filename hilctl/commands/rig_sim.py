@@ -9,7 +9,7 @@ from drivers.sim.plant import PlantConfig, SeriesElastic
 from drivers.sim.process import serve
 from hilctl.children import die_with_parent
 from hilctl.errors import UserError
-from hilctl.rt import CpuAwake
+from hilctl.runtime.rt import CpuAwake
 
 
 def configure(p: argparse.ArgumentParser) -> None:

@@ -15,15 +15,15 @@ from drivers.interfaces import DriverError
 from drivers.rig import open_rig
 from drivers.sim.faults import FaultSpec
 from hilctl.commands.simulate import add_trial_arguments, trial_from_args
-from hilctl.control import CommandServer
 from hilctl.errors import UserError
-from hilctl.recorder import recording
+from hilctl.recording.recorder import recording
 from hilctl.rigs import LOCKSTEP, LockstepRing, bench_file, lockstep_rig, rig_configuration
-from hilctl.rt import VirtualClock
-from hilctl.runtime.commands import serve_command
+from hilctl.runtime.command_handlers import serve_command
+from hilctl.runtime.control import CommandServer
 from hilctl.runtime.manager import LoopRuntime
+from hilctl.runtime.rt import VirtualClock
+from hilctl.runtime.safety import OverrunMode, SafetyLimits
 from hilctl.runtime.status import TrialSummary
-from hilctl.safety import OverrunMode, SafetyLimits
 from virtual_env.calibration_data import default_calibration
 from virtual_env.hil import CouplingParams, SeriesElastic, VirtualCoupling
 from virtual_env.params import Trial, describe_validation_error

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 from hilctl.children import check_data_dir_free, python_argv
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
 from hilctl.errors import UserError
-from hilctl.safety import OverrunMode
+from hilctl.runtime.safety import OverrunMode
 
 if TYPE_CHECKING:
     from hilctl.loop_daemon import LoopConfig
@@ -59,7 +59,7 @@ def loop_command(config: LoopConfig) -> list[str]:
 def service_loop_config(args: argparse.Namespace, rig: str, data_dir: Path, socket_path: Path
                         ) -> LoopConfig:
     from hilctl.loop_daemon import LoopConfig
-    from hilctl.safety import SafetyLimits
+    from hilctl.runtime.safety import SafetyLimits
 
     limits = SafetyLimits() if args.overrun_policy is None else SafetyLimits(
         overrun_mode=args.overrun_policy)

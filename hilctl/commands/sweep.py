@@ -39,7 +39,7 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="local worker processes (default: the CPU count, %(default)s)")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                    help="run the cells on this Dask cluster instead (needs the dask extra)")
-    # the default is hilctl.sweep.DEFAULT_WORKER_TIMEOUT_S, not imported here: it loads numba
+    # the default is hilctl.offline.sweep.DEFAULT_WORKER_TIMEOUT_S, not imported here (numba)
     p.add_argument("--worker-timeout-s", type=float, default=60.0, metavar="S",
                    help="with --scheduler: give up once the cluster has had no worker for this "
                         "long (default %(default)g)")
@@ -52,8 +52,8 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from hilctl.errors import UserError
-    from hilctl.sweep import SweepSpec, parse_values, run_sweep
-    from hilctl.trial_log import json_safe
+    from hilctl.offline.sweep import SweepSpec, parse_values, run_sweep
+    from hilctl.recording.trial_log import json_safe
 
     overrides = parse_overrides(args.set)
     swept = {"gain", "offset", "delay_ms"} & set(overrides)
@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _write_figures(out: Path, rows: list[dict], spec) -> list[Path]:
-    from hilctl import plots
-    from hilctl.sweep import sweep_figures
+    from hilctl.analysis import plots
+    from hilctl.offline.sweep import sweep_figures
 
     return [plots.save(fig, out / name) for name, fig in sweep_figures(rows, spec)]

@@ -6,8 +6,13 @@ import argparse
 import json
 from typing import Any
 
-from hilctl.aurora import read_ddf
-from hilctl.workloop import CYCLE_DEFINITIONS, analyze_cycles, parse_cycle_range, select_cycles
+from hilctl.analysis.aurora import read_ddf
+from hilctl.analysis.workloop import (
+    CYCLE_DEFINITIONS,
+    analyze_cycles,
+    parse_cycle_range,
+    select_cycles,
+)
 
 
 def configure(p: argparse.ArgumentParser) -> None:

@@ -10,7 +10,7 @@
 - :mod:`~hilctl.runtime.approach` — bringing the VCM to the first length and locking the tick's
   phase onto the rig's before the first tick.
 - :mod:`~hilctl.runtime.deadlines` — the tick grid: the next deadline, overruns, re-phasing.
-- :mod:`~hilctl.runtime.commands` — the command channel's requests, parsed and answered.
+- :mod:`~hilctl.runtime.command_handlers` — the command channel's requests, parsed and answered.
 - :mod:`~hilctl.runtime.interfaces` — what the loop needs of the rig and the recorder.
 - :mod:`~hilctl.runtime.status` — the states and outcomes, as enums, and a trial's summary.
 """

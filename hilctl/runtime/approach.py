@@ -10,8 +10,8 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
-from hilctl import phase_lock
-from hilctl.safety import FaultReason, SafetyMonitor
+from hilctl.runtime import phase_lock
+from hilctl.runtime.safety import FaultReason, SafetyMonitor
 
 if TYPE_CHECKING:
     from drivers.rig import RigSample

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from hilctl.rt import DeadlineWaiter, VirtualClock
+from hilctl.runtime.rt import DeadlineWaiter, VirtualClock
 
 
 class TickGrid:

@@ -26,7 +26,7 @@ class Rig(Protocol):
 
 
 class Recorder(Protocol):
-    """Where a trial's records go (hilctl.ring.TickRing provides it)."""
+    """Where a trial's records go (hilctl.recording.ring.TickRing provides it)."""
 
     @property
     def drops(self) -> int:

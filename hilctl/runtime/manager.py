@@ -15,8 +15,14 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
-from hilctl import __version__, phase_lock
-from hilctl.rt import (
+from hilctl import __version__
+from hilctl.recording.trial_log import parameter_hash
+from hilctl.runtime import phase_lock
+from hilctl.runtime.approach import ApproachEnded, approach
+from hilctl.runtime.controllers import HoppingControl, IsometricHold, TickController
+from hilctl.runtime.deadlines import TickGrid
+from hilctl.runtime.interfaces import Recorder, Rig
+from hilctl.runtime.rt import (
     DeadlineWaiter,
     Guarantees,
     VirtualClock,
@@ -25,15 +31,10 @@ from hilctl.rt import (
     cpu_kept_awake,
     release_guarantees,
 )
-from hilctl.runtime.approach import ApproachEnded, approach
-from hilctl.runtime.controllers import HoppingControl, IsometricHold, TickController
-from hilctl.runtime.deadlines import TickGrid
-from hilctl.runtime.interfaces import Recorder, Rig
+from hilctl.runtime.safety import RECORDER_FAULT_DETAIL, FaultReason, SafetyLimits, SafetyMonitor
 from hilctl.runtime.status import LoopState, TrialStatus, TrialSummary
+from hilctl.runtime.timing import LiveHistogram
 from hilctl.runtime.trial import TrialRun
-from hilctl.safety import RECORDER_FAULT_DETAIL, FaultReason, SafetyLimits, SafetyMonitor
-from hilctl.timing import LiveHistogram
-from hilctl.trial_log import parameter_hash
 from virtual_env.controller import Phase
 from virtual_env.hil import CouplingParams, HilController
 from virtual_env.params import ModelParams, Trial, describe_validation_error, with_overrides
@@ -64,7 +65,7 @@ class LoopRuntime:
         self.limits = limits
         self.dt_s = dt_s
         self.realtime = realtime
-        self.keep_cpu_awake = keep_cpu_awake  # during trials (hilctl.rt.CpuAwake)
+        self.keep_cpu_awake = keep_cpu_awake  # during trials (hilctl.runtime.rt.CpuAwake)
         self.state = LoopState.UNCONFIGURED
         self.guarantees = Guarantees()
         self.waiter = clock or DeadlineWaiter()  # now() and wait_until(deadline)
@@ -300,7 +301,7 @@ class LoopRuntime:
                                 "detail": str(exc)})
 
     def trial_metadata(self, trial: Trial, rig_config: dict | None, mode: str) -> dict:
-        from hilctl.offline import trial_metadata
+        from hilctl.offline.trials import trial_metadata
         meta = trial_metadata(trial, mode)
         meta["hilctl.loop"] = {"coupling": self.coupling.model_dump(mode="json"),
                                "limits": self.limits.model_dump(mode="json"),

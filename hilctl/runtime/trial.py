@@ -12,12 +12,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from hilctl import phase_lock
+from hilctl.runtime import phase_lock
 from hilctl.runtime.controllers import Command, TickController
 from hilctl.runtime.interfaces import Recorder
+from hilctl.runtime.safety import FaultReason, SafetyMonitor
 from hilctl.runtime.status import TrialStatus, TrialSummary
-from hilctl.safety import FaultReason, SafetyMonitor
-from hilctl.timing import TickTimes
+from hilctl.runtime.timing import TickTimes
 from virtual_env.controller import Phase
 from virtual_env.tick_record import TickRecord
 

@@ -4,8 +4,8 @@ A killed writer leaves an MCAP with no summary, index or footer, and perhaps hal
 end. Everything before that point is intact: the stream reader walks the file record by record,
 and every complete chunk (its CRC checks) yields its schemas, channels and messages; metadata
 records sit between chunks. Those are rewritten as a complete, indexed file, with a
-``hilctl.recovery`` metadata record saying what was kept. As the recorder flushes every 0.25 s,
-the loss is the last fraction of a second.
+``hilctl.recovery`` metadata record saying what was kept. As the recorder flushes every
+0.25 s, the loss is the last fraction of a second.
 
 The same walk finds damage (bit flips) anywhere in the file: a chunk whose CRC fails ends the
 intact data like a cut; a data section that fails its CRC (damage outside the chunks) is rebuilt
@@ -32,7 +32,7 @@ from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import MAGIC_SIZE, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from hilctl.trial_log import (
+from hilctl.recording.trial_log import (
     EVENTS_TOPIC,
     PARAMS_TOPIC,
     RECOVERY_METADATA,

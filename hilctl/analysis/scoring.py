@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hilctl.trial_log import TrialFileError, TrialLog, read_trial_log
+from hilctl.recording.trial_log import TrialFileError, TrialLog, read_trial_log
 from virtual_env.controller import Phase
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import ModelParams

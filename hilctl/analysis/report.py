@@ -15,9 +15,10 @@ from pathlib import Path
 
 from matplotlib.figure import Figure
 
-from hilctl import __version__, plots
-from hilctl.analysis import TrialAnalysis, analyze_file
-from hilctl.trial_log import TrialLog
+from hilctl import __version__
+from hilctl.analysis import plots
+from hilctl.analysis.scoring import TrialAnalysis, analyze_file
+from hilctl.recording.trial_log import TrialLog
 
 _STYLE = """
 body { font-family: sans-serif; margin: 2em; max-width: 75em; color: #222; }

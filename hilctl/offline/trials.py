@@ -7,8 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hilctl import __version__
-from hilctl.sweep_engine import load_kernel, simulate_fast
-from hilctl.trial_log import EVENTS_TOPIC, TICK_FIELDS, TrialLogWriter
+from hilctl.offline.sweep_engine import load_kernel, simulate_fast
+from hilctl.recording.trial_log import EVENTS_TOPIC, TICK_FIELDS, TrialLogWriter
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import Trial
 from virtual_env.preparation import PreparationParams

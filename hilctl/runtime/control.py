@@ -17,7 +17,7 @@ import socket
 from collections.abc import Callable
 from pathlib import Path
 
-from hilctl.rt import monotonic_ns
+from hilctl.runtime.rt import monotonic_ns
 
 _MAX_LINE = 64 * 1024
 _MIN_BUDGET_NS = 150_000  # leave the next tick this much room

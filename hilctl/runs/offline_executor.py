@@ -1,9 +1,9 @@
 """The offline executor: a protocol's steps run on the pure simulation, as fast as the CPU allows.
 
 Trials go through :func:`virtual_env.simulation.simulate`, run by the compiled engine
-(:func:`hilctl.sweep_engine.simulate_fast`, its series bit for bit), and are logged with the
-same ``/hil/tick`` MCAP the rig writes (:mod:`hilctl.offline`). Isometric contractions drive the
-simulated rig's physics (:class:`drivers.sim.plant.Plant`, VCM held, tendon in the plant) with
+(:func:`hilctl.offline.sweep_engine.simulate_fast`, its series bit for bit), and are logged with the
+same ``/hil/tick`` MCAP the rig writes (:mod:`hilctl.offline.trials`). Isometric contractions drive
+the simulated rig's physics (:class:`drivers.sim.plant.Plant`, VCM held, tendon in the plant) with
 the pulse train the stimulator would deliver, read through its noisy load cell. One preparation
 (drawn from ``seed``) serves the whole run, so it fatigues from step to step and recovers during
 the rests, which pass for it in model time while the runner waits them out in wall-clock time
@@ -23,8 +23,8 @@ from mcap.writer import CompressionType, Writer
 
 from drivers.sim.plant import Plant, PlantConfig
 from hilctl import __version__
-from hilctl.offline import write_offline_log
-from hilctl.sweep_engine import simulate_fast
+from hilctl.offline.sweep_engine import simulate_fast
+from hilctl.offline.trials import write_offline_log
 from protocols.isometric import PRE_STIMULUS_S, isometric_results, pulse_times
 from protocols.plan import PlannedIsometric, PlannedTrial
 from protocols.runner import Provenance, StepOutcome, TrialOutcome

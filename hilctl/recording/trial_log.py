@@ -34,7 +34,7 @@ from mcap.stream_reader import get_chunk_data_stream
 from mcap.writer import MCAP0_MAGIC
 
 from hilctl import __version__
-from hilctl.mcap_writer import ChunkedWriter
+from hilctl.recording.mcap_writer import ChunkedWriter
 from virtual_env.tick_record import FIELDS, LOOP_FIELDS, MODEL_FIELDS
 
 TICK_TOPIC = "/hil/tick"

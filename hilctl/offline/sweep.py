@@ -1,7 +1,7 @@
 """Parameter sweeps: a grid of offline trials, run in parallel, resumable, saved as CSV and JSON.
 
-Each cell is one ``hilctl simulate`` trial; the batch engine (:mod:`hilctl.sweep_engine`) makes
-its metrics equal to ``simulate``'s, so a sweep is a faster way to run many simulations, not a
+Each cell is one ``hilctl simulate`` trial; the batch engine (:mod:`hilctl.offline.sweep_engine`)
+makes its metrics equal to ``simulate``'s, so a sweep is a faster way to run many simulations, not a
 different model. Cells go to a local process pool, or to a Dask cluster when a scheduler is given.
 A finished cell is written to ``DIR/cells/`` at once, so an interrupted sweep resumes where it
 stopped.
@@ -27,8 +27,8 @@ import numpy as np
 from tqdm import tqdm
 
 from hilctl.errors import UserError, trial_problems
-from hilctl.sweep_engine import batch_metrics, load_kernel
-from hilctl.trial_log import json_safe
+from hilctl.offline.sweep_engine import batch_metrics, load_kernel
+from hilctl.recording.trial_log import json_safe
 from virtual_env.params import Trial
 
 if TYPE_CHECKING:
@@ -324,7 +324,7 @@ def sweep_figures(rows: Sequence[dict], spec: SweepSpec) -> Iterator[tuple[str, 
     """(file name, figure): apex contours over gain × offset (Figs 4-4/4-5/D-4) for every delay
     and initial height, delay curves (D-1–D-3) when several delays were swept, and convergence
     from the initial heights (Fig 4-9) when several were."""
-    from hilctl import plots  # matplotlib: only a sweep that draws pays for its import
+    from hilctl.analysis import plots  # matplotlib: only a sweep that draws pays for its import
 
     gains, offsets = spec.axes["gain"], spec.axes["offset"]
     delays, heights = spec.axes["delay_ms"], spec.axes["initial_height_m"]

@@ -16,7 +16,8 @@ from pathlib import Path
 from drivers.rig import open_rig
 from hilctl.calibration import uncalibrated_bench
 from hilctl.errors import UserError
-from hilctl.recorder import recording
+from hilctl.recording.recorder import recording
+from hilctl.recording.trial_log import read_trial_log
 from hilctl.rigs import (
     LOCKSTEP,
     SIMULATED_RIGS,
@@ -24,11 +25,10 @@ from hilctl.rigs import (
     lockstep_rig,
     rig_configuration,
 )
-from hilctl.rt import VirtualClock
 from hilctl.runtime.manager import LoopRuntime
+from hilctl.runtime.rt import VirtualClock
+from hilctl.runtime.safety import SafetyLimits
 from hilctl.runtime.status import TrialSummary
-from hilctl.safety import SafetyLimits
-from hilctl.trial_log import read_trial_log
 from protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv
 from protocols.plan import PlannedIsometric, PlannedTrial
 from protocols.runner import Provenance, TrialOutcome

@@ -1,4 +1,5 @@
-"""The recorder: a process of its own that drains a :class:`~hilctl.ring.TickRing` into one MCAP.
+"""The recorder: a process of its own that drains a :class:`~hilctl.recording.ring.TickRing` into
+one MCAP.
 
 It lives outside the loop because the MCAP writer costs 12–19 µs a message and stalls for
 milliseconds on every chunk (docs/design/architecture.md, measured figures); the loop only pays a
@@ -16,7 +17,7 @@ on (it ends the trial, and END finishes the file with its summary).
 
 It answers its start on stdout: :data:`READY_LINE`, or ``error: <why>`` if it cannot record.
 
-    python -m hilctl.recorder --ring NAME --out TRIAL.mcap --metadata-json FILE|-
+    python -m hilctl.recording.recorder --ring NAME --out TRIAL.mcap --metadata-json FILE|-
                               [--dt-s DT] [--start-time-ns NS] [--parent-pid PID]
                               [--leave-cpu CPU]
 """
@@ -41,15 +42,15 @@ from typing import IO, Any
 from hilctl import logs
 from hilctl.children import python_argv
 from hilctl.errors import UserError
-from hilctl.ring import TICK_RECORD_FIELDS, RecordKind, TickRing
-from hilctl.rt import leave_cpu, pinned_cpu
-from hilctl.trial_log import (
+from hilctl.recording.ring import TICK_RECORD_FIELDS, RecordKind, TickRing
+from hilctl.recording.trial_log import (
     EVENTS_TOPIC,
     PARAMS_TOPIC,
     SUMMARY_METADATA,
     TICK_TOPIC,
     TrialLogWriter,
 )
+from hilctl.runtime.rt import leave_cpu, pinned_cpu
 from virtual_env.params import TICK_S
 
 BATCH_RECORDS = 256
@@ -178,8 +179,8 @@ def start_recorder_process(ring_name: str, out_path: str | Path,
                            metadata: Mapping[str, Mapping[str, Any]],
                            dt_s: float = TICK_S, start_time_ns: int | None = None
                            ) -> subprocess.Popen[bytes]:
-    """Start ``python -m hilctl.recorder`` for one trial; the metadata goes through its stdin.
-    Without ``start_time_ns`` the file's time base is the recorder's clock when it opens it.
+    """Start ``python -m hilctl.recording.recorder`` for one trial; the metadata goes through its
+    stdin. Without ``start_time_ns`` the file's time base is the recorder's clock when it opens it.
 
     Returns once the recorder is ready (about 0.25 s), so the loop's first tick is safe from a
     stop that comes at once. Stop it early with ``terminate()`` (SIGTERM: it drains the ring and
@@ -187,7 +188,7 @@ def start_recorder_process(ring_name: str, out_path: str | Path,
     """
     loop_cpu = pinned_cpu()
     proc = subprocess.Popen(
-        python_argv("hilctl.recorder", "--ring", ring_name, "--out", str(out_path),
+        python_argv("hilctl.recording.recorder", "--ring", ring_name, "--out", str(out_path),
                     "--metadata-json", "-", "--dt-s", repr(dt_s),
                     *([] if start_time_ns is None else ["--start-time-ns", str(start_time_ns)]),
                     "--parent-pid", str(os.getpid()),
@@ -251,7 +252,7 @@ def recording(out_path: str | Path, metadata: Mapping[str, Mapping[str, Any]],
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m hilctl.recorder",
+    parser = argparse.ArgumentParser(prog="python -m hilctl.recording.recorder",
                                      description="Record one trial from a tick ring to MCAP.")
     parser.add_argument("--ring", required=True, help="shared-memory name of the tick ring")
     parser.add_argument("--out", required=True, metavar="TRIAL.mcap")

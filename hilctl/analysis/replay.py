@@ -16,8 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hilctl.errors import UserError
-from hilctl.safety import FaultReason
-from hilctl.trial_log import TrialLog, read_trial_log
+from hilctl.recording.trial_log import TrialLog, read_trial_log
+from hilctl.runtime.safety import FaultReason
 from virtual_env.hil import CouplingParams, HilController
 from virtual_env.params import ModelParams, Trial, with_overrides
 
