@@ -70,7 +70,8 @@ def calibration_from_run(schedule: Schedule, records: list[dict[str, Any]], run_
             twitch = TwitchFigures(
                 time_to_peak_s=_finite(m.get("time_to_peak_s"), "time_to_peak_s"),
                 half_relaxation_s=_finite(m.get("half_relaxation_s"), "half_relaxation_s"),
-                peak_force_n=max(0.0, _finite(m.get("peak_force_n"), "peak_force_n")))
+                peak_force_n=max(0.0, _finite(m.get("peak_force_n"), "peak_force_n")),
+                rise_time_s=_optional(m.get("rise_time_s")))
     if twitch is None or len(rates) < 2 or len(amplitudes) < 2:
         return None
     calibration = Calibration(
@@ -101,6 +102,12 @@ def _finite(value: Any, name: str) -> float:
                         f"not reach the level); check the nerve contact and run "
                         f"{CALIBRATION_PROTOCOL} again")
     return float(value)
+
+
+def _optional(value: Any) -> float | None:
+    """A figure the fit can go without: None where the contraction did not give it (a journal
+    written before the protocol measured it), rather than refusing the calibration."""
+    return float(value) if isinstance(value, int | float) and math.isfinite(value) else None
 
 
 def keep_run_calibration(schedule: Schedule, run_dir: Path, run_id: str, rig: str,

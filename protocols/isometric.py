@@ -14,6 +14,8 @@ import math
 
 import numpy as np
 
+from virtual_env.force_levels import final_fall, first_rise
+
 #: Quiet recording before the first pulse, for the force baseline.
 PRE_STIMULUS_S = 0.02
 
@@ -41,8 +43,8 @@ def contraction_metrics(time_s: np.ndarray, force_n: np.ndarray, onset_s: float,
     k_peak = int(after[0] + np.argmax(active[after]))
     peak = float(active[k_peak])
     t_peak = float(t[k_peak])
-    rise = _first_rise(t, active, after[0], 0.9 * peak) - _first_rise(t, active, after[0],
-                                                                        0.1 * peak)
+    rise = first_rise(t, active, after[0], 0.9 * peak) - first_rise(t, active, after[0],
+                                                                       0.1 * peak)
     end = max(t_peak, onset_s if last_pulse_s is None else last_pulse_s)
     plateau = _plateau(t, active, onset_s, train_end_s) if train_end_s is not None else {}
     return {**plateau,
@@ -50,9 +52,9 @@ def contraction_metrics(time_s: np.ndarray, force_n: np.ndarray, onset_s: float,
         "peak_force_n": peak,
         "time_to_peak_s": t_peak - onset_s,
         "rise_time_s": rise,
-        "relaxation_time_s": _final_fall(t, active, 0.1 * peak) - _final_fall(t, active,
-                                                                              0.9 * peak),
-        "half_relaxation_s": _final_fall(t, active, 0.5 * peak) - end,
+        "relaxation_time_s": final_fall(t, active, 0.1 * peak) - final_fall(t, active,
+                                                                             0.9 * peak),
+        "half_relaxation_s": final_fall(t, active, 0.5 * peak) - end,
     }
 
 
@@ -62,31 +64,6 @@ def _plateau(t: np.ndarray, active: np.ndarray, onset_s: float, train_end_s: flo
     mean = float(window.mean()) if window.size else 0.0
     ripple = float((window.max() - window.min()) / mean) if mean > 0.0 else math.nan
     return {"plateau_force_n": mean, "ripple": ripple}
-
-
-def _first_rise(t: np.ndarray, f: np.ndarray, start: int, level: float) -> float:
-    """First time from ``t[start]`` at which ``f`` reaches ``level``, interpolated."""
-    hits = np.flatnonzero(f[start:] >= level)
-    if hits.size == 0:
-        return math.nan
-    j = start + int(hits[0])
-    if j == start:
-        return float(t[j])
-    return _interpolate(t, f, j - 1, level)
-
-
-def _final_fall(t: np.ndarray, f: np.ndarray, level: float) -> float:
-    """Time at which ``f`` last drops below ``level``; NaN if it ends the record above it."""
-    above = np.flatnonzero(f >= level)
-    if above.size == 0 or above[-1] == len(f) - 1:
-        return math.nan
-    return _interpolate(t, f, int(above[-1]), level)
-
-
-def _interpolate(t: np.ndarray, f: np.ndarray, j: int, level: float) -> float:
-    """Where the segment from sample ``j`` to ``j + 1`` crosses ``level``."""
-    f0, f1 = f[j], f[j + 1]
-    return float(t[j] + (level - f0) / (f1 - f0) * (t[j + 1] - t[j]))
 
 
 def isometric_recording(rate_pps: float | None, train_s: float | None, duration_s: float,

@@ -12,9 +12,16 @@ from hilctl.calibration import calibration_from_run, load_calibration_file, pars
 from hilctl.cli import build_parser, main
 from hilctl.commands.run import coupling_from_args
 from hilctl.errors import UserError
+from protocols.isometric import PRE_STIMULUS_S, isometric_results
 from virtual_env.calibration_data import default_calibration
 from virtual_env.preparation import Preparation, PreparationParams, draw_preparation
-from virtual_env.preparation_fit import contraction_features, simulate_contraction
+from virtual_env.preparation_fit import (
+    FIT_STEP_S,
+    TIME_SCALE_S,
+    contraction_features,
+    fit_residuals,
+    simulate_contraction,
+)
 from virtual_env.stimulation import NO_TRAIN, StimCode, StimulationCode
 
 SEEDS = [0, 1, 2, 3, 7]
@@ -137,9 +144,11 @@ def test_calibration_round_trip_protocol_record_show(tmp_path, capsys) -> None:
     assert main(["calibration", "show", "--json", "--data-dir", str(tmp_path)]) == 0
     shown = json.loads(capsys.readouterr().out)
     assert shown["run_id"] == from_file.run_id == run_dir.name
-    assert set(shown["twitch"]) >= {"time_to_peak_s", "half_relaxation_s", "peak_force_n"}
+    assert set(shown["twitch"]) == {"time_to_peak_s", "half_relaxation_s", "peak_force_n",
+                                    "rise_time_s"}
     assert {p["rate_pps"] for p in shown["force_frequency"]} == {30, 50, 70, 100, 110, 120}
     assert set(shown["force_frequency"][0]) == {"rate_pps", "plateau_force_n", "ripple"}
+    assert 0.0 < shown["twitch"]["rise_time_s"] < shown["twitch"]["time_to_peak_s"]
     assert set(shown["recruitment"][0]) == {"amplitude_v", "force_n"}
     assert set(shown["model_fit"]) == {"params", "rms_error_n"}
     # the fit recovers the drawn preparation's size and timing
@@ -156,6 +165,40 @@ def test_calibration_round_trip_protocol_record_show(tmp_path, capsys) -> None:
     args.data_dir = tmp_path
     stimulation = coupling_from_args(args).stimulation
     assert (stimulation.calibration_id, stimulation.code) == (from_file.run_id, StimCode.RATE)
+
+
+@pytest.mark.parametrize("rate_pps", [None, 30.0, 100.0])
+def test_the_fit_measures_a_contraction_as_the_protocol_does(rate_pps) -> None:
+    """The fit's figures of a simulated contraction are the protocol's of the same trace."""
+    force, times = simulate_contraction(draw_preparation(2), rate_pps, 10.0, 200e-6)
+    pre = round(PRE_STIMULUS_S / FIT_STEP_S)
+    trace = np.concatenate([np.zeros(pre), force])
+    measured = isometric_results(np.arange(len(trace)) * FIT_STEP_S, trace,
+                                 PRE_STIMULUS_S + times[-1], rate_pps)
+    fitted = contraction_features(force, times, rate_pps)
+    assert ("rise_time_s" in fitted) == (rate_pps is None)
+    assert fitted == pytest.approx({k: measured[k] for k in fitted}, abs=1e-12)
+
+
+def test_the_twitch_rise_time_is_fitted_and_an_old_calibration_goes_without() -> None:
+    """A rise time 5 ms off moves the fit's rise residual by one time scale and nothing else;
+    a calibration stored before the rise time was kept loads, and the fit leaves it out."""
+    cal = default_calibration()
+    params = PreparationParams.model_validate(cal.model_fit.params)
+    width_s = cal.pulse_width_us * 1e-6
+    assert cal.twitch.rise_time_s is not None
+    base, _ = fit_residuals(params, cal, width_s)
+    off = cal.model_copy(update={"twitch": cal.twitch.model_copy(
+        update={"rise_time_s": cal.twitch.rise_time_s + TIME_SCALE_S})})
+    shifted, _ = fit_residuals(params, off, width_s)
+    assert np.flatnonzero(shifted != base).tolist() == [3]
+    assert shifted[3] - base[3] == pytest.approx(-1.0)
+    stored = cal.model_dump(mode="json")
+    del stored["twitch"]["rise_time_s"]
+    old = parse_calibration(stored, "old")
+    assert old.twitch.rise_time_s is None
+    without, _ = fit_residuals(params, old, width_s)
+    assert np.delete(base, 3).tolist() == without.tolist()
 
 
 def test_a_malformed_calibration_is_refused_naming_the_field(tmp_path) -> None:

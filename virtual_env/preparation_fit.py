@@ -7,9 +7,14 @@ this module fits its parameters to what the calibration measured, by least squar
 (scipy.optimize.least_squares):
 
 * size and excitation–contraction coupling (F_max, τ_c, K_m, τ_1, τ_2, the latency) to the
-  twitch's peak, time to peak and half-relaxation and to each tetanus's plateau and ripple,
-  the contractions simulated isometrically at the rig's reference length (the latency on a
-  grid first: it shifts the response by whole sub-steps, which a gradient cannot see);
+  twitch's peak, time to peak, 10–90 % rise time and half-relaxation and to each tetanus's
+  plateau and ripple, the contractions simulated isometrically at the rig's reference length
+  and measured by the protocol's definitions (the latency on a grid: it shifts the response by
+  whole sub-steps, which a gradient cannot see). Two timing figures leave the latency and the
+  rise's time constants free to trade against each other (seed 2 fitted 10.0 ms for its
+  10.65 ms, and its prediction hopped 3 % low); the rise time separates them. The tetanus's
+  rise is not fitted: at the default preparation's true parameters the isometric simulation's
+  is 1.5–1.8 ms shorter than the offline rig's, so fitting it pulls K_m off by half;
 * recruitment (the sigmoid's half-amplitude and width) to the amplitude sweep, whose fused
   forces are the recruited fraction times one fused force.
 
@@ -24,6 +29,7 @@ import math
 import numpy as np
 from scipy.optimize import least_squares
 
+from virtual_env.force_levels import final_fall, first_rise
 from virtual_env.preparation import Preparation, PreparationParams
 from virtual_env.stimulation import Calibration, ModelFit
 
@@ -41,6 +47,8 @@ LATENCY_GRID_S = tuple(k * 0.5e-3 for k in range(8, 33))
 #: The fit's contractions run at this sub-step, at the reference MTC length.
 FIT_STEP_S = 0.5e-3
 REFERENCE_MTC_M = 0.0314
+#: A timing residual of this size weighs as much as a force residual of the largest plateau.
+TIME_SCALE_S = 0.005
 _TWITCH_RECORD_S = 0.25
 _TRAIN_S = 0.2
 
@@ -66,15 +74,17 @@ def simulate_contraction(params: PreparationParams, rate_pps: float | None, ampl
 
 def contraction_features(force: np.ndarray, times: list[float], rate_pps: float | None
                          ) -> dict[str, float]:
-    """Peak, time to peak and half-relaxation (twitch); plateau and ripple (tetanus): the
-    figures :mod:`protocols.isometric` measures on the rig."""
+    """Peak, time to peak, rise time and half-relaxation (twitch); plateau and ripple (tetanus):
+    the figures :mod:`protocols.isometric` measures on the rig, by its definitions
+    (:mod:`virtual_env.force_levels`), the first pulse at t = 0 on a zero baseline."""
     t = np.arange(len(force)) * FIT_STEP_S
     k = int(np.argmax(force))
     peak = float(force[k])
     if not rate_pps:
-        below = np.flatnonzero((t > t[k]) & (force < 0.5 * peak))
-        half = float(t[below[0]] - t[k]) if below.size else math.nan
-        return {"peak_force_n": peak, "time_to_peak_s": float(t[k]), "half_relaxation_s": half}
+        rise = first_rise(t, force, 0, 0.9 * peak) - first_rise(t, force, 0, 0.1 * peak)
+        half = final_fall(t, force, 0.5 * peak) - float(t[k])
+        return {"peak_force_n": peak, "time_to_peak_s": float(t[k]), "rise_time_s": rise,
+                "half_relaxation_s": half}
     end = times[-1] + 1.0 / rate_pps
     window = force[(t >= 0.5 * end) & (t < end)]
     mean = float(window.mean())
@@ -100,40 +110,50 @@ def fit_preparation(calibration: Calibration, start: PreparationParams | None = 
                                         **latency})
 
     def residuals(x: np.ndarray) -> np.ndarray:
-        return _residuals(candidate(x), calibration, width_s)[0]
+        return fit_residuals(candidate(x), calibration, width_s)[0]
 
-    def cost(latency_s: float) -> float:
+    def cost(latency_s: float, x: np.ndarray) -> float:
         latency["latency_s"] = latency_s
-        return float(np.sum(np.square(residuals(x0))))
+        return float(np.sum(np.square(residuals(x))))
 
-    best_on_grid = min(LATENCY_GRID_S, key=cost)
-
-    def solve(latency_s: float) -> ModelFit:
+    def solve(latency_s: float) -> tuple[float, np.ndarray]:
         latency["latency_s"] = latency_s
         result = least_squares(residuals, x0, bounds=(lo, hi), x_scale=np.maximum(x0, 1e-3),
                                # scipy-stubs want an array for diff_step; a scalar is one too
                                diff_step=1e-3,  # type: ignore[arg-type]
                                max_nfev=100)
-        fitted = PreparationParams.model_validate(candidate(result.x).model_dump())
-        _, force_errors = _residuals(fitted, calibration, width_s)
-        rms = float(np.sqrt(np.mean(np.square(force_errors))))
-        return ModelFit(params=fitted.model_dump(), rms_error_n=rms)
+        return 2.0 * float(result.cost), result.x
 
-    # the grid's choice is made with the other parameters at their start: solve from it and from
-    # the start's latency, and keep the better
-    fits = [solve(t) for t in dict.fromkeys((best_on_grid, start.latency_s))]
-    return min(fits, key=lambda f: f.rms_error_n)
+    # The grid's first choice is made with the other parameters at their start, which can be a
+    # sub-step or more off (seed 2's twitch: 10.0 ms where 10.5 ms fits its timing better): solve
+    # there and at the start's latency, then look along the grid again with the best solution's
+    # other parameters, until that look finds no latency not yet solved. Fits are compared by the
+    # whole weighted cost, timing included, not by their force error alone.
+    solved = {t: solve(t) for t in dict.fromkeys((min(LATENCY_GRID_S, key=lambda t: cost(t, x0)),
+                                                  start.latency_s))}
+    while True:
+        best = min(solved, key=lambda t: solved[t][0])
+        again = min(LATENCY_GRID_S, key=lambda t: cost(t, solved[best][1]))
+        if again in solved:
+            break
+        solved[again] = solve(again)
+    latency["latency_s"] = best
+    fitted = PreparationParams.model_validate(candidate(solved[best][1]).model_dump())
+    _, force_errors = fit_residuals(fitted, calibration, width_s)
+    rms = float(np.sqrt(np.mean(np.square(force_errors))))
+    return ModelFit(params=fitted.model_dump(), rms_error_n=rms)
 
 
-def _residuals(params: PreparationParams, cal: Calibration, width_s: float
+def fit_residuals(params: PreparationParams, cal: Calibration, width_s: float
                ) -> tuple[np.ndarray, list[float]]:
     """(weighted residuals for the solver, force residuals in N for the error report)."""
     scale = max(p.plateau_force_n for p in cal.force_frequency)
     force, times = simulate_contraction(params, None, cal.amplitude_v, width_s)
     tw = contraction_features(force, times, None)
     res = [(tw["peak_force_n"] - cal.twitch.peak_force_n) / scale,
-           (tw["time_to_peak_s"] - cal.twitch.time_to_peak_s) / 0.005,
-           (_finite(tw["half_relaxation_s"]) - cal.twitch.half_relaxation_s) / 0.005]
+           (tw["time_to_peak_s"] - cal.twitch.time_to_peak_s) / TIME_SCALE_S,
+           (_finite(tw["half_relaxation_s"]) - cal.twitch.half_relaxation_s) / TIME_SCALE_S,
+           *_rise_residual(tw, cal.twitch.rise_time_s)]
     forces = [tw["peak_force_n"] - cal.twitch.peak_force_n]
     for point in cal.force_frequency:
         force, times = simulate_contraction(params, point.rate_pps, cal.amplitude_v, width_s)
@@ -144,6 +164,13 @@ def _residuals(params: PreparationParams, cal: Calibration, width_s: float
     forces += [params.recruited(p.amplitude_v, width_s) * _recruitment_scale(cal) - p.force_n
                for p in cal.recruitment]
     return np.array(res), forces
+
+
+def _rise_residual(simulated: dict[str, float], measured_s: float | None) -> list[float]:
+    """The rise time's residual, or none for a calibration made before it was kept."""
+    if measured_s is None:
+        return []
+    return [(_finite(simulated["rise_time_s"]) - measured_s) / TIME_SCALE_S]
 
 
 def _finite(value: float) -> float:

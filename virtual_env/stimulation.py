@@ -43,6 +43,9 @@ class TwitchFigures(_Frozen):
     time_to_peak_s: float = Field(ge=0.0, le=1.0)
     half_relaxation_s: float = Field(ge=0.0, le=1.0)
     peak_force_n: float = Field(ge=0.0, le=100.0)
+    rise_time_s: float | None = Field(None, ge=0.0, le=1.0, description=(
+        "10–90 % of the peak; null in calibrations made before it was kept, whose model fit "
+        "goes without it"))
 
 
 class ForceFrequencyPoint(_Frozen):
