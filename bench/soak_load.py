@@ -9,7 +9,12 @@ recorder's ring drops and the ticks missing from the file), the lateness p99.9 a
 every tick (read from the trial's file), and their ratio to the baseline.
 
     .venv/bin/python bench/soak_load.py [--trials 10] [--duration-s 15] [--api-trials 5]
-                                        [--clients 40] [--no-load] [--json]
+                                        [--clients 40] [--no-load] [--sim-transport pty|tcp]
+                                        [--json]
+
+``--sim-transport`` picks what carries the simulated rig's links for every trial of the run,
+the baseline's included (docs/reference/rig-sim.md); run the script once per transport to
+compare them.
 
 A measurement, not a pass/fail test: it exits 0 whatever the trials did. Load processes exit with
 this script (they watch their parent), and every one is ended by its pid.
@@ -35,6 +40,7 @@ from bench_api_load import RawHttp, free_port, percentiles
 
 from hilctl.children import python_argv
 from hilctl.recording.trial_log import SUMMARY_METADATA, read_trial_log
+from hilctl.rigs import DEFAULT_SIM_TRANSPORT, SIM_TRANSPORTS
 
 TOKEN = "soak-" + os.urandom(8).hex()
 #: Each load process: ``{parent}`` is this script's pid; it stops once that is gone.
@@ -108,9 +114,9 @@ def file_figures(figures: TrialFigures, path: Path) -> TrialFigures:
     return figures
 
 
-def cli_trial(label: str, out: Path, duration_s: float) -> TrialFigures:
-    argv = python_argv("hilctl.cli", "run", "--rig", "sim", "--duration-s", f"{duration_s:g}",
-                       "--out", str(out), "--json")
+def cli_trial(label: str, out: Path, duration_s: float, transport: str) -> TrialFigures:
+    argv = python_argv("hilctl.cli", "run", "--rig", "sim", "--sim-transport", transport,
+                       "--duration-s", f"{duration_s:g}", "--out", str(out), "--json")
     done = subprocess.run(argv, capture_output=True, text=True, timeout=duration_s + 300,
                           check=False)
     try:
@@ -122,11 +128,12 @@ def cli_trial(label: str, out: Path, duration_s: float) -> TrialFigures:
                                      faults=result.get("faults") or []), out)
 
 
-def start_server(data_dir: Path) -> tuple[subprocess.Popen, str]:
+def start_server(data_dir: Path, transport: str) -> tuple[subprocess.Popen, str]:
     """``hilctl serve --sim`` with its default overrun policy (faults are what is counted)."""
     port = free_port()
     proc = subprocess.Popen(python_argv("hilctl.cli", "serve", "--sim", "--port", str(port),
-                                        "--data-dir", str(data_dir)),
+                                        "--data-dir", str(data_dir),
+                                        "--sim-transport", transport),
                             env={**os.environ, "HILCTL_API_TOKEN": TOKEN},
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     for line in proc.stderr:  # uvicorn says so once the lifespan (the loop's start) is done
@@ -239,6 +246,8 @@ def main() -> None:
     p.add_argument("--clients", type=int, default=40, help="GET /status pollers (default 40)")
     p.add_argument("--poll-hz", type=float, default=4.0, help="each poller's rate (default 4)")
     p.add_argument("--no-load", action="store_true", help="no load processes")
+    p.add_argument("--sim-transport", choices=SIM_TRANSPORTS, default=DEFAULT_SIM_TRANSPORT,
+                   help="the simulated rig's links (default %(default)s)")
     p.add_argument("--json", action="store_true", help="also print the figures as JSON")
     args = p.parse_args()
     if not (0 <= args.trials <= 100 and 0 <= args.api_trials <= 50
@@ -247,17 +256,19 @@ def main() -> None:
         raise SystemExit("--trials must be in [0, 100], --api-trials in [0, 50], --duration-s "
                          "in [1, 600], --clients in [0, 200] and --poll-hz in (0, 50]")
     print(f"soak: {os.cpu_count()} CPUs, load {'off' if args.no_load else 'on'}, "
-          f"{args.trials} CLI + {args.api_trials} API trials of {args.duration_s:g} s")
+          f"{args.trials} CLI + {args.api_trials} API trials of {args.duration_s:g} s, "
+          f"rig-sim over {args.sim_transport}; load average "
+          f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     with tempfile.TemporaryDirectory(prefix="soak-") as name:
         tmp = Path(name)
-        base = cli_trial("base", tmp / "base.mcap", args.duration_s)
+        base = cli_trial("base", tmp / "base.mcap", args.duration_s, args.sim_transport)
         load = [] if args.no_load else start_load(tmp)
         try:
-            cli = [cli_trial(f"cli {i + 1}", tmp / f"cli_{i + 1}.mcap", args.duration_s)
-                   for i in range(args.trials)]
+            cli = [cli_trial(f"cli {i + 1}", tmp / f"cli_{i + 1}.mcap", args.duration_s,
+                             args.sim_transport) for i in range(args.trials)]
             api: dict = {"trials": []}
             if args.api_trials:
-                proc, url = start_server(tmp / "serve")
+                proc, url = start_server(tmp / "serve", args.sim_transport)
                 try:
                     api = asyncio.run(api_trials(url, tmp / "serve", args))
                 finally:
@@ -266,7 +277,8 @@ def main() -> None:
             stop_all(load)
     print_table("baseline (no load)", [base], None)
     print(f"the loop's real-time guarantees: {json.dumps(base.guarantees)}")
-    print_table("hilctl run --rig sim" + ("" if args.no_load else ", under load"), cli, base)
+    print_table(f"hilctl run --rig sim --sim-transport {args.sim_transport}"
+                + ("" if args.no_load else ", under load"), cli, base)
     if args.api_trials:
         print_table(f"through the API ({args.clients} /status pollers at {args.poll_hz:g} Hz, "
                     f"one telemetry socket)", api["trials"], base)

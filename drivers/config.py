@@ -2,9 +2,10 @@
 
 Moving from the simulated rig to the bench is a change of this file: ``can.interface`` picks the
 python-can backend (``socketcan`` on the bench, ``slcan`` for USB adapters and ``hilctl rig-sim``,
-``virtual`` in-process) the way python-can's own ``interface=`` string does. Everything that can
-be checked before the tissue is on the rig is checked here: the bus load the DBC implies at the
-loop rate, the stimulator link budget, the limits of the pulse train.
+whose links may be ``socket://HOST:PORT`` URLs, ``virtual`` in-process) the way python-can's own
+``interface=`` string does. Everything that can be checked before the tissue is on the rig is
+checked here: the bus load the DBC implies at the loop rate, the stimulator link budget, the
+limits of the pulse train.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from drivers.stimulator.protocol import (
     PULSES_PER_TRIGGER_RANGE,
     check_link_budget,
 )
+from drivers.tcp_url import is_socket_url, parse_socket_url
 from virtual_env.params import allowed_range
 from virtual_env.stimulation import StimCode
 
@@ -42,7 +44,8 @@ class CanConfig(BaseModel):
     model_config = _FROZEN
 
     interface: str = Field("virtual", description="python-can interface")
-    channel: str = Field("hilrig", description="can0 | tty path | virtual channel name")
+    channel: str = Field("hilrig", description="can0 | tty path | socket://HOST:PORT (slcan) | "
+                                               "virtual channel name")
     bitrate: int = Field(1_000_000, gt=0, le=1_000_000, description="classic CAN bit rate")
     slcan_impl: str = Field("fast", description="fast (chunked reads) or python-can's own slcan")
 
@@ -66,16 +69,30 @@ class CanConfig(BaseModel):
     def _channel_and_rate(self) -> CanConfig:
         if not self.channel:
             raise ValueError(f"can.channel = {self.channel!r}: required for {self.interface}")
+        if is_socket_url(self.channel):
+            if self.interface != "slcan":
+                raise ValueError(f"can.channel = {self.channel!r}: a socket:// URL is an SLCAN "
+                                 f"link; allowed with can.interface = 'slcan', not "
+                                 f"{self.interface!r}")
+            _check_socket_url("can.channel", self.channel)
         if self.interface == "slcan" and self.bitrate not in SLCAN_BITRATES:
             raise ValueError(f"can.bitrate = {self.bitrate}: an SLCAN adapter supports "
                              f"{', '.join(map(str, SLCAN_BITRATES))}")
         return self
 
 
+def _check_socket_url(field: str, url: str) -> None:
+    try:
+        parse_socket_url(url)
+    except ValueError as exc:
+        raise ValueError(f"{field} = {url!r}: {exc}") from None
+
+
 class StimulatorConfig(BaseModel):
     model_config = _FROZEN
 
-    port: str = Field("", description="serial device path; empty only for in-process rigs")
+    port: str = Field("", description="serial device path or socket://HOST:PORT; empty only for "
+                                      "in-process rigs")
     baudrate: int = Field(115_200, gt=0, le=12_000_000, description="serial baud rate")
     max_pulse_rate_pps: float = Field(120.0, gt=0.0, le=1000.0, description="f_max")
     pulse_width_us: int = Field(200, ge=PULSE_WIDTH_US_RANGE[0], le=PULSE_WIDTH_US_RANGE[1])
@@ -85,6 +102,8 @@ class StimulatorConfig(BaseModel):
 
     @model_validator(mode="after")
     def _link_budget(self) -> StimulatorConfig:
+        if is_socket_url(self.port):
+            _check_socket_url("stimulator.port", self.port)
         check_link_budget(self.baudrate, self.max_pulse_rate_pps)
         train_us = self.pulse_width_us * self.pulses_per_trigger
         if train_us * 1e-6 * self.max_pulse_rate_pps >= 1.0:

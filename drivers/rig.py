@@ -1,14 +1,15 @@
 """The loop's one handle on the hardware: ``read()`` and ``write()`` once per tick.
 
 :func:`open_rig` builds it from a :class:`~drivers.config.RigConfig` — bench (socketcan + a serial
-port), simulated rig (``hilctl rig-sim``'s SLCAN and serial ptys) or in-process (virtual bus +
-in-memory serial) — and nothing above this module knows which. ``read`` drains what arrived and
-returns the newest sample with per-tick fault flags; ``write`` sends the setpoint and, if asked, a
-stimulation pulse, and returns without waiting for either.
+port), simulated rig (``hilctl rig-sim``'s SLCAN and serial links, on ptys or TCP) or in-process
+(virtual bus + in-memory serial) — and nothing above this module knows which. ``read`` drains
+what arrived and returns the newest sample with per-tick fault flags; ``write`` sends the setpoint
+and, if asked, a stimulation pulse, and returns without waiting for either.
 """
 
 from __future__ import annotations
 
+import socket
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +23,7 @@ from drivers.config import RigConfig
 from drivers.interfaces import ConfigurationError, Fault, LifecycleState
 from drivers.lifecycle import Lifecycle
 from drivers.stimulator.device import SerialStimulator
+from drivers.tcp_url import connect, is_socket_url
 
 #: Servo fault bits that count as a drive fault (travel and slew limits are information).
 _DRIVE_FAULT_MASK = 0x1
@@ -190,10 +192,20 @@ def open_rig(config: RigConfig, stimulator_port: Any = None,
     return RigIO(config, CanRig(config), stim)
 
 
-def open_serial(port: str, baudrate: int) -> serial.Serial:
-    """A non-blocking pyserial port (read and write timeouts 0: the tick never waits)."""
+def open_serial(port: str, baudrate: int, connect_timeout_s: float = 5.0
+                ) -> serial.Serial | socket.socket:
+    """A non-blocking port (read and write timeouts 0: the tick never waits): a pyserial port
+    on a device path, a connected socket for a ``socket://HOST:PORT`` URL (the stimulator
+    driver uses only its descriptor, so the socket itself is the port)."""
     if not port:
-        raise ConfigurationError("stimulator.port = '': required (a serial device path)")
+        raise ConfigurationError("stimulator.port = '': required (a serial device path or "
+                                 "socket://HOST:PORT)")
+    if is_socket_url(port):
+        try:
+            return connect(port, connect_timeout_s)
+        except (OSError, ValueError) as exc:
+            reason = getattr(exc, "strerror", None) or exc
+            raise ConfigurationError(f"stimulator.port = {port!r}: {reason}") from None
     if not Path(port).exists():
         raise ConfigurationError(f"stimulator.port = {port!r}: no such device")
     try:

@@ -18,7 +18,7 @@ from drivers.rig import open_rig
 from hilctl.calibration import uncalibrated_bench
 from hilctl.children import die_with_parent, lock_data_dir
 from hilctl.recording.recorder import RecorderStartError, recording
-from hilctl.rigs import rig_configuration
+from hilctl.rigs import DEFAULT_SIM_TRANSPORT, Transport, rig_configuration
 from hilctl.runtime.command_handlers import serve_command
 from hilctl.runtime.control import CommandServer
 from hilctl.runtime.manager import LoopRuntime
@@ -48,6 +48,8 @@ class LoopConfig(BaseModel):
     sample_timeout_ticks: int | None = Field(None, ge=1, le=100_000)
     lock_phase: bool = True
     keep_cpu_awake: bool = False
+    sim_transport: Transport = Field(DEFAULT_SIM_TRANSPORT,
+                                     description="what carries the simulated rig's links")
 
 
 class LoopDaemon:
@@ -162,7 +164,8 @@ def run_daemon(config: LoopConfig) -> int:
     try:
         with rig_configuration(config.rig, config.coupling, config.seed, config.faults,
                                config.sample_timeout_ticks,
-                               config.keep_cpu_awake) as (rig_config, rig_meta):
+                               config.keep_cpu_awake,
+                               config.sim_transport) as (rig_config, rig_meta):
             runtime = LoopRuntime(open_rig(rig_config), config.coupling, config.limits,
                                   realtime=config.realtime, lock_phase=config.lock_phase,
                                   keep_cpu_awake=config.keep_cpu_awake)

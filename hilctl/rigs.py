@@ -1,9 +1,9 @@
 """Which rig a run talks to: ``sim`` (a ``hilctl rig-sim`` child process) or a bench TOML file.
 
-The simulated rig is a separate process speaking the real wire protocols over pseudo-terminals;
-this module starts it, reads its one ready line, turns it into a :class:`RigConfig`, and stops
-it afterwards. The sim's load-cell calibration is the emulator's own, as a bench's would be read
-off its calibration sheet.
+The simulated rig is a separate process speaking the real wire protocols over pseudo-terminals
+or loopback TCP (``--sim-transport``); this module starts it, reads its one ready line, turns it
+into a :class:`RigConfig`, and stops it afterwards. The sim's load-cell calibration is the
+emulator's own, as a bench's would be read off its calibration sheet.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from drivers.config import RigConfig, load_rig_config, rig_config
 from drivers.sim.faults import FaultSpec
 from drivers.sim.inprocess import InProcessRig, LockstepRig
 from drivers.sim.plant import PlantConfig
+from drivers.sim.process import DEFAULT_TRANSPORT, TRANSPORTS, Transport
 from hilctl.children import child_env, python_argv
 from hilctl.errors import UserError
 from hilctl.recording.ring import TickRing
@@ -30,6 +31,9 @@ from virtual_env.hil import CouplingParams
 LOCKSTEP = "lockstep"
 #: The rigs whose preparation is simulated (``offline``: protocol runs on the pure model).
 SIMULATED_RIGS = ("sim", LOCKSTEP, "offline")
+#: ``--sim-transport``: what carries the simulated rig's links (``hilctl rig-sim --transport``).
+SIM_TRANSPORTS: tuple[Transport, ...] = tuple(TRANSPORTS)
+DEFAULT_SIM_TRANSPORT = DEFAULT_TRANSPORT
 
 
 def bench_file(rig: str | None) -> Path | None:
@@ -44,13 +48,15 @@ _SIM_SAMPLE_TIMEOUT_TICKS = 100  # 50 ms: above the VM's throttling stalls (15â€
 
 @contextlib.contextmanager
 def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults: str = "",
-                      sample_timeout_ticks: int | None = None, keep_cpu_awake: bool = False
+                      sample_timeout_ticks: int | None = None, keep_cpu_awake: bool = False,
+                      sim_transport: Transport = DEFAULT_SIM_TRANSPORT
                       ) -> Iterator[tuple[RigConfig, dict]]:
     """Yield (rig configuration, description for the trial metadata) for ``--rig``.
 
     ``sample_timeout_ticks`` overrides the configuration's sensor-timeout budget;
     ``keep_cpu_awake`` asks the simulated rig to keep its CPU awake while driven (a bench's rig
-    is hardware, with its own clock).
+    is hardware, with its own clock); ``sim_transport`` is what carries the simulated rig's
+    links (a bench's are its devices).
     """
     if rig != "sim":
         path = Path(rig)
@@ -67,7 +73,7 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
                 **config.timing.model_dump(), "sample_timeout_ticks": sample_timeout_ticks}})
         yield config, {"kind": "bench", "file": str(path), **config.model_dump(mode="json")}
         return
-    with sim_rig_process(coupling, seed, faults, keep_cpu_awake) as ready:
+    with sim_rig_process(coupling, seed, faults, keep_cpu_awake, sim_transport) as ready:
         config = rig_config({
             "can": {"interface": ready["can"]["interface"], "channel": ready["can"]["channel"],
                     "bitrate": ready["can"]["bitrate"]},
@@ -77,10 +83,10 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
                            "amplitude_mv": round(coupling.stimulation.amplitude_v * 1e3)},
             "load_cell": PlantConfig().load_cell_section(),
             # a pty's tty worker runs at normal priority, with tails of â‰ˆ 5 ms
-            # (docs/design/architecture.md)
+            # (docs/design/architecture.md); kept for tcp, so that the two compare
             "timing": {"sample_timeout_ticks": sample_timeout_ticks or _SIM_SAMPLE_TIMEOUT_TICKS},
         })
-        yield config, {"kind": "sim", "seed": seed, "faults": faults,
+        yield config, {"kind": "sim", "seed": seed, "faults": faults, "transport": sim_transport,
                        "series_elastic": coupling.series_elastic.value,
                        "vcm_zero_m": coupling.zero_m, "f_max_pps": coupling.f_max_pps,
                        **config.model_dump(mode="json")}
@@ -95,9 +101,10 @@ def plant_for(coupling: CouplingParams) -> PlantConfig:
 
 @contextlib.contextmanager
 def sim_rig_process(coupling: CouplingParams, seed: int = 0, faults: str = "",
-                    keep_cpu_awake: bool = False) -> Iterator[dict]:
+                    keep_cpu_awake: bool = False, transport: Transport = DEFAULT_SIM_TRANSPORT
+                    ) -> Iterator[dict]:
     """Start ``hilctl rig-sim``, yield its ready line, stop it with SIGTERM."""
-    cmd = python_argv("hilctl.cli", "rig-sim", "--seed", str(seed),
+    cmd = python_argv("hilctl.cli", "rig-sim", "--seed", str(seed), "--transport", transport,
                       "--plant-json", plant_for(coupling).model_dump_json())
     if faults:
         cmd += ["--faults", faults]

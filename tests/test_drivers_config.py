@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import re
+import socket
 from pathlib import Path
 
 import pytest
@@ -75,6 +77,58 @@ def test_socketcan_is_python_cans_and_its_refusal_names_the_channel() -> None:
         io = open_rig(config, stimulator_port=rig.host_serial, pump=rig.tick)
         with pytest.raises(ConfigurationError,
                            match=r"can.channel = 'hilctl-none0' \(interface socketcan\): "):
+            io.configure()
+    finally:
+        rig.close()
+
+
+def _port_nobody_listens_on() -> int:
+    with socket.create_server(("127.0.0.1", 0)) as server:
+        return server.getsockname()[1]
+
+
+def test_socket_urls_are_rig_sim_links_in_a_rig_file(tmp_path: Path) -> None:
+    rig = tmp_path / "rig.toml"
+    rig.write_text('[can]\ninterface = "slcan"\nchannel = "socket://127.0.0.1:40001"\n'
+                   '[stimulator]\nport = "socket://127.0.0.1:40002"\n')
+    config = load_rig_config(rig)
+    assert config.can.channel == "socket://127.0.0.1:40001"
+    assert config.stimulator.port == "socket://127.0.0.1:40002"
+
+
+@pytest.mark.parametrize(("section", "field", "url"), [
+    ("can", "channel", "socket://127.0.0.1:70000"),
+    ("can", "channel", "socket://127.0.0.1"),
+    ("stimulator", "port", "socket://:5000"),
+])
+def test_a_malformed_socket_url_is_refused_with_the_form(section: str, field: str,
+                                                         url: str) -> None:
+    data = {section: {field: url, **({"interface": "slcan"} if section == "can" else {})}}
+    with pytest.raises(ConfigurationError, match=re.escape(
+            f"{section}.{field} = {url!r}: not socket://HOST:PORT with PORT in [1, 65535]")):
+        rig_config(data)
+
+
+def test_a_socket_url_is_an_slcan_link_only() -> None:
+    with pytest.raises(ConfigurationError, match=r"can.channel = 'socket://127.0.0.1:5000': a "
+                                                 r"socket:// URL is an SLCAN link; allowed with "
+                                                 r"can.interface = 'slcan', not 'socketcan'"):
+        rig_config({"can": {"interface": "socketcan", "channel": "socket://127.0.0.1:5000"}})
+
+
+def test_nobody_listening_on_the_stimulators_url_is_a_configuration_error() -> None:
+    url = f"socket://127.0.0.1:{_port_nobody_listens_on()}"
+    with pytest.raises(ConfigurationError, match=re.escape(f"stimulator.port = {url!r}: ")):
+        open_rig(rig_config({"stimulator": {"port": url}}))
+
+
+def test_nobody_listening_on_the_can_url_is_a_configuration_error() -> None:
+    url = f"socket://127.0.0.1:{_port_nobody_listens_on()}"
+    rig = InProcessRig()
+    try:
+        io = open_rig(rig_config({"can": {"interface": "slcan", "channel": url}}),
+                      stimulator_port=rig.host_serial, pump=rig.tick)
+        with pytest.raises(ConfigurationError, match=re.escape(f"can.channel = {url!r}")):
             io.configure()
     finally:
         rig.close()

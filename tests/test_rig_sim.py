@@ -1,4 +1,5 @@
-"""The drivers against ``hilctl rig-sim`` as a real subprocess over real pseudo-terminals.
+"""The drivers against ``hilctl rig-sim`` as a real subprocess over real pseudo-terminals (and,
+where the transport matters, over its loopback TCP links too).
 
 The loop is paced at 2 kHz with absolute deadlines, but only behaviour is asserted: samples
 streamed without gaps, the servo tracking its setpoint, every trigger acknowledged and seen by
@@ -68,13 +69,17 @@ def _settle_stimulator(io: RigIO) -> None:
         io.read()
 
 
-def test_ready_line_names_the_endpoints() -> None:
-    with rig_sim() as ready:
+@pytest.mark.parametrize(("transport", "prefix"), [("pty", "/dev/"),
+                                                   ("tcp", "socket://127.0.0.1:")])
+def test_ready_line_names_the_endpoints(transport: str, prefix: str) -> None:
+    with rig_sim("--transport", transport) as ready:
         assert ready["can"]["interface"] == "slcan"
         assert ready["can"]["bitrate"] == 1_000_000
-        assert ready["can"]["channel"].startswith("/dev/")
-        assert ready["stimulator"]["port"].startswith("/dev/")
+        assert ready["can"]["channel"].startswith(prefix)
+        assert ready["stimulator"]["port"].startswith(prefix)
+        assert ready["can"]["channel"] != ready["stimulator"]["port"]
         assert isinstance(ready["stimulator"]["baudrate"], int)
+        rig_config({"can": ready["can"], "stimulator": ready["stimulator"]})  # both valid
 
 
 def test_the_stimulator_link_is_sized_for_the_pulse_rate() -> None:
@@ -85,8 +90,9 @@ def test_the_stimulator_link_is_sized_for_the_pulse_rate() -> None:
     assert config.stimulator.max_pulse_rate_pps == 1000.0
 
 
-def test_closed_loop_2s_at_2khz_over_ptys() -> None:
-    with rig_sim() as ready:
+@pytest.mark.parametrize("transport", ["pty", "tcp"])
+def test_closed_loop_2s_at_2khz(transport: str) -> None:
+    with rig_sim("--transport", transport) as ready:
         # replies are late, never lost, on a pty: a budget of seconds keeps timing out of the test
         io = open_rig(rig_config({"can": ready["can"],
                                   "stimulator": {**ready["stimulator"], **SUPRAMAXIMAL},
@@ -112,7 +118,7 @@ def test_closed_loop_2s_at_2khz_over_ptys() -> None:
 
     assert can_rig.loadcell_frames > 1000  # streamed on the rig's own clock
     assert abs(can_rig.status_frames - can_rig.loadcell_frames) <= 2
-    assert can_rig.sequence_gaps == 0  # ptys do not lose bytes
+    assert can_rig.sequence_gaps == 0  # neither ptys nor TCP lose bytes
     assert samples[-1].position_um == pytest.approx(400.0, abs=2.0)
     triggers = len([t for t in STIM_TICKS if t % PULSE_EVERY == 0])
     assert stim.triggers_sent == triggers

@@ -8,7 +8,8 @@ import re
 import select
 import time
 
-from drivers.sim.ports import SlcanPtyPort
+from drivers.sim.ports import SlcanPort
+from drivers.sim.pty import Pty
 
 _FRAME = re.compile(rb"t[0-9A-F]{3}([0-8])([0-9A-F]*)")
 CR = b"\r"
@@ -25,7 +26,7 @@ def _assert_whole_lines(data: bytes) -> int:
     return len(lines) - 1
 
 
-def _read_until(port: SlcanPtyPort, slave_fd: int, lines: int, timeout_s: float = 30.0) -> bytes:
+def _read_until(port: SlcanPort, slave_fd: int, lines: int, timeout_s: float = 30.0) -> bytes:
     """Read the host side until ``lines`` lines came (a deadline only guards against a hang)."""
     data = bytearray()
     deadline = time.monotonic() + timeout_s
@@ -37,7 +38,7 @@ def _read_until(port: SlcanPtyPort, slave_fd: int, lines: int, timeout_s: float 
     return bytes(data)
 
 
-def _flood(port: SlcanPtyPort, n_frames: int) -> None:
+def _flood(port: SlcanPort, n_frames: int) -> None:
     """Four frames a tick, as the emulator sends a tick's replies."""
     frames = [(0x110 + k % 7, bytes([k % 256]) * (1 + k % 8)) for k in range(n_frames)]
     for k in range(0, n_frames, 4):
@@ -47,17 +48,17 @@ def _flood(port: SlcanPtyPort, n_frames: int) -> None:
 def test_a_full_pty_drops_whole_frames_and_counts_them():
     """Two floods with a read between them: the second one's frames follow the first one's last
     frame, which the full pty took only the head of."""
-    port = SlcanPtyPort()
+    port = SlcanPort(Pty())
     port.adapter.bitrate, port.adapter.is_open = 1_000_000, True
-    slave_fd = os.open(port.pty.path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    slave_fd = os.open(port.link.path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
     data = b""
     try:
         for flood in (1, 2):
             _flood(port, _FRAMES_SENT)
-            assert port.pty.frames_dropped > 0, "the host read nothing, so the pty filled"
+            assert port.link.frames_dropped > 0, "the host read nothing, so the pty filled"
             data += _read_until(port, slave_fd,
-                                flood * _FRAMES_SENT - port.pty.frames_dropped - data.count(CR))
-        assert _assert_whole_lines(data) == 2 * _FRAMES_SENT - port.pty.frames_dropped
+                                flood * _FRAMES_SENT - port.link.frames_dropped - data.count(CR))
+        assert _assert_whole_lines(data) == 2 * _FRAMES_SENT - port.link.frames_dropped
     finally:
         os.close(slave_fd)
         port.close()

@@ -21,11 +21,13 @@ from drivers.can.slcan_fast import FastSlcanBus
 from drivers.config import CanConfig, RigConfig
 from drivers.interfaces import ConfigurationError, LifecycleError, LifecycleState
 from drivers.lifecycle import Lifecycle
+from drivers.tcp_url import is_socket_url
 
 
 def open_bus(config: CanConfig) -> can.BusABC:
     """The python-can bus the configuration names; a missing device is a ConfigurationError."""
-    if config.interface == "slcan" and not Path(config.channel).exists():
+    if config.interface == "slcan" and not (is_socket_url(config.channel)
+                                            or Path(config.channel).exists()):
         raise ConfigurationError(f"can.channel = {config.channel!r}: no such device "
                                  "(is the adapter plugged in / rig-sim running?)")
     try:

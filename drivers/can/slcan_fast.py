@@ -5,7 +5,8 @@ about half the ticks of a 2 kHz loop stalled (docs/design/architecture.md). This
 same ASCII protocol
 but owns a non-blocking file descriptor: one ``os.read`` takes everything the adapter has sent,
 every complete line in it is parsed at once, and ``recv(timeout=0)`` never waits. It works with any
-Lawicel-compatible USB-CAN adapter (CANable, USBtin, ...) and with ``hilctl rig-sim``'s pty.
+Lawicel-compatible USB-CAN adapter (CANable, USBtin, ...) and with ``hilctl rig-sim``'s pty, or
+its TCP link when the channel is a ``socket://HOST:PORT`` URL (:mod:`drivers.tcp_url`).
 
 Use it as ``FastSlcanBus(channel="/dev/ttyACM0", bitrate=1_000_000)`` or through
 :func:`drivers.can.devices.open_bus`, which picks it for ``interface = "slcan"``.
@@ -25,7 +26,8 @@ from typing import Any
 
 from can import BusABC, CanInitializationError, CanOperationError, Message
 
-from drivers.tty_read import TtyReader
+from drivers.tcp_url import connect, is_socket_url
+from drivers.tty_read import reader_for
 
 #: Lawicel bit-rate commands.
 SLCAN_BITRATES = {10_000: b"S0", 20_000: b"S1", 50_000: b"S2", 100_000: b"S3", 125_000: b"S4",
@@ -34,7 +36,8 @@ _OK, _BELL = 0x0D, 0x07
 
 
 class FastSlcanBus(BusABC):
-    """SLCAN over a tty with chunked, non-blocking reads. Classic 11- and 29-bit data frames."""
+    """SLCAN over a tty (or TCP) with chunked, non-blocking reads. Classic 11- and 29-bit
+    data frames."""
 
     def __init__(self, channel: str, bitrate: int = 1_000_000, tty_baudrate: int = 115_200,
                  open_timeout_s: float = 1.0, **kwargs: Any) -> None:
@@ -42,22 +45,23 @@ class FastSlcanBus(BusABC):
             raise ValueError(f"bitrate = {bitrate}: an SLCAN adapter supports "
                              f"{', '.join(map(str, SLCAN_BITRATES))}")
         try:
-            self._fd = os.open(channel, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+            if is_socket_url(channel):
+                self._fd = connect(channel, open_timeout_s).detach()
+            else:
+                self._fd = os.open(channel, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        except ValueError as exc:
+            raise CanInitializationError(f"can.channel = {channel!r}: {exc}") from None
         except OSError as exc:
-            raise CanInitializationError(f"can.channel = {channel!r}: {exc.strerror}") from None
-        self._reader = TtyReader(self._fd)
+            raise CanInitializationError(
+                f"can.channel = {channel!r}: {exc.strerror or exc}") from None
+        self._reader = reader_for(self._fd)
         self._buf = bytearray()
         self._rx: deque[tuple[int, bytes, bool]] = deque()  # (id, data, extended)
         self.adapter_errors = 0  # BELL replies: the adapter refused a command or a frame
         self.channel_info = f"slcan {channel}"
         try:
-            tty.setraw(self._fd)
-            speed = getattr(termios, f"B{tty_baudrate}", None)
-            if speed is not None:
-                attrs = termios.tcgetattr(self._fd)
-                attrs[4] = attrs[5] = speed
-                termios.tcsetattr(self._fd, termios.TCSANOW, attrs)
-            termios.tcflush(self._fd, termios.TCIFLUSH)
+            if not is_socket_url(channel):
+                _setup_tty(self._fd, tty_baudrate)
             self._command(b"C", open_timeout_s, accept_bell=True)  # close if left open
             self._command(SLCAN_BITRATES[bitrate], open_timeout_s)
             self._command(b"O", open_timeout_s)
@@ -220,6 +224,17 @@ class FastSlcanBus(BusABC):
         with contextlib.suppress(OSError):  # an adapter already gone needs no close command
             os.write(self._fd, b"C\r")
         os.close(self._fd)
+
+
+def _setup_tty(fd: int, baudrate: int) -> None:
+    """Raw mode at ``baudrate`` (if the tty knows it), with what arrived before us discarded."""
+    tty.setraw(fd)
+    speed = getattr(termios, f"B{baudrate}", None)
+    if speed is not None:
+        attrs = termios.tcgetattr(fd)
+        attrs[4] = attrs[5] = speed
+        termios.tcsetattr(fd, termios.TCSANOW, attrs)
+    termios.tcflush(fd, termios.TCIFLUSH)
 
 
 def _line_end(buf: bytearray, start: int = 0) -> int:

@@ -1,8 +1,8 @@
 """The emulator's transports, and the one function that runs a rig tick over them.
 
 In-process: a python-can ``virtual`` bus and an in-memory serial end. Subprocess: the SLCAN
-adapter and the stimulator on pseudo-terminals. :class:`RigRunner` is shared by both, so the
-in-process tests exercise exactly the code ``hilctl rig-sim`` runs.
+adapter and the stimulator on pseudo-terminals or TCP links. :class:`RigRunner` is shared by
+both, so the in-process tests exercise exactly the code ``hilctl rig-sim`` runs.
 """
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from typing import Protocol
 import can
 
 from drivers.sim.emulator import RigEmulator
+from drivers.sim.frame_link import FrameLink
 from drivers.sim.memory_serial import MemorySerial
-from drivers.sim.pty import Pty
 from drivers.sim.slcan_adapter import SlcanAdapter
 
 
@@ -47,27 +47,29 @@ class VirtualCanPort:
         self.bus.shutdown()
 
 
-class SlcanPtyPort:
-    def __init__(self) -> None:
-        self.pty = Pty()
+class SlcanPort:
+    """The SLCAN adapter on a frame link (a pty or a TCP link)."""
+
+    def __init__(self, link: FrameLink) -> None:
+        self.link = link
         self.adapter = SlcanAdapter()
 
     def receive(self) -> list[tuple[int, bytes]]:
-        data = self.pty.read()
+        data = self.link.read()
         if not data:
             return []
         frames, replies = self.adapter.receive(data)
-        self.pty.write(replies)
+        self.link.write(replies)
         return frames
 
     def send(self, frames: list[tuple[int, bytes]]) -> None:
-        """Each frame its own write: a full pty drops whole frames, never part of a line."""
-        encode, write = self.adapter.encode, self.pty.write
+        """Each frame its own write: a full link drops whole frames, never part of a line."""
+        encode, write = self.adapter.encode, self.link.write
         for frame_id, data in frames:
             write(encode(frame_id, data))
 
     def close(self) -> None:
-        self.pty.close()
+        self.link.close()
 
 
 class MemoryBytePort:

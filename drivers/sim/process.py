@@ -1,4 +1,4 @@
-"""``hilctl rig-sim``: the simulated rig as its own process, on pseudo-terminals, at 2 kHz.
+"""``hilctl rig-sim``: the simulated rig as its own process, on ptys or TCP links, at 2 kHz.
 
 It prints one JSON line naming its endpoints — exactly the ``can`` and ``stimulator`` sections of a
 rig configuration — and then runs its own clock until SIGINT or SIGTERM. The clock uses absolute
@@ -14,13 +14,15 @@ import signal
 import sys
 import time
 from collections.abc import Callable
-from typing import Protocol, TextIO
+from typing import Literal, Protocol, TextIO
 
 from drivers.sim.emulator import TICK_S, RigEmulator
 from drivers.sim.faults import FaultSpec
+from drivers.sim.frame_link import FrameLink
 from drivers.sim.plant import PlantConfig
-from drivers.sim.ports import RigRunner, SlcanPtyPort
+from drivers.sim.ports import RigRunner, SlcanPort
 from drivers.sim.pty import Pty
+from drivers.sim.tcp import TcpLink
 from drivers.stimulator.protocol import slowest_baudrate
 
 BITRATE = 1_000_000
@@ -29,6 +31,10 @@ _REPHASE_TICKS = 20
 
 
 _PARENT_CHECK_TICKS = 2000  # once a second
+#: ``--transport``: what carries each link (see docs/reference/rig-sim.md for the default's why).
+Transport = Literal["pty", "tcp"]
+TRANSPORTS: dict[Transport, type[FrameLink]] = {"pty": Pty, "tcp": TcpLink}
+DEFAULT_TRANSPORT: Transport = "pty"
 
 
 class KeepsAwake(Protocol):
@@ -44,9 +50,11 @@ Handler = Callable[[int, object], None]
 
 def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.stdout, *,
           die_with_parent: Callable[[Handler], None],
-          keep_awake: Callable[[int], KeepsAwake] | None = None) -> int:
+          keep_awake: Callable[[int], KeepsAwake] | None = None,
+          transport: Transport = DEFAULT_TRANSPORT) -> int:
     """Run the rig until a signal or the parent's death (``die_with_parent`` asks the kernel to
-    call the handler then); with ``keep_awake``, its CPU is kept from idling while driven.
+    call the handler then), its links on ``transport`` (a key of :data:`TRANSPORTS`); with
+    ``keep_awake``, its CPU is kept from idling while driven.
     The caller hands both in: they are the host's process controls, not the rig's."""
     stim_baudrate = slowest_baudrate(plant.f_max_pps)
     stopping = []
@@ -57,9 +65,10 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
     die_with_parent(_stop)  # whoever started us died, even by SIGKILL: stop too
-    can_port, stim_port = SlcanPtyPort(), Pty()
+    link = TRANSPORTS[transport]
+    can_port, stim_port = SlcanPort(link()), link()
     runner = RigRunner(RigEmulator(seed, plant, faults), can_port, stim_port)
-    ready = {"can": {"interface": "slcan", "channel": can_port.pty.path, "bitrate": BITRATE},
+    ready = {"can": {"interface": "slcan", "channel": can_port.link.path, "bitrate": BITRATE},
              "stimulator": {"port": stim_port.path, "baudrate": stim_baudrate}}
     out.write(json.dumps(ready) + "\n")
     out.flush()
@@ -93,7 +102,8 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
     emu = runner.emulator
     print(f"rig-sim: stopped after {emu.ticks} ticks; frames sent {emu.frames_sent}, dropped "
           f"{emu.frames_dropped}; pulses {emu.plant.pulses_seen}; re-phased {rephased}; "
-          f"pty frames dropped {can_port.pty.frames_dropped + stim_port.frames_dropped}; "
+          f"{transport} frames dropped "
+          f"{can_port.link.frames_dropped + stim_port.frames_dropped}; "
           f"faults {faults}",
           file=sys.stderr)
     return 0

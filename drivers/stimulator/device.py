@@ -38,7 +38,7 @@ from drivers.stimulator.protocol import (
     StimState,
     encode_frame,
 )
-from drivers.tty_read import TtyReader
+from drivers.tty_read import reader_for
 
 #: How long configure/activate wait for each answer, and how often they ask.
 REPLY_TIMEOUT_S = 0.5
@@ -194,15 +194,16 @@ class SerialStimulator(Lifecycle):
 
 def _byte_io(port: Any) -> tuple[Callable[[int], bytes], Callable[[bytes], int]]:
     """Read/write for the tick: straight ``os.read``/``os.write`` on a tty's descriptor
-    (pyserial still set it up; its own ``read`` adds a select and a timeout object per call),
-    the port's own methods for anything without one (the in-memory pair). The read never waits
-    for bytes still in flight, as the CAN link's (:mod:`drivers.tty_read`)."""
+    (pyserial still set it up; its own ``read`` adds a select and a timeout object per call)
+    or a TCP socket's, the port's own methods for anything without one (the in-memory pair).
+    The read never waits for bytes still in flight, as the CAN link's (:mod:`drivers.tty_read`).
+    """
     try:
         fd = port.fileno()
     except (AttributeError, OSError, ValueError):
         return port.read, port.write
     os.set_blocking(fd, False)
-    read = TtyReader(fd).read
+    read = reader_for(fd).read
 
     def write(data: bytes) -> int:
         try:

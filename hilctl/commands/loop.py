@@ -46,4 +46,5 @@ def loop_config(args: argparse.Namespace) -> LoopConfig:
                       coupling=coupling_from_args(args), limits=limits_from_args(args),
                       seed=args.seed, faults=args.faults, realtime=not args.no_realtime,
                       sample_timeout_ticks=args.sample_timeout_ticks,
-                      lock_phase=not args.no_phase_lock, keep_cpu_awake=args.keep_cpu_awake)
+                      lock_phase=not args.no_phase_lock, keep_cpu_awake=args.keep_cpu_awake,
+                      sim_transport=args.sim_transport)

@@ -1,4 +1,4 @@
-"""``hilctl rig-sim``: run the simulated rig (SLCAN adapter + stimulator on pseudo-terminals)."""
+"""``hilctl rig-sim``: run the simulated rig (SLCAN adapter + stimulator on ptys or TCP)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import argparse
 
 from drivers.sim.faults import FaultSpec
 from drivers.sim.plant import PlantConfig, SeriesElastic
-from drivers.sim.process import serve
+from drivers.sim.process import DEFAULT_TRANSPORT, TRANSPORTS, serve
 from hilctl.children import die_with_parent
 from hilctl.errors import UserError
 from hilctl.runtime.rt import CpuAwake
@@ -14,9 +14,9 @@ from hilctl.runtime.rt import CpuAwake
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.description = (
-        "Open pseudo-terminals that behave like the rig's SLCAN adapter (VCM drive, "
-        "encoder, load cell) and its stimulator; print one JSON line with their paths "
-        "and run until SIGINT/SIGTERM.")
+        "Open pseudo-terminals (or TCP ports) that behave like the rig's SLCAN adapter (VCM "
+        "drive, encoder, load cell) and its stimulator; print one JSON line with their "
+        "addresses and run until SIGINT/SIGTERM.")
     p.add_argument("--seed", type=int, default=0, help="seed of noise and faults (default 0)")
     p.add_argument("--faults", default="", metavar="SPEC",
                    help="e.g. drop=0.01,corrupt=0.001,latency_ms=2,stuck_loadcell_after_s=1,"
@@ -35,6 +35,10 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep-cpu-awake", action="store_true",
                    help="keep the rig's CPU from idling while a master drives it (a SCHED_IDLE "
                         "spinner), so that its clock wakes on time on a VM guest")
+    p.add_argument("--transport", choices=tuple(TRANSPORTS), default=DEFAULT_TRANSPORT,
+                   help="pty: a pseudo-terminal per link; tcp: a 127.0.0.1 port per link "
+                        "(socket://127.0.0.1:PORT, no tty flush worker in the path) "
+                        "(default %(default)s)")
     p.set_defaults(run=run, log_prefix="rig-sim")
 
 
@@ -50,4 +54,5 @@ def run(args: argparse.Namespace) -> int:
         plant = PlantConfig(series_elastic=SeriesElastic(args.series_elastic),
                             vcm_zero_m=zero_m, f_max_pps=args.f_max_pps)
     return serve(args.seed, faults, plant, die_with_parent=die_with_parent,
-                 keep_awake=CpuAwake if args.keep_cpu_awake else None)
+                 keep_awake=CpuAwake if args.keep_cpu_awake else None,
+                 transport=args.transport)

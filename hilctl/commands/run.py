@@ -17,7 +17,15 @@ from drivers.sim.faults import FaultSpec
 from hilctl.commands.simulate import add_trial_arguments, trial_from_args
 from hilctl.errors import UserError
 from hilctl.recording.recorder import recording
-from hilctl.rigs import LOCKSTEP, LockstepRing, bench_file, lockstep_rig, rig_configuration
+from hilctl.rigs import (
+    DEFAULT_SIM_TRANSPORT,
+    LOCKSTEP,
+    SIM_TRANSPORTS,
+    LockstepRing,
+    bench_file,
+    lockstep_rig,
+    rig_configuration,
+)
 from hilctl.runtime.command_handlers import serve_command
 from hilctl.runtime.control import CommandServer
 from hilctl.runtime.manager import LoopRuntime
@@ -91,6 +99,9 @@ def add_rig_arguments(p: argparse.ArgumentParser) -> None:
                    help="the simulated rig's preparation and noise (default 0: the default "
                         "preparation)")
     p.add_argument("--faults", default="", metavar="SPEC", help="simulated rig's fault injection")
+    p.add_argument("--sim-transport", choices=SIM_TRANSPORTS, default=DEFAULT_SIM_TRANSPORT,
+                   help="what carries the simulated rig's links: pseudo-terminals or loopback "
+                        "TCP (default %(default)s; docs/reference/rig-sim.md)")
     add_coupling_arguments(p)
     p.add_argument("--overrun-policy", choices=[m.value for m in OverrunMode],
                    default=OverrunMode.ALLOW.value, help="what a missed deadline does")
@@ -181,7 +192,8 @@ def run_realtime_trial(trial: Trial, args: argparse.Namespace, out: Path | None
     if args.rig == LOCKSTEP:
         return _run_lockstep_trial(trial, args, coupling, limits, out)
     with rig_configuration(args.rig, coupling, args.seed, args.faults,
-                           args.sample_timeout_ticks, args.keep_cpu_awake) as (config, rig_meta):
+                           args.sample_timeout_ticks, args.keep_cpu_awake,
+                           args.sim_transport) as (config, rig_meta):
         try:
             rig = open_rig(config)
         except DriverError as exc:

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 from hilctl.children import check_data_dir_free, python_argv
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
 from hilctl.errors import UserError
+from hilctl.rigs import DEFAULT_SIM_TRANSPORT, SIM_TRANSPORTS
 from hilctl.runtime.safety import OverrunMode
 
 if TYPE_CHECKING:
@@ -44,6 +45,8 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "long (see it on the page and in GET /api/v1/trials)")
     p.add_argument("--seed", type=int, default=0,
                    help="with --sim: the simulated preparation (default 0: the default one)")
+    p.add_argument("--sim-transport", choices=SIM_TRANSPORTS, default=DEFAULT_SIM_TRANSPORT,
+                   help="with --sim: pseudo-terminals or loopback TCP (default %(default)s)")
     add_coupling_arguments(p)
     p.add_argument("--access-log", action="store_true",
                    help="log every request (off by default: it costs CPU the loop may need)")
@@ -66,7 +69,7 @@ def service_loop_config(args: argparse.Namespace, rig: str, data_dir: Path, sock
     return LoopConfig(socket_path=socket_path, data_dir=data_dir, rig=rig,
                       coupling=coupling_from_args(args), limits=limits, seed=args.seed,
                       sample_timeout_ticks=args.sample_timeout_ticks,
-                      keep_cpu_awake=args.keep_cpu_awake)
+                      keep_cpu_awake=args.keep_cpu_awake, sim_transport=args.sim_transport)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,0 +1,161 @@
+"""rig-sim over loopback TCP: frames whole when its host stops reading or hangs up mid-frame, a
+closed socket read as a hung-up tty, and ``hilctl run`` end to end on either transport."""
+
+from __future__ import annotations
+
+import errno
+import json
+import re
+import select
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from drivers.sim.ports import SlcanPort
+from drivers.sim.tcp import TcpLink
+from drivers.tcp_url import connect
+from drivers.tty_read import SocketReader, reader_for
+from hilctl.recording.trial_log import read_trial_log
+
+_FRAME = re.compile(rb"t[0-9A-F]{3}([0-8])([0-9A-F]*)")
+CR = b"\r"
+_FLOOD_FRAMES = 20_000
+_MAX_FLOODS = 50  # ≈ 22 MB: a bounded link is full long before (it holds ≈ 100 KB)
+
+
+def _assert_whole_lines(data: bytes) -> int:
+    """The number of complete SLCAN frame lines in ``data``; fails on any torn one."""
+    lines = data.split(CR)
+    assert lines[-1] == b"", f"a partial line at the end: {lines[-1][:40]!r}"
+    for line in lines[:-1]:
+        match = _FRAME.fullmatch(line)
+        assert match and len(match[2]) == 2 * int(match[1]), f"torn line {line!r}"
+    return len(lines) - 1
+
+
+def _flood(port: SlcanPort, n_frames: int = _FLOOD_FRAMES) -> None:
+    """Four frames a tick, as the emulator sends a tick's replies."""
+    frames = [(0x110 + k % 7, bytes([k % 256]) * (1 + k % 8)) for k in range(n_frames)]
+    for k in range(0, n_frames, 4):
+        port.send(frames[k:k + 4])
+
+
+def _flood_until_full(port: SlcanPort) -> int:
+    """Frames sent until the link dropped some (the host reads nothing meanwhile)."""
+    for flood in range(1, _MAX_FLOODS + 1):
+        _flood(port)
+        if port.link.frames_dropped:
+            return flood * _FLOOD_FRAMES
+    raise AssertionError(f"{_MAX_FLOODS * _FLOOD_FRAMES} frames and none dropped: unbounded")
+
+
+def _read_until(port: SlcanPort, host: socket.socket, lines: int, timeout_s: float = 30.0
+                ) -> bytes:
+    """Read the host side until ``lines`` lines came (a deadline only guards against a hang)."""
+    data = bytearray()
+    deadline = time.monotonic() + timeout_s
+    while data.count(CR) < lines:
+        assert time.monotonic() < deadline, f"only {bytes(data).count(CR)} of {lines} lines"
+        port.receive()  # a tick of rig-sim: accepts, pushes out a partly written frame's tail
+        if select.select([host], [], [], 0.01)[0]:
+            data += host.recv(65536)
+    return bytes(data)
+
+
+@pytest.fixture
+def slcan_tcp() -> Iterator[SlcanPort]:
+    port = SlcanPort(TcpLink())
+    port.adapter.bitrate, port.adapter.is_open = 1_000_000, True
+    yield port
+    port.close()
+
+
+def test_a_full_link_drops_whole_frames_and_counts_them(slcan_tcp: SlcanPort) -> None:
+    """Two floods with a read between them: the second one's frames follow the first one's last
+    frame, which the full link may have taken only the head of."""
+    host = connect(slcan_tcp.link.path, 5.0)
+    try:
+        slcan_tcp.receive()  # rig-sim's next tick accepts the connection
+        data, sent = b"", 0
+        for _ in (1, 2):
+            sent += _flood_until_full(slcan_tcp)
+            data += _read_until(slcan_tcp, host,
+                                sent - slcan_tcp.link.frames_dropped - data.count(CR))
+        assert _assert_whole_lines(data) == sent - slcan_tcp.link.frames_dropped
+    finally:
+        host.close()
+
+
+def test_a_host_that_hangs_up_mid_frame_does_not_tear_the_next_hosts_first_line() -> None:
+    """A frame larger than the link holds is cut short by the hang-up; the next host gets
+    only whole frames, from the first one sent after it connected."""
+    link = TcpLink()
+    first = connect(link.path, 5.0)
+    second = None
+    try:
+        link.read()  # accepts the first host
+        link.write(b"t110" + b"8" + b"AB" * (1 << 19) + CR)  # ≈ 1 MB: taken only in part
+        assert link._tail, "the precondition: a frame half written"
+        first.close()
+        second = connect(link.path, 5.0)
+        frame = b"t12010A" + CR
+        data = bytearray()
+        deadline = time.monotonic() + 30.0
+        while data.count(CR) < 100:
+            assert time.monotonic() < deadline, f"{bytes(data[:80])!r}: too few lines"
+            link.read()  # notices the hang-up, then accepts the second host
+            link.write(frame)
+            if select.select([second], [], [], 0.001)[0]:
+                data += second.recv(65536)
+        assert bytes(data[:data.rindex(CR) + 1]) == frame * data.count(CR)
+    finally:
+        for host in (first, second):
+            if host is not None:
+                host.close()
+        link.close()
+
+
+def test_a_closed_socket_reads_as_a_hung_up_tty() -> None:
+    """Quiet is ``b""``; the peer's close is EIO, as a tty's hang-up is, not endless b""."""
+    a, b = socket.socketpair()
+    a.setblocking(False)
+    reader = reader_for(a.fileno())
+    try:
+        assert isinstance(reader, SocketReader)
+        assert reader.read() == b""
+        b.sendall(b"t1101A\r")
+        assert select.select([a], [], [], 10.0)[0]
+        assert reader.read() == b"t1101A\r"
+        b.close()
+        with pytest.raises(OSError) as info:
+            reader.read()
+        assert info.value.errno == errno.EIO
+    finally:
+        a.close()
+
+
+@pytest.mark.parametrize("transport", ["pty", "tcp"])
+def test_hilctl_run_on_the_simulated_rig_over(transport: str, tmp_path) -> None:
+    """A short trial end to end; timing budgets wide, so that only behaviour is asserted."""
+    out = tmp_path / "trial.mcap"
+    done = subprocess.run(
+        [sys.executable, "-m", "hilctl.cli", "run", "--rig", "sim", "--sim-transport", transport,
+         "--duration-s", "1", "--out", str(out), "--json", "--overrun-policy", "skip",
+         "--sample-timeout-ticks", "4000"],
+        capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["status"] == "done", result
+    assert result["faults"] == [] and result["ring_drops"] == 0
+    log = read_trial_log(out)
+    rig = log.metadata["hilctl.rig"]
+    assert rig["kind"] == "sim" and rig["transport"] == transport
+    assert rig["can"]["channel"].startswith("socket://127.0.0.1:" if transport == "tcp"
+                                            else "/dev/")
+    assert len(log.columns["tick"]) == 2000
+    counts = log.columns["force_raw_counts"]
+    assert counts.max() > counts.min()  # the load cell's noisy samples came through
