@@ -29,7 +29,7 @@ from drivers.stimulator.protocol import (
     check_link_budget,
 )
 from drivers.tcp_url import is_socket_url, parse_socket_url
-from virtual_env.params import allowed_range
+from virtual_env.params import TICK_S, allowed_range
 from virtual_env.stimulation import StimCode
 
 CAN_INTERFACES = ("socketcan", "slcan", "virtual")
@@ -118,7 +118,7 @@ class TimingConfig(BaseModel):
 
     model_config = _FROZEN
 
-    loop_hz: float = Field(2000.0, gt=0.0, le=10_000.0, description="tick rate")
+    loop_hz: float = Field(1.0 / TICK_S, gt=0.0, le=10_000.0, description="tick rate")
     sample_timeout_ticks: int = Field(10, ge=1, le=10_000, description="no sample → timeout")
     max_lag_ticks: int = Field(3, ge=1, le=255, description="setpoint echo older → late")
     stale_after_samples: int = Field(10, ge=2, le=10_000, description="frozen counts → stale")
