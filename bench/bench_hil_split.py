@@ -40,11 +40,11 @@ import numpy as np
 from loop_helpers import outcome, run_split_trial, stance_chatter_n
 
 from hilctl.analysis.scoring import timing_summary
-from hilctl.calibration import load_calibration_file
 from hilctl.children import python_argv
 from hilctl.commands.run import add_loop_timing_arguments, coupling_argv, loop_timing_argv
 from hilctl.offline.trials import run_offline
 from hilctl.recording.trial_log import read_trial_log
+from hilctl.runs.calibration import load_calibration_file
 from hilctl.runtime.safety import SafetyLimits
 from virtual_env.calibration_data import default_calibration
 from virtual_env.hil import CouplingParams

@@ -19,9 +19,9 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-from hilctl.calibration import load_calibration_file
 from hilctl.children import python_argv
 from hilctl.offline.trials import run_offline
+from hilctl.runs.calibration import load_calibration_file
 from virtual_env.calibration_data import default_calibration
 from virtual_env.params import ModelParams, Trial
 from virtual_env.preparation import PreparationParams

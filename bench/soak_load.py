@@ -40,7 +40,7 @@ from bench_api_load import RawHttp, free_port, percentiles
 
 from hilctl.children import python_argv
 from hilctl.recording.trial_log import SUMMARY_METADATA, read_trial_log
-from hilctl.rigs import DEFAULT_SIM_TRANSPORT, SIM_TRANSPORTS
+from hilctl.runtime.rigs import DEFAULT_SIM_TRANSPORT, SIM_TRANSPORTS
 
 TOKEN = "soak-" + os.urandom(8).hex()
 #: Each load process: ``{parent}`` is this script's pid; it stops once that is gone.

@@ -6,8 +6,8 @@ import numpy as np
 
 from drivers.sim.faults import FaultSpec
 from drivers.sim.inprocess import LockstepRig
-from hilctl.rigs import lockstep_rig
 from hilctl.runtime.manager import LoopRuntime
+from hilctl.runtime.rigs import lockstep_rig
 from hilctl.runtime.rt import VirtualClock
 from hilctl.runtime.safety import SafetyLimits
 from virtual_env.hil import CouplingParams

@@ -8,8 +8,8 @@ from hilctl.cli import build_parser
 from hilctl.commands.loop import loop_config
 from hilctl.commands.run import coupling_from_args
 from hilctl.commands.serve import loop_command, service_loop_config
-from hilctl.loop_daemon import LoopConfig
-from hilctl.rigs import plant_for
+from hilctl.runtime.daemon import LoopConfig
+from hilctl.runtime.rigs import plant_for
 from hilctl.runtime.safety import SafetyLimits
 from virtual_env.calibration_data import default_calibration
 from virtual_env.hil import CouplingParams

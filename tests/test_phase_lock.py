@@ -7,7 +7,6 @@ import pytest
 from loop_helpers import ListRecorder, SteppedRig
 
 from hilctl.recording.ring import TICK_RECORD_FIELDS
-from hilctl.rigs import lockstep_rig
 from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.phase_lock import (
     CANDIDATES,
@@ -15,6 +14,7 @@ from hilctl.runtime.phase_lock import (
     PhaseTracker,
     best_position,
 )
+from hilctl.runtime.rigs import lockstep_rig
 from hilctl.runtime.rt import VirtualClock
 from hilctl.runtime.safety import SafetyLimits
 from virtual_env.hil import CouplingParams

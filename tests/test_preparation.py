@@ -8,10 +8,10 @@ import json
 import numpy as np
 import pytest
 
-from hilctl.calibration import calibration_from_run, load_calibration_file, parse_calibration
 from hilctl.cli import build_parser, main
 from hilctl.commands.run import coupling_from_args
 from hilctl.errors import UserError
+from hilctl.runs.calibration import calibration_from_run, load_calibration_file, parse_calibration
 from protocols.isometric import PRE_STIMULUS_S, isometric_results
 from virtual_env.calibration_data import default_calibration
 from virtual_env.preparation import Preparation, PreparationParams, draw_preparation

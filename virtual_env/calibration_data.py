@@ -2,7 +2,7 @@
 
 ``default_calibration.json`` is what ``stimulation_calibration`` measures on the default
 preparation (seed 0) on the offline rig, model fit included; a test makes it again and compares,
-and ``hilctl.calibration.write_default_calibration()`` rewrites it after a model change.
+and ``hilctl.runs.calibration.write_default_calibration()`` rewrites it after a model change.
 """
 
 from __future__ import annotations

@@ -17,9 +17,9 @@ from fastapi import Path as PathParam
 
 from hilctl.api.deps import registry
 from hilctl.api.models import CalibrationOut, CalibrationSource, CalibrationSummary, refusals
-from hilctl.calibration import parse_calibration
 from hilctl.errors import UserError
 from hilctl.registry import Registry
+from hilctl.runs.calibration import parse_calibration
 from virtual_env.calibration_data import default_calibration
 
 log = logging.getLogger(__name__)

@@ -31,10 +31,10 @@ import numpy as np
 from hilctl.api.loop_client import LoopClient, LoopRefused, LoopUnavailable
 from hilctl.api.loop_process import LoopProcess, RestartPolicy, reap_orphans
 from hilctl.api.settings import Settings
-from hilctl.calibration import keep_run_calibration
 from hilctl.errors import UserError
 from hilctl.recording.trial_log import TrialFileError, json_safe, read_trial_log
 from hilctl.registry import RecordStatus, Registry, default_recovery
+from hilctl.runs.calibration import keep_run_calibration
 from hilctl.runtime.status import TrialStatus, outcome_of_record
 from protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv
 from protocols.plan import PlannedIsometric, PlannedTrial, Schedule

@@ -11,7 +11,7 @@ import argparse
 import json
 from pathlib import Path
 
-from hilctl.calibration import list_calibrations, resolve_calibration
+from hilctl.runs.calibration import list_calibrations, resolve_calibration
 from virtual_env.stimulation import Calibration
 
 

@@ -10,7 +10,7 @@ from hilctl.commands.run import add_rig_arguments, coupling_from_args, limits_fr
 from hilctl.errors import UserError
 
 if TYPE_CHECKING:
-    from hilctl.loop_daemon import LoopConfig
+    from hilctl.runtime.daemon import LoopConfig
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -29,14 +29,14 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hilctl.loop_daemon import run_daemon
+    from hilctl.runtime.daemon import run_daemon
 
     return run_daemon(loop_config(args))
 
 
 def loop_config(args: argparse.Namespace) -> LoopConfig:
     """The loop's configuration: the JSON given whole, or built from the flags."""
-    from hilctl.loop_daemon import LoopConfig
+    from hilctl.runtime.daemon import LoopConfig
 
     if args.config_json is not None:
         return LoopConfig.model_validate_json(args.config_json)

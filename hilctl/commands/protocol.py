@@ -214,7 +214,7 @@ class _CalibrationWatcher:
 def _save_calibration(schedule: Schedule, run_dir: Path, run_id: str, rig: str,
                       registry: Registry) -> Calibration | None:
     """A run that calibrated the stimulation leaves its calibration (file and registry row)."""
-    from hilctl.calibration import keep_run_calibration
+    from hilctl.runs.calibration import keep_run_calibration
 
     kept = keep_run_calibration(schedule, run_dir, run_id, rig, registry)
     if kept is None:

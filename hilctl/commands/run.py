@@ -17,7 +17,10 @@ from drivers.sim.faults import FaultSpec
 from hilctl.commands.simulate import add_trial_arguments, trial_from_args
 from hilctl.errors import UserError
 from hilctl.recording.recorder import recording
-from hilctl.rigs import (
+from hilctl.runtime.command_handlers import serve_command
+from hilctl.runtime.control import CommandServer
+from hilctl.runtime.manager import LoopRuntime
+from hilctl.runtime.rigs import (
     DEFAULT_SIM_TRANSPORT,
     LOCKSTEP,
     SIM_TRANSPORTS,
@@ -26,9 +29,6 @@ from hilctl.rigs import (
     lockstep_rig,
     rig_configuration,
 )
-from hilctl.runtime.command_handlers import serve_command
-from hilctl.runtime.control import CommandServer
-from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.rt import VirtualClock
 from hilctl.runtime.safety import OverrunMode, SafetyLimits
 from hilctl.runtime.status import TrialSummary
@@ -156,7 +156,7 @@ def stimulation_from_args(args: argparse.Namespace) -> StimulationMap:
     calibration = args.calibration or section.calibration
     if calibration is None:
         return default_calibration().stimulation_map(code)
-    from hilctl.calibration import resolve_calibration
+    from hilctl.runs.calibration import resolve_calibration
 
     data_dir = Path(getattr(args, "data_dir", None) or "data")
     return resolve_calibration(calibration, data_dir).stimulation_map(code)
@@ -170,7 +170,7 @@ def _rig_stimulation(rig: str | None) -> StimulationConfig:
 
 def require_calibration(rig: str, coupling: CouplingParams) -> None:
     """A bench's preparation is not the simulated one: its trials need its own calibration."""
-    from hilctl.calibration import uncalibrated_bench
+    from hilctl.runs.calibration import uncalibrated_bench
 
     problem = uncalibrated_bench(rig, coupling.stimulation)
     if problem is not None:

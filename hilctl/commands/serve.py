@@ -11,11 +11,11 @@ from typing import TYPE_CHECKING
 from hilctl.children import check_data_dir_free, python_argv
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
 from hilctl.errors import UserError
-from hilctl.rigs import DEFAULT_SIM_TRANSPORT, SIM_TRANSPORTS
+from hilctl.runtime.rigs import DEFAULT_SIM_TRANSPORT, SIM_TRANSPORTS
 from hilctl.runtime.safety import OverrunMode
 
 if TYPE_CHECKING:
-    from hilctl.loop_daemon import LoopConfig
+    from hilctl.runtime.daemon import LoopConfig
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -61,7 +61,7 @@ def loop_command(config: LoopConfig) -> list[str]:
 
 def service_loop_config(args: argparse.Namespace, rig: str, data_dir: Path, socket_path: Path
                         ) -> LoopConfig:
-    from hilctl.loop_daemon import LoopConfig
+    from hilctl.runtime.daemon import LoopConfig
     from hilctl.runtime.safety import SafetyLimits
 
     limits = SafetyLimits() if args.overrun_policy is None else SafetyLimits(

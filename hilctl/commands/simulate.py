@@ -117,8 +117,8 @@ def _prediction(args: argparse.Namespace) -> tuple[PreparationParams, Stimulatio
         return None
     from pathlib import Path
 
-    from hilctl.calibration import resolve_calibration
     from hilctl.errors import UserError
+    from hilctl.runs.calibration import resolve_calibration
     from virtual_env.preparation import PreparationParams
     from virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode
 

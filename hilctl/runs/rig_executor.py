@@ -14,18 +14,18 @@ import time
 from pathlib import Path
 
 from drivers.rig import open_rig
-from hilctl.calibration import uncalibrated_bench
 from hilctl.errors import UserError
 from hilctl.recording.recorder import recording
 from hilctl.recording.trial_log import read_trial_log
-from hilctl.rigs import (
+from hilctl.runs.calibration import uncalibrated_bench
+from hilctl.runtime.manager import LoopRuntime
+from hilctl.runtime.rigs import (
     LOCKSTEP,
     SIMULATED_RIGS,
     LockstepRing,
     lockstep_rig,
     rig_configuration,
 )
-from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.rt import VirtualClock
 from hilctl.runtime.safety import SafetyLimits
 from hilctl.runtime.status import TrialSummary

@@ -15,13 +15,13 @@ from pathlib import Path
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from drivers.rig import open_rig
-from hilctl.calibration import uncalibrated_bench
 from hilctl.children import die_with_parent, lock_data_dir
 from hilctl.recording.recorder import RecorderStartError, recording
-from hilctl.rigs import DEFAULT_SIM_TRANSPORT, Transport, rig_configuration
+from hilctl.runs.calibration import uncalibrated_bench
 from hilctl.runtime.command_handlers import serve_command
 from hilctl.runtime.control import CommandServer
 from hilctl.runtime.manager import LoopRuntime
+from hilctl.runtime.rigs import DEFAULT_SIM_TRANSPORT, Transport, rig_configuration
 from hilctl.runtime.safety import SafetyLimits
 from hilctl.runtime.status import LoopState, TrialStatus, TrialSummary
 from virtual_env.hil import CouplingParams

@@ -19,7 +19,7 @@ from pydantic import ValidationError
 
 from hilctl.errors import UserError
 from hilctl.registry import Registry, now_iso
-from hilctl.rigs import bench_file
+from hilctl.runtime.rigs import bench_file
 from protocols.plan import PlannedIsometric, Schedule, expand
 from virtual_env.calibration_data import default_calibration
 from virtual_env.params import describe_validation_error
