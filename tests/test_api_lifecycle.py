@@ -174,12 +174,14 @@ steps:
   - {kind: twitch}
   - {kind: force_frequency, rates_pps: [30, 120], train_s: 0.2, rest_s: 0.1}
   - {kind: amplitude, amplitudes_v: [3, 10], rate_pps: 80, train_s: 0.2, rest_s: 0.1}
+  - {kind: trial, duration_s: 0.5, offset: 0.1}
 """
 
 
-def test_a_calibration_run_through_the_service_is_listed(c):
+def test_a_calibration_run_through_the_service_is_listed_and_used(c, tmp_path):
     """The service's protocol runs leave their calibration too: the page and
-    GET /calibrations show it, newest first."""
+    GET /calibrations show it, newest first; the run's trial after the sweeps uses it, and the
+    loop goes on with it."""
     stored = c.post("/protocols", json={"yaml": CALIBRATION})
     assert stored.status_code == 201, stored.json()
     created = c.post("/trials", json={"protocol": "quick_calibration"}).json()
@@ -195,6 +197,12 @@ def test_a_calibration_run_through_the_service_is_listed(c):
     assert [p["rate_pps"] for p in shown["force_frequency"]] == [30.0, 120.0]
     assert shown["force_frequency"][0]["ripple"] > shown["force_frequency"][1]["ripple"]
     assert shown["model_fit"]["rms_error_n"] >= 0.0
+    trial = _finished(c, created["trial_ids"][-1])
+    (tmp_path / "after.mcap").write_bytes(c.get(f"/trials/{trial['id']}/mcap").content)
+    stimulation = read_trial_log(tmp_path / "after.mcap").metadata["hilctl.loop"]["coupling"][
+        "stimulation"]
+    assert stimulation["calibration_id"] == newest["run_id"]
+    assert c.get("/status").json()["stimulation"]["calibration_id"] == newest["run_id"]
 
 
 def test_restart_keeps_the_registry(server):

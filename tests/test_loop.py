@@ -11,7 +11,9 @@ from hilctl.runtime.command_handlers import serve_command
 from hilctl.runtime.manager import ParamError
 from hilctl.runtime.safety import SafetyLimits
 from hilctl.runtime.status import LoopState
+from virtual_env.calibration_data import default_calibration
 from virtual_env.params import ModelParams, Trial
+from virtual_env.stimulation import StimCode
 
 TRIAL = Trial(params=ModelParams(), duration_s=1.0)
 
@@ -260,5 +262,30 @@ def test_a_stop_asked_for_before_the_trial_begins_stops_it_in_the_approach():
         assert rec.events[-1]["kind"] == "stop" and runtime.state == LoopState.INACTIVE
         summary, rec = _run(runtime)  # the stop was for that trial only
         assert summary.status == "done" and len(rec.ticks) == TRIAL.ticks
+    finally:
+        runtime.close()
+
+
+def test_a_calibration_a_run_made_codes_the_next_trials_never_the_running_one():
+    runtime, _ = make_runtime()
+    answers = []
+    try:
+        made = default_calibration().model_copy(update={"run_id": "20261217T210000-x-0a1b2c3d"})
+        stimulation = made.stimulation_map(StimCode.RATE).model_dump(mode="json")
+        serve_command(runtime, {"op": "set_stimulation", "stimulation": {"code": "nope"}},
+                      answers.append)
+        assert answers[-1]["ok"] is False and "code" in answers[-1]["error"]
+        hook_answers = []
+        summary, _ = _run(runtime, lambda k: k == 10 and serve_command(
+            runtime, {"op": "set_stimulation", "stimulation": stimulation}, hook_answers.append))
+        assert summary.status == "done"
+        assert hook_answers[0]["ok"] is False and "between trials" in hook_answers[0]["error"]
+        serve_command(runtime, {"op": "set_stimulation", "stimulation": stimulation},
+                      answers.append)
+        assert answers[-1] == {"ok": True, "tick": runtime.tick,
+                               "calibration_id": made.run_id}
+        assert runtime.status()["stimulation"] == {"code": "rate", "calibration_id": made.run_id}
+        assert runtime.trial_metadata(TRIAL, None, "realtime")["hilctl.loop"]["coupling"][
+            "stimulation"]["calibration_id"] == made.run_id
     finally:
         runtime.close()

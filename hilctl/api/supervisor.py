@@ -34,7 +34,7 @@ from hilctl.api.settings import Settings
 from hilctl.errors import UserError
 from hilctl.recording.trial_log import TrialFileError, json_safe, read_trial_log
 from hilctl.registry import RecordStatus, Registry, default_recovery
-from hilctl.runs.calibration import keep_run_calibration
+from hilctl.runs.calibration import CalibrationWatcher
 from hilctl.runtime.status import TrialStatus, outcome_of_record
 from protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv
 from protocols.plan import PlannedIsometric, PlannedTrial, Schedule
@@ -42,6 +42,7 @@ from protocols.runner import ProtocolRunner, Provenance, StepOutcome, TrialOutco
 from virtual_env.controller import Phase
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import Trial
+from virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode, StimulationMap
 
 SHUTDOWN_ERROR = "the service stopped during the trial"
 #: How long the recorder may take to finish a trial's file after the loop reports its end.
@@ -544,22 +545,26 @@ class Supervisor:
         cancel = threading.Event()
         self._runs[run_id] = cancel
         executor = LoopExecutor(self, trial_ids, cancel)
-        runner = ProtocolRunner(schedule, executor, self.settings.data_dir / "protocol_runs")
+        runs_dir = self.settings.data_dir / "protocol_runs"
+        in_use = ((self.status or {}).get("stimulation") or {}).get("code")
+        watcher = CalibrationWatcher(schedule, runs_dir, executor, self.registry, "service",
+                                     StimCode(in_use or DEFAULT_STIM_CODE), log.info)
+        runner = ProtocolRunner(schedule, executor, runs_dir, on_progress=watcher.update)
         self._run_trials[run_id] = list(trial_ids.values())
-        self._run_tasks[run_id] = self._spawn(self._run_protocol(run_id, runner, trial_ids))
+        self._run_tasks[run_id] = self._spawn(self._run_protocol(run_id, runner, watcher,
+                                                                 trial_ids))
         return run_id, list(trial_ids.values())
 
     async def _run_protocol(self, run_id: str, runner: ProtocolRunner,
-                            trial_ids: dict[int, str]) -> None:
+                            watcher: CalibrationWatcher, trial_ids: dict[int, str]) -> None:
         self.registry.set_protocol_run(run_id, "running")
         status, error = "done", None
         try:
             result = await asyncio.to_thread(runner.run)
             if result.status == "aborted":
                 status, error = "aborted", result.reason
-            else:  # a calibration run leaves its calibration, as on the CLI
-                await asyncio.to_thread(keep_run_calibration, runner.schedule, result.run_dir,
-                                        result.run_id, "service", self.registry)
+            elif not watcher.saved:  # a calibration run leaves its calibration, as on the CLI
+                await asyncio.to_thread(watcher.save, result.run_dir, result.run_id)
         except RunCancelled:
             status, error = "aborted", "stopped by the operator"
         except Exception as exc:
@@ -630,6 +635,11 @@ class LoopExecutor:
         metrics = row.get("metrics") or {}
         return TrialOutcome(status=outcome_of_record(row.get("status"), False),
                             metrics=metrics, mcap_path=out_path)
+
+    def use_stimulation(self, stimulation: StimulationMap) -> None:
+        """The loop codes the run's later trials with the calibration the run made."""
+        sup = self.supervisor
+        sup.call(sup.command("set_stimulation", stimulation=stimulation.model_dump(mode="json")))
 
     def rest(self, duration_s: float, wait_s: float) -> None:
         if self.cancel.wait(wait_s):  # rig-sim's preparation rests in real time

@@ -16,11 +16,10 @@ import protocols
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
 from hilctl.errors import UserError
 from hilctl.registry import Registry
+from hilctl.runs.calibration import CalibrationWatcher
 from hilctl.runs.registered_executor import RegisteredExecutor
 from protocols.errors import ProtocolInputError
 from protocols.plan import (
-    PlannedIsometric,
-    PlannedTrial,
     RigLimits,
     Schedule,
     expand,
@@ -36,7 +35,7 @@ from protocols.schema import (
     load_protocol,
     load_yaml,
 )
-from virtual_env.stimulation import DEFAULT_STIM_CODE, Calibration, StimCode
+from virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode
 
 LIBRARY = Path(protocols.__file__).resolve().parent / "library"
 DEFAULT_DATA_DIR = Path("data")  # as the service's data_dir: protocol_runs/, registry.sqlite
@@ -143,8 +142,8 @@ def run_run(args: argparse.Namespace) -> int:
     inner = _executor(args)
     registry = Registry(args.data_dir / "registry.sqlite")
     executor = RegisteredExecutor(inner, registry)
-    watcher = _CalibrationWatcher(schedule, args.data_dir / "protocol_runs", inner, registry,
-                                  args)
+    watcher = CalibrationWatcher(schedule, args.data_dir / "protocol_runs", inner, registry,
+                                 args.rig, StimCode(args.stim_code or DEFAULT_STIM_CODE))
     try:
         with _ProgressBar(schedule) as bar:
             def progress(p: Progress) -> None:
@@ -163,7 +162,7 @@ def run_run(args: argparse.Namespace) -> int:
         _close_run(registry, schedule, result.run_id,
                    "aborted" if result.status == "aborted" else "done", result.reason or None)
         if result.status == "finished" and not watcher.saved:
-            _save_calibration(schedule, result.run_dir, result.run_id, args.rig, registry)
+            watcher.save(result.run_dir, result.run_id)
     finally:
         registry.close()
         close = getattr(inner, "close", None)
@@ -179,54 +178,6 @@ def run_run(args: argparse.Namespace) -> int:
 
 
 # -- helpers ---------------------------------------------------------------------------------------
-
-
-class _CalibrationWatcher:
-    """A protocol that calibrates the stimulation and then runs trials: once its last
-    calibration contraction is done, the calibration is made, saved, and the run's later trials
-    use it (on a rig that can change its stimulation map: the real-time ones)."""
-
-    def __init__(self, schedule: Schedule, runs_dir: Path, executor: TrialExecutor,
-                 registry: Registry, args: argparse.Namespace) -> None:
-        self.schedule, self.runs_dir, self.executor = schedule, runs_dir, executor
-        self.registry, self.args = registry, args
-        sweeps = [s.index for s in schedule.steps if isinstance(s, PlannedIsometric)
-                  and ("amplitudes_v[" in s.path_of("amplitude_v")
-                       or "rates_pps[" in s.path_of("rate_pps"))]
-        self.last_index = max(sweeps, default=None)
-        self.trials_after = self.last_index is not None and any(
-            isinstance(s, PlannedTrial) and s.index > self.last_index for s in schedule.steps)
-        self.saved = False
-
-    def update(self, p: Progress) -> None:
-        if self.saved or p.state != "done" or p.step_index != self.last_index:
-            return
-        calibration = _save_calibration(self.schedule, self.runs_dir / p.run_id, p.run_id,
-                                        self.args.rig, self.registry)
-        self.saved = calibration is not None
-        use = getattr(self.executor, "use_stimulation", None)
-        if calibration is not None and self.trials_after and use is not None:
-            code = StimCode(self.args.stim_code or DEFAULT_STIM_CODE)
-            use(calibration.stimulation_map(code))
-            print(f"the run's trials use calibration {calibration.run_id} ({code.value} code)")
-
-
-def _save_calibration(schedule: Schedule, run_dir: Path, run_id: str, rig: str,
-                      registry: Registry) -> Calibration | None:
-    """A run that calibrated the stimulation leaves its calibration (file and registry row)."""
-    from hilctl.runs.calibration import keep_run_calibration
-
-    kept = keep_run_calibration(schedule, run_dir, run_id, rig, registry)
-    if kept is None:
-        return None
-    calibration, path = kept
-    t, fused = calibration.twitch, calibration.force_frequency[-1]
-    fit = calibration.model_fit
-    print(f"calibration {run_id}: twitch peak {t.peak_force_n:.3f} N at "
-          f"{t.time_to_peak_s * 1e3:.1f} ms; fused {fused.plateau_force_n:.3f} N "
-          f"at {fused.rate_pps:g} pps"
-          + (f"; model fit RMS {fit.rms_error_n * 1e3:.1f} mN" if fit else "") + f"; {path}")
-    return calibration
 
 
 def _close_run(registry: Registry, schedule: Schedule, run_id: str, status: str,

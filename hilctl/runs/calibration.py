@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +21,8 @@ from pydantic import ValidationError
 from hilctl.errors import UserError
 from hilctl.registry import Registry, now_iso
 from hilctl.runtime.rigs import bench_file
-from protocols.plan import PlannedIsometric, Schedule, expand
+from protocols.plan import PlannedIsometric, PlannedTrial, Schedule, expand
+from protocols.runner import Progress
 from virtual_env.calibration_data import default_calibration
 from virtual_env.params import describe_validation_error
 from virtual_env.preparation_fit import fit_preparation
@@ -28,6 +30,7 @@ from virtual_env.stimulation import (
     Calibration,
     ForceFrequencyPoint,
     RecruitmentPoint,
+    StimCode,
     StimulationMap,
     TwitchFigures,
 )
@@ -203,3 +206,50 @@ def write_default_calibration() -> Calibration:
     calibration = calibration.model_copy(update={"created": "2026-12-17T00:00:00+00:00"})
     DEFAULT_CALIBRATION_PATH.write_text(calibration.model_dump_json(indent=2) + "\n")
     return calibration
+
+
+class CalibrationWatcher:
+    """A protocol that calibrates the stimulation and then runs trials: once its last
+    calibration sweep is done, the calibration is made and saved, and the run's later trials
+    use it on an executor that can change its stimulation map (``use_stimulation``: the
+    real-time rigs, the service's loop). ``report`` is told what was made and used."""
+
+    def __init__(self, schedule: Schedule, runs_dir: Path, executor: object, registry: Registry,
+                 rig: str, code: StimCode, report: Callable[[str], None] = print) -> None:
+        self.schedule, self.runs_dir, self.executor = schedule, runs_dir, executor
+        self.registry, self.rig, self.code, self.report = registry, rig, code, report
+        sweeps = [s.index for s in schedule.steps if isinstance(s, PlannedIsometric)
+                  and ("amplitudes_v[" in s.path_of("amplitude_v")
+                       or "rates_pps[" in s.path_of("rate_pps"))]
+        self.last_index = max(sweeps, default=None)
+        self.trials_after = self.last_index is not None and any(
+            isinstance(s, PlannedTrial) and s.index > self.last_index for s in schedule.steps)
+        self.saved = False
+
+    def update(self, p: Progress) -> None:
+        """The runner's progress hook: acts once the last calibration sweep is done."""
+        if self.saved or p.state != "done" or p.step_index != self.last_index:
+            return
+        calibration = self.save(self.runs_dir / p.run_id, p.run_id)
+        use = getattr(self.executor, "use_stimulation", None)
+        if calibration is not None and self.trials_after and use is not None:
+            use(calibration.stimulation_map(self.code))
+            self.report(f"the run's trials use calibration {calibration.run_id} "
+                        f"({self.code.value} code)")
+
+    def save(self, run_dir: Path, run_id: str) -> Calibration | None:
+        """The calibration the run's journal makes, saved (file and registry row) and reported;
+        None if it made none."""
+        kept = keep_run_calibration(self.schedule, run_dir, run_id, self.rig, self.registry)
+        if kept is None:
+            return None
+        self.saved = True
+        calibration, path = kept
+        t, fused = calibration.twitch, calibration.force_frequency[-1]
+        fit = calibration.model_fit
+        self.report(f"calibration {run_id}: twitch peak {t.peak_force_n:.3f} N at "
+                    f"{t.time_to_peak_s * 1e3:.1f} ms; fused {fused.plateau_force_n:.3f} N "
+                    f"at {fused.rate_pps:g} pps"
+                    + (f"; model fit RMS {fit.rms_error_n * 1e3:.1f} mN" if fit else "")
+                    + f"; {path}")
+        return calibration

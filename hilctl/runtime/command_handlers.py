@@ -9,7 +9,11 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from pydantic import ValidationError
+
 from hilctl.runtime.manager import LoopRuntime, ParamError
+from virtual_env.params import describe_validation_error
+from virtual_env.stimulation import StimulationMap
 
 Answer = Callable[[dict[str, Any]], None]
 
@@ -37,6 +41,17 @@ def _set_params(runtime: LoopRuntime, request: dict[str, Any], answer: Answer) -
     runtime.request_change(changes, lambda tick: answer({"ok": True, "tick": tick}))
 
 
+def _set_stimulation(runtime: LoopRuntime, request: dict[str, Any], answer: Answer) -> None:
+    try:
+        stimulation = StimulationMap.model_validate(request.get("stimulation"))
+    except ValidationError as exc:
+        raise ParamError("set_stimulation: " + describe_validation_error(
+            exc, (StimulationMap,))) from None
+    runtime.use_stimulation(stimulation)
+    answer({"ok": True, "tick": runtime.tick,
+            "calibration_id": stimulation.calibration_id})
+
+
 def _estop(runtime: LoopRuntime, request: dict[str, Any], answer: Answer) -> None:
     runtime.request_estop()
     answer({"ok": True, "tick": runtime.tick + 1})
@@ -53,6 +68,7 @@ def _stop_trial(runtime: LoopRuntime, request: dict[str, Any], answer: Answer) -
 
 
 _HANDLERS: dict[str, Callable[[LoopRuntime, dict[str, Any], Answer], None]] = {
-    "status": _status, "set_params": _set_params, "estop": _estop, "recover": _recover,
+    "status": _status, "set_params": _set_params, "set_stimulation": _set_stimulation,
+    "estop": _estop, "recover": _recover,
     "stop_trial": _stop_trial,
 }

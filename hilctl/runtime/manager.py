@@ -38,6 +38,7 @@ from hilctl.runtime.trial import TrialRun
 from virtual_env.controller import Phase
 from virtual_env.hil import CouplingParams, HilController
 from virtual_env.params import ModelParams, Trial, describe_validation_error, with_overrides
+from virtual_env.stimulation import StimulationMap
 
 if TYPE_CHECKING:
     from drivers.rig import RigSample
@@ -140,6 +141,13 @@ class LoopRuntime:
                              reply))
         if self.state != LoopState.ACTIVE:  # no tick boundary to wait for
             self.apply_pending(None, self.tick)
+
+    def use_stimulation(self, stimulation: StimulationMap) -> None:
+        """Code the next trials' stimulation with ``stimulation`` (a calibration a protocol run
+        made); never during a trial, whose pulses must stay those it started with."""
+        if self.state == LoopState.ACTIVE:
+            raise ParamError("set_stimulation: a trial is running; change it between trials")
+        self.coupling = self.coupling.model_copy(update={"stimulation": stimulation})
 
     def request_stop(self) -> None:
         self.stop_requested = True
