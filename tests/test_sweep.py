@@ -90,7 +90,7 @@ def test_interpreted_fallback_without_numba_gives_the_same_columns():
     code = (
         "import sys; sys.modules['numba'] = None\n"
         "import numpy as np\n"
-        "from hilctl import sweep_engine as se\n"
+        "from hilctl.offline import sweep_engine as se\n"
         "from virtual_env.params import ModelParams, Trial\n"
         "from virtual_env.simulation import simulate\n"
         "t = Trial(params=ModelParams(gain=3.0, offset=0.1), duration_s=1.0)\n"

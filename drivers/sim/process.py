@@ -9,6 +9,7 @@ after a stall it re-phases instead of bursting ticks to catch up, as the loop it
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import sys
@@ -24,6 +25,8 @@ from drivers.sim.ports import RigRunner, SlcanPort
 from drivers.sim.pty import Pty
 from drivers.sim.tcp import TcpLink
 from drivers.stimulator.protocol import slowest_baudrate
+
+log = logging.getLogger(__name__)
 
 BITRATE = 1_000_000
 #: Lateness (in ticks) after which the clock re-phases rather than catching up.
@@ -100,12 +103,10 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
         if awake is not None:
             awake.close()
     emu = runner.emulator
-    print(f"rig-sim: stopped after {emu.ticks} ticks; frames sent {emu.frames_sent}, dropped "
-          f"{emu.frames_dropped}; pulses {emu.plant.pulses_seen}; re-phased {rephased}; "
-          f"{transport} frames dropped "
-          f"{can_port.link.frames_dropped + stim_port.frames_dropped}; "
-          f"faults {faults}",
-          file=sys.stderr)
+    log.info("stopped after %d ticks; frames sent %d, dropped %d; pulses %d; re-phased %d; "
+             "%s frames dropped %d; faults %s", emu.ticks, emu.frames_sent, emu.frames_dropped,
+             emu.plant.pulses_seen, rephased, transport,
+             can_port.link.frames_dropped + stim_port.frames_dropped, faults)
     return 0
 
 
@@ -122,13 +123,13 @@ def _like_hardware(keep_awake: Callable[[int], KeepsAwake] | None, priority: int
         os.sched_setaffinity(0, {cpu})
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (OSError, AttributeError) as exc:
-        print(f"rig-sim: running at normal priority ({exc})", file=sys.stderr)
+        log.warning("running at normal priority (%s)", exc)
         return None
     if keep_awake is None:
         return None
     try:
         awake = keep_awake(cpu)
     except OSError as exc:
-        print(f"rig-sim: cannot keep CPU {cpu} awake ({exc})", file=sys.stderr)
+        log.warning("cannot keep CPU %d awake (%s)", cpu, exc)
         return None
     return awake
