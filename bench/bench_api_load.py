@@ -42,13 +42,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_server(data_dir: Path) -> tuple[subprocess.Popen, str]:
+def start_server(data_dir: Path, token: str, *serve_flags: str) -> tuple[subprocess.Popen, str]:
+    """``hilctl serve --sim`` with ``serve_flags``, once it listens; its URL."""
     port = free_port()
-    env = {**os.environ, "HILCTL_API_TOKEN": TOKEN}
-    # overruns are what is measured here, so they are counted, not turned into faults
     proc = subprocess.Popen(python_argv("hilctl.cli", "serve", "--sim", "--port", str(port),
-                                        "--data-dir", str(data_dir), "--overrun-policy", "skip"),
-                            env=env,
+                                        "--data-dir", str(data_dir), *serve_flags),
+                            env={**os.environ, "HILCTL_API_TOKEN": token},
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     for line in proc.stderr:  # the line uvicorn prints once the lifespan is done
         if "Uvicorn running on" in line:
@@ -234,7 +233,8 @@ def main() -> None:
         raise SystemExit("--clients must be in [1, 200], --duration-s in [1, 120] and "
                          "--rate-hz in (0, 100]")
     with tempfile.TemporaryDirectory() as tmp:
-        proc, base = start_server(Path(tmp))
+        # overruns are what is measured here, so they are counted, not turned into faults
+        proc, base = start_server(Path(tmp), TOKEN, "--overrun-policy", "skip")
         # the clients would be other machines; here they share two cores with the rig, so the
         # generator yields to it (the api itself runs at nice 5, the loop SCHED_FIFO)
         os.setpriority(os.PRIO_PROCESS, 0, args.client_nice)

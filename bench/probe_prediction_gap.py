@@ -24,7 +24,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-import numpy as np
 from loop_helpers import ListRecorder, make_runtime
 
 import virtual_env.simulation as simulation
@@ -77,10 +76,8 @@ def hil_apex(trial: Trial, seed: int, drive: type[PositionServo], servo: ServoPa
         summary = runtime.run_trial(trial, rec)
     finally:
         runtime.close()
-    ticks = np.array(rec.ticks)
-    columns = {"phase": ticks[:, 2].astype(np.int8), "y_m": ticks[:, 3],
-               "ydot_m_per_s": ticks[:, 4], "force_n": ticks[:, 5], "model_time_s": ticks[:, 10]}
-    return trial_metrics(columns, trial.params, summary.status == "collapsed")["steady_apex_m"]
+    metrics = trial_metrics(rec.columns(), trial.params, summary.status == "collapsed")
+    return metrics["steady_apex_m"]
 
 
 def predicted_apex(trial: Trial, seed: int, drive: type[PositionServo],

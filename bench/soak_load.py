@@ -29,14 +29,13 @@ import os
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import httpx
-from bench_api_load import RawHttp, free_port, percentiles
+from bench_api_load import RawHttp, percentiles, start_server
 
 from hilctl.children import python_argv
 from hilctl.recording.trial_log import SUMMARY_METADATA, read_trial_log
@@ -126,23 +125,6 @@ def cli_trial(label: str, out: Path, duration_s: float, transport: str) -> Trial
                                          error=done.stderr.strip()[-300:]), out)
     return file_figures(TrialFigures(label, result.get("status", "?"),
                                      faults=result.get("faults") or []), out)
-
-
-def start_server(data_dir: Path, transport: str) -> tuple[subprocess.Popen, str]:
-    """``hilctl serve --sim`` with its default overrun policy (faults are what is counted)."""
-    port = free_port()
-    proc = subprocess.Popen(python_argv("hilctl.cli", "serve", "--sim", "--port", str(port),
-                                        "--data-dir", str(data_dir),
-                                        "--sim-transport", transport),
-                            env={**os.environ, "HILCTL_API_TOKEN": TOKEN},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    for line in proc.stderr:  # uvicorn says so once the lifespan (the loop's start) is done
-        if "Uvicorn running on" in line:
-            break
-    else:
-        raise SystemExit(f"hilctl serve exited with {proc.wait()}")
-    threading.Thread(target=proc.stderr.read, daemon=True).start()  # keep the pipe drained
-    return proc, f"http://127.0.0.1:{port}"
 
 
 async def poll_status(base: str, stop: asyncio.Event, rate_hz: float, latencies: list[float],
@@ -268,7 +250,9 @@ def main() -> None:
                              args.sim_transport) for i in range(args.trials)]
             api: dict = {"trials": []}
             if args.api_trials:
-                proc, url = start_server(tmp / "serve", args.sim_transport)
+                # the default overrun policy: faults are what is counted
+                proc, url = start_server(tmp / "serve", TOKEN, "--sim-transport",
+                                         args.sim_transport)
                 try:
                     api = asyncio.run(api_trials(url, tmp / "serve", args))
                 finally:

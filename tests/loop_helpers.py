@@ -13,6 +13,7 @@ from hilctl.runtime.safety import SafetyLimits
 from virtual_env.hil import CouplingParams
 from virtual_env.metrics import trial_metrics
 from virtual_env.params import Trial
+from virtual_env.tick_record import TickRecord
 
 
 class SteppedRig(LockstepRig):
@@ -46,6 +47,13 @@ class ListRecorder:
         self.events: list[dict] = []
         self.end: dict | None = None
         self.drops = 0  # a list never fills
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """The ticks pushed, as columns named by the tick record (phase as int8, as a file's)."""
+        table = np.array(self.ticks)
+        columns = {name: table[:, i] for i, name in enumerate(TickRecord._fields)}
+        columns["phase"] = columns["phase"].astype(np.int8)
+        return columns
 
     def push_tick(self, values: tuple) -> bool:
         self.ticks.append(values)
@@ -98,9 +106,7 @@ def run_split_trial(trial: Trial, coupling: CouplingParams, seed: int = 0
         summary = runtime.run_trial(trial, rec)
     finally:
         runtime.close()
-    ticks = np.array(rec.ticks)
-    columns = {"phase": ticks[:, 2].astype(np.int8), "y_m": ticks[:, 3],
-               "ydot_m_per_s": ticks[:, 4], "force_n": ticks[:, 5], "model_time_s": ticks[:, 10]}
+    columns = rec.columns()
     chatter_n = stance_chatter_n(columns["phase"], columns["force_n"])
     return (outcome(summary.status, summary.faults, trial.params.dt_s), chatter_n,
             trial_metrics(columns, trial.params, summary.status == "collapsed"))

@@ -6,7 +6,6 @@ from __future__ import annotations
 import pytest
 from loop_helpers import ListRecorder, SteppedRig
 
-from hilctl.recording.ring import TICK_RECORD_FIELDS
 from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.phase_lock import (
     CANDIDATES,
@@ -92,10 +91,6 @@ def _trial_ticks(lock_phase: bool, duration_s: float = 0.2, moves_at_tick: int |
     return rec, runtime
 
 
-#: Where a tick record holds lag_ticks.
-LAG = TICK_RECORD_FIELDS.index("lag_ticks")
-
-
 def test_a_trial_runs_at_the_phase_where_samples_are_prompt():
     rec, runtime = _trial_ticks(lock_phase=True)
     lock = runtime.locked_phase
@@ -104,7 +99,7 @@ def test_a_trial_runs_at_the_phase_where_samples_are_prompt():
     assert lock.shift_us == 225.0
     event = next(e for e in rec.events if e["kind"] == "phase_lock")
     assert event["detail"] == lock.as_dict()
-    lag = [values[LAG] for values in rec.ticks]
+    lag = [values.lag_ticks for values in rec.ticks]
     assert len(lag) == 400 and set(lag) == {0}
 
 
@@ -112,7 +107,7 @@ def test_without_the_lock_the_trial_keeps_the_phase_it_started_at():
     rec, runtime = _trial_ticks(lock_phase=False)
     assert runtime.locked_phase is None
     assert not any(e["kind"] == "phase_lock" for e in rec.events)
-    assert {values[LAG] for values in rec.ticks} == {1}
+    assert {values.lag_ticks for values in rec.ticks} == {1}
 
 
 def test_a_virtual_clock_has_no_phase_to_lock():
@@ -125,7 +120,7 @@ def test_a_virtual_clock_has_no_phase_to_lock():
 def test_a_lock_lost_mid_trial_is_found_again():
     # rig ticks count the approach too: move the rig's clock 1 s into the trial
     rec, _ = _trial_ticks(lock_phase=True, duration_s=3.0, moves_at_tick=3000)
-    lag = [values[LAG] for values in rec.ticks]
+    lag = [values.lag_ticks for values in rec.ticks]
     assert lag[:1000] == [0] * 1000  # locked before the move
     assert lag.count(1) > 100  # lost when the rig's clock moved
     assert lag[-2000:] == [0] * 2000  # and locked again within a second

@@ -161,7 +161,8 @@ class Supervisor:
         calibration they made, closing the run): a client that starts the next trial as soon
         as the last one reports ``done`` is not refused for a run that is only tidying up."""
         ending = [task for run_id, task in self._run_tasks.items()
-                  if all((self.registry.get(t) or {}).get("status") not in ("queued", "running")
+                  if all((self.registry.get(t) or {}).get("status")
+                         not in (RecordStatus.QUEUED, RecordStatus.RUNNING)
                          for t in self._run_trials.get(run_id, ()))]
         if ending:
             await asyncio.wait(ending, timeout=_SETTLE_S)

@@ -80,12 +80,11 @@ class LoopRuntime:
         self.faults: list[dict] = []
         self.tick = 0
         self.setpoint_um = 0.0
-        self.phase: Phase | None = None
+        self.phase: int | None = None  # the last tick's Phase, as the record holds it
         self.pending: list[tuple[dict, Any]] = []  # live changes waiting for a tick boundary
         self.stop_requested = False
         self.estop_requested = False
         self._hil: HilController | None = None
-        self._run: TrialRun | None = None
 
     @property
     def idle_hook(self) -> Callable[[int], None] | None:
@@ -187,7 +186,7 @@ class LoopRuntime:
         return {
             "state": self.state.value,
             "tick": self.tick,
-            "phase": self.phase.name if self.phase is not None else None,
+            "phase": Phase(self.phase).name if self.phase is not None else None,
             "faults": list(self.faults),
             "timing": {
                 "lateness_us": {"p50": self.lateness.percentile(0.5),
@@ -242,7 +241,8 @@ class LoopRuntime:
         ``interrupted`` event and finishes the trial file like any other end, then is raised
         again so the process still stops.
         """
-        self._run = run  # a stop requested since the start was accepted stops it in the approach
+        # stop_requested is not reset here: a stop asked for since the start was accepted stops
+        # this trial in its approach
         interrupted = False
         try:
             self.rig.activate()
@@ -260,7 +260,6 @@ class LoopRuntime:
             interrupted = True
         finally:
             self._make_safe()
-            self._run = None
         if interrupted:
             run.summary.status = TrialStatus.INTERRUPTED
             run.event(run.summary.ticks, "interrupted",

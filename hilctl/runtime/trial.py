@@ -96,7 +96,7 @@ class TrialRun:
                 self.enter_fault(reason, k, sample)
                 return
             last_setpoint = rt.setpoint_um = cmd.setpoint_um
-            rt.phase = Phase(cmd.phase)
+            rt.phase = cmd.phase
             if cmd.phase == Phase.COLLAPSED:
                 summary.status = TrialStatus.COLLAPSED
                 self.event(k, "collapse", "the hopper fell below collapse_height_m")
