@@ -46,12 +46,12 @@ from hilctl.offline.trials import run_offline
 from hilctl.recording.trial_log import read_trial_log
 from hilctl.runs.calibration import load_calibration_file
 from hilctl.runtime.safety import SafetyLimits
-from virtual_env.calibration_data import default_calibration
-from virtual_env.hil import CouplingParams
-from virtual_env.metrics import trial_metrics
-from virtual_env.params import ModelParams, Trial
-from virtual_env.preparation import PreparationParams
-from virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode
+from hilctl.virtual_env.calibration_data import default_calibration
+from hilctl.virtual_env.hil import CouplingParams
+from hilctl.virtual_env.metrics import trial_metrics
+from hilctl.virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.preparation import PreparationParams
+from hilctl.virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode
 
 COUPLINGS = {
     "physical": {"series_elastic": "physical"},

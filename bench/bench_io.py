@@ -28,11 +28,11 @@ import timeit
 
 import cantools
 
-from drivers.can.codec import DEFAULT_DBC, default_codecs
-from drivers.config import rig_config
-from drivers.rig import RigIO, open_rig
-from drivers.sim.inprocess import InProcessRig
 from hilctl.children import python_argv
+from hilctl.drivers.can.codec import DEFAULT_DBC, default_codecs
+from hilctl.drivers.config import rig_config
+from hilctl.drivers.rig import RigIO, open_rig
+from hilctl.drivers.sim.inprocess import InProcessRig
 from hilctl.runtime.rt import acquire_guarantees, collector_paused, cpu_kept_awake
 
 PERIOD_NS = 500_000

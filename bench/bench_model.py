@@ -29,9 +29,9 @@ from straightforward import simulate_straightforward
 from hilctl.offline.sweep_engine import COMPILED
 from hilctl.offline.trials import run_offline, trial_metadata, write_offline_log
 from hilctl.recording.trial_log import EVENTS_TOPIC, TICK_FIELDS, TICK_TOPIC
-from virtual_env.controller import HopperController
-from virtual_env.params import ModelParams, Trial
-from virtual_env.simulation import SoftwareMuscle, simulate
+from hilctl.virtual_env.controller import HopperController
+from hilctl.virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.simulation import SoftwareMuscle, simulate
 
 
 def tick_loop_us(trial: Trial) -> float:

@@ -31,8 +31,8 @@ from straightforward import simulate_straightforward
 from hilctl.children import python_argv
 from hilctl.offline.sweep import SweepSpec, parse_values, run_sweep
 from hilctl.offline.sweep_engine import COMPILED
-from virtual_env.params import ModelParams, Trial
-from virtual_env.simulation import simulate
+from hilctl.virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.simulation import simulate
 
 BASELINE_TICKS_PER_S = 22_000.0
 GAINS, OFFSETS, DURATION_S = "1:4:5", "0.01:0.2:5", 15.0
@@ -55,7 +55,7 @@ def first_call_s(cache_dir: str | None) -> float:
     """A fresh interpreter's first batch call: kernel load from the cache, or compile without."""
     env = {**os.environ, **({"NUMBA_CACHE_DIR": cache_dir} if cache_dir else {})}
     code = ("import time; from hilctl.offline.sweep_engine import simulate_batch; "
-            "from virtual_env.params import Trial; t = time.perf_counter(); "
+            "from hilctl.virtual_env.params import Trial; t = time.perf_counter(); "
             "simulate_batch([Trial(duration_s=0.01)]); print(time.perf_counter() - t)")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          check=True)

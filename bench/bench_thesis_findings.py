@@ -22,9 +22,9 @@ from pathlib import Path
 from hilctl.children import python_argv
 from hilctl.offline.trials import run_offline
 from hilctl.runs.calibration import load_calibration_file
-from virtual_env.calibration_data import default_calibration
-from virtual_env.params import ModelParams, Trial
-from virtual_env.preparation import PreparationParams
+from hilctl.virtual_env.calibration_data import default_calibration
+from hilctl.virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.preparation import PreparationParams
 
 
 def hil_metrics(args: argparse.Namespace, gain: float, offset: float, height_m: float) -> dict:

@@ -26,12 +26,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from loop_helpers import ListRecorder, make_runtime
 
-import virtual_env.simulation as simulation
-from virtual_env.hil import CouplingParams
-from virtual_env.metrics import trial_metrics
-from virtual_env.params import ModelParams, Trial
-from virtual_env.preparation import draw_preparation
-from virtual_env.servo import PositionServo, ServoParams
+import hilctl.virtual_env.simulation as simulation
+from hilctl.virtual_env.hil import CouplingParams
+from hilctl.virtual_env.metrics import trial_metrics
+from hilctl.virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.preparation import draw_preparation
+from hilctl.virtual_env.servo import PositionServo, ServoParams
 
 
 class LinearDrive(PositionServo):

@@ -17,20 +17,20 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic.fields import FieldInfo
 
-from drivers.calibration import EncoderCalibration, LoadCellCalibration
-from drivers.can.budget import MAX_BUS_LOAD, bus_load
-from drivers.can.codec import default_codecs
-from drivers.can.slcan_fast import SLCAN_BITRATES
-from drivers.interfaces import ConfigurationError
-from drivers.stimulator.protocol import (
+from hilctl.drivers.calibration import EncoderCalibration, LoadCellCalibration
+from hilctl.drivers.can.budget import MAX_BUS_LOAD, bus_load
+from hilctl.drivers.can.codec import default_codecs
+from hilctl.drivers.can.slcan_fast import SLCAN_BITRATES
+from hilctl.drivers.interfaces import ConfigurationError
+from hilctl.drivers.stimulator.protocol import (
     AMPLITUDE_MV_RANGE,
     PULSE_WIDTH_US_RANGE,
     PULSES_PER_TRIGGER_RANGE,
     check_link_budget,
 )
-from drivers.tcp_url import is_socket_url, parse_socket_url
-from virtual_env.params import TICK_S, allowed_range
-from virtual_env.stimulation import StimCode
+from hilctl.drivers.tcp_url import is_socket_url, parse_socket_url
+from hilctl.virtual_env.params import TICK_S, allowed_range
+from hilctl.virtual_env.stimulation import StimCode
 
 CAN_INTERFACES = ("socketcan", "slcan", "virtual")
 SLCAN_IMPLEMENTATIONS = ("fast", "python-can")
@@ -144,7 +144,7 @@ class StimulationConfig(BaseModel):
     model_config = _FROZEN
 
     code: Literal["rate", "recruitment"] | None = Field(  # STIM_CODES
-        None, description="virtual_env.stimulation.StimCode; default: the loop's")
+        None, description="hilctl.virtual_env.stimulation.StimCode; default: the loop's")
     calibration: str | None = Field(None, min_length=1, max_length=1000,
                                     description="run id or calibration.json path")
 

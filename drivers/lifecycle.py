@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from drivers.interfaces import LifecycleError, LifecycleState
+from hilctl.drivers.interfaces import LifecycleError, LifecycleState
 
 _ALLOWED = {
     "configure": (LifecycleState.UNCONFIGURED,),

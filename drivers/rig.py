@@ -1,10 +1,10 @@
 """The loop's one handle on the hardware: ``read()`` and ``write()`` once per tick.
 
-:func:`open_rig` builds it from a :class:`~drivers.config.RigConfig` — bench (socketcan + a serial
-port), simulated rig (``hilctl rig-sim``'s SLCAN and serial links, on ptys or TCP) or in-process
-(virtual bus + in-memory serial) — and nothing above this module knows which. ``read`` drains
-what arrived and returns the newest sample with per-tick fault flags; ``write`` sends the setpoint
-and, if asked, a stimulation pulse, and returns without waiting for either.
+:func:`open_rig` builds it from a :class:`~hilctl.drivers.config.RigConfig` — bench (socketcan + a
+serial port), simulated rig (``hilctl rig-sim``'s SLCAN and serial links, on ptys or TCP) or
+in-process (virtual bus + in-memory serial) — and nothing above this module knows which. ``read``
+drains what arrived and returns the newest sample with per-tick fault flags; ``write`` sends the
+setpoint and, if asked, a stimulation pulse, and returns without waiting for either.
 """
 
 from __future__ import annotations
@@ -18,12 +18,12 @@ from typing import Any, NamedTuple
 import serial
 from can import CanError
 
-from drivers.can.devices import CanRig
-from drivers.config import RigConfig
-from drivers.interfaces import ConfigurationError, Fault, LifecycleState
-from drivers.lifecycle import Lifecycle
-from drivers.stimulator.device import SerialStimulator
-from drivers.tcp_url import connect, is_socket_url
+from hilctl.drivers.can.devices import CanRig
+from hilctl.drivers.config import RigConfig
+from hilctl.drivers.interfaces import ConfigurationError, Fault, LifecycleState
+from hilctl.drivers.lifecycle import Lifecycle
+from hilctl.drivers.stimulator.device import SerialStimulator
+from hilctl.drivers.tcp_url import connect, is_socket_url
 
 #: Servo fault bits that count as a drive fault (travel and slew limits are information).
 _DRIVE_FAULT_MASK = 0x1

@@ -1,8 +1,8 @@
 """``socket://HOST:PORT``: a rig link over TCP instead of a tty (pyserial's URL form).
 
 ``hilctl rig-sim --transport tcp`` serves its SLCAN adapter and stimulator this way, so that no
-byte waits on the kernel's tty flush worker (:mod:`drivers.tty_read`). The drivers read and write
-the connected socket's descriptor as they do a tty's: non-blocking, and with Nagle's algorithm
+byte waits on the kernel's tty flush worker (:mod:`hilctl.drivers.tty_read`). The drivers read and
+write the connected socket's descriptor as they do a tty's: non-blocking, and with Nagle's algorithm
 off, since each write is one frame that must leave now, not when a later one fills a segment.
 """
 

@@ -98,14 +98,14 @@ def _user_message(exc: Exception) -> str | None:
     The error types are imported here, once one was raised: they load pydantic."""
     from pydantic import ValidationError
 
-    from drivers.interfaces import ConfigurationError
+    from hilctl.drivers.interfaces import ConfigurationError
     from hilctl.errors import UserError
-    from protocols.errors import ProtocolInputError
+    from hilctl.protocols.errors import ProtocolInputError
 
     if isinstance(exc, ValidationError):
         from hilctl.runtime.safety import SafetyLimits
-        from virtual_env.hil import CouplingParams
-        from virtual_env.params import describe_validation_error
+        from hilctl.virtual_env.hil import CouplingParams
+        from hilctl.virtual_env.params import describe_validation_error
 
         # the models commands build from flags, so each message gives the allowed range
         return "invalid parameters:\n" + describe_validation_error(

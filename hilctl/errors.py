@@ -8,7 +8,7 @@ from typing import Any
 
 from pydantic import BaseModel, ValidationError
 
-from virtual_env.params import ModelParams, Trial, describe_validation_error
+from hilctl.virtual_env.params import ModelParams, Trial, describe_validation_error
 
 
 class UserError(Exception):

@@ -18,7 +18,7 @@ import sys
 
 #: The loggers whose information lines are shown: our packages, and the module a process runs as
 #: ``python -m`` (its ``__name__`` is ``__main__``: the recorder).
-OWN_LOGGERS = ("hilctl", "drivers", "protocols", "virtual_env", "__main__")
+OWN_LOGGERS = ("hilctl", "__main__")
 
 
 class _PrefixFormatter(logging.Formatter):

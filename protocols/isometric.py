@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from virtual_env.force_levels import final_fall, first_rise
+from hilctl.virtual_env.force_levels import final_fall, first_rise
 
 #: Quiet recording before the first pulse, for the force baseline.
 PRE_STIMULUS_S = 0.02

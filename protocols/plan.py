@@ -15,7 +15,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from protocols.schema import (
+from hilctl.protocols.schema import (
     STIM_FIELDS,
     AmplitudeStep,
     ForceFrequencyStep,
@@ -32,7 +32,7 @@ from protocols.schema import (
     resolve_trial,
     sourced_fields,
 )
-from virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.params import ModelParams, Trial
 
 #: Conservative wall-clock length of one hop, for trials given as ``n_hops`` (the thesis's hops
 #: take 0.3–0.9 s of flight plus ≈ 0.1 s of stance; 1.5 s covers the slowest with margin).

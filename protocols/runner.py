@@ -29,8 +29,8 @@ from typing import Any, Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict
 
-from protocols.errors import ProtocolInputError
-from protocols.plan import PlannedIsometric, PlannedRest, PlannedTrial, Schedule
+from hilctl.protocols.errors import ProtocolInputError
+from hilctl.protocols.plan import PlannedIsometric, PlannedRest, PlannedTrial, Schedule
 
 JOURNAL = "journal.jsonl"
 PROTOCOL_COPY = "protocol.yaml"
@@ -143,7 +143,8 @@ class Journal:
 
 
 class ProtocolRunner:
-    """Walks a :class:`~protocols.plan.Schedule` on one executor; see the module docstring."""
+    """Walks a :class:`~hilctl.protocols.plan.Schedule` on one executor; see the module
+    docstring."""
 
     def __init__(self, schedule: Schedule, executor: TrialExecutor, runs_dir: str | Path, *,
                  time_scale: float = 1.0, on_progress: Callable[[Progress], None] | None = None

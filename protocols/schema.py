@@ -6,11 +6,12 @@ passes that report in the same form (``steps[3].gain: must be ≥ 0, got -1``):
 1. structure (:func:`load_protocol`): step kinds, types, the protocol's own ranges (rates, counts,
    rest durations) — pydantic's errors with their location turned into a path;
 2. trial values (:func:`resolve_trial`): the merged fields of each concrete trial go through
-   :func:`virtual_env.params.with_overrides` and :class:`virtual_env.params.Trial`, so the model's
-   own ranges apply, and each error is reported at the path where the offending value was written.
+   :func:`hilctl.virtual_env.params.with_overrides` and :class:`hilctl.virtual_env.params.Trial`,
+   so the model's own ranges apply, and each error is reported at the path where the offending
+   value was written.
 
 Trial-like mappings (``defaults``, ``trial`` steps, the template of a ``set``) are flat: any
-:class:`~virtual_env.params.ModelParams` name may appear beside ``initial_height_m``,
+:class:`~hilctl.virtual_env.params.ModelParams` name may appear beside ``initial_height_m``,
 ``duration_s``/``n_hops`` and the stimulator fields.
 """
 
@@ -26,8 +27,8 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
-from protocols.errors import ProtocolError, ProtocolInputError
-from virtual_env.params import ModelParams, Trial, with_overrides
+from hilctl.protocols.errors import ProtocolError, ProtocolInputError
+from hilctl.virtual_env.params import ModelParams, Trial, with_overrides
 
 #: Trial fields that are not model parameters; everything else must be a ModelParams name.
 TRIAL_ONLY_FIELDS = ("initial_height_m", "duration_s", "n_hops")
@@ -254,7 +255,7 @@ def _children(step: Any) -> list[Any]:
 
 
 def expanded_step_count(steps: Iterable[Any]) -> int:
-    """The number of planned steps :func:`protocols.plan.expand` makes of ``steps``, counted
+    """The number of planned steps :func:`hilctl.protocols.plan.expand` makes of ``steps``, counted
     without making them (exact: a test holds the two equal)."""
     return sum(_step_count(s) for s in steps)
 
@@ -405,7 +406,7 @@ class ResolvedTrial(BaseModel):
     n_hops: int | None = None  # run until this many hops; trial.duration_s is then an estimate
 
 
-_N_HOPS = TypeAdapter(Annotated[int, Field(strict=True, ge=1, le=10000)])
+_N_HOPS: TypeAdapter[int] = TypeAdapter(Annotated[int, Field(strict=True, ge=1, le=10000)])
 
 
 def resolve_trial(fields: Mapping[str, Sourced], hop_estimate_s: float

@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.sim.faults import FaultSpec
-from drivers.sim.inprocess import LockstepRig
+from hilctl.drivers.sim.faults import FaultSpec
+from hilctl.drivers.sim.inprocess import LockstepRig
 from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.rigs import lockstep_rig
 from hilctl.runtime.rt import VirtualClock
 from hilctl.runtime.safety import SafetyLimits
-from virtual_env.hil import CouplingParams
-from virtual_env.metrics import trial_metrics
-from virtual_env.params import Trial
-from virtual_env.tick_record import TickRecord
+from hilctl.virtual_env.hil import CouplingParams
+from hilctl.virtual_env.metrics import trial_metrics
+from hilctl.virtual_env.params import Trial
+from hilctl.virtual_env.tick_record import TickRecord
 
 
 class SteppedRig(LockstepRig):

@@ -1,8 +1,8 @@
 """A direct transcription of docs/design/model.md §6, kept as the oracle for the fast tick.
 
 Generic ode5 over a closure, a deque for the delay line, everything recomputed from the
-parameters every tick: slow and obvious. ``virtual_env.simulation.simulate`` must give exactly
-the same numbers (tests/test_tick_equivalence.py), and bench/bench_model.py times both.
+parameters every tick: slow and obvious. ``hilctl.virtual_env.simulation.simulate`` must give
+exactly the same numbers (tests/test_tick_equivalence.py), and bench/bench_model.py times both.
 """
 
 from __future__ import annotations
@@ -10,10 +10,10 @@ from __future__ import annotations
 import math
 from collections import deque
 
-from virtual_env.controller import Phase
-from virtual_env.muscle import HillMuscle
-from virtual_env.ode5 import DormandPrince5
-from virtual_env.params import Trial
+from hilctl.virtual_env.controller import Phase
+from hilctl.virtual_env.muscle import HillMuscle
+from hilctl.virtual_env.ode5 import DormandPrince5
+from hilctl.virtual_env.params import Trial
 
 
 def simulate_straightforward(trial: Trial) -> list[tuple]:

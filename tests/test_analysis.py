@@ -16,8 +16,8 @@ from hilctl.recording.trial_log import (
     json_safe,
     read_trial_log,
 )
-from virtual_env.controller import Phase
-from virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.controller import Phase
+from hilctl.virtual_env.params import ModelParams, Trial
 
 SIMULATE_KEYS = {"steady_apex_m", "apex_spread_m", "apex_heights_m", "cycle", "hop_frequency_hz",
                  "leg_stiffness_n_per_m", "max_compression", "collapsed", "ticks", "wall_s",

@@ -12,9 +12,9 @@ from loop_helpers import make_runtime
 
 from hilctl.api import deps
 from hilctl.registry import Registry
-from virtual_env.calibration_data import DEFAULT_CALIBRATION_ID, default_calibration
-from virtual_env.hil import CouplingParams
-from virtual_env.stimulation import StimCode
+from hilctl.virtual_env.calibration_data import DEFAULT_CALIBRATION_ID, default_calibration
+from hilctl.virtual_env.hil import CouplingParams
+from hilctl.virtual_env.stimulation import StimCode
 
 API = "/api/v1"
 

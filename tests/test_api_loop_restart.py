@@ -17,10 +17,10 @@ from api_harness import Server, loop_available
 from proc_helpers import descendants, wait_until_gone
 from pydantic import ValidationError
 
-from drivers.interfaces import Fault
 from hilctl.api.loop_process import RestartPolicy
 from hilctl.api.settings import Settings
 from hilctl.api.supervisor import SHUTDOWN_ERROR
+from hilctl.drivers.interfaces import Fault
 from hilctl.recording.trial_log import read_trial_log
 from hilctl.registry import Registry
 

@@ -12,7 +12,7 @@ from api_harness import Server
 
 from hilctl.recording.trial_log import TICK_FIELDS, TICK_TOPIC, TrialLogWriter, read_trial_log
 from hilctl.registry import CRASH_ERROR, Registry
-from virtual_env.params import Trial
+from hilctl.virtual_env.params import Trial
 
 CRASHED = "c" * 32
 OUTSIDE = "d" * 32

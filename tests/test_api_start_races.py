@@ -16,7 +16,7 @@ from hilctl.api.loop_client import LoopRefused
 from hilctl.api.settings import Settings
 from hilctl.api.supervisor import Supervisor, TrialConflict
 from hilctl.registry import Registry
-from virtual_env.params import Trial
+from hilctl.virtual_env.params import Trial
 
 GUARD_S = 120.0  # failure guard only: trials here last about a second
 

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.can.budget import MAX_BUS_LOAD, bus_load, frame_bits_worst_case
-from drivers.can.codec import DEFAULT_DBC, DbcLayoutError, compile_message, load_codecs
+from hilctl.drivers.can.budget import MAX_BUS_LOAD, bus_load, frame_bits_worst_case
+from hilctl.drivers.can.codec import DEFAULT_DBC, DbcLayoutError, compile_message, load_codecs
 
 DB = cantools.database.load_file(str(DEFAULT_DBC))
 CODECS = load_codecs()

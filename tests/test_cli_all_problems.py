@@ -10,7 +10,7 @@ import pytest
 from hilctl.cli import main
 from hilctl.commands.simulate import add_trial_arguments, trial_from_args
 from hilctl.errors import UserError, validate_all
-from virtual_env.params import ModelParams
+from hilctl.virtual_env.params import ModelParams
 
 OFFSET = "offset = 1.5: Input should be less than or equal to 1; allowed [0, 1]"
 DELAY = "delay_ms = 0.3: must be a whole number of ticks (a multiple of dt = 0.5 ms), in [0, 1000]"

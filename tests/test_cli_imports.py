@@ -9,7 +9,7 @@ import pytest
 
 from hilctl.cli import COMMANDS, build_parser
 from hilctl.commands.simulate import TRIAL_DEFAULTS
-from virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.params import ModelParams, Trial
 
 #: Libraries that take 0.05-2 s each to import here.
 HEAVY = ("pydantic", "numpy", "numba", "scipy", "matplotlib", "fastapi", "uvicorn", "mcap",

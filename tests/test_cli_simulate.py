@@ -9,7 +9,7 @@ from mcap.reader import make_reader
 
 from hilctl.cli import main
 from hilctl.recording.trial_log import read_trial_log
-from virtual_env.params import ModelParams
+from hilctl.virtual_env.params import ModelParams
 
 KEYS = {"steady_apex_m", "apex_spread_m", "apex_heights_m", "cycle", "hop_frequency_hz",
         "leg_stiffness_n_per_m", "max_compression", "collapsed", "ticks", "wall_s", "work_loop"}

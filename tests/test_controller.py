@@ -4,8 +4,8 @@ import time
 
 import pytest
 
-from virtual_env.controller import ControllerState, Event, HopperController, Phase
-from virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.controller import ControllerState, Event, HopperController, Phase
+from hilctl.virtual_env.params import ModelParams, Trial
 
 
 def _state(c: HopperController, y: float, ydot: float, phase: Phase) -> ControllerState:

@@ -11,9 +11,9 @@ from hilctl.commands.serve import loop_command, service_loop_config
 from hilctl.runtime.daemon import LoopConfig
 from hilctl.runtime.rigs import plant_for
 from hilctl.runtime.safety import SafetyLimits
-from virtual_env.calibration_data import default_calibration
-from virtual_env.hil import CouplingParams
-from virtual_env.stimulation import StimCode
+from hilctl.virtual_env.calibration_data import default_calibration
+from hilctl.virtual_env.hil import CouplingParams
+from hilctl.virtual_env.stimulation import StimCode
 
 
 def _as_the_loop_reads_it(argv: list[str]) -> LoopConfig:
@@ -44,7 +44,7 @@ def test_serve_defaults_are_the_loop_defaults(tmp_path: Path) -> None:
 def test_the_loop_hands_its_plant_to_rig_sim_whole() -> None:
     coupling = CouplingParams(series_elastic="virtual", vcm_zero_m=0.03)
     plant = plant_for(coupling)
-    from drivers.sim.plant import PlantConfig
+    from hilctl.drivers.sim.plant import PlantConfig
 
     assert PlantConfig.model_validate_json(plant.model_dump_json()) == plant
     assert (plant.zero_m, plant.f_max_pps) == (coupling.zero_m, coupling.f_max_pps)

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from drivers.can.slcan_fast import FastSlcanBus
-from drivers.config import load_rig_config, rig_config
-from drivers.interfaces import (
+from hilctl.drivers.can.slcan_fast import FastSlcanBus
+from hilctl.drivers.config import load_rig_config, rig_config
+from hilctl.drivers.interfaces import (
     ConfigurationError,
     ForceSensor,
     LifecycleError,
@@ -21,8 +21,8 @@ from drivers.interfaces import (
     PulseTrain,
     Stimulator,
 )
-from drivers.rig import open_rig
-from drivers.sim.inprocess import InProcessRig
+from hilctl.drivers.rig import open_rig
+from hilctl.drivers.sim.inprocess import InProcessRig
 
 
 def test_unknown_interface() -> None:

@@ -13,9 +13,9 @@ import pytest
 from hilctl.offline import sweep_engine
 from hilctl.offline.trials import run_offline
 from hilctl.recording.trial_log import TICK_FIELDS, json_safe
-from virtual_env.metrics import trial_metrics
-from virtual_env.params import ModelParams, Trial
-from virtual_env.simulation import COLUMNS, simulate
+from hilctl.virtual_env.metrics import trial_metrics
+from hilctl.virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.simulation import COLUMNS, simulate
 
 #: Gains, offsets, heights, delays, a collapse, extended flight and every flight_muscle mode.
 CASES = [
@@ -75,7 +75,7 @@ def test_offline_trials_run_on_the_engine(monkeypatch):
 _CHILD = """
 import pickle, sys
 from hilctl.offline import sweep_engine
-from virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.params import ModelParams, Trial
 cases = pickle.loads(sys.stdin.buffer.read())
 out = [sweep_engine.simulate_fast(Trial(params=ModelParams(**c), initial_height_m=h,
                                         duration_s=3.0)) for c, h in cases]

@@ -25,12 +25,12 @@ from api_inprocess import AUTH, api_client
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers.config import RigConfig, load_rig_config
-from drivers.interfaces import ConfigurationError
 from hilctl.cli import main
+from hilctl.drivers.config import RigConfig, load_rig_config
+from hilctl.drivers.interfaces import ConfigurationError
 from hilctl.errors import UserError
-from protocols.plan import plan_protocol
-from protocols.schema import STEP_KINDS, ProtocolError, parse_protocol
+from hilctl.protocols.plan import plan_protocol
+from hilctl.protocols.schema import STEP_KINDS, ProtocolError, parse_protocol
 
 TRIED: Counter[str] = Counter()
 REFUSED: Counter[str] = Counter()

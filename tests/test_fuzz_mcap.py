@@ -30,8 +30,8 @@ from hilctl.recording import trial_log
 from hilctl.recording.recorder import Recorder
 from hilctl.recording.ring import TickRing
 from hilctl.recording.trial_log import read_trial_log
-from virtual_env.params import ModelParams, Trial
-from virtual_env.simulation import simulate
+from hilctl.virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.simulation import simulate
 
 TRIED: Counter[str] = Counter()
 REFUSED: Counter[str] = Counter()

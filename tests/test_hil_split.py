@@ -12,16 +12,16 @@ from __future__ import annotations
 import pytest
 from loop_helpers import run_split_trial
 
-from drivers.sim.plant import Plant, PlantConfig
+from hilctl.drivers.sim.plant import Plant, PlantConfig
 from hilctl.offline.trials import run_offline
-from virtual_env.calibration_data import default_calibration
-from virtual_env.hil import CouplingParams, HilController
-from virtual_env.metrics import trial_metrics
-from virtual_env.params import ModelParams, Trial
-from virtual_env.preparation import PreparationParams, draw_preparation
-from virtual_env.servo import ServoParams
-from virtual_env.simulation import PulsedPreparation, simulate
-from virtual_env.stimulation import NO_TRAIN, StimulationCode
+from hilctl.virtual_env.calibration_data import default_calibration
+from hilctl.virtual_env.hil import CouplingParams, HilController
+from hilctl.virtual_env.metrics import trial_metrics
+from hilctl.virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.preparation import PreparationParams, draw_preparation
+from hilctl.virtual_env.servo import ServoParams
+from hilctl.virtual_env.simulation import PulsedPreparation, simulate
+from hilctl.virtual_env.stimulation import NO_TRAIN, StimulationCode
 
 TRIAL = Trial(params=ModelParams(gain=4.0, offset=0.1), duration_s=6.0)
 

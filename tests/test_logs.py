@@ -53,7 +53,7 @@ def test_only_our_own_information_lines_are_shown():
 def test_configuring_again_replaces_the_handler():
     logs.configure("first")
     logs.configure("second")
-    text = _stderr_of(lambda: logging.getLogger("drivers.rig").error("link down"))
+    text = _stderr_of(lambda: logging.getLogger("hilctl.drivers.rig").error("link down"))
     assert text.splitlines() == ["second: error: link down"]
 
 

@@ -11,9 +11,9 @@ from hilctl.runtime.command_handlers import serve_command
 from hilctl.runtime.manager import ParamError
 from hilctl.runtime.safety import SafetyLimits
 from hilctl.runtime.status import LoopState
-from virtual_env.calibration_data import default_calibration
-from virtual_env.params import ModelParams, Trial
-from virtual_env.stimulation import StimCode
+from hilctl.virtual_env.calibration_data import default_calibration
+from hilctl.virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.stimulation import StimCode
 
 TRIAL = Trial(params=ModelParams(), duration_s=1.0)
 

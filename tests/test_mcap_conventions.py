@@ -25,7 +25,7 @@ from hilctl.recording.trial_log import (
     TrialLogWriter,
     read_trial_log,
 )
-from virtual_env.simulation import simulate
+from hilctl.virtual_env.simulation import simulate
 
 LAYOUT = Path(__file__).resolve().parents[1] / "docs" / "foxglove" / "hilctl-trial.json"
 DT_NS = round(TRIAL.params.dt_s * 1e9)

@@ -28,7 +28,7 @@ from hilctl.recording.trial_log import (
     read_trial_log,
     tick_messages,
 )
-from virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.params import ModelParams, Trial
 
 START_TIME_NS = 1_800_000_000_000_000_000
 TRIAL = Trial(params=ModelParams(gain=1.0, offset=0.05), duration_s=3.0)

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from virtual_env.controller import Phase
-from virtual_env.metrics import apex_heights, cycle_period, hop_frequency, work_loop
+from hilctl.virtual_env.controller import Phase
+from hilctl.virtual_env.metrics import apex_heights, cycle_period, hop_frequency, work_loop
 
 
 def test_apex_of_a_ballistic_arc():

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from virtual_env.muscle import HillMuscle
-from virtual_env.params import ModelParams
+from hilctl.virtual_env.muscle import HillMuscle
+from hilctl.virtual_env.params import ModelParams
 
 P = ModelParams()
 M = HillMuscle(P)

@@ -10,7 +10,7 @@ from test_ring import tick_values
 from hilctl.recording.recorder import Recorder
 from hilctl.recording.ring import END_RESERVE_SLOTS, TickRing
 from hilctl.recording.trial_log import read_trial_log
-from virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.params import ModelParams, Trial
 
 TICK_RATE_HZ = 2000
 

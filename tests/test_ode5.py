@@ -6,9 +6,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from virtual_env.leg import Leg
-from virtual_env.ode5 import DormandPrince5
-from virtual_env.params import ModelParams
+from hilctl.virtual_env.leg import Leg
+from hilctl.virtual_env.ode5 import DormandPrince5
+from hilctl.virtual_env.params import ModelParams
 
 
 def _integrate(h: float, t_end: float) -> list[float]:

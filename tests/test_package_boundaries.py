@@ -1,37 +1,79 @@
 """The packages keep their layers: the model imports nothing of ours; the drivers and the
-protocols import only the model (and themselves); hilctl sits on top of all three."""
+protocols import only the model (and themselves); the rest of hilctl sits on top of all three.
+All four install under the one name ``hilctl``: the design card's top-level folders
+(``virtual_env/``, ``drivers/``, ``protocols/``) are the sources of ``hilctl.virtual_env``,
+``hilctl.drivers`` and ``hilctl.protocols``, linked into ``hilctl/``."""
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-OURS = {"virtual_env", "drivers", "protocols", "hilctl"}
+LOWER = ("virtual_env", "drivers", "protocols")
 ALLOWED = {
-    "virtual_env": {"virtual_env"},
-    "drivers": {"drivers", "virtual_env"},
-    "protocols": {"protocols", "virtual_env"},
+    "virtual_env": {"hilctl.virtual_env"},
+    "drivers": {"hilctl.drivers", "hilctl.virtual_env"},
+    "protocols": {"hilctl.protocols", "hilctl.virtual_env"},
 }
 
 
-def _our_imports(path: Path) -> set[str]:
-    found = set()
+def _imported_modules(path: Path) -> set[str]:
+    found: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
-            names = [alias.name for alias in node.names]
+            found |= {alias.name for alias in node.names}
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            names = [node.module]
-        else:
-            continue
-        found |= {name.split(".")[0] for name in names} & OURS
+            found.add(node.module)
     return found
+
+
+def _layer(module: str) -> str | None:
+    """The layer an absolute import belongs to: ``hilctl.drivers``, ..., ``hilctl`` for the top,
+    the bare name for an import of a top-level folder, None for anything not ours."""
+    parts = module.split(".")
+    if parts[0] in LOWER:
+        return parts[0]
+    if parts[0] != "hilctl":
+        return None
+    if len(parts) > 1 and parts[1] in LOWER:
+        return f"hilctl.{parts[1]}"
+    return "hilctl"
 
 
 @pytest.mark.parametrize("package", sorted(ALLOWED))
 def test_a_lower_package_imports_nothing_above_it(package):
     files = sorted((ROOT / package).rglob("*.py"))
     assert files
-    crossings = {str(f.relative_to(ROOT)): sorted(_our_imports(f) - ALLOWED[package])
-                 for f in files}
-    assert {f: c for f, c in crossings.items() if c} == {}
+    crossings = {}
+    for f in files:
+        layers = {_layer(m) for m in _imported_modules(f)} - {None}
+        if layers - ALLOWED[package]:
+            crossings[str(f.relative_to(ROOT))] = sorted(layers - ALLOWED[package])
+    assert crossings == {}
+
+
+def test_nothing_imports_the_top_level_folders_by_their_bare_names():
+    """``import drivers`` would load a second copy of the package beside ``hilctl.drivers``
+    (and works only from the repository's root): every import goes through ``hilctl``."""
+    files = [f for top in ("hilctl", "tests", "bench", *LOWER) for f in (ROOT / top).rglob("*.py")
+             if "vendor" not in f.parts and not f.is_relative_to(ROOT / "hilctl" / "drivers")
+             and not f.is_relative_to(ROOT / "hilctl" / "protocols")
+             and not f.is_relative_to(ROOT / "hilctl" / "virtual_env")]
+    bare = {str(f.relative_to(ROOT)): sorted(m for m in _imported_modules(f)
+                                             if m.split(".")[0] in LOWER)
+            for f in files}
+    assert {f: m for f, m in bare.items() if m} == {}
+
+
+@pytest.mark.parametrize("name", LOWER)
+def test_the_installed_distribution_has_no_generic_top_level_package(name, tmp_path):
+    """Outside the source tree only ``hilctl`` is importable: nothing named ``drivers`` or
+    ``protocols`` lands in site-packages to clash with another distribution's."""
+    probe = (f"import importlib.util, hilctl.{name}; "
+             f"print(importlib.util.find_spec({name!r}) is None)")
+    result = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, capture_output=True,
+                            text=True, check=True)
+    assert result.stdout.strip() == "True"

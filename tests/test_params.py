@@ -5,7 +5,7 @@ import math
 import pytest
 from pydantic import ValidationError
 
-from virtual_env.params import ModelParams, Trial, describe_validation_error, with_overrides
+from hilctl.virtual_env.params import ModelParams, Trial, describe_validation_error, with_overrides
 
 
 def _message(**changes) -> str:

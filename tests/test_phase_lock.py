@@ -16,8 +16,8 @@ from hilctl.runtime.phase_lock import (
 from hilctl.runtime.rigs import lockstep_rig
 from hilctl.runtime.rt import VirtualClock
 from hilctl.runtime.safety import SafetyLimits
-from virtual_env.hil import CouplingParams
-from virtual_env.params import Trial
+from hilctl.virtual_env.hil import CouplingParams
+from hilctl.virtual_env.params import Trial
 
 PERIOD_NS = 500_000
 STEP_NS = PERIOD_NS // CANDIDATES

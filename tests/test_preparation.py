@@ -11,18 +11,18 @@ import pytest
 from hilctl.cli import build_parser, main
 from hilctl.commands.run import coupling_from_args
 from hilctl.errors import UserError
+from hilctl.protocols.isometric import PRE_STIMULUS_S, isometric_results
 from hilctl.runs.calibration import calibration_from_run, load_calibration_file, parse_calibration
-from protocols.isometric import PRE_STIMULUS_S, isometric_results
-from virtual_env.calibration_data import default_calibration
-from virtual_env.preparation import Preparation, PreparationParams, draw_preparation
-from virtual_env.preparation_fit import (
+from hilctl.virtual_env.calibration_data import default_calibration
+from hilctl.virtual_env.preparation import Preparation, PreparationParams, draw_preparation
+from hilctl.virtual_env.preparation_fit import (
     FIT_STEP_S,
     TIME_SCALE_S,
     contraction_features,
     fit_residuals,
     simulate_contraction,
 )
-from virtual_env.stimulation import NO_TRAIN, StimCode, StimulationCode
+from hilctl.virtual_env.stimulation import NO_TRAIN, StimCode, StimulationCode
 
 SEEDS = [0, 1, 2, 3, 7]
 WIDTH_S = 0.2e-3
@@ -227,9 +227,9 @@ def test_the_shipped_default_calibration_is_the_default_preparations() -> None:
     """What the simulated rigs use unless told otherwise is measured, not invented: the
     calibration protocol run offline on the default preparation makes it again."""
     from hilctl.commands.protocol import resolve
+    from hilctl.protocols.plan import expand
+    from hilctl.protocols.runner import JOURNAL, Journal, ProtocolRunner
     from hilctl.runs.offline_executor import OfflineExecutor
-    from protocols.plan import expand
-    from protocols.runner import JOURNAL, Journal, ProtocolRunner
 
     schedule = expand(resolve("stimulation_calibration"))
     import tempfile

@@ -9,8 +9,8 @@ import pytest
 
 from hilctl.analysis.replay import replay
 from hilctl.cli import main
+from hilctl.protocols.runner import JOURNAL
 from hilctl.recording.trial_log import read_trial_log
-from protocols.runner import JOURNAL
 
 
 def test_run_on_the_lockstep_rig_hops_replays_and_logs_its_code(tmp_path, capsys):
@@ -43,7 +43,7 @@ def test_the_recruitment_code_logs_each_pulses_amplitude_and_replays_it(tmp_path
 
 def test_a_rig_files_stimulation_section_names_code_and_calibration(tmp_path, capsys):
     calibration = tmp_path / "calibration.json"
-    from virtual_env.calibration_data import default_calibration
+    from hilctl.virtual_env.calibration_data import default_calibration
 
     calibration.write_text(default_calibration().model_copy(update={"run_id": "frog-7"})
                            .model_dump_json())

@@ -8,11 +8,11 @@ import textwrap
 import pytest
 from api_inprocess import AUTH, api_client
 
-import protocols.plan
+import hilctl.protocols.plan
 from hilctl.cli import main
 from hilctl.commands.protocol import LIBRARY
-from protocols.plan import expand
-from protocols.schema import (
+from hilctl.protocols.plan import expand
+from hilctl.protocols.schema import (
     MAX_EXPANDED_STEPS,
     MAX_PROTOCOL_BYTES,
     MAX_STEP_DEPTH,
@@ -56,7 +56,7 @@ def no_expansion(monkeypatch):
     def resolve(*args, **kwargs):
         raise AssertionError("a trial was expanded")
 
-    monkeypatch.setattr(protocols.plan, "resolve_trial", resolve)
+    monkeypatch.setattr(hilctl.protocols.plan, "resolve_trial", resolve)
 
 
 def test_a_nested_repeat_bomb_is_refused_before_expansion_naming_the_limit(no_expansion):

@@ -15,16 +15,16 @@ import numpy as np
 import pytest
 
 from hilctl.commands.protocol import LIBRARY
+from hilctl.protocols.errors import ProtocolInputError
+from hilctl.protocols.isometric import contraction_metrics
+from hilctl.protocols.plan import PlannedIsometric, PlannedTrial, plan_protocol
+from hilctl.protocols.runner import JOURNAL, Progress, ProtocolRunner, TrialOutcome
+from hilctl.protocols.schema import load_protocol, parse_protocol
 from hilctl.recording.trial_log import read_trial_log
 from hilctl.registry import Registry
 from hilctl.runs.offline_executor import OfflineExecutor, first_hops
-from protocols.errors import ProtocolInputError
-from protocols.isometric import contraction_metrics
-from protocols.plan import PlannedIsometric, PlannedTrial, plan_protocol
-from protocols.runner import JOURNAL, Progress, ProtocolRunner, TrialOutcome
-from protocols.schema import load_protocol, parse_protocol
-from virtual_env.params import ModelParams, Trial
-from virtual_env.simulation import simulate
+from hilctl.virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.simulation import simulate
 
 
 class ScriptedExecutor:

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 import yaml
 
+from hilctl.protocols.plan import PlannedTrial, plan_protocol
+from hilctl.protocols.runner import JOURNAL, ProtocolRunner
+from hilctl.protocols.schema import parse_protocol
 from hilctl.recording.trial_log import read_trial_log
 from hilctl.runs.rig_executor import LOCKSTEP, RealtimeExecutor
 from hilctl.runtime.safety import SafetyLimits
-from protocols.plan import PlannedTrial, plan_protocol
-from protocols.runner import JOURNAL, ProtocolRunner
-from protocols.schema import parse_protocol
-from virtual_env.hil import CouplingParams
+from hilctl.virtual_env.hil import CouplingParams
 
 LIBRARY_FILE = Path("protocols/library/initial_height_set.yaml")
 

@@ -10,7 +10,7 @@ import pytest
 
 from hilctl.cli import main
 from hilctl.commands.protocol import LIBRARY
-from protocols.plan import (
+from hilctl.protocols.plan import (
     HOP_ESTIMATE_S,
     PlannedIsometric,
     PlannedTrial,
@@ -19,7 +19,7 @@ from protocols.plan import (
     format_schedule,
     plan_protocol,
 )
-from protocols.schema import ProtocolError, load_protocol, parse_protocol
+from hilctl.protocols.schema import ProtocolError, load_protocol, parse_protocol
 
 SHIPPED = sorted(LIBRARY.glob("*.yaml"))
 HEADER = "metadata: {name: t, version: '1', description: test}\n"

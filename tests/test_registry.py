@@ -10,7 +10,7 @@ import pytest
 from hilctl.recording.recovery import is_complete
 from hilctl.recording.trial_log import TICK_FIELDS, TICK_TOPIC, TrialLogWriter, read_trial_log
 from hilctl.registry import CRASH_ERROR, Registry
-from virtual_env.params import Trial
+from hilctl.virtual_env.params import Trial
 
 PARAMS = Trial().model_dump(mode="json")
 

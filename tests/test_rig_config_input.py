@@ -7,9 +7,9 @@ import pytest
 from pydantic import BaseModel
 
 import hilctl.commands.run
-from drivers.config import MAX_RIG_FILE_BYTES, RigConfig, load_rig_config
-from drivers.interfaces import ConfigurationError
 from hilctl.cli import main
+from hilctl.drivers.config import MAX_RIG_FILE_BYTES, RigConfig, load_rig_config
+from hilctl.drivers.interfaces import ConfigurationError
 
 
 def _fields() -> list[tuple[str, str, type]]:

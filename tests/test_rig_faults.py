@@ -9,7 +9,7 @@ from __future__ import annotations
 import pytest
 from can import CanOperationError
 
-from drivers.interfaces import (
+from hilctl.drivers.interfaces import (
     Fault,
     LifecycleState,
     LinkDown,
@@ -19,10 +19,10 @@ from drivers.interfaces import (
     StimulatorNack,
     error_for,
 )
-from drivers.rig import RigIO, RigSample
-from drivers.sim.can_node import DriveFault, ServoState
-from drivers.sim.faults import FaultSpec
-from drivers.sim.inprocess import InProcessRig
+from hilctl.drivers.rig import RigIO, RigSample
+from hilctl.drivers.sim.can_node import DriveFault, ServoState
+from hilctl.drivers.sim.faults import FaultSpec
+from hilctl.drivers.sim.inprocess import InProcessRig
 
 
 def _run(rig: InProcessRig, io: RigIO, ticks: int, pulse_every: int = 0,

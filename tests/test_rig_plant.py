@@ -7,9 +7,9 @@ import statistics
 
 import pytest
 
-from drivers.sim.inprocess import InProcessRig
-from drivers.sim.plant import Plant, PlantConfig, SeriesElastic
-from drivers.sim.slcan_adapter import SlcanAdapter
+from hilctl.drivers.sim.inprocess import InProcessRig
+from hilctl.drivers.sim.plant import Plant, PlantConfig, SeriesElastic
+from hilctl.drivers.sim.slcan_adapter import SlcanAdapter
 
 TICK_S = 0.5e-3
 

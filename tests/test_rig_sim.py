@@ -21,9 +21,9 @@ from collections.abc import Iterator
 import can
 import pytest
 
-from drivers.can.codec import default_codecs
-from drivers.config import rig_config
-from drivers.rig import RigIO, open_rig
+from hilctl.drivers.can.codec import default_codecs
+from hilctl.drivers.config import rig_config
+from hilctl.drivers.rig import RigIO, open_rig
 
 TICKS = 4000  # 2 s at 2 kHz
 PULSE_EVERY = 20  # 100 pulses/s, below f_max = 120

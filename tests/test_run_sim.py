@@ -13,9 +13,9 @@ import pytest
 from loop_helpers import stance_alternation_n
 from proc_helpers import descendants
 
-from drivers.interfaces import Fault
 from hilctl.analysis.replay import replay, replay_log
 from hilctl.api.loop_process import group_members
+from hilctl.drivers.interfaces import Fault
 from hilctl.recording.recovery import is_complete, recover_trial_log
 from hilctl.recording.trial_log import read_trial_log
 from hilctl.runtime.control import request

@@ -8,8 +8,8 @@ import re
 import select
 import time
 
-from drivers.sim.ports import SlcanPort
-from drivers.sim.pty import Pty
+from hilctl.drivers.sim.ports import SlcanPort
+from hilctl.drivers.sim.pty import Pty
 
 _FRAME = re.compile(rb"t[0-9A-F]{3}([0-8])([0-9A-F]*)")
 CR = b"\r"

@@ -15,10 +15,10 @@ from collections.abc import Iterator
 
 import pytest
 
-from drivers.sim.ports import SlcanPort
-from drivers.sim.tcp import TcpLink
-from drivers.tcp_url import connect
-from drivers.tty_read import SocketReader, reader_for
+from hilctl.drivers.sim.ports import SlcanPort
+from hilctl.drivers.sim.tcp import TcpLink
+from hilctl.drivers.tcp_url import connect
+from hilctl.drivers.tty_read import SocketReader, reader_for
 from hilctl.recording.trial_log import read_trial_log
 
 _FRAME = re.compile(rb"t[0-9A-F]{3}([0-8])([0-9A-F]*)")

@@ -4,9 +4,9 @@ registry's and a protocol run's."""
 import pytest
 
 from hilctl.api.supervisor import _recorded
+from hilctl.protocols.runner import StepOutcome
 from hilctl.registry import STATUSES, RecordStatus
 from hilctl.runtime.status import TrialStatus, outcome_of_record, record_of_outcome
-from protocols.runner import StepOutcome
 
 
 @pytest.mark.parametrize(("loop", "recorded", "outcome"), [

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.stimulator.protocol import (
+from hilctl.drivers.stimulator.protocol import (
     MAX_PAYLOAD,
     START,
     Command,

@@ -14,8 +14,8 @@ from hilctl.offline.sweep import AXES, SweepSpec, parse_values, run_sweep
 from hilctl.offline.sweep_engine import simulate_batch
 from hilctl.offline.trials import run_offline
 from hilctl.recording.trial_log import json_safe
-from virtual_env.params import ModelParams, Trial
-from virtual_env.simulation import simulate
+from hilctl.virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.simulation import simulate
 
 
 def _close(a, b, rel=1e-9, where="") -> None:
@@ -91,8 +91,8 @@ def test_interpreted_fallback_without_numba_gives_the_same_columns():
         "import sys; sys.modules['numba'] = None\n"
         "import numpy as np\n"
         "from hilctl.offline import sweep_engine as se\n"
-        "from virtual_env.params import ModelParams, Trial\n"
-        "from virtual_env.simulation import simulate\n"
+        "from hilctl.virtual_env.params import ModelParams, Trial\n"
+        "from hilctl.virtual_env.simulation import simulate\n"
         "t = Trial(params=ModelParams(gain=3.0, offset=0.1), duration_s=1.0)\n"
         "r = se.simulate_batch([t])[0]; s = simulate(t)\n"
         "print(se.COMPILED, all(np.array_equal(r.columns[k], s.columns[k]) for k in r.columns))\n"

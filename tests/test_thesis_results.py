@@ -5,9 +5,9 @@ import itertools
 import numpy as np
 import pytest
 
-from virtual_env.metrics import trial_metrics
-from virtual_env.params import ModelParams, Trial
-from virtual_env.simulation import simulate, simulate_reference
+from hilctl.virtual_env.metrics import trial_metrics
+from hilctl.virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.simulation import simulate, simulate_reference
 
 
 def _metrics(duration_s=15.0, initial_height_m=1.2, n_sub=None, **params):

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from hilctl.recording.trial_log import _tick_columns, _tick_values
-from virtual_env.tick_record import FIELDS, MODEL_FIELDS
+from hilctl.virtual_env.tick_record import FIELDS, MODEL_FIELDS
 
 NAMES = tuple(FIELDS)
 

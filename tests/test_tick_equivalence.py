@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from straightforward import simulate_straightforward
 
-from virtual_env.params import FlightMuscle, ModelParams, Trial
-from virtual_env.simulation import simulate
+from hilctl.virtual_env.params import FlightMuscle, ModelParams, Trial
+from hilctl.virtual_env.simulation import simulate
 
 COLUMNS = ("tick", "phase", "y_m", "ydot_m_per_s", "force_n", "l_mtc_m", "l_ce_m", "activation",
            "stim")

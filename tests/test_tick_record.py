@@ -1,14 +1,14 @@
 """One tick record: the ring, the file's schema, the telemetry and the offline columns all take
-their fields from virtual_env.tick_record, so a field added there appears everywhere."""
+their fields from hilctl.virtual_env.tick_record, so a field added there appears everywhere."""
 
 import struct
 
 from hilctl.api.telemetry_hub import STREAM_FIELDS
 from hilctl.recording.ring import TICK_RECORD_FIELDS, TICK_STRUCT
 from hilctl.recording.trial_log import TICK_SCHEMA
-from virtual_env.params import Trial
-from virtual_env.simulation import simulate
-from virtual_env.tick_record import FIELDS, LOOP_FIELDS, MODEL_FIELDS, TickRecord
+from hilctl.virtual_env.params import Trial
+from hilctl.virtual_env.simulation import simulate
+from hilctl.virtual_env.tick_record import FIELDS, LOOP_FIELDS, MODEL_FIELDS, TickRecord
 
 
 def test_the_ring_packs_the_record_in_its_order_and_types():

@@ -11,7 +11,7 @@ import tty
 
 import pytest
 
-from drivers.tty_read import TtyReader
+from hilctl.drivers.tty_read import TtyReader
 
 
 @pytest.fixture

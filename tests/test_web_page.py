@@ -13,7 +13,7 @@ import pytest
 from api_harness import Server, loop_available
 
 from hilctl.registry import Registry
-from virtual_env.calibration_data import DEFAULT_CALIBRATION_ID, default_calibration
+from hilctl.virtual_env.calibration_data import DEFAULT_CALIBRATION_ID, default_calibration
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 playwright_api = pytest.importorskip(

@@ -4,16 +4,16 @@ machine.
 No I/O and no clock: the same code runs offline, in the 2 kHz loop and in replay.
 """
 
-from virtual_env.controller import (
+from hilctl.virtual_env.controller import (
     ControllerState,
     Event,
     HopperController,
     Phase,
     TickOutput,
 )
-from virtual_env.muscle import HillMuscle
-from virtual_env.ode5 import DormandPrince5, ExplicitRungeKutta
-from virtual_env.params import FlightMuscle, ModelParams, Trial, with_overrides
+from hilctl.virtual_env.muscle import HillMuscle
+from hilctl.virtual_env.ode5 import DormandPrince5, ExplicitRungeKutta
+from hilctl.virtual_env.params import FlightMuscle, ModelParams, Trial, with_overrides
 
 __all__ = [
     "ControllerState",

@@ -11,7 +11,7 @@ import json
 from functools import cache
 from pathlib import Path
 
-from virtual_env.stimulation import Calibration
+from hilctl.virtual_env.stimulation import Calibration
 
 DEFAULT_CALIBRATION_PATH = Path(__file__).with_name("default_calibration.json")
 DEFAULT_CALIBRATION_ID = "default-preparation"

@@ -12,8 +12,8 @@ from __future__ import annotations
 from enum import IntEnum
 from typing import NamedTuple
 
-from virtual_env.leg import Leg
-from virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.leg import Leg
+from hilctl.virtual_env.params import ModelParams, Trial
 
 
 class Phase(IntEnum):

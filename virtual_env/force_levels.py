@@ -1,8 +1,8 @@
 """Where a force trace crosses a level: the definitions a contraction's timing figures use.
 
-One copy for the rig's recorded contractions (:mod:`protocols.isometric`) and the fit's simulated
-ones (:mod:`virtual_env.preparation_fit`): a fit to a figure measured another way would pull the
-model's timing off by the difference between the two definitions.
+One copy for the rig's recorded contractions (:mod:`hilctl.protocols.isometric`) and the fit's
+simulated ones (:mod:`hilctl.virtual_env.preparation_fit`): a fit to a figure measured another way
+would pull the model's timing off by the difference between the two definitions.
 """
 
 from __future__ import annotations

@@ -19,7 +19,7 @@ the rig obeys: a VCM length command and stimulus pulses. Where the tendon sits d
     ``x_enc + v (dt + servo_lead)`` to make up for the servo's lag.
 
 Stimulation u becomes pulses through the coupling's stimulation map, calibrated on the
-preparation (:mod:`virtual_env.stimulation`): each pulse on a tick, with its amplitude, a
+preparation (:mod:`hilctl.virtual_env.stimulation`): each pulse on a tick, with its amplitude, a
 deterministic function of the logged u and the logged map. Like the controller,
 :meth:`HilController.update` is pure: same state and sample, same outputs.
 """
@@ -32,10 +32,10 @@ from typing import NamedTuple
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from virtual_env.controller import ControllerState, HopperController, TickOutput
-from virtual_env.muscle import HillMuscle
-from virtual_env.params import ModelParams, Trial
-from virtual_env.stimulation import NO_TRAIN, StimulationCode, StimulationMap
+from hilctl.virtual_env.controller import ControllerState, HopperController, TickOutput
+from hilctl.virtual_env.muscle import HillMuscle
+from hilctl.virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.stimulation import NO_TRAIN, StimulationCode, StimulationMap
 
 
 class SeriesElastic(StrEnum):
@@ -90,7 +90,7 @@ class CouplingParams(BaseModel):
 
 def default_stimulation_map() -> StimulationMap:
     """The simulated rigs' default: the calibration of their default preparation (seed 0)."""
-    from virtual_env.calibration_data import default_calibration
+    from hilctl.virtual_env.calibration_data import default_calibration
 
     return default_calibration().stimulation_map()
 

@@ -4,7 +4,7 @@
 y = 2 L_s sin(θ/2),  l_mtc = l_ref − r (θ − θ_ref),  stance ÿ = r F / (m L_s cos(θ/2)) − g.
 
 :meth:`Leg.step` is one ode5 step of (y, ẏ) with the muscle force held over the tick (the rig's
-sample-and-hold). It is :class:`~virtual_env.ode5.DormandPrince5` unrolled for this two-state
+sample-and-hold). It is :class:`~hilctl.virtual_env.ode5.DormandPrince5` unrolled for this two-state
 system — the same operations in the same order, so the result is bit-identical to
 ``DormandPrince5.step(leg.rhs(force_n, stance), ...)`` (tested) at a fraction of the cost.
 """
@@ -14,8 +14,8 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 
-from virtual_env.ode5 import DormandPrince5
-from virtual_env.params import ModelParams
+from hilctl.virtual_env.ode5 import DormandPrince5
+from hilctl.virtual_env.params import ModelParams
 
 _A = DormandPrince5.A
 _A21 = _A[1][0]

@@ -11,9 +11,9 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from virtual_env.controller import Phase
-from virtual_env.leg import Leg
-from virtual_env.params import ModelParams
+from hilctl.virtual_env.controller import Phase
+from hilctl.virtual_env.leg import Leg
+from hilctl.virtual_env.params import ModelParams
 
 _STEADY_HOPS = 5
 _MAX_CYCLE = 4

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 
-from virtual_env.params import ModelParams
+from hilctl.virtual_env.params import ModelParams
 
 #: Eccentric slope constant of the thesis's eq 2.4.
 _ECC_SLOPE = 7.56

@@ -38,7 +38,7 @@ Potentiation is not modelled.
 
 Mechanics — the Hill-type contractile element of the hopper model (force–length, force–velocity)
 with activation ρ·a·capacity, in series with its quadratic tendon, advanced by the same
-unconditionally stable backward-Euler step (:class:`virtual_env.muscle.HillMuscle`).
+unconditionally stable backward-Euler step (:class:`hilctl.virtual_env.muscle.HillMuscle`).
 
 A seed draws a preparation within physiological ranges (:func:`draw_preparation`),
 deterministically: the same seed, the same frog.
@@ -51,8 +51,8 @@ import random
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from virtual_env.muscle import HillMuscle
-from virtual_env.params import ModelParams, with_overrides
+from hilctl.virtual_env.muscle import HillMuscle
+from hilctl.virtual_env.params import ModelParams, with_overrides
 
 #: The calibration protocol's pulse width; recruitment thresholds are quoted at it.
 REFERENCE_PULSE_WIDTH_S = 0.2e-3

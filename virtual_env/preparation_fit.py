@@ -2,8 +2,8 @@
 
 The hopper model's first-order activation cannot follow a pulse-driven muscle (a quick study fitted
 its time constant to a tetanus rise, and the model still missed the HIL's hops by 12–57 %), so the
-model takes the preparation's own structure (:class:`virtual_env.preparation.Preparation`) and
-this module fits its parameters to what the calibration measured, by least squares
+model takes the preparation's own structure (:class:`hilctl.virtual_env.preparation.Preparation`)
+and this module fits its parameters to what the calibration measured, by least squares
 (scipy.optimize.least_squares):
 
 * size and excitation–contraction coupling (F_max, τ_c, K_m, τ_1, τ_2, the latency) to the
@@ -29,9 +29,9 @@ import math
 import numpy as np
 from scipy.optimize import least_squares
 
-from virtual_env.force_levels import final_fall, first_rise
-from virtual_env.preparation import Preparation, PreparationParams
-from virtual_env.stimulation import Calibration, ModelFit
+from hilctl.virtual_env.force_levels import final_fall, first_rise
+from hilctl.virtual_env.preparation import Preparation, PreparationParams
+from hilctl.virtual_env.stimulation import Calibration, ModelFit
 
 #: The preparation's parameters the timing fit moves, with their bounds.
 TIMING_BOUNDS: dict[str, tuple[float, float]] = {
@@ -75,8 +75,8 @@ def simulate_contraction(params: PreparationParams, rate_pps: float | None, ampl
 def contraction_features(force: np.ndarray, times: list[float], rate_pps: float | None
                          ) -> dict[str, float]:
     """Peak, time to peak, rise time and half-relaxation (twitch); plateau and ripple (tetanus):
-    the figures :mod:`protocols.isometric` measures on the rig, by its definitions
-    (:mod:`virtual_env.force_levels`), the first pulse at t = 0 on a zero baseline."""
+    the figures :mod:`hilctl.protocols.isometric` measures on the rig, by its definitions
+    (:mod:`hilctl.virtual_env.force_levels`), the first pulse at t = 0 on a zero baseline."""
     t = np.arange(len(force)) * FIT_STEP_S
     k = int(np.argmax(force))
     peak = float(force[k])

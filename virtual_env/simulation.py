@@ -16,13 +16,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from virtual_env.controller import Event, HopperController, Phase
-from virtual_env.muscle import HillMuscle
-from virtual_env.ode5 import DormandPrince5
-from virtual_env.params import FlightMuscle, ModelParams, Trial
-from virtual_env.preparation import Preparation, PreparationParams
-from virtual_env.servo import PositionServo, ServoParams
-from virtual_env.stimulation import NO_TRAIN, StimulationCode, StimulationMap
+from hilctl.virtual_env.controller import Event, HopperController, Phase
+from hilctl.virtual_env.muscle import HillMuscle
+from hilctl.virtual_env.ode5 import DormandPrince5
+from hilctl.virtual_env.params import FlightMuscle, ModelParams, Trial
+from hilctl.virtual_env.preparation import Preparation, PreparationParams
+from hilctl.virtual_env.servo import PositionServo, ServoParams
+from hilctl.virtual_env.stimulation import NO_TRAIN, StimulationCode, StimulationMap
 
 #: Columns of a trial's time series, one row per tick, in the units their names give.
 COLUMNS = (

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-from drivers.can.codec import MessageCodec
+from hilctl.drivers.can.codec import MessageCodec
 
 #: Bus load above which a configuration is refused.
 MAX_BUS_LOAD = 0.70

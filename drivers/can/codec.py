@@ -24,7 +24,7 @@ from pathlib import Path
 import cantools
 
 #: The one DBC of the rig, shipped as package data.
-DEFAULT_DBC = Path(str(resources.files("drivers.can") / "hilrig.dbc"))
+DEFAULT_DBC = Path(str(resources.files("hilctl.drivers.can") / "hilrig.dbc"))
 
 #: A frame's payload: bytes on the fast SLCAN path, a bytearray in a python-can Message.
 FrameData = bytes | bytearray

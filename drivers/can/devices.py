@@ -1,10 +1,11 @@
 """The rig's CAN node as seen by the controller: VCM drive, encoder and load cell on one bus.
 
 One node carries the three devices, so one object implements the three Protocols
-(:class:`~drivers.interfaces.PositionActuator`, :class:`~drivers.interfaces.PositionSensor`,
-:class:`~drivers.interfaces.ForceSensor`) and shares one lifecycle. :meth:`CanRig.poll` drains
-every frame that arrived (newest sample wins) and counts sequence gaps, frozen load-cell counts
-and the round-trip lag given by the drive's echo of our setpoint sequence.
+(:class:`~hilctl.drivers.interfaces.PositionActuator`,
+:class:`~hilctl.drivers.interfaces.PositionSensor`,
+:class:`~hilctl.drivers.interfaces.ForceSensor`) and shares one lifecycle. :meth:`CanRig.poll`
+drains every frame that arrived (newest sample wins) and counts sequence gaps, frozen load-cell
+counts and the round-trip lag given by the drive's echo of our setpoint sequence.
 """
 
 from __future__ import annotations
@@ -15,13 +16,13 @@ from pathlib import Path
 
 import can
 
-from drivers.calibration import EncoderCalibration, LoadCellCalibration
-from drivers.can.codec import FrameData, default_codecs
-from drivers.can.slcan_fast import FastSlcanBus
-from drivers.config import CanConfig, RigConfig
-from drivers.interfaces import ConfigurationError, LifecycleError, LifecycleState
-from drivers.lifecycle import Lifecycle
-from drivers.tcp_url import is_socket_url
+from hilctl.drivers.calibration import EncoderCalibration, LoadCellCalibration
+from hilctl.drivers.can.codec import FrameData, default_codecs
+from hilctl.drivers.can.slcan_fast import FastSlcanBus
+from hilctl.drivers.config import CanConfig, RigConfig
+from hilctl.drivers.interfaces import ConfigurationError, LifecycleError, LifecycleState
+from hilctl.drivers.lifecycle import Lifecycle
+from hilctl.drivers.tcp_url import is_socket_url
 
 
 def open_bus(config: CanConfig) -> can.BusABC:

@@ -6,10 +6,10 @@ same ASCII protocol
 but owns a non-blocking file descriptor: one ``os.read`` takes everything the adapter has sent,
 every complete line in it is parsed at once, and ``recv(timeout=0)`` never waits. It works with any
 Lawicel-compatible USB-CAN adapter (CANable, USBtin, ...) and with ``hilctl rig-sim``'s pty, or
-its TCP link when the channel is a ``socket://HOST:PORT`` URL (:mod:`drivers.tcp_url`).
+its TCP link when the channel is a ``socket://HOST:PORT`` URL (:mod:`hilctl.drivers.tcp_url`).
 
 Use it as ``FastSlcanBus(channel="/dev/ttyACM0", bitrate=1_000_000)`` or through
-:func:`drivers.can.devices.open_bus`, which picks it for ``interface = "slcan"``.
+:func:`hilctl.drivers.can.devices.open_bus`, which picks it for ``interface = "slcan"``.
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ from typing import Any
 
 from can import BusABC, CanInitializationError, CanOperationError, Message
 
-from drivers.tcp_url import connect, is_socket_url
-from drivers.tty_read import reader_for
+from hilctl.drivers.tcp_url import connect, is_socket_url
+from hilctl.drivers.tty_read import reader_for
 
 #: Lawicel bit-rate commands.
 SLCAN_BITRATES = {10_000: b"S0", 20_000: b"S1", 50_000: b"S2", 100_000: b"S3", 125_000: b"S4",
@@ -177,7 +177,7 @@ class FastSlcanBus(BusABC):
 
     def recv_frames(self) -> list[tuple[int, bytes, bool]]:
         """Everything that has arrived as (id, data, extended), in order; never waits (bytes
-        still in the kernel's hands come next tick: :mod:`drivers.tty_read`). The hot path's
+        still in the kernel's hands come next tick: :mod:`hilctl.drivers.tty_read`). The hot path's
         alternative to ``recv``: no Message objects."""
         if self._fill():
             self._drain_lines()

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from enum import IntEnum, IntFlag
 
-from drivers.can.codec import MessageCodec, default_codecs
-from drivers.sim.plant import Plant
+from hilctl.drivers.can.codec import MessageCodec, default_codecs
+from hilctl.drivers.sim.plant import Plant
 
 SETPOINT_TIMEOUT_S = 0.050
 

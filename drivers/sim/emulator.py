@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import random
 
-from drivers.sim.can_node import RigCanNode
-from drivers.sim.faults import DelayLine, FaultSpec, corrupt_bytes
-from drivers.sim.plant import Plant, PlantConfig
-from drivers.sim.stim_node import StimNode
-from virtual_env.params import TICK_S
+from hilctl.drivers.sim.can_node import RigCanNode
+from hilctl.drivers.sim.faults import DelayLine, FaultSpec, corrupt_bytes
+from hilctl.drivers.sim.plant import Plant, PlantConfig
+from hilctl.drivers.sim.stim_node import StimNode
+from hilctl.virtual_env.params import TICK_S
 
 
 class RigEmulator:

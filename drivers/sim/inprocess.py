@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import itertools
 
-from drivers.config import RigConfig, rig_config
-from drivers.rig import RigIO, RigSample, open_rig
-from drivers.sim.emulator import RigEmulator
-from drivers.sim.faults import FaultSpec
-from drivers.sim.memory_serial import serial_pair
-from drivers.sim.plant import PlantConfig
-from drivers.sim.ports import MemoryBytePort, RigRunner, VirtualCanPort
+from hilctl.drivers.config import RigConfig, rig_config
+from hilctl.drivers.rig import RigIO, RigSample, open_rig
+from hilctl.drivers.sim.emulator import RigEmulator
+from hilctl.drivers.sim.faults import FaultSpec
+from hilctl.drivers.sim.memory_serial import serial_pair
+from hilctl.drivers.sim.plant import PlantConfig
+from hilctl.drivers.sim.ports import MemoryBytePort, RigRunner, VirtualCanPort
 
 _CHANNELS = itertools.count()
 

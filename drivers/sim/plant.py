@@ -2,10 +2,10 @@
 
 It runs on its own sub-step (default 0.25 ms, finer for the servo) so that it is a plant sampled
 by the controller, not a copy of the controller's discretisation. The muscle is a frog
-preparation (:class:`virtual_env.preparation.Preparation`) built for the sub-step: nerve pulses
-of a given amplitude and width in, twitches that sum, fuse, recruit and fatigue out. Which
-preparation is drawn from the seed (:func:`virtual_env.preparation.draw_preparation`) unless the
-configuration names one.
+preparation (:class:`hilctl.virtual_env.preparation.Preparation`) built for the sub-step: nerve
+pulses of a given amplitude and width in, twitches that sum, fuse, recruit and fatigue out. Which
+preparation is drawn from the seed (:func:`hilctl.virtual_env.preparation.draw_preparation`) unless
+the configuration names one.
 
 Two ways to place the series elastic element (docs/design/model.md §8):
 
@@ -24,10 +24,10 @@ import random
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from virtual_env.hil import DEFAULT_VCM_ZERO_M, SeriesElastic
-from virtual_env.params import ModelParams
-from virtual_env.preparation import Preparation, PreparationParams, draw_preparation
-from virtual_env.servo import PositionServo, ServoParams
+from hilctl.virtual_env.hil import DEFAULT_VCM_ZERO_M, SeriesElastic
+from hilctl.virtual_env.params import ModelParams
+from hilctl.virtual_env.preparation import Preparation, PreparationParams, draw_preparation
+from hilctl.virtual_env.servo import PositionServo, ServoParams
 
 ADC_MIN, ADC_MAX = -(1 << 23), (1 << 23) - 1
 

@@ -11,10 +11,10 @@ from typing import Protocol
 
 import can
 
-from drivers.sim.emulator import RigEmulator
-from drivers.sim.frame_link import FrameLink
-from drivers.sim.memory_serial import MemorySerial
-from drivers.sim.slcan_adapter import SlcanAdapter
+from hilctl.drivers.sim.emulator import RigEmulator
+from hilctl.drivers.sim.frame_link import FrameLink
+from hilctl.drivers.sim.memory_serial import MemorySerial
+from hilctl.drivers.sim.slcan_adapter import SlcanAdapter
 
 
 class CanPort(Protocol):

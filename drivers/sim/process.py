@@ -17,14 +17,14 @@ import time
 from collections.abc import Callable
 from typing import Literal, Protocol, TextIO
 
-from drivers.sim.emulator import TICK_S, RigEmulator
-from drivers.sim.faults import FaultSpec
-from drivers.sim.frame_link import FrameLink
-from drivers.sim.plant import PlantConfig
-from drivers.sim.ports import RigRunner, SlcanPort
-from drivers.sim.pty import Pty
-from drivers.sim.tcp import TcpLink
-from drivers.stimulator.protocol import slowest_baudrate
+from hilctl.drivers.sim.emulator import TICK_S, RigEmulator
+from hilctl.drivers.sim.faults import FaultSpec
+from hilctl.drivers.sim.frame_link import FrameLink
+from hilctl.drivers.sim.plant import PlantConfig
+from hilctl.drivers.sim.ports import RigRunner, SlcanPort
+from hilctl.drivers.sim.pty import Pty
+from hilctl.drivers.sim.tcp import TcpLink
+from hilctl.drivers.stimulator.protocol import slowest_baudrate
 
 log = logging.getLogger(__name__)
 

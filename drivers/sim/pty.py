@@ -3,9 +3,9 @@
 The slave side is put in raw mode at creation (no echo, no CR→LF translation: SLCAN ends lines
 with CR) and kept open by the emulator, so a client can close and reopen the port without the
 master seeing a hang-up. Frames are written whole or dropped whole
-(:mod:`drivers.sim.frame_link`). Reads never wait for bytes still in flight
-(:mod:`drivers.tty_read`): the writer here is the loop, and the kernel worker moving its bytes
-gets the loop's CPU only when the loop sleeps.
+(:mod:`hilctl.drivers.sim.frame_link`). Reads never wait for bytes still in flight
+(:mod:`hilctl.drivers.tty_read`): the writer here is the loop, and the kernel worker moving its
+bytes gets the loop's CPU only when the loop sleeps.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from __future__ import annotations
 import os
 import tty
 
-from drivers.sim.frame_link import FrameLink
-from drivers.tty_read import TtyReader
+from hilctl.drivers.sim.frame_link import FrameLink
+from hilctl.drivers.tty_read import TtyReader
 
 
 class Pty(FrameLink):

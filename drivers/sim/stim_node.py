@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import random
 
-from drivers.sim.plant import Plant
-from drivers.stimulator.protocol import (
+from hilctl.drivers.sim.plant import Plant
+from hilctl.drivers.stimulator.protocol import (
     AMPLITUDE_MV_RANGE,
     CONFIGURE_LAYOUT,
     PULSE_WIDTH_US_RANGE,

@@ -5,18 +5,18 @@ that a loaded machine starves for milliseconds (docs/reliability.md); a loopback
 ``send`` puts them in the reader's queue itself. Each link listens on its own ephemeral port of
 127.0.0.1 and serves one connection at a time: when the host closes it, the next one is
 accepted, as a pty's host may close and reopen the port. Frames are written whole or dropped
-whole (:mod:`drivers.sim.frame_link`); a frame cut short by a hang-up is not sent to the next
-host. Both ends' buffers are bounded (:data:`drivers.tcp_url.BUFFER_BYTES`), as a pty's are, so a
-host that stops reading gets dropped frames, not seconds of stale ones.
+whole (:mod:`hilctl.drivers.sim.frame_link`); a frame cut short by a hang-up is not sent to the next
+host. Both ends' buffers are bounded (:data:`hilctl.drivers.tcp_url.BUFFER_BYTES`), as a pty's are,
+so a host that stops reading gets dropped frames, not seconds of stale ones.
 """
 
 from __future__ import annotations
 
 import socket
 
-from drivers.sim.frame_link import FrameLink
-from drivers.tcp_url import BUFFER_BYTES, SCHEME, no_delay
-from drivers.tty_read import SocketReader
+from hilctl.drivers.sim.frame_link import FrameLink
+from hilctl.drivers.tcp_url import BUFFER_BYTES, SCHEME, no_delay
+from hilctl.drivers.tty_read import SocketReader
 
 HOST = "127.0.0.1"
 

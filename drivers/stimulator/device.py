@@ -19,16 +19,16 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from drivers.config import StimulatorConfig
-from drivers.interfaces import (
+from hilctl.drivers.config import StimulatorConfig
+from hilctl.drivers.interfaces import (
     LifecycleError,
     LifecycleState,
     PulseTrain,
     StimulatorNack,
     StimulatorTimeout,
 )
-from drivers.lifecycle import Lifecycle
-from drivers.stimulator.protocol import (
+from hilctl.drivers.lifecycle import Lifecycle
+from hilctl.drivers.stimulator.protocol import (
     CONFIGURE_LAYOUT,
     STATUS_LAYOUT,
     TRIGGER_AT_LAYOUT,
@@ -38,7 +38,7 @@ from drivers.stimulator.protocol import (
     StimState,
     encode_frame,
 )
-from drivers.tty_read import reader_for
+from hilctl.drivers.tty_read import reader_for
 
 #: How long configure/activate wait for each answer, and how often they ask.
 REPLY_TIMEOUT_S = 0.5
@@ -55,7 +55,7 @@ class StimulatorStatus:
 
 
 class SerialStimulator(Lifecycle):
-    """Implements :class:`drivers.interfaces.Stimulator` over the binary serial protocol.
+    """Implements :class:`hilctl.drivers.interfaces.Stimulator` over the binary serial protocol.
 
     ``port`` is an open pyserial port (timeout 0, write_timeout 0) or anything with the same
     ``read``/``write``/``close``; ``pump`` is called while waiting for a reply, for in-process rigs
@@ -196,7 +196,8 @@ def _byte_io(port: Any) -> tuple[Callable[[int], bytes], Callable[[bytes], int]]
     """Read/write for the tick: straight ``os.read``/``os.write`` on a tty's descriptor
     (pyserial still set it up; its own ``read`` adds a select and a timeout object per call)
     or a TCP socket's, the port's own methods for anything without one (the in-memory pair).
-    The read never waits for bytes still in flight, as the CAN link's (:mod:`drivers.tty_read`).
+    The read never waits for bytes still in flight, as the CAN link's
+    (:mod:`hilctl.drivers.tty_read`).
     """
     try:
         fd = port.fileno()

@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from virtual_env.controller import Phase
-from virtual_env.leg import Leg
-from virtual_env.metrics import last_complete_stance
-from virtual_env.params import ModelParams
+from hilctl.virtual_env.controller import Phase
+from hilctl.virtual_env.leg import Leg
+from hilctl.virtual_env.metrics import last_complete_stance
+from hilctl.virtual_env.params import ModelParams
 
 _SIZE = (7.0, 3.6)
 _MM = 1e3

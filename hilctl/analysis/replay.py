@@ -18,8 +18,8 @@ from pathlib import Path
 from hilctl.errors import UserError
 from hilctl.recording.trial_log import TrialLog, read_trial_log
 from hilctl.runtime.safety import FaultReason
-from virtual_env.hil import CouplingParams, HilController
-from virtual_env.params import ModelParams, Trial, with_overrides
+from hilctl.virtual_env.hil import CouplingParams, HilController
+from hilctl.virtual_env.params import ModelParams, Trial, with_overrides
 
 #: Outputs compared bit for bit, by their /hil/tick names.
 COMPARED = ("phase", "y_m", "ydot_m_per_s", "stim", "pulse", "pulse_amplitude_v", "l_cmd_m")

@@ -1,10 +1,10 @@
 """A trial log scored after the fact: docs/design/model.md §9's metrics, hop by hop, its return
 map, timing.
 
-The metrics are :func:`virtual_env.metrics.trial_metrics` on the logged columns, so a log scores
-exactly as the simulation that wrote it. The return map (apex n+1 against apex n) says whether
-the hopping is self-stabilising: near its fixed point a slope inside (−1, 1) means a disturbance
-of the apex shrinks from hop to hop.
+The metrics are :func:`hilctl.virtual_env.metrics.trial_metrics` on the logged columns, so a log
+scores exactly as the simulation that wrote it. The return map (apex n+1 against apex n) says
+whether the hopping is self-stabilising: near its fixed point a slope inside (−1, 1) means a
+disturbance of the apex shrinks from hop to hop.
 
 A damaged or cut-short file is refused (TrialFileError, naming the first tick it lacks): scored,
 part of a trial would read as the trial. A readable file that holds less than the trial ran is
@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from hilctl.recording.trial_log import TrialFileError, TrialLog, read_trial_log
-from virtual_env.controller import Phase
-from virtual_env.metrics import trial_metrics
-from virtual_env.params import ModelParams
+from hilctl.virtual_env.controller import Phase
+from hilctl.virtual_env.metrics import trial_metrics
+from hilctl.virtual_env.params import ModelParams
 
 _PERCENTILES = {"p50": 50.0, "p99": 99.0, "p999": 99.9}
 #: Below this spread of apexes (m) a line through the return map is not determined.

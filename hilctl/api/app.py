@@ -32,7 +32,7 @@ from hilctl.api.settings import Settings
 from hilctl.api.supervisor import Supervisor
 from hilctl.api.telemetry_hub import TelemetryHub
 from hilctl.registry import Registry
-from virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.params import ModelParams, Trial
 
 
 def _lower_priority(nice: int) -> None:

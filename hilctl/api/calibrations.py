@@ -20,7 +20,7 @@ from hilctl.api.models import CalibrationOut, CalibrationSource, CalibrationSumm
 from hilctl.errors import UserError
 from hilctl.registry import Registry
 from hilctl.runs.calibration import parse_calibration
-from virtual_env.calibration_data import default_calibration
+from hilctl.virtual_env.calibration_data import default_calibration
 
 log = logging.getLogger(__name__)
 router = APIRouter(tags=["calibrations"])

@@ -15,9 +15,9 @@ from hilctl.api.loop_client import LoopRefused, LoopUnavailable
 from hilctl.api.models import ParamsPatch, TrialRequest
 from hilctl.api.problems import all_problems
 from hilctl.api.supervisor import TrialConflict
+from hilctl.protocols.errors import ProtocolError
 from hilctl.runtime.safety import SafetyLimits
-from protocols.errors import ProtocolError
-from virtual_env.params import ModelParams, Trial, allowed_range
+from hilctl.virtual_env.params import ModelParams, Trial, allowed_range
 
 _RANGE_MODELS = (TrialRequest, ParamsPatch, ModelParams, Trial, SafetyLimits)
 #: An echoed value is cut to this many characters: a refusal must stay readable (and small).

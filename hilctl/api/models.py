@@ -9,8 +9,8 @@ from pydantic import BaseModel, ConfigDict, Field, create_model
 from hilctl.registry import RecordStatus
 from hilctl.runtime.manager import LIVE_LIMIT_FIELDS, LIVE_MODEL_FIELDS
 from hilctl.runtime.safety import SafetyLimits
-from virtual_env.params import ModelParams, Trial
-from virtual_env.stimulation import Calibration, StimCode
+from hilctl.virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.stimulation import Calibration, StimCode
 
 LoopState = Literal["unconfigured", "inactive", "active", "fault", "unavailable"]
 #: Trial ids are generated hex; the pattern keeps any path built from one inside the data dir.
@@ -223,7 +223,7 @@ class CalibrationSummary(BaseModel):
 
 
 class CalibrationOut(Calibration):
-    """A whole calibration as measured (virtual_env.stimulation.Calibration) and where it is
+    """A whole calibration as measured (hilctl.virtual_env.stimulation.Calibration) and where it is
     kept."""
 
     source: CalibrationSource = _SOURCE

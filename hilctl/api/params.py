@@ -13,7 +13,7 @@ from hilctl.api.models import MUTATING_REFUSALS, ParamsOut, ParamsPatch, refusal
 from hilctl.api.problems import Problem, check_params_patch, judged_by, refuse, value_problem
 from hilctl.api.supervisor import Supervisor
 from hilctl.runtime.safety import SafetyLimits
-from virtual_env.params import ModelParams
+from hilctl.virtual_env.params import ModelParams
 
 router = APIRouter(tags=["params"])
 Sup = Annotated[Supervisor, Depends(supervisor)]

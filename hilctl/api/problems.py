@@ -24,7 +24,7 @@ from pydantic import BaseModel, ValidationError
 from hilctl.api.models import START_FIELDS, ParamsPatch, TrialRequest
 from hilctl.errors import validate_all
 from hilctl.runtime.safety import SafetyLimits
-from virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.params import ModelParams, Trial
 
 Problem = dict[str, Any]
 #: A route's judge: every problem of ``body`` (a JSON object), empty when it is valid.

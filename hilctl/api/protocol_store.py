@@ -13,11 +13,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-import protocols
-from protocols.plan import Schedule, describe_step, plan_protocol
-from protocols.schema import LoadedProtocol, ProtocolError, parse_protocol
+import hilctl.protocols
+from hilctl.protocols.plan import Schedule, describe_step, plan_protocol
+from hilctl.protocols.schema import LoadedProtocol, ProtocolError, parse_protocol
 
-LIBRARY_DIR = Path(protocols.__file__).resolve().parent / "library"
+LIBRARY_DIR = Path(hilctl.protocols.__file__).resolve().parent / "library"
 
 
 class ProtocolNotFound(KeyError):

@@ -32,17 +32,17 @@ from hilctl.api.loop_client import LoopClient, LoopRefused, LoopUnavailable
 from hilctl.api.loop_process import LoopProcess, RestartPolicy, reap_orphans
 from hilctl.api.settings import Settings
 from hilctl.errors import UserError
+from hilctl.protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv
+from hilctl.protocols.plan import PlannedIsometric, PlannedTrial, Schedule
+from hilctl.protocols.runner import ProtocolRunner, Provenance, StepOutcome, TrialOutcome
 from hilctl.recording.trial_log import TrialFileError, json_safe, read_trial_log
 from hilctl.registry import RecordStatus, Registry, default_recovery
 from hilctl.runs.calibration import CalibrationWatcher
 from hilctl.runtime.status import TrialStatus, outcome_of_record
-from protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv
-from protocols.plan import PlannedIsometric, PlannedTrial, Schedule
-from protocols.runner import ProtocolRunner, Provenance, StepOutcome, TrialOutcome
-from virtual_env.controller import Phase
-from virtual_env.metrics import trial_metrics
-from virtual_env.params import Trial
-from virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode, StimulationMap
+from hilctl.virtual_env.controller import Phase
+from hilctl.virtual_env.metrics import trial_metrics
+from hilctl.virtual_env.params import Trial
+from hilctl.virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode, StimulationMap
 
 SHUTDOWN_ERROR = "the service stopped during the trial"
 #: How long the recorder may take to finish a trial's file after the loop reports its end.
@@ -587,7 +587,7 @@ class Supervisor:
 
 
 class LoopExecutor:
-    """:class:`protocols.runner.TrialExecutor` that runs each planned trial on the live loop.
+    """:class:`hilctl.protocols.runner.TrialExecutor` that runs each planned trial on the live loop.
 
     Isometric steps (twitch, tetanus, sweeps) run on the loop too: ``start_trial`` with the
     pulse ticks holds the VCM and stimulates on them; their metrics feed the fatigue rule.

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from hilctl.recording.ring import TICK_RECORD_FIELDS, RecordKind, RingReader, TickRing
-from virtual_env.params import TICK_S
+from hilctl.virtual_env.params import TICK_S
 
 log = logging.getLogger(__name__)
 

@@ -27,9 +27,9 @@ from hilctl.api.params import known_params
 from hilctl.api.problems import Problem, check_trial_request, judged_by, refuse, value_problem
 from hilctl.api.protocol_store import ProtocolNotFound, ProtocolStore, StoredProtocol
 from hilctl.api.supervisor import Supervisor
+from hilctl.protocols.errors import ProtocolError
 from hilctl.registry import RecordStatus, Registry
-from protocols.errors import ProtocolError
-from virtual_env.params import Trial
+from hilctl.virtual_env.params import Trial
 
 router = APIRouter(tags=["trials"])
 Sup = Annotated[Supervisor, Depends(supervisor)]

@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 
 from hilctl.runs.calibration import list_calibrations, resolve_calibration
-from virtual_env.stimulation import Calibration
+from hilctl.virtual_env.stimulation import Calibration
 
 
 def configure(p: argparse.ArgumentParser) -> None:

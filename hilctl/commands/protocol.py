@@ -12,14 +12,11 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-import protocols
+import hilctl.protocols
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
 from hilctl.errors import UserError
-from hilctl.registry import Registry
-from hilctl.runs.calibration import CalibrationWatcher
-from hilctl.runs.registered_executor import RegisteredExecutor
-from protocols.errors import ProtocolInputError
-from protocols.plan import (
+from hilctl.protocols.errors import ProtocolInputError
+from hilctl.protocols.plan import (
     RigLimits,
     Schedule,
     expand,
@@ -27,17 +24,20 @@ from protocols.plan import (
     format_schedule,
     plan_protocol,
 )
-from protocols.runner import Progress, ProtocolRunner, TrialExecutor
-from protocols.schema import (
+from hilctl.protocols.runner import Progress, ProtocolRunner, TrialExecutor
+from hilctl.protocols.schema import (
     LoadedProtocol,
     ProtocolError,
     describe_errors,
     load_protocol,
     load_yaml,
 )
-from virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode
+from hilctl.registry import Registry
+from hilctl.runs.calibration import CalibrationWatcher
+from hilctl.runs.registered_executor import RegisteredExecutor
+from hilctl.virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode
 
-LIBRARY = Path(protocols.__file__).resolve().parent / "library"
+LIBRARY = Path(hilctl.protocols.__file__).resolve().parent / "library"
 DEFAULT_DATA_DIR = Path("data")  # as the service's data_dir: protocol_runs/, registry.sqlite
 
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 
-from drivers.sim.faults import FaultSpec
-from drivers.sim.plant import PlantConfig, SeriesElastic
-from drivers.sim.process import DEFAULT_TRANSPORT, TRANSPORTS, serve
 from hilctl.children import die_with_parent
+from hilctl.drivers.sim.faults import FaultSpec
+from hilctl.drivers.sim.plant import PlantConfig, SeriesElastic
+from hilctl.drivers.sim.process import DEFAULT_TRANSPORT, TRANSPORTS, serve
 from hilctl.errors import UserError
 from hilctl.runtime.rt import CpuAwake
 

@@ -10,11 +10,11 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from drivers.config import StimulationConfig, load_rig_config
-from drivers.interfaces import DriverError
-from drivers.rig import open_rig
-from drivers.sim.faults import FaultSpec
 from hilctl.commands.simulate import add_trial_arguments, trial_from_args
+from hilctl.drivers.config import StimulationConfig, load_rig_config
+from hilctl.drivers.interfaces import DriverError
+from hilctl.drivers.rig import open_rig
+from hilctl.drivers.sim.faults import FaultSpec
 from hilctl.errors import UserError
 from hilctl.recording.recorder import recording
 from hilctl.runtime.command_handlers import serve_command
@@ -32,10 +32,10 @@ from hilctl.runtime.rigs import (
 from hilctl.runtime.rt import VirtualClock
 from hilctl.runtime.safety import OverrunMode, SafetyLimits
 from hilctl.runtime.status import TrialSummary
-from virtual_env.calibration_data import default_calibration
-from virtual_env.hil import CouplingParams, SeriesElastic, VirtualCoupling
-from virtual_env.params import Trial, describe_validation_error
-from virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode, StimulationMap
+from hilctl.virtual_env.calibration_data import default_calibration
+from hilctl.virtual_env.hil import CouplingParams, SeriesElastic, VirtualCoupling
+from hilctl.virtual_env.params import Trial, describe_validation_error
+from hilctl.virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode, StimulationMap
 
 
 def configure(p: argparse.ArgumentParser) -> None:

@@ -7,9 +7,9 @@ import json
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from virtual_env.params import Trial
-    from virtual_env.preparation import PreparationParams
-    from virtual_env.stimulation import StimulationMap
+    from hilctl.virtual_env.params import Trial
+    from hilctl.virtual_env.preparation import PreparationParams
+    from hilctl.virtual_env.stimulation import StimulationMap
 
 #: The trial flags' defaults: ``ModelParams()``'s and ``Trial()``'s, written out so that building
 #: the parser loads no pydantic (tests/test_cli_imports.py checks that they are the models').
@@ -70,7 +70,7 @@ def trial_from_args(args: argparse.Namespace) -> Trial:
 def parse_overrides(items: list[str]) -> dict[str, object]:
     """``NAME=VALUE`` pairs; values are read as JSON numbers or taken as text."""
     from hilctl.errors import UserError
-    from virtual_env.params import ModelParams
+    from hilctl.virtual_env.params import ModelParams
 
     known = ModelParams.model_fields
     changes: dict[str, object] = {}
@@ -119,8 +119,8 @@ def _prediction(args: argparse.Namespace) -> tuple[PreparationParams, Stimulatio
 
     from hilctl.errors import UserError
     from hilctl.runs.calibration import resolve_calibration
-    from virtual_env.preparation import PreparationParams
-    from virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode
+    from hilctl.virtual_env.preparation import PreparationParams
+    from hilctl.virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode
 
     calibration = resolve_calibration(args.calibration, Path(args.data_dir))
     if calibration.model_fit is None:

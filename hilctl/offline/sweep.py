@@ -29,7 +29,7 @@ from tqdm import tqdm
 from hilctl.errors import UserError, trial_problems
 from hilctl.offline.sweep_engine import batch_metrics, load_kernel
 from hilctl.recording.trial_log import json_safe
-from virtual_env.params import Trial
+from hilctl.virtual_env.params import Trial
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

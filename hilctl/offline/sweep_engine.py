@@ -1,8 +1,8 @@
 """The compiled engine of offline trials: ``simulate``'s default scheme, bit for bit, fast.
 
-The tick of :func:`virtual_env.simulation.simulate` (controller, ode5 leg, backward-Euler muscle
-with Illinois regula falsi) is transcribed here as one flat loop over plain floats, so that numba
-can compile it. Every float operation is the one the model performs, in the same order, and
+The tick of :func:`hilctl.virtual_env.simulation.simulate` (controller, ode5 leg, backward-Euler
+muscle with Illinois regula falsi) is transcribed here as one flat loop over plain floats, so that
+numba can compile it. Every float operation is the one the model performs, in the same order, and
 numba's ``math.exp``/``math.asin``/``math.sqrt`` are the C library's, exactly as CPython's, so a
 trial's columns and events are bit for bit the ones ``simulate`` returns (tested). It runs
 ``hilctl simulate``, offline protocol trials and sweeps; the model stays the contract.
@@ -26,12 +26,12 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from virtual_env.controller import Event, HopperController, Phase
-from virtual_env.metrics import trial_metrics
-from virtual_env.muscle import _ECC_SLOPE, _MAX_ITER, HillMuscle
-from virtual_env.ode5 import DormandPrince5
-from virtual_env.params import FlightMuscle, Trial
-from virtual_env.simulation import TrialSeries
+from hilctl.virtual_env.controller import Event, HopperController, Phase
+from hilctl.virtual_env.metrics import trial_metrics
+from hilctl.virtual_env.muscle import _ECC_SLOPE, _MAX_ITER, HillMuscle
+from hilctl.virtual_env.ode5 import DormandPrince5
+from hilctl.virtual_env.params import FlightMuscle, Trial
+from hilctl.virtual_env.simulation import TrialSeries
 
 try:
     import numba

@@ -9,11 +9,11 @@ from pathlib import Path
 from hilctl import __version__
 from hilctl.offline.sweep_engine import load_kernel, simulate_fast
 from hilctl.recording.trial_log import EVENTS_TOPIC, TICK_FIELDS, TrialLogWriter
-from virtual_env.metrics import trial_metrics
-from virtual_env.params import Trial
-from virtual_env.preparation import PreparationParams
-from virtual_env.simulation import TrialSeries, simulate, simulate_reference
-from virtual_env.stimulation import StimulationMap
+from hilctl.virtual_env.metrics import trial_metrics
+from hilctl.virtual_env.params import Trial
+from hilctl.virtual_env.preparation import PreparationParams
+from hilctl.virtual_env.simulation import TrialSeries, simulate, simulate_reference
+from hilctl.virtual_env.stimulation import StimulationMap
 
 
 @dataclass(frozen=True)

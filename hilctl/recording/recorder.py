@@ -51,7 +51,7 @@ from hilctl.recording.trial_log import (
     TrialLogWriter,
 )
 from hilctl.runtime.rt import leave_cpu, pinned_cpu
-from virtual_env.params import TICK_S
+from hilctl.virtual_env.params import TICK_S
 
 BATCH_RECORDS = 256
 FLUSH_EVERY_TICKS = 500

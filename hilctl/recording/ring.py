@@ -45,7 +45,7 @@ from enum import IntEnum
 from multiprocessing import resource_tracker, shared_memory
 from typing import Any
 
-from virtual_env.tick_record import FIELDS, TickRecord
+from hilctl.virtual_env.tick_record import FIELDS, TickRecord
 
 MAGIC = 0x48494C52  # "HILR"
 VERSION = 1

@@ -35,7 +35,7 @@ from mcap.writer import MCAP0_MAGIC
 
 from hilctl import __version__
 from hilctl.recording.mcap_writer import ChunkedWriter
-from virtual_env.tick_record import FIELDS, LOOP_FIELDS, MODEL_FIELDS
+from hilctl.virtual_env.tick_record import FIELDS, LOOP_FIELDS, MODEL_FIELDS
 
 TICK_TOPIC = "/hil/tick"
 PARAMS_TOPIC = "/hil/params"
@@ -48,7 +48,7 @@ def _schema(names: tuple[str, ...]) -> dict[str, dict]:
                 "description": FIELDS[n][1].description} for n in names}
 
 
-#: Fields every tick record carries, offline and real-time (virtual_env.tick_record).
+#: Fields every tick record carries, offline and real-time (hilctl.virtual_env.tick_record).
 TICK_FIELDS: dict[str, dict] = _schema(MODEL_FIELDS)
 #: Fields only the real-time loop knows.
 REALTIME_TICK_FIELDS: dict[str, dict] = _schema(LOOP_FIELDS)

@@ -1,8 +1,8 @@
 """Calibrations as data: what a stimulation-calibration run measured, kept and looked up.
 
 A protocol run whose steps include a twitch, a force–frequency sweep and an amplitude sweep (the
-shipped ``stimulation_calibration``) yields a :class:`~virtual_env.stimulation.Calibration`: the
-twitch's timing and peak, the force–frequency curve (plateau and ripple per rate), the
+shipped ``stimulation_calibration``) yields a :class:`~hilctl.virtual_env.stimulation.Calibration`:
+the twitch's timing and peak, the force–frequency curve (plateau and ripple per rate), the
 recruitment curve (force per amplitude) and the preparation model fitted to them. It is written
 as ``calibration.json`` in the run's directory and stored in the registry; a trial names it by
 run id or file (``--calibration``) and logs the stimulation map it made of it.
@@ -19,14 +19,14 @@ from typing import Any
 from pydantic import ValidationError
 
 from hilctl.errors import UserError
+from hilctl.protocols.plan import PlannedIsometric, PlannedTrial, Schedule, expand
+from hilctl.protocols.runner import Progress
 from hilctl.registry import Registry, now_iso
 from hilctl.runtime.rigs import bench_file
-from protocols.plan import PlannedIsometric, PlannedTrial, Schedule, expand
-from protocols.runner import Progress
-from virtual_env.calibration_data import default_calibration
-from virtual_env.params import describe_validation_error
-from virtual_env.preparation_fit import fit_preparation
-from virtual_env.stimulation import (
+from hilctl.virtual_env.calibration_data import default_calibration
+from hilctl.virtual_env.params import describe_validation_error
+from hilctl.virtual_env.preparation_fit import fit_preparation
+from hilctl.virtual_env.stimulation import (
     Calibration,
     ForceFrequencyPoint,
     RecruitmentPoint,
@@ -117,7 +117,7 @@ def keep_run_calibration(schedule: Schedule, run_dir: Path, run_id: str, rig: st
                          registry: Registry) -> tuple[Calibration, Path] | None:
     """The calibration a finished run's journal makes, saved (file and registry row), with
     its file; None if the run made none."""
-    from protocols.runner import JOURNAL, Journal
+    from hilctl.protocols.runner import JOURNAL, Journal
 
     calibration = calibration_from_run(schedule, Journal(run_dir / JOURNAL).records(), run_id,
                                        rig)
@@ -192,9 +192,9 @@ def write_default_calibration() -> Calibration:
     import tempfile
 
     from hilctl.commands.protocol import resolve
+    from hilctl.protocols.runner import JOURNAL, Journal, ProtocolRunner
     from hilctl.runs.offline_executor import OfflineExecutor
-    from protocols.runner import JOURNAL, Journal, ProtocolRunner
-    from virtual_env.calibration_data import DEFAULT_CALIBRATION_ID, DEFAULT_CALIBRATION_PATH
+    from hilctl.virtual_env.calibration_data import DEFAULT_CALIBRATION_ID, DEFAULT_CALIBRATION_PATH
 
     schedule = expand(resolve(CALIBRATION_PROTOCOL))
     with tempfile.TemporaryDirectory() as runs:

@@ -1,13 +1,13 @@
 """The offline executor: a protocol's steps run on the pure simulation, as fast as the CPU allows.
 
-Trials go through :func:`virtual_env.simulation.simulate`, run by the compiled engine
+Trials go through :func:`hilctl.virtual_env.simulation.simulate`, run by the compiled engine
 (:func:`hilctl.offline.sweep_engine.simulate_fast`, its series bit for bit), and are logged with the
 same ``/hil/tick`` MCAP the rig writes (:mod:`hilctl.offline.trials`). Isometric contractions drive
-the simulated rig's physics (:class:`drivers.sim.plant.Plant`, VCM held, tendon in the plant) with
-the pulse train the stimulator would deliver, read through its noisy load cell. One preparation
-(drawn from ``seed``) serves the whole run, so it fatigues from step to step and recovers during
-the rests, which pass for it in model time while the runner waits them out in wall-clock time
-(it has already applied ``--time-scale``).
+the simulated rig's physics (:class:`hilctl.drivers.sim.plant.Plant`, VCM held, tendon in the
+plant) with the pulse train the stimulator would deliver, read through its noisy load cell. One
+preparation (drawn from ``seed``) serves the whole run, so it fatigues from step to step and
+recovers during the rests, which pass for it in model time while the runner waits them out in
+wall-clock time (it has already applied ``--time-scale``).
 """
 
 from __future__ import annotations
@@ -21,18 +21,18 @@ from typing import Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from drivers.sim.plant import Plant, PlantConfig
 from hilctl import __version__
+from hilctl.drivers.sim.plant import Plant, PlantConfig
 from hilctl.offline.sweep_engine import simulate_fast
 from hilctl.offline.trials import write_offline_log
-from protocols.isometric import PRE_STIMULUS_S, isometric_results, pulse_times
-from protocols.plan import PlannedIsometric, PlannedTrial
-from protocols.runner import Provenance, StepOutcome, TrialOutcome
-from virtual_env.calibration_data import default_calibration
-from virtual_env.leg import Leg
-from virtual_env.metrics import trial_metrics
-from virtual_env.params import ModelParams
-from virtual_env.simulation import TrialSeries
+from hilctl.protocols.isometric import PRE_STIMULUS_S, isometric_results, pulse_times
+from hilctl.protocols.plan import PlannedIsometric, PlannedTrial
+from hilctl.protocols.runner import Provenance, StepOutcome, TrialOutcome
+from hilctl.virtual_env.calibration_data import default_calibration
+from hilctl.virtual_env.leg import Leg
+from hilctl.virtual_env.metrics import trial_metrics
+from hilctl.virtual_env.params import ModelParams
+from hilctl.virtual_env.simulation import TrialSeries
 
 ISOMETRIC_TOPIC = "/hil/isometric"
 ISOMETRIC_SCHEMA: dict[str, Any] = {
@@ -48,7 +48,8 @@ ISOMETRIC_SCHEMA: dict[str, Any] = {
 }
 
 class OfflineExecutor:
-    """:class:`protocols.runner.TrialExecutor` on the pure model; deterministic given ``seed``."""
+    """:class:`hilctl.protocols.runner.TrialExecutor` on the pure model; deterministic given
+    ``seed``."""
 
     simulated = True
 

@@ -1,4 +1,4 @@
-"""A :class:`~protocols.runner.TrialExecutor` wrapper that gives every step its registry row.
+"""A :class:`~hilctl.protocols.runner.TrialExecutor` wrapper that gives every step its registry row.
 
 Used where no service owns the registry (``hilctl protocol run`` from a shell): each trial or
 contraction becomes a ``trials`` row linked to its ``protocol_runs`` row and the protocol file's
@@ -12,10 +12,10 @@ import math
 from pathlib import Path
 from typing import Any
 
+from hilctl.protocols.plan import PlannedIsometric, PlannedTrial
+from hilctl.protocols.runner import Provenance, TrialExecutor, TrialOutcome
 from hilctl.registry import Registry
 from hilctl.runtime.status import record_of_outcome
-from protocols.plan import PlannedIsometric, PlannedTrial
-from protocols.runner import Provenance, TrialExecutor, TrialOutcome
 
 
 class RegisteredExecutor:

@@ -1,10 +1,10 @@
 """Protocols on a real-time rig: every step through the 2 kHz loop, one rig for the whole run.
 
-:class:`RealtimeExecutor` is the :class:`protocols.runner.TrialExecutor` of ``hilctl protocol run
---rig sim|lockstep|CONFIG.toml``. It opens the rig at the first step (``sim`` starts ``hilctl
-rig-sim``; ``lockstep`` runs the emulator in-process, one rig tick per loop tick, on a virtual
-clock) and keeps it, with one loop runtime, until :meth:`close`. Each trial or contraction gets
-its own ring and recorder process, and so its own MCAP file with the run's provenance.
+:class:`RealtimeExecutor` is the :class:`hilctl.protocols.runner.TrialExecutor` of ``hilctl
+protocol run --rig sim|lockstep|CONFIG.toml``. It opens the rig at the first step (``sim`` starts
+``hilctl rig-sim``; ``lockstep`` runs the emulator in-process, one rig tick per loop tick, on a
+virtual clock) and keeps it, with one loop runtime, until :meth:`close`. Each trial or contraction
+gets its own ring and recorder process, and so its own MCAP file with the run's provenance.
 """
 
 from __future__ import annotations
@@ -13,8 +13,11 @@ import contextlib
 import time
 from pathlib import Path
 
-from drivers.rig import open_rig
+from hilctl.drivers.rig import open_rig
 from hilctl.errors import UserError
+from hilctl.protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv
+from hilctl.protocols.plan import PlannedIsometric, PlannedTrial
+from hilctl.protocols.runner import Provenance, TrialOutcome
 from hilctl.recording.recorder import recording
 from hilctl.recording.trial_log import read_trial_log
 from hilctl.runs.calibration import uncalibrated_bench
@@ -29,13 +32,10 @@ from hilctl.runtime.rigs import (
 from hilctl.runtime.rt import VirtualClock
 from hilctl.runtime.safety import SafetyLimits
 from hilctl.runtime.status import TrialSummary
-from protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv
-from protocols.plan import PlannedIsometric, PlannedTrial
-from protocols.runner import Provenance, TrialOutcome
-from virtual_env.hil import CouplingParams
-from virtual_env.metrics import trial_metrics
-from virtual_env.params import Trial
-from virtual_env.stimulation import StimulationMap
+from hilctl.virtual_env.hil import CouplingParams
+from hilctl.virtual_env.metrics import trial_metrics
+from hilctl.virtual_env.params import Trial
+from hilctl.virtual_env.stimulation import StimulationMap
 
 
 class RealtimeExecutor:

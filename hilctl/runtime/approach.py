@@ -14,7 +14,7 @@ from hilctl.runtime import phase_lock
 from hilctl.runtime.safety import FaultReason, SafetyMonitor
 
 if TYPE_CHECKING:
-    from drivers.rig import RigSample
+    from hilctl.drivers.rig import RigSample
     from hilctl.runtime.manager import LoopRuntime
 
 APPROACH_M_PER_S = 0.02  # how fast the VCM is brought to the trial's first length

@@ -12,8 +12,8 @@ from typing import Any
 from pydantic import ValidationError
 
 from hilctl.runtime.manager import LoopRuntime, ParamError
-from virtual_env.params import describe_validation_error
-from virtual_env.stimulation import StimulationMap
+from hilctl.virtual_env.params import describe_validation_error
+from hilctl.virtual_env.stimulation import StimulationMap
 
 Answer = Callable[[dict[str, Any]], None]
 

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, NamedTuple, Protocol
 
-from virtual_env.hil import HilController, HilState, SeriesElastic
-from virtual_env.params import Trial
+from hilctl.virtual_env.hil import HilController, HilState, SeriesElastic
+from hilctl.virtual_env.params import Trial
 
 if TYPE_CHECKING:
-    from drivers.rig import RigSample
+    from hilctl.drivers.rig import RigSample
 
 
 class Command(NamedTuple):

@@ -14,8 +14,8 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from drivers.rig import open_rig
 from hilctl.children import die_with_parent, lock_data_dir
+from hilctl.drivers.rig import open_rig
 from hilctl.recording.recorder import RecorderStartError, recording
 from hilctl.runs.calibration import uncalibrated_bench
 from hilctl.runtime.command_handlers import serve_command
@@ -24,8 +24,8 @@ from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.rigs import DEFAULT_SIM_TRANSPORT, Transport, rig_configuration
 from hilctl.runtime.safety import SafetyLimits
 from hilctl.runtime.status import LoopState, TrialStatus, TrialSummary
-from virtual_env.hil import CouplingParams
-from virtual_env.params import Trial, describe_validation_error
+from hilctl.virtual_env.hil import CouplingParams
+from hilctl.virtual_env.params import Trial, describe_validation_error
 
 _IDLE_POLL_S = 0.005
 log = logging.getLogger(__name__)

@@ -5,12 +5,12 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Protocol
 
 if TYPE_CHECKING:
-    from drivers.rig import RigSample
-    from virtual_env.tick_record import TickRecord
+    from hilctl.drivers.rig import RigSample
+    from hilctl.virtual_env.tick_record import TickRecord
 
 
 class Rig(Protocol):
-    """The rig behind ``read()``/``write()`` (drivers.rig.RigIO provides it)."""
+    """The rig behind ``read()``/``write()`` (hilctl.drivers.rig.RigIO provides it)."""
 
     def configure(self) -> None: ...
     def activate(self) -> None: ...

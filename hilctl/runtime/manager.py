@@ -35,13 +35,13 @@ from hilctl.runtime.safety import RECORDER_FAULT_DETAIL, FaultReason, SafetyLimi
 from hilctl.runtime.status import LoopState, TrialStatus, TrialSummary
 from hilctl.runtime.timing import LiveHistogram
 from hilctl.runtime.trial import TrialRun
-from virtual_env.controller import Phase
-from virtual_env.hil import CouplingParams, HilController
-from virtual_env.params import ModelParams, Trial, describe_validation_error, with_overrides
-from virtual_env.stimulation import StimulationMap
+from hilctl.virtual_env.controller import Phase
+from hilctl.virtual_env.hil import CouplingParams, HilController
+from hilctl.virtual_env.params import ModelParams, Trial, describe_validation_error, with_overrides
+from hilctl.virtual_env.stimulation import StimulationMap
 
 if TYPE_CHECKING:
-    from drivers.rig import RigSample
+    from hilctl.drivers.rig import RigSample
 
 log = logging.getLogger(__name__)
 

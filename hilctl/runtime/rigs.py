@@ -17,15 +17,15 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from drivers.config import RigConfig, load_rig_config, rig_config
-from drivers.sim.faults import FaultSpec
-from drivers.sim.inprocess import InProcessRig, LockstepRig
-from drivers.sim.plant import PlantConfig
-from drivers.sim.process import DEFAULT_TRANSPORT, TRANSPORTS, Transport
 from hilctl.children import child_env, python_argv
+from hilctl.drivers.config import RigConfig, load_rig_config, rig_config
+from hilctl.drivers.sim.faults import FaultSpec
+from hilctl.drivers.sim.inprocess import InProcessRig, LockstepRig
+from hilctl.drivers.sim.plant import PlantConfig
+from hilctl.drivers.sim.process import DEFAULT_TRANSPORT, TRANSPORTS, Transport
 from hilctl.errors import UserError
 from hilctl.recording.ring import TickRing
-from virtual_env.hil import CouplingParams
+from hilctl.virtual_env.hil import CouplingParams
 
 #: ``--rig lockstep``: the rig emulator in-process, deterministic and faster than real time.
 LOCKSTEP = "lockstep"

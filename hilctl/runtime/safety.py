@@ -13,7 +13,7 @@ from enum import IntFlag, StrEnum
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from drivers.interfaces import Fault
+from hilctl.drivers.interfaces import Fault
 
 
 class FaultReason(IntFlag):

@@ -3,7 +3,7 @@ three vocabularies a trial's end is told in, and a trial's summary.
 
 A trial ends on the loop as a :class:`TrialStatus`; the registry keeps it as a
 :class:`~hilctl.registry.RecordStatus`; a protocol run judges it as a
-:class:`~protocols.runner.StepOutcome`. All are ``StrEnum``: the command channel, the summary
+:class:`~hilctl.protocols.runner.StepOutcome`. All are ``StrEnum``: the command channel, the summary
 metadata and the service carry their values as the strings they are.
 """
 
@@ -12,8 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from enum import StrEnum
 
+from hilctl.protocols.runner import StepOutcome
 from hilctl.registry import RecordStatus
-from protocols.runner import StepOutcome
 
 
 class LoopState(StrEnum):

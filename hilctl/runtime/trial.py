@@ -18,11 +18,11 @@ from hilctl.runtime.interfaces import Recorder
 from hilctl.runtime.safety import FaultReason, SafetyMonitor
 from hilctl.runtime.status import TrialStatus, TrialSummary
 from hilctl.runtime.timing import TickTimes
-from virtual_env.controller import Phase
-from virtual_env.tick_record import TickRecord
+from hilctl.virtual_env.controller import Phase
+from hilctl.virtual_env.tick_record import TickRecord
 
 if TYPE_CHECKING:
-    from drivers.rig import RigSample
+    from hilctl.drivers.rig import RigSample
     from hilctl.runtime.manager import LoopRuntime
 
 
