@@ -21,6 +21,7 @@ import select
 import termios
 import time
 import tty
+from binascii import unhexlify
 from collections import deque
 from typing import Any
 
@@ -122,40 +123,53 @@ class FastSlcanBus(BusABC):
         return True
 
     def _drain_lines(self) -> None:
+        """Parse every complete line in the buffer; a partial last line waits for its end."""
         buf = self._buf
-        start = 0
-        n = len(buf)
-        while start < n:
-            end = _line_end(buf, start)
-            if end < 0:
-                break
-            if end > start:
-                self._parse(bytes(buf[start:end]), buf[end])
-            elif buf[end] == _BELL:
-                self.adapter_errors += 1
-            start = end + 1
-        if start:
+        if _BELL in buf:  # an adapter refusal (rare): line by line, to tell the terminators apart
+            start, n = 0, len(buf)
+            while start < n:
+                end = _line_end(buf, start)
+                if end < 0:
+                    break
+                if end > start:
+                    self._parse(bytes(buf[start:end]), buf[end])
+                elif buf[end] == _BELL:
+                    self.adapter_errors += 1
+                start = end + 1
             del buf[:start]
+            return
+        last = buf.rfind(b"\r")
+        if last < 0:
+            return
+        lines = bytes(buf[:last]).split(b"\r")
+        del buf[:last + 1]
+        parse = self._parse
+        for line in lines:
+            if line:
+                parse(line, _OK)
 
     def _parse(self, line: bytes, term: int) -> None:
         if term == _BELL:
             self.adapter_errors += 1
             return
         kind = line[0]
-        if kind == 0x74 or kind == 0x54:  # 't' base, 'T' extended frame
-            id_len = 3 if kind == 0x74 else 8
-            try:
-                can_id = int(line[1:1 + id_len], 16)
-                dlc = line[1 + id_len] - 0x30
-                data = bytes.fromhex(line[2 + id_len:2 + id_len + 2 * dlc].decode())
-            except (ValueError, IndexError):
-                self.adapter_errors += 1
+        try:
+            if kind == 0x74:  # 't' base frame: 3 id digits and the DLC digit are two bytes
+                raw = unhexlify(memoryview(line)[1:])
+                can_id, dlc, extended = (raw[0] << 4) | (raw[1] >> 4), raw[1] & 0xF, False
+                data = raw[2:2 + dlc]  # an adapter's optional timestamp follows the data
+            elif kind == 0x54:  # 'T' extended frame: 8 id digits, then the DLC digit
+                can_id, dlc, extended = int(line[1:9], 16), line[9] - 0x30, True
+                data = unhexlify(memoryview(line)[10:10 + 2 * dlc])
+            else:  # 'z'/'Z' (transmit ok), version and status replies carry nothing to read
                 return
-            if len(data) != dlc or not 0 <= dlc <= 8:
-                self.adapter_errors += 1
-                return
-            self._rx.append((can_id, data, kind == 0x54))
-        # 'z'/'Z' (transmit ok), version and status replies carry nothing for the reader
+        except (ValueError, IndexError):  # binascii.Error is a ValueError
+            self.adapter_errors += 1
+            return
+        if len(data) != dlc or dlc > 8:
+            self.adapter_errors += 1
+            return
+        self._rx.append((can_id, data, extended))
 
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
         rx = self._rx

@@ -38,6 +38,10 @@ RECORDER_FAULT_DETAIL = "the recorder fell behind (tick ring full): stopped rath
 #: The drivers debounce timeouts and stuck sensors themselves; a drive fault (the drive holding
 #: after missing setpoints) stops the trial once it persists for ``drive_fault_ticks``.
 FATAL_DRIVER_FAULTS = Fault.TIMEOUT | Fault.STALE | Fault.LINK_DOWN
+#: The same masks as plain ints for the tick: an IntFlag's own ``&`` builds a new member, which
+#: costs microseconds on every tick.
+_FATAL_BITS = int(FATAL_DRIVER_FAULTS)
+_DRIVE_FAULT_BIT = int(Fault.DRIVE_FAULT)
 
 
 class OverrunMode(StrEnum):
@@ -73,9 +77,10 @@ class SafetyMonitor:
         self.drive_fault_run = 0
 
     def check_sample(self, force_n: float, driver_faults: int) -> FaultReason:
-        if driver_faults & FATAL_DRIVER_FAULTS:
+        bits = int(driver_faults)
+        if bits & _FATAL_BITS:
             return FaultReason.SENSOR
-        if driver_faults & Fault.DRIVE_FAULT:
+        if bits & _DRIVE_FAULT_BIT:
             self.drive_fault_run += 1
             if self.drive_fault_run >= self.limits.drive_fault_ticks:
                 return FaultReason.SENSOR
