@@ -18,7 +18,13 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import (
+    FIRST_COMPLETED,
+    Executor,
+    ProcessPoolExecutor,
+    ThreadPoolExecutor,
+    wait,
+)
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -27,7 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from hilctl.errors import UserError, trial_problems
-from hilctl.offline.sweep_engine import batch_metrics, load_kernel
+from hilctl.offline.sweep_engine import COMPILED, batch_metrics, load_kernel
 from hilctl.recording.trial_log import json_safe
 from hilctl.virtual_env.params import Trial
 
@@ -184,7 +190,10 @@ Runner = Callable[[list[list[Trial]], list[list[Cell]]], Iterator[tuple[list[Cel
 
 
 def _pool_runner(jobs: int) -> Runner:
-    """In this process for one job; else a process pool, forked so workers inherit the kernel."""
+    """In this process for one job. Else threads when the kernel is compiled: it runs without
+    the GIL (``nogil``), so threads share the loaded kernel and start at no cost, where a
+    process pool's workers took longer to start than a 5 × 5 grid takes to run. Interpreted,
+    the kernel holds the GIL: a process pool, forked so the workers inherit what is imported."""
     if jobs < 1:
         raise UserError(f"--jobs {jobs}: must be a whole number ≥ 1")
 
@@ -193,10 +202,16 @@ def _pool_runner(jobs: int) -> Runner:
             for trials, chunk in zip(work, chunks, strict=True):
                 yield chunk, batch_metrics(trials)
             return
-        load_kernel()  # once, before fork
-        methods = multiprocessing.get_all_start_methods()
-        ctx = multiprocessing.get_context("fork" if "fork" in methods else None)
-        with ProcessPoolExecutor(max_workers=min(jobs, len(work)), mp_context=ctx) as pool:
+        load_kernel()  # once, before the workers start
+        workers = min(jobs, len(work))
+        pool: Executor
+        if COMPILED:
+            pool = ThreadPoolExecutor(max_workers=workers)
+        else:
+            methods = multiprocessing.get_all_start_methods()
+            ctx = multiprocessing.get_context("fork" if "fork" in methods else None)
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+        with pool:
             yield from _as_completed({pool.submit(batch_metrics, t): c
                                       for t, c in zip(work, chunks, strict=True)})
 
