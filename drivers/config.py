@@ -2,10 +2,10 @@
 
 Moving from the simulated rig to the bench is a change of this file: ``can.interface`` picks the
 python-can backend (``socketcan`` on the bench, ``slcan`` for USB adapters and ``hilctl rig-sim``,
-whose links may be ``socket://HOST:PORT`` URLs, ``virtual`` in-process) the way python-can's own
-``interface=`` string does. Everything that can be checked before the tissue is on the rig is
-checked here: the bus load the DBC implies at the loop rate, the stimulator link budget, the
-limits of the pulse train.
+whose links may be ``socket://HOST:PORT`` or ``unix://PATH`` URLs; ``virtual`` in-process) the way
+python-can's own ``interface=`` string does. Everything that can be checked before the tissue is on
+the rig is checked here: the bus load the DBC implies at the loop rate, the stimulator link budget,
+the limits of the pulse train.
 """
 
 from __future__ import annotations
@@ -22,13 +22,13 @@ from hilctl.drivers.can.budget import MAX_BUS_LOAD, bus_load
 from hilctl.drivers.can.codec import default_codecs
 from hilctl.drivers.can.slcan_fast import SLCAN_BITRATES
 from hilctl.drivers.interfaces import ConfigurationError
+from hilctl.drivers.socket_url import is_socket_url, socket_address
 from hilctl.drivers.stimulator.protocol import (
     AMPLITUDE_MV_RANGE,
     PULSE_WIDTH_US_RANGE,
     PULSES_PER_TRIGGER_RANGE,
     check_link_budget,
 )
-from hilctl.drivers.tcp_url import is_socket_url, parse_socket_url
 from hilctl.virtual_env.params import TICK_S, allowed_range
 from hilctl.virtual_env.stimulation import StimCode
 
@@ -44,7 +44,8 @@ class CanConfig(BaseModel):
     model_config = _FROZEN
 
     interface: str = Field("virtual", description="python-can interface")
-    channel: str = Field("hilrig", description="can0 | tty path | socket://HOST:PORT (slcan) | "
+    channel: str = Field("hilrig", description="can0 | tty path | socket://HOST:PORT | "
+                                                "unix://PATH (slcan) | "
                                                "virtual channel name")
     bitrate: int = Field(1_000_000, gt=0, le=1_000_000, description="classic CAN bit rate")
     slcan_impl: str = Field("fast", description="fast (chunked reads) or python-can's own slcan")
@@ -71,7 +72,7 @@ class CanConfig(BaseModel):
             raise ValueError(f"can.channel = {self.channel!r}: required for {self.interface}")
         if is_socket_url(self.channel):
             if self.interface != "slcan":
-                raise ValueError(f"can.channel = {self.channel!r}: a socket:// URL is an SLCAN "
+                raise ValueError(f"can.channel = {self.channel!r}: a socket URL is an SLCAN "
                                  f"link; allowed with can.interface = 'slcan', not "
                                  f"{self.interface!r}")
             _check_socket_url("can.channel", self.channel)
@@ -83,7 +84,7 @@ class CanConfig(BaseModel):
 
 def _check_socket_url(field: str, url: str) -> None:
     try:
-        parse_socket_url(url)
+        socket_address(url)
     except ValueError as exc:
         raise ValueError(f"{field} = {url!r}: {exc}") from None
 
@@ -91,7 +92,8 @@ def _check_socket_url(field: str, url: str) -> None:
 class StimulatorConfig(BaseModel):
     model_config = _FROZEN
 
-    port: str = Field("", description="serial device path or socket://HOST:PORT; empty only for "
+    port: str = Field("", description="serial device path, socket://HOST:PORT or "
+                                      "unix://PATH; empty only for "
                                       "in-process rigs")
     baudrate: int = Field(115_200, gt=0, le=12_000_000, description="serial baud rate")
     max_pulse_rate_pps: float = Field(120.0, gt=0.0, le=1000.0, description="f_max")

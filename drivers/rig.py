@@ -22,8 +22,8 @@ from hilctl.drivers.can.devices import CanRig
 from hilctl.drivers.config import RigConfig
 from hilctl.drivers.interfaces import ConfigurationError, Fault, LifecycleState
 from hilctl.drivers.lifecycle import Lifecycle
+from hilctl.drivers.socket_url import connect, is_socket_url
 from hilctl.drivers.stimulator.device import SerialStimulator
-from hilctl.drivers.tcp_url import connect, is_socket_url
 
 #: Servo fault bits that count as a drive fault (travel and slew limits are information).
 _DRIVE_FAULT_MASK = 0x1
@@ -195,11 +195,11 @@ def open_rig(config: RigConfig, stimulator_port: Any = None,
 def open_serial(port: str, baudrate: int, connect_timeout_s: float = 5.0
                 ) -> serial.Serial | socket.socket:
     """A non-blocking port (read and write timeouts 0: the tick never waits): a pyserial port
-    on a device path, a connected socket for a ``socket://HOST:PORT`` URL (the stimulator
-    driver uses only its descriptor, so the socket itself is the port)."""
+    on a device path, a connected socket for a ``socket://HOST:PORT`` or ``unix://PATH`` URL
+    (the stimulator driver uses only its descriptor, so the socket itself is the port)."""
     if not port:
-        raise ConfigurationError("stimulator.port = '': required (a serial device path or "
-                                 "socket://HOST:PORT)")
+        raise ConfigurationError("stimulator.port = '': required (a serial device path, "
+                                 "socket://HOST:PORT or unix://PATH)")
     if is_socket_url(port):
         try:
             return connect(port, connect_timeout_s)

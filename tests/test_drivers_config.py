@@ -100,24 +100,29 @@ def test_socket_urls_are_rig_sim_links_in_a_rig_file(tmp_path: Path) -> None:
     ("can", "channel", "socket://127.0.0.1:70000"),
     ("can", "channel", "socket://127.0.0.1"),
     ("stimulator", "port", "socket://:5000"),
+    ("stimulator", "port", "unix://relative.sock"),
 ])
 def test_a_malformed_socket_url_is_refused_with_the_form(section: str, field: str,
                                                          url: str) -> None:
     data = {section: {field: url, **({"interface": "slcan"} if section == "can" else {})}}
     with pytest.raises(ConfigurationError, match=re.escape(
-            f"{section}.{field} = {url!r}: not socket://HOST:PORT with PORT in [1, 65535]")):
+            f"{section}.{field} = {url!r}: not socket://HOST:PORT with PORT in [1, 65535], "
+            f"or unix:///ABSOLUTE/PATH")):
         rig_config(data)
 
 
 def test_a_socket_url_is_an_slcan_link_only() -> None:
     with pytest.raises(ConfigurationError, match=r"can.channel = 'socket://127.0.0.1:5000': a "
-                                                 r"socket:// URL is an SLCAN link; allowed with "
+                                                 r"socket URL is an SLCAN link; allowed with "
                                                  r"can.interface = 'slcan', not 'socketcan'"):
         rig_config({"can": {"interface": "socketcan", "channel": "socket://127.0.0.1:5000"}})
 
 
-def test_nobody_listening_on_the_stimulators_url_is_a_configuration_error() -> None:
-    url = f"socket://127.0.0.1:{_port_nobody_listens_on()}"
+@pytest.mark.parametrize("kind", ["tcp", "unix"])
+def test_nobody_listening_on_the_stimulators_url_is_a_configuration_error(kind, tmp_path
+                                                                          ) -> None:
+    url = (f"socket://127.0.0.1:{_port_nobody_listens_on()}" if kind == "tcp"
+           else f"unix://{tmp_path / 'nobody.sock'}")
     with pytest.raises(ConfigurationError, match=re.escape(f"stimulator.port = {url!r}: ")):
         open_rig(rig_config({"stimulator": {"port": url}}))
 

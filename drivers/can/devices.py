@@ -22,7 +22,7 @@ from hilctl.drivers.can.slcan_fast import FastSlcanBus
 from hilctl.drivers.config import CanConfig, RigConfig
 from hilctl.drivers.interfaces import ConfigurationError, LifecycleError, LifecycleState
 from hilctl.drivers.lifecycle import Lifecycle
-from hilctl.drivers.tcp_url import is_socket_url
+from hilctl.drivers.socket_url import is_socket_url
 
 
 def open_bus(config: CanConfig) -> can.BusABC:

@@ -6,7 +6,8 @@ same ASCII protocol
 but owns a non-blocking file descriptor: one ``os.read`` takes everything the adapter has sent,
 every complete line in it is parsed at once, and ``recv(timeout=0)`` never waits. It works with any
 Lawicel-compatible USB-CAN adapter (CANable, USBtin, ...) and with ``hilctl rig-sim``'s pty, or
-its TCP link when the channel is a ``socket://HOST:PORT`` URL (:mod:`hilctl.drivers.tcp_url`).
+its socket link when the channel is a ``socket://HOST:PORT`` or ``unix://PATH`` URL
+(:mod:`hilctl.drivers.socket_url`).
 
 Use it as ``FastSlcanBus(channel="/dev/ttyACM0", bitrate=1_000_000)`` or through
 :func:`hilctl.drivers.can.devices.open_bus`, which picks it for ``interface = "slcan"``.
@@ -27,7 +28,7 @@ from typing import Any
 
 from can import BusABC, CanInitializationError, CanOperationError, Message
 
-from hilctl.drivers.tcp_url import connect, is_socket_url
+from hilctl.drivers.socket_url import connect, is_socket_url
 from hilctl.drivers.tty_read import reader_for
 
 #: Lawicel bit-rate commands.

@@ -1,4 +1,4 @@
-"""``hilctl rig-sim``: the simulated rig as its own process, on ptys or TCP links, at 2 kHz.
+"""``hilctl rig-sim``: the simulated rig as its own process, on ptys or socket links, at 2 kHz.
 
 It prints one JSON line naming its endpoints — exactly the ``can`` and ``stimulator`` sections of a
 rig configuration — and then runs its own clock until SIGINT or SIGTERM. The clock uses absolute
@@ -23,7 +23,7 @@ from hilctl.drivers.sim.frame_link import FrameLink
 from hilctl.drivers.sim.plant import PlantConfig
 from hilctl.drivers.sim.ports import RigRunner, SlcanPort
 from hilctl.drivers.sim.pty import Pty
-from hilctl.drivers.sim.tcp import TcpLink
+from hilctl.drivers.sim.socket_link import TcpLink, UnixLink
 from hilctl.drivers.stimulator.protocol import slowest_baudrate
 
 log = logging.getLogger(__name__)
@@ -35,8 +35,8 @@ _REPHASE_TICKS = 20
 
 _PARENT_CHECK_TICKS = 2000  # once a second
 #: ``--transport``: what carries each link (see docs/reference/rig-sim.md for the default's why).
-Transport = Literal["pty", "tcp"]
-TRANSPORTS: dict[Transport, type[FrameLink]] = {"pty": Pty, "tcp": TcpLink}
+Transport = Literal["pty", "tcp", "unix"]
+TRANSPORTS: dict[Transport, type[FrameLink]] = {"pty": Pty, "tcp": TcpLink, "unix": UnixLink}
 DEFAULT_TRANSPORT: Transport = "pty"
 
 

@@ -37,8 +37,8 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "spinner), so that its clock wakes on time on a VM guest")
     p.add_argument("--transport", choices=tuple(TRANSPORTS), default=DEFAULT_TRANSPORT,
                    help="pty: a pseudo-terminal per link; tcp: a 127.0.0.1 port per link "
-                        "(socket://127.0.0.1:PORT, no tty flush worker in the path) "
-                        "(default %(default)s)")
+                        "(socket://127.0.0.1:PORT); unix: a Unix socket per link "
+                        "(unix://PATH: no kernel worker in the path) (default %(default)s)")
     p.set_defaults(run=run, log_prefix="rig-sim")
 
 

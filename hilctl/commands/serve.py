@@ -46,7 +46,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0,
                    help="with --sim: the simulated preparation (default 0: the default one)")
     p.add_argument("--sim-transport", choices=SIM_TRANSPORTS, default=DEFAULT_SIM_TRANSPORT,
-                   help="with --sim: pseudo-terminals or loopback TCP (default %(default)s)")
+                   help="with --sim: pseudo-terminals, loopback TCP or Unix sockets "
+                        "(default %(default)s)")
     add_coupling_arguments(p)
     p.add_argument("--access-log", action="store_true",
                    help="log every request (off by default: it costs CPU the loop may need)")

@@ -1,10 +1,12 @@
-"""rig-sim over loopback TCP: frames whole when its host stops reading or hangs up mid-frame, a
-closed socket read as a hung-up tty, and ``hilctl run`` end to end on either transport."""
+"""rig-sim over sockets (loopback TCP, Unix): frames whole when its host stops reading or hangs up
+mid-frame, a closed socket read as a hung-up tty, the links' addresses as the drivers' URLs
+name them, and ``hilctl run`` end to end on every transport."""
 
 from __future__ import annotations
 
 import errno
 import json
+import os
 import re
 import select
 import socket
@@ -16,8 +18,8 @@ from collections.abc import Iterator
 import pytest
 
 from hilctl.drivers.sim.ports import SlcanPort
-from hilctl.drivers.sim.tcp import TcpLink
-from hilctl.drivers.tcp_url import connect
+from hilctl.drivers.sim.socket_link import SocketLink, TcpLink, UnixLink
+from hilctl.drivers.socket_url import connect, socket_address
 from hilctl.drivers.tty_read import SocketReader, reader_for
 from hilctl.recording.trial_log import read_trial_log
 
@@ -66,9 +68,17 @@ def _read_until(port: SlcanPort, host: socket.socket, lines: int, timeout_s: flo
     return bytes(data)
 
 
+LINKS = {"tcp": TcpLink, "unix": UnixLink}
+
+
+@pytest.fixture(params=sorted(LINKS))
+def link_kind(request) -> type[SocketLink]:
+    return LINKS[request.param]
+
+
 @pytest.fixture
-def slcan_tcp() -> Iterator[SlcanPort]:
-    port = SlcanPort(TcpLink())
+def slcan_tcp(link_kind: type[SocketLink]) -> Iterator[SlcanPort]:
+    port = SlcanPort(link_kind())
     port.adapter.bitrate, port.adapter.is_open = 1_000_000, True
     yield port
     port.close()
@@ -90,10 +100,11 @@ def test_a_full_link_drops_whole_frames_and_counts_them(slcan_tcp: SlcanPort) ->
         host.close()
 
 
-def test_a_host_that_hangs_up_mid_frame_does_not_tear_the_next_hosts_first_line() -> None:
+def test_a_host_that_hangs_up_mid_frame_does_not_tear_the_next_hosts_first_line(
+        link_kind: type[SocketLink]) -> None:
     """A frame larger than the link holds is cut short by the hang-up; the next host gets
     only whole frames, from the first one sent after it connected."""
-    link = TcpLink()
+    link = link_kind()
     first = connect(link.path, 5.0)
     second = None
     try:
@@ -138,7 +149,23 @@ def test_a_closed_socket_reads_as_a_hung_up_tty() -> None:
         a.close()
 
 
-@pytest.mark.parametrize("transport", ["pty", "tcp"])
+def test_a_unix_link_lives_in_a_directory_of_its_own_that_goes_with_it() -> None:
+    link = UnixLink()
+    family, path = socket_address(link.path)
+    assert family == socket.AF_UNIX and isinstance(path, str)
+    assert os.path.exists(path)
+    link.close()
+    assert not os.path.exists(os.path.dirname(path))
+
+
+@pytest.mark.parametrize("url", ["unix://relative/path", "unix://", "unix:///" + "x" * 200,
+                                 "socket://127.0.0.1", "socket://:80", "socket://h:0"])
+def test_a_malformed_socket_url_is_refused_with_the_allowed_forms(url: str) -> None:
+    with pytest.raises(ValueError, match=r"socket://HOST:PORT .*unix:///ABSOLUTE/PATH"):
+        socket_address(url)
+
+
+@pytest.mark.parametrize("transport", ["pty", "tcp", "unix"])
 def test_hilctl_run_on_the_simulated_rig_over(transport: str, tmp_path) -> None:
     """A short trial end to end; timing budgets wide, so that only behaviour is asserted."""
     out = tmp_path / "trial.mcap"
@@ -154,8 +181,9 @@ def test_hilctl_run_on_the_simulated_rig_over(transport: str, tmp_path) -> None:
     log = read_trial_log(out)
     rig = log.metadata["hilctl.rig"]
     assert rig["kind"] == "sim" and rig["transport"] == transport
-    assert rig["can"]["channel"].startswith("socket://127.0.0.1:" if transport == "tcp"
-                                            else "/dev/")
+    prefix = {"pty": "/dev/", "tcp": "socket://127.0.0.1:", "unix": "unix:///"}[transport]
+    assert rig["can"]["channel"].startswith(prefix)
+    assert rig["stimulator"]["port"].startswith(prefix)
     assert len(log.columns["tick"]) == 2000
     counts = log.columns["force_raw_counts"]
     assert counts.max() > counts.min()  # the load cell's noisy samples came through
