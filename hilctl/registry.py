@@ -12,11 +12,11 @@ import importlib
 import json
 import sqlite3
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import UTC, datetime
-from enum import StrEnum
+from enum import Enum, StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -32,8 +32,29 @@ class RecordStatus(StrEnum):
 
 
 STATUSES = tuple(s.value for s in RecordStatus)
-FINISHED = tuple(s.value for s in (RecordStatus.DONE, RecordStatus.FAILED, RecordStatus.ABORTED))
+FINISHED = (RecordStatus.DONE, RecordStatus.FAILED, RecordStatus.ABORTED)
+#: A row that has not ended yet: a trial or run the service may still start, or is running.
+UNFINISHED = (RecordStatus.QUEUED, RecordStatus.RUNNING)
 CRASH_ERROR = "interrupted by a crash"
+
+
+def record_status(status: object, allowed: Collection[RecordStatus] = (*UNFINISHED, *FINISHED)
+                  ) -> RecordStatus:
+    """``status`` as the registry's :class:`RecordStatus`, refused (``ValueError``, naming it and
+    the ``allowed`` ones) unless it is one of them: so a typo never reaches the database.
+
+    A member of another vocabulary (a :class:`~hilctl.runtime.status.TrialStatus`, a step's
+    outcome) is refused even where its value reads the same: it goes through its one mapping
+    (``TrialStatus.recorded``, ``record_of_outcome``) first. A plain string is taken for the
+    value it is (rows read back, query parameters).
+    """
+    foreign = isinstance(status, Enum) and not isinstance(status, RecordStatus)
+    if isinstance(status, str) and not foreign and status in allowed:
+        return RecordStatus(status)
+    shown = repr(status.value if isinstance(status, RecordStatus) else status)
+    hint = f" (a {type(status).__name__}: map it to a RecordStatus first)" if foreign else ""
+    raise ValueError(f"status = {shown}: must be one of {', '.join(allowed)}{hint}")
+
 
 _SCHEMA = f"""
 CREATE TABLE IF NOT EXISTS protocol_runs (
@@ -116,12 +137,16 @@ class Registry:
     # -- protocol runs -----------------------------------------------------------------------------
 
     def create_protocol_run(self, run_id: str, name: str, sha256: str) -> None:
+        """A new run's row, ``queued``."""
         with self._tx() as db:
             db.execute("INSERT INTO protocol_runs (id, protocol_name, protocol_hash, status, "
-                       "created_at) VALUES (?, ?, ?, 'queued', ?)", (run_id, name, sha256,
-                                                                     now_iso()))
+                       "created_at) VALUES (?, ?, ?, ?, ?)",
+                       (run_id, name, sha256, RecordStatus.QUEUED, now_iso()))
 
-    def set_protocol_run(self, run_id: str, status: str, error: str | None = None) -> None:
+    def set_protocol_run(self, run_id: str, status: RecordStatus, error: str | None = None
+                         ) -> None:
+        """A run's status (a finished one gets its end time); any other value is refused."""
+        status = record_status(status)
         finished = now_iso() if status in FINISHED else None
         with self._tx() as db:
             db.execute("UPDATE protocol_runs SET status = ?, finished_at = ?, error = ? "
@@ -161,29 +186,31 @@ class Registry:
             db.execute(
                 "INSERT INTO trials (id, status, created_at, params_json, protocol_run_id, "
                 "protocol_step, protocol_name, protocol_hash) "
-                "VALUES (?, 'queued', ?, ?, ?, ?, ?, ?)",
-                (trial_id, now_iso(), json.dumps(params), protocol_run_id, protocol_step,
-                 protocol_name, protocol_hash))
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (trial_id, RecordStatus.QUEUED, now_iso(), json.dumps(params), protocol_run_id,
+                 protocol_step, protocol_name, protocol_hash))
 
     def mark_running(self, trial_id: str, mcap_path: str, start_tick: int | None) -> None:
         with self._tx() as db:
-            db.execute("UPDATE trials SET status = 'running', started_at = ?, mcap_path = ?, "
-                       "start_tick = ? WHERE id = ?", (now_iso(), mcap_path, start_tick, trial_id))
+            db.execute("UPDATE trials SET status = ?, started_at = ?, mcap_path = ?, "
+                       "start_tick = ? WHERE id = ?",
+                       (RecordStatus.RUNNING, now_iso(), mcap_path, start_tick, trial_id))
 
     def set_start_tick(self, trial_id: str, tick: int | None) -> None:
         with self._tx() as db:
             db.execute("UPDATE trials SET start_tick = ? WHERE id = ?", (tick, trial_id))
 
-    def finish(self, trial_id: str, status: str, *, metrics: dict | None = None,
+    def finish(self, trial_id: str, status: RecordStatus, *, metrics: dict | None = None,
                events: list | None = None, error: str | None = None) -> None:
-        """Record a trial's end; only the first end counts (a finished trial stays finished)."""
-        if status not in FINISHED:
-            raise ValueError(f"status = {status!r}: must be one of {', '.join(FINISHED)}")
+        """Record a trial's end; only the first end counts (a finished trial stays finished).
+        ``status`` must be a finished one."""
+        status = record_status(status, FINISHED)
         with self._tx() as db:
             db.execute(
                 "UPDATE trials SET status = ?, finished_at = ?, metrics_json = ?, events_json = ?,"
-                " error = ? WHERE id = ? AND status IN ('queued', 'running')",
-                (status, now_iso(), _dumps(metrics), _dumps(events), error, trial_id))
+                " error = ? WHERE id = ? AND status IN (?, ?)",
+                (status, now_iso(), _dumps(metrics), _dumps(events), error, trial_id,
+                 *UNFINISHED))
 
     def set_results(self, trial_id: str, metrics: dict | None, events: list | None) -> None:
         """Attach results computed after the trial ended (from its MCAP file)."""
@@ -198,14 +225,17 @@ class Registry:
 
     def running(self) -> dict[str, Any] | None:
         with self._lock:
-            row = self._db.execute("SELECT * FROM trials WHERE status = 'running' "
-                                   "ORDER BY started_at DESC LIMIT 1").fetchone()
+            row = self._db.execute("SELECT * FROM trials WHERE status = ? "
+                                   "ORDER BY started_at DESC LIMIT 1",
+                                   (RecordStatus.RUNNING,)).fetchone()
         return _trial_row(row) if row else None
 
-    def list(self, *, status: str | None = None, protocol_name: str | None = None,
+    def list(self, *, status: RecordStatus | None = None, protocol_name: str | None = None,
              protocol_run_id: str | None = None, since: str | None = None,
              until: str | None = None, limit: int = 50, offset: int = 0) -> TrialPage:
         """Newest first; ``since``/``until`` compare ISO timestamps of creation."""
+        if status is not None:
+            status = record_status(status)
         clauses, args = [], []
         for column, op, value in (("status", "=", status), ("protocol_name", "=", protocol_name),
                                   ("protocol_run_id", "=", protocol_run_id),
@@ -233,12 +263,13 @@ class Registry:
         recover = recover or default_recovery()
         with self._lock:
             rows = self._db.execute("SELECT id, status, mcap_path FROM trials "
-                                    "WHERE status IN ('queued', 'running')").fetchall()
+                                    "WHERE status IN (?, ?)", UNFINISHED).fetchall()
         ids = []
         for row in rows:
             if row["id"] in keep:
                 continue
-            error = CRASH_ERROR if row["status"] == "running" else "never started: service stopped"
+            error = (CRASH_ERROR if row["status"] == RecordStatus.RUNNING
+                     else "never started: service stopped")
             path = row["mcap_path"]
             if recover is not None and path and Path(path).exists():
                 try:
@@ -247,11 +278,12 @@ class Registry:
                         error += f"; MCAP recovered ({getattr(report, 'ticks', '?')} ticks kept)"
                 except Exception as exc:  # the registry must start whatever the file's state
                     error += f"; MCAP recovery failed: {exc}"
-            self.finish(row["id"], "failed", error=error)
+            self.finish(row["id"], RecordStatus.FAILED, error=error)
             ids.append(row["id"])
         with self._tx() as db:
-            db.execute("UPDATE protocol_runs SET status = 'failed', finished_at = ?, error = ? "
-                       "WHERE status IN ('queued', 'running')", (now_iso(), CRASH_ERROR))
+            db.execute("UPDATE protocol_runs SET status = ?, finished_at = ?, error = ? "
+                       "WHERE status IN (?, ?)",
+                       (RecordStatus.FAILED, now_iso(), CRASH_ERROR, *UNFINISHED))
         return ids
 
 

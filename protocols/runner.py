@@ -59,6 +59,21 @@ class StepOutcome(StrEnum):
     FAULT = "fault"  # the rig faulted: the run aborts
 
 
+class RunState(StrEnum):
+    """Where a run is, as :class:`Progress` tells it; a run ends :attr:`FINISHED` or
+    :attr:`ABORTED` (its :class:`RunResult`, and the journal's last record)."""
+
+    RUNNING = "running"  # a step is running
+    DONE = "done"  # a step has just been done
+    SKIPPED = "skipped"  # a step an earlier invocation completed
+    ABORTED = "aborted"  # an abort rule ended the run
+    FINISHED = "finished"  # every step is done
+
+
+#: How a run ends.
+RunEnd = Literal[RunState.FINISHED, RunState.ABORTED]
+
+
 class TrialOutcome(BaseModel):
     """What an executor reports for one trial or isometric contraction.
 
@@ -97,7 +112,7 @@ class Progress:
     """A snapshot for the progress bar and ``GET /status``."""
 
     run_id: str
-    state: Literal["running", "done", "skipped", "aborted", "finished"]
+    state: RunState
     step_index: int  # the step this event is about (n_steps when finished)
     n_steps: int
     kind: str
@@ -111,7 +126,7 @@ class Progress:
 class RunResult:
     run_id: str
     run_dir: Path
-    status: Literal["finished", "aborted"]
+    status: RunEnd
     reason: str
     ran: list[int]  # step indices executed in this invocation
     skipped: list[int]  # step indices already completed in an earlier invocation
@@ -179,25 +194,27 @@ class ProtocolRunner:
             if key in done:
                 skipped.append(step.index)
                 done_s += step.duration_s
-                self._report(run_id, "skipped", step, len(ran) + len(skipped), done_s, total_s)
+                self._report(run_id, RunState.SKIPPED, step, len(ran) + len(skipped), done_s,
+                             total_s)
                 continue
-            self._report(run_id, "running", step, len(ran) + len(skipped), done_s, total_s)
+            self._report(run_id, RunState.RUNNING, step, len(ran) + len(skipped), done_s, total_s)
             outcome = self._run_step(run_id, journal, step)
             ran.append(step.index)
             done_s += step.duration_s
-            self._report(run_id, "done", step, len(ran) + len(skipped), done_s, total_s)
+            self._report(run_id, RunState.DONE, step, len(ran) + len(skipped), done_s, total_s)
             reason, first_reference = self._abort_reason(step, outcome, first_reference)
             if reason:
-                journal.append("aborted", index=step.index, reason=reason)
-                self._report(run_id, "aborted", step, len(ran) + len(skipped), done_s, total_s,
-                             reason)
-                return RunResult(run_id, self.runs_dir / run_id, "aborted", reason, ran, skipped)
-        journal.append("finished", ran=ran, skipped=skipped)
-        self.progress = Progress(run_id, "finished", len(steps), len(steps), "", len(steps),
-                                 done_s, total_s)
+                journal.append(RunState.ABORTED, index=step.index, reason=reason)
+                self._report(run_id, RunState.ABORTED, step, len(ran) + len(skipped), done_s,
+                             total_s, reason)
+                return RunResult(run_id, self.runs_dir / run_id, RunState.ABORTED, reason, ran,
+                                 skipped)
+        journal.append(RunState.FINISHED, ran=ran, skipped=skipped)
+        self.progress = Progress(run_id, RunState.FINISHED, len(steps), len(steps), "",
+                                 len(steps), done_s, total_s)
         if self.on_progress:
             self.on_progress(self.progress)
-        return RunResult(run_id, self.runs_dir / run_id, "finished", "", ran, skipped)
+        return RunResult(run_id, self.runs_dir / run_id, RunState.FINISHED, "", ran, skipped)
 
     # -- one step ----------------------------------------------------------------------------------
 
@@ -309,7 +326,7 @@ class ProtocolRunner:
                 return float(r["metrics"]["peak_force_n"])
         return None
 
-    def _report(self, run_id: str, state: Any, step: Any, steps_done: int, done_s: float,
+    def _report(self, run_id: str, state: RunState, step: Any, steps_done: int, done_s: float,
                 total_s: float, message: str = "") -> None:
         self.progress = Progress(run_id, state, step.index, len(self.schedule.steps), step.kind,
                                  steps_done, done_s, total_s, message)

@@ -18,7 +18,7 @@ from hilctl.commands.protocol import LIBRARY
 from hilctl.protocols.errors import ProtocolInputError
 from hilctl.protocols.isometric import contraction_metrics
 from hilctl.protocols.plan import PlannedIsometric, PlannedTrial, plan_protocol
-from hilctl.protocols.runner import JOURNAL, Progress, ProtocolRunner, TrialOutcome
+from hilctl.protocols.runner import JOURNAL, Progress, ProtocolRunner, RunState, TrialOutcome
 from hilctl.protocols.schema import load_protocol, parse_protocol
 from hilctl.recording.trial_log import read_trial_log
 from hilctl.registry import Registry
@@ -163,6 +163,25 @@ def test_progress_reports_every_step_and_ends_at_the_planned_total(schedule, tmp
     assert seen[-1].state == "finished"
     assert seen[-1].planned_done_s == pytest.approx(schedule.total_duration_s)
     assert seen[-1].steps_done == seen[-1].n_steps == 11
+
+
+def test_progress_and_the_end_are_the_runners_states_and_the_journal_keeps_their_values(
+        schedule, tmp_path):
+    seen: list[Progress] = []
+    runner = ProtocolRunner(schedule, ScriptedExecutor(fault_at=1), tmp_path,
+                            on_progress=seen.append)
+    result = runner.run()
+    assert all(type(p.state) is RunState for p in seen)
+    assert [p.state for p in seen] == [RunState.RUNNING, RunState.DONE] * 2 + [RunState.ABORTED]
+    assert type(result.status) is RunState and result.status == RunState.ABORTED
+    last = json.loads((result.run_dir / JOURNAL).read_text().splitlines()[-1])
+    assert last["event"] == "aborted" and last["index"] == 1  # the same string on disk
+    resumed = ProtocolRunner(schedule, ScriptedExecutor(), tmp_path, on_progress=seen.append
+                             ).run(resume=result.run_id)
+    assert resumed.status is RunState.FINISHED and seen[-1].state is RunState.FINISHED
+    assert RunState.SKIPPED in [p.state for p in seen]
+    last = json.loads((resumed.run_dir / JOURNAL).read_text().splitlines()[-1])
+    assert last["event"] == "finished"
 
 
 def test_a_torn_last_journal_line_is_ignored_on_resume(schedule, tmp_path):

@@ -9,7 +9,8 @@ import pytest
 
 from hilctl.recording.recovery import is_complete
 from hilctl.recording.trial_log import TICK_FIELDS, TICK_TOPIC, TrialLogWriter, read_trial_log
-from hilctl.registry import CRASH_ERROR, Registry
+from hilctl.registry import CRASH_ERROR, RecordStatus, Registry
+from hilctl.runtime.status import TrialStatus
 from hilctl.virtual_env.params import Trial
 
 PARAMS = Trial().model_dump(mode="json")
@@ -49,6 +50,35 @@ def test_refuses_unknown_status(reg):
         reg.finish("c" * 32, "finished")
     with pytest.raises(sqlite3.IntegrityError):
         reg._db.execute("UPDATE trials SET status = 'bogus'")
+
+
+def test_a_status_that_is_not_the_registrys_never_reaches_the_database(reg):
+    reg.create_trial("c" * 32, PARAMS)
+    with pytest.raises(ValueError, match=r"status = 'aborted ': must be one of done, failed, "
+                                         r"aborted$"):
+        reg.finish("c" * 32, "aborted ")
+    with pytest.raises(ValueError, match="status = 'running': must be one of done, failed"):
+        reg.finish("c" * 32, RecordStatus.RUNNING)  # a trial ends finished
+    # another vocabulary's member goes through its mapping first, even where the value reads
+    # the same (TrialStatus.DONE is "done"; a collapse is recorded done too)
+    with pytest.raises(ValueError, match="a TrialStatus: map it to a RecordStatus first"):
+        reg.finish("c" * 32, TrialStatus.DONE)
+    assert reg.get("c" * 32)["status"] == "queued"
+
+    reg.create_protocol_run("r" * 32, "gain_set", "0" * 64)
+    with pytest.raises(ValueError, match="status = 'finished': must be one of queued, running, "
+                                         "done, failed, aborted"):
+        reg.set_protocol_run("r" * 32, "finished")  # the runner's end, not the registry's
+    assert reg.get_protocol_run("r" * 32)["status"] == "queued"
+    reg.set_protocol_run("r" * 32, RecordStatus.ABORTED, "stopped")
+    run = reg.get_protocol_run("r" * 32)
+    assert (run["status"], run["error"]) == ("aborted", "stopped") and run["finished_at"]
+    assert type(run["status"]) is str  # the stored row is the wire string
+
+    with pytest.raises(ValueError, match="status = 'bogus'"):
+        reg.list(status="bogus")
+    reg.finish("c" * 32, TrialStatus.COLLAPSED.recorded, metrics={"collapsed": True})
+    assert reg.list(status=RecordStatus.DONE).total == 1
 
 
 def test_list_filters_and_pages_newest_first(reg):

@@ -34,11 +34,17 @@ from hilctl.api.settings import Settings
 from hilctl.errors import UserError
 from hilctl.protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv
 from hilctl.protocols.plan import PlannedIsometric, PlannedTrial, Schedule
-from hilctl.protocols.runner import ProtocolRunner, Provenance, StepOutcome, TrialOutcome
+from hilctl.protocols.runner import (
+    ProtocolRunner,
+    Provenance,
+    RunState,
+    StepOutcome,
+    TrialOutcome,
+)
 from hilctl.recording.trial_log import TrialFileError, json_safe, read_trial_log
-from hilctl.registry import RecordStatus, Registry, default_recovery
+from hilctl.registry import UNFINISHED, RecordStatus, Registry, default_recovery
 from hilctl.runs.calibration import CalibrationWatcher
-from hilctl.runtime.status import TrialStatus, outcome_of_record
+from hilctl.runtime.status import LoopState, TrialStatus, outcome_of_record, record_of_run
 from hilctl.virtual_env.controller import Phase
 from hilctl.virtual_env.metrics import trial_metrics
 from hilctl.virtual_env.params import Trial
@@ -147,7 +153,7 @@ class Supervisor:
         if trial_id is None:
             return
         self._activate(None)
-        self.registry.finish(trial_id, "aborted", error=SHUTDOWN_ERROR)
+        self.registry.finish(trial_id, RecordStatus.ABORTED, error=SHUTDOWN_ERROR)
         self._results(trial_id)
 
     def _spawn(self, coro: Any) -> asyncio.Task[Any]:
@@ -161,8 +167,7 @@ class Supervisor:
         calibration they made, closing the run): a client that starts the next trial as soon
         as the last one reports ``done`` is not refused for a run that is only tidying up."""
         ending = [task for run_id, task in self._run_tasks.items()
-                  if all((self.registry.get(t) or {}).get("status")
-                         not in (RecordStatus.QUEUED, RecordStatus.RUNNING)
+                  if all((self.registry.get(t) or {}).get("status") not in UNFINISHED
                          for t in self._run_trials.get(run_id, ()))]
         if ending:
             await asyncio.wait(ending, timeout=_SETTLE_S)
@@ -197,7 +202,7 @@ class Supervisor:
         if isinstance(running, dict) or self._active is not None:
             trial_id = running.get("id") if isinstance(running, dict) else self._active
             return f"trial {trial_id} is running; stop it first"
-        if status.get("state") != "inactive":
+        if status.get("state") != LoopState.INACTIVE:
             return f"start_trial: the loop is {status.get('state')}; recover it first"
         return None
 
@@ -209,8 +214,8 @@ class Supervisor:
         running = status.get("trial")
         if not isinstance(running, dict):
             return False
-        return status.get("state") == "inactive" or (
-            status.get("state") == "active" and running.get("id") == self._stopping)
+        return status.get("state") == LoopState.INACTIVE or (
+            status.get("state") == LoopState.ACTIVE and running.get("id") == self._stopping)
 
     # -- status ------------------------------------------------------------------------------------
 
@@ -261,14 +266,14 @@ class Supervisor:
             outcome = _recorded(last.get("status"))
             faults = last.get("faults") or []
             error = "; ".join(map(_fault_text, faults)) or None
-            if error is None and outcome == "failed":
+            if error is None and outcome == RecordStatus.FAILED:
                 error = f"the loop reported {last.get('status')!r}"
             self._end(trial_id, outcome, error)
         elif self._active_seen:
-            self._end(trial_id, "failed", "the loop stopped reporting the trial")
+            self._end(trial_id, RecordStatus.FAILED, "the loop stopped reporting the trial")
         elif time.monotonic() - self._active_since > _START_GUARD_S:
-            self._end(trial_id, "failed", f"the loop did not start it within "
-                                          f"{_START_GUARD_S:g} s")
+            self._end(trial_id, RecordStatus.FAILED,
+                      f"the loop did not start it within {_START_GUARD_S:g} s")
 
     def _check_loop_lost(self, why: str) -> None:
         """A trial whose loop stopped answering for a while has ended: its process is gone."""
@@ -278,10 +283,10 @@ class Supervisor:
         process = self.process
         alive = process is not None and process.pid is not None and not process.exited
         if silent_s > (_LIVE_LOOP_LOST_S if alive else _LOOP_LOST_S):
-            self._end(self._active, "failed", f"the loop stopped answering during the trial "
-                                              f"({why})")
+            self._end(self._active, RecordStatus.FAILED,
+                      f"the loop stopped answering during the trial ({why})")
 
-    def _end(self, trial_id: str, outcome: str, error: str | None) -> None:
+    def _end(self, trial_id: str, outcome: RecordStatus, error: str | None) -> None:
         self._activate(None)
         self.registry.finish(trial_id, outcome, error=error)
         self._spawn(self._collect_results(trial_id))
@@ -301,7 +306,8 @@ class Supervisor:
         if row is None or not row["mcap_path"]:
             return
         path = Path(row["mcap_path"])
-        if row["status"] == "failed" and path.exists() and (recover := default_recovery()):
+        failed = row["status"] == RecordStatus.FAILED
+        if failed and path.exists() and (recover := default_recovery()):
             with contextlib.suppress(Exception):  # a file the recorder finished is left alone
                 recover(path)
         deadline = time.monotonic() + _RESULTS_WAIT_S
@@ -378,7 +384,7 @@ class Supervisor:
         start the loop again with the same command, waiting out the policy's backoff."""
         await process.reap()  # before its trial's file is touched: the recorder finishes it
         if self._active is not None:
-            self._end(self._active, "failed",
+            self._end(self._active, RecordStatus.FAILED,
                       await asyncio.to_thread(self._exit_error, self._active))
         while not self._closing:
             delay_s = self._restart_policy.next_delay()
@@ -487,7 +493,7 @@ class Supervisor:
                     self.registry.create_trial(trial_id, trial.model_dump(mode="json"),
                                                **protocol)
                 self.registry.mark_running(trial_id, str(out), None)
-                self.registry.finish(trial_id, "failed",
+                self.registry.finish(trial_id, RecordStatus.FAILED,
                                      error=f"the loop refused to start: {exc}")
             self._signal_end(trial_id)
             raise
@@ -507,11 +513,11 @@ class Supervisor:
             raise KeyError(trial_id)
         if row["protocol_run_id"] in self._runs:
             self._runs[row["protocol_run_id"]].set()
-        if row["status"] == "queued":
-            self.registry.finish(trial_id, "aborted", error="stopped before it started")
+        if row["status"] == RecordStatus.QUEUED:
+            self.registry.finish(trial_id, RecordStatus.ABORTED, error="stopped before it started")
             self._signal_end(trial_id)
             return None
-        if row["status"] != "running" or trial_id != self._active:
+        if row["status"] != RecordStatus.RUNNING or trial_id != self._active:
             raise TrialConflict(f"trial {trial_id} is {row['status']}, not running")
         answer = await self._require_client().request("stop_trial")
         self._stopping = trial_id
@@ -558,22 +564,23 @@ class Supervisor:
 
     async def _run_protocol(self, run_id: str, runner: ProtocolRunner,
                             watcher: CalibrationWatcher, trial_ids: dict[int, str]) -> None:
-        self.registry.set_protocol_run(run_id, "running")
-        status, error = "done", None
+        self.registry.set_protocol_run(run_id, RecordStatus.RUNNING)
+        error: str | None
         try:
             result = await asyncio.to_thread(runner.run)
-            if result.status == "aborted":
-                status, error = "aborted", result.reason
-            elif not watcher.saved:  # a calibration run leaves its calibration, as on the CLI
+            status, error = record_of_run(result.status), result.reason or None
+            if result.status == RunState.FINISHED and not watcher.saved:
+                # a calibration run leaves its calibration, as on the CLI
                 await asyncio.to_thread(watcher.save, result.run_dir, result.run_id)
         except RunCancelled:
-            status, error = "aborted", "stopped by the operator"
+            status, error = RecordStatus.ABORTED, "stopped by the operator"
         except Exception as exc:
-            status, error = "failed", f"{type(exc).__name__}: {exc}"
+            status, error = RecordStatus.FAILED, f"{type(exc).__name__}: {exc}"
         finally:
             self._runs.pop(run_id, None)
         for trial_id in trial_ids.values():
-            self.registry.finish(trial_id, "aborted", error=f"protocol run {status}: {error}")
+            self.registry.finish(trial_id, RecordStatus.ABORTED,
+                                 error=f"protocol run {status}: {error}")
             if trial_id != self._active:
                 self._signal_end(trial_id)
         self.registry.set_protocol_run(run_id, status, error)
@@ -610,7 +617,7 @@ class LoopExecutor:
         sup.call(sup.start_trial(step.trial, trial_id=trial_id, out=out_path))
         sup.call(sup.wait_trial(trial_id))
         row = sup.registry.get(trial_id) or {}
-        if row.get("status") == "aborted" and self.cancel.is_set():
+        if row.get("status") == RecordStatus.ABORTED and self.cancel.is_set():
             raise RunCancelled
         metrics = row.get("metrics") or {}
         status = outcome_of_record(row.get("status"), bool(metrics.get("collapsed")))
@@ -631,7 +638,7 @@ class LoopExecutor:
                                  pulse_amplitude_mv=pulse_amplitude_mv(step.amplitude_v)))
         sup.call(sup.wait_trial(trial_id))
         row = sup.registry.get(trial_id) or {}
-        if row.get("status") == "aborted" and self.cancel.is_set():
+        if row.get("status") == RecordStatus.ABORTED and self.cancel.is_set():
             raise RunCancelled
         metrics = row.get("metrics") or {}
         return TrialOutcome(status=outcome_of_record(row.get("status"), False),

@@ -28,7 +28,7 @@ from hilctl.api.problems import Problem, check_trial_request, judged_by, refuse,
 from hilctl.api.protocol_store import ProtocolNotFound, ProtocolStore, StoredProtocol
 from hilctl.api.supervisor import Supervisor
 from hilctl.protocols.errors import ProtocolError
-from hilctl.registry import RecordStatus, Registry
+from hilctl.registry import UNFINISHED, RecordStatus, Registry
 from hilctl.virtual_env.params import Trial
 
 router = APIRouter(tags=["trials"])
@@ -89,10 +89,12 @@ async def start_trial(req: TrialRequest, sup: Sup,
     await sup.ready_for_start()
     if stored is not None:
         run_id, ids = sup.start_protocol(stored.schedule)
-        return TrialCreated(id=ids[0], status="queued", protocol_run_id=run_id, trial_ids=ids)
+        return TrialCreated(id=ids[0], status=RecordStatus.QUEUED, protocol_run_id=run_id,
+                            trial_ids=ids)
     assert trial is not None  # no protocol and no problem: the trial
     trial_id, tick = await sup.start_trial(trial)
-    return TrialCreated(id=trial_id, status="running", tick=tick, trial_ids=[trial_id])
+    return TrialCreated(id=trial_id, status=RecordStatus.RUNNING, tick=tick,
+                        trial_ids=[trial_id])
 
 
 @router.post("/trials/{trial_id}/stop", response_model=CommandResult, dependencies=MUTATING,
@@ -137,7 +139,7 @@ async def get_trial(
 ) -> TrialOut:
     """Parameters, metrics, events and status of one trial."""
     row = _row(reg, trial_id)
-    if wait_s > 0 and row["status"] in ("queued", "running"):
+    if wait_s > 0 and row["status"] in UNFINISHED:
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(wait_s):
                 await sup.wait_trial(trial_id)

@@ -14,7 +14,7 @@ import platform
 import tempfile
 from pathlib import Path
 
-from hilctl.commands.run import add_rig_arguments, run_realtime_trial
+from hilctl.commands.run import add_rig_arguments, realtime_options_from_args, run_realtime_trial
 from hilctl.commands.simulate import add_trial_arguments, trial_from_args
 
 
@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     trial = trial_from_args(args)
     with tempfile.TemporaryDirectory(prefix="hilctl-bench-") as tmp:
         out = None if args.condition == "alone" else Path(tmp) / "bench.mcap"
-        summary = run_realtime_trial(trial, args, out)
+        summary = run_realtime_trial(trial, realtime_options_from_args(args), out)
     result = {**summary.as_json(None), "condition": args.condition, "seconds": args.seconds,
               "machine": f"{platform.node()} {platform.machine()} "
                          f"Python {platform.python_version()}"}

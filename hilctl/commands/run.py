@@ -8,7 +8,7 @@ import time
 from functools import partial
 from pathlib import Path
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from hilctl.commands.simulate import add_trial_arguments, trial_from_args
 from hilctl.drivers.config import StimulationConfig, load_rig_config
@@ -25,13 +25,14 @@ from hilctl.runtime.rigs import (
     LOCKSTEP,
     SIM_TRANSPORTS,
     LockstepRing,
+    Transport,
     bench_file,
     lockstep_rig,
     rig_configuration,
 )
 from hilctl.runtime.rt import VirtualClock
 from hilctl.runtime.safety import OverrunMode, SafetyLimits
-from hilctl.runtime.status import TrialSummary
+from hilctl.runtime.status import TrialStatus, TrialSummary
 from hilctl.virtual_env.calibration_data import default_calibration
 from hilctl.virtual_env.hil import CouplingParams, SeriesElastic, VirtualCoupling
 from hilctl.virtual_env.params import Trial, describe_validation_error
@@ -181,31 +182,62 @@ def limits_from_args(args: argparse.Namespace) -> SafetyLimits:
     return SafetyLimits(overrun_mode=args.overrun_policy, allowed_overruns=args.allowed_overruns)
 
 
-def run_realtime_trial(trial: Trial, args: argparse.Namespace, out: Path | None
+class RealtimeRunOptions(BaseModel):
+    """How :func:`run_realtime_trial` runs a trial: the rig and the loop, as
+    :class:`~hilctl.runtime.daemon.LoopConfig` has them for the service's loop, with the
+    optional command socket of a single trial in place of the service's socket and data
+    directory. Built once from the flags (:func:`realtime_options_from_args`)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    rig: str = Field("sim", description="'sim', 'lockstep' or a bench configuration file")
+    coupling: CouplingParams = Field(default_factory=CouplingParams)
+    limits: SafetyLimits = Field(default_factory=SafetyLimits)
+    seed: int = Field(0, description="the simulated rig's preparation and noise")
+    faults: str = Field("", description="the simulated rig's fault injection")
+    realtime: bool = True
+    sample_timeout_ticks: int | None = None
+    lock_phase: bool = True
+    keep_cpu_awake: bool = False
+    sim_transport: Transport = DEFAULT_SIM_TRANSPORT
+    control_socket: Path | None = Field(None, description="accept live commands here")
+
+
+def realtime_options_from_args(args: argparse.Namespace) -> RealtimeRunOptions:
+    """The options of ``hilctl run`` (and ``hilctl bench loop``) from its parsed flags."""
+    return RealtimeRunOptions(
+        rig=args.rig, coupling=coupling_from_args(args), limits=limits_from_args(args),
+        seed=args.seed, faults=args.faults, realtime=not args.no_realtime,
+        sample_timeout_ticks=args.sample_timeout_ticks, lock_phase=not args.no_phase_lock,
+        keep_cpu_awake=args.keep_cpu_awake, sim_transport=args.sim_transport,
+        control_socket=Path(args.control_socket) if args.control_socket else None)
+
+
+def run_realtime_trial(trial: Trial, options: RealtimeRunOptions, out: Path | None
                        ) -> TrialSummary:
     """Start the rig, the loop and the recorder; run ``trial``; stop everything.
 
     ``out=None`` runs the loop alone, unrecorded (the benchmark's baseline condition).
     """
-    coupling, limits = coupling_from_args(args), limits_from_args(args)
-    require_calibration(args.rig, coupling)
-    if args.rig == LOCKSTEP:
-        return _run_lockstep_trial(trial, args, coupling, limits, out)
-    with rig_configuration(args.rig, coupling, args.seed, args.faults,
-                           args.sample_timeout_ticks, args.keep_cpu_awake,
-                           args.sim_transport) as (config, rig_meta):
+    coupling, limits = options.coupling, options.limits
+    require_calibration(options.rig, coupling)
+    if options.rig == LOCKSTEP:
+        return _run_lockstep_trial(trial, options, out)
+    with rig_configuration(options.rig, coupling, options.seed, options.faults,
+                           options.sample_timeout_ticks, options.keep_cpu_awake,
+                           options.sim_transport) as (config, rig_meta):
         try:
             rig = open_rig(config)
         except DriverError as exc:
             raise UserError(str(exc)) from None
         runtime = LoopRuntime(rig, coupling, limits, trial.params.dt_s,
-                              realtime=not args.no_realtime, lock_phase=not args.no_phase_lock,
-                              keep_cpu_awake=args.keep_cpu_awake)
+                              realtime=options.realtime, lock_phase=options.lock_phase,
+                              keep_cpu_awake=options.keep_cpu_awake)
         server = None
         try:
             runtime.configure()
-            if args.control_socket:
-                server = CommandServer(args.control_socket, partial(serve_command, runtime))
+            if options.control_socket is not None:
+                server = CommandServer(options.control_socket, partial(serve_command, runtime))
                 runtime.idle_hook = server.poll
             if out is None:
                 return runtime.run_trial(trial, None)
@@ -219,18 +251,18 @@ def run_realtime_trial(trial: Trial, args: argparse.Namespace, out: Path | None
     return summary
 
 
-def _run_lockstep_trial(trial: Trial, args: argparse.Namespace, coupling: CouplingParams,
-                        limits: SafetyLimits, out: Path | None) -> TrialSummary:
+def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | None
+                        ) -> TrialSummary:
     """The rig emulator in this process, one rig tick per loop tick on a virtual clock: the
     same drivers, codecs and loop as ``--rig sim``, deterministic and faster than real time
     (rehearsal, studies)."""
     try:
-        faults = FaultSpec.parse(args.faults)
+        faults = FaultSpec.parse(options.faults)
     except ValueError as exc:
         raise UserError(str(exc)) from None
-    rig, rig_meta = lockstep_rig(coupling, args.seed, faults)
-    runtime = LoopRuntime(rig, coupling, limits, trial.params.dt_s, realtime=False,
-                          clock=VirtualClock())
+    rig, rig_meta = lockstep_rig(options.coupling, options.seed, faults)
+    runtime = LoopRuntime(rig, options.coupling, options.limits, trial.params.dt_s,
+                          realtime=False, clock=VirtualClock())
     try:
         runtime.configure()
         if out is None:
@@ -247,7 +279,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out or time.strftime("hilctl-trial-%Y%m%d-%H%M%S.mcap"))
     if not out.parent.is_dir():
         raise UserError(f"--out {str(out)!r}: no such directory {str(out.parent)!r}")
-    summary = run_realtime_trial(trial, args, out)
+    summary = run_realtime_trial(trial, realtime_options_from_args(args), out)
     result = summary.as_json(str(out))
     if args.json:
         print(json.dumps(result))
@@ -259,4 +291,4 @@ def run(args: argparse.Namespace) -> int:
               f"p99.9 {late['p999']:.1f} max {late['max']:.1f}\n"
               f"  TET µs      p50 {tet['p50']:.1f} p99 {tet['p99']:.1f} max {tet['max']:.1f}\n"
               f"  wrote {out}")
-    return 0 if summary.status in ("done", "collapsed") else 1
+    return 0 if summary.status in (TrialStatus.DONE, TrialStatus.COLLAPSED) else 1

@@ -20,7 +20,7 @@ from pydantic import ValidationError
 
 from hilctl.errors import UserError
 from hilctl.protocols.plan import PlannedIsometric, PlannedTrial, Schedule, expand
-from hilctl.protocols.runner import Progress
+from hilctl.protocols.runner import Progress, RunState, StepOutcome
 from hilctl.registry import Registry, now_iso
 from hilctl.runtime.rigs import bench_file
 from hilctl.virtual_env.calibration_data import default_calibration
@@ -46,7 +46,7 @@ def calibration_from_run(schedule: Schedule, records: list[dict[str, Any]], run_
     force–frequency and amplitude sweep among them). The last attempt of each step counts."""
     metrics: dict[int, dict[str, Any]] = {}
     for record in records:
-        if record["event"] == "step_completed" and record.get("status") == "completed":
+        if record["event"] == "step_completed" and record.get("status") == StepOutcome.COMPLETED:
             metrics[int(record["index"])] = record.get("metrics") or {}
     twitch: TwitchFigures | None = None
     rates: list[ForceFrequencyPoint] = []
@@ -228,7 +228,7 @@ class CalibrationWatcher:
 
     def update(self, p: Progress) -> None:
         """The runner's progress hook: acts once the last calibration sweep is done."""
-        if self.saved or p.state != "done" or p.step_index != self.last_index:
+        if self.saved or p.state != RunState.DONE or p.step_index != self.last_index:
             return
         calibration = self.save(self.runs_dir / p.run_id, p.run_id)
         use = getattr(self.executor, "use_stimulation", None)

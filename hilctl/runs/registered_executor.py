@@ -14,7 +14,7 @@ from typing import Any
 
 from hilctl.protocols.plan import PlannedIsometric, PlannedTrial
 from hilctl.protocols.runner import Provenance, TrialExecutor, TrialOutcome
-from hilctl.registry import Registry
+from hilctl.registry import RecordStatus, Registry
 from hilctl.runtime.status import record_of_outcome
 
 
@@ -45,7 +45,7 @@ class RegisteredExecutor:
         if reg.get_protocol_run(provenance.run_id) is None:
             reg.create_protocol_run(provenance.run_id, provenance.protocol_name,
                                     provenance.protocol_sha256)
-        reg.set_protocol_run(provenance.run_id, "running")
+        reg.set_protocol_run(provenance.run_id, RecordStatus.RUNNING)
         trial_id = f"{provenance.run_id}-{provenance.step_index:03d}-a{provenance.attempt}"
         reg.create_trial(trial_id, params, protocol_run_id=provenance.run_id,
                          protocol_step=provenance.step_index,
@@ -55,7 +55,7 @@ class RegisteredExecutor:
         try:
             outcome = run()
         except BaseException as exc:
-            reg.finish(trial_id, "failed", error=f"{type(exc).__name__}: {exc}")
+            reg.finish(trial_id, RecordStatus.FAILED, error=f"{type(exc).__name__}: {exc}")
             raise
         reg.finish(trial_id, record_of_outcome(outcome.status),
                    metrics=finite(outcome.metrics))

@@ -31,7 +31,7 @@ from hilctl.runtime.rigs import (
 )
 from hilctl.runtime.rt import VirtualClock
 from hilctl.runtime.safety import SafetyLimits
-from hilctl.runtime.status import TrialSummary
+from hilctl.runtime.status import TrialStatus, TrialSummary
 from hilctl.virtual_env.hil import CouplingParams
 from hilctl.virtual_env.metrics import trial_metrics
 from hilctl.virtual_env.params import Trial
@@ -84,7 +84,8 @@ class RealtimeExecutor:
         summary = self._recorded(step.trial, out_path, provenance,
                                  lambda rt, ring: rt.run_trial(step.trial, ring))
         log = read_trial_log(out_path)
-        metrics = trial_metrics(log.columns, step.trial.params, summary.status == "collapsed")
+        collapsed = summary.status == TrialStatus.COLLAPSED
+        metrics = trial_metrics(log.columns, step.trial.params, collapsed)
         metrics["peak_force_n"] = float(log.columns["force_n"].max()) if summary.ticks else 0.0
         metrics["timing"] = summary.timing
         return TrialOutcome(status=summary.status.outcome, metrics=metrics, mcap_path=out_path)

@@ -3,8 +3,10 @@ three vocabularies a trial's end is told in, and a trial's summary.
 
 A trial ends on the loop as a :class:`TrialStatus`; the registry keeps it as a
 :class:`~hilctl.registry.RecordStatus`; a protocol run judges it as a
-:class:`~hilctl.protocols.runner.StepOutcome`. All are ``StrEnum``: the command channel, the summary
-metadata and the service carry their values as the strings they are.
+:class:`~hilctl.protocols.runner.StepOutcome`. A protocol run ends as a
+:class:`~hilctl.protocols.runner.RunState` and its registry row keeps that as a ``RecordStatus``
+too (:func:`record_of_run`). All are ``StrEnum``: the command channel, the summary metadata and
+the service carry their values as the strings they are.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from enum import StrEnum
 
-from hilctl.protocols.runner import StepOutcome
+from hilctl.protocols.runner import RunEnd, RunState, StepOutcome
 from hilctl.registry import RecordStatus
 
 
@@ -60,6 +62,12 @@ def outcome_of_record(status: RecordStatus | str | None, collapsed: bool) -> Ste
 
 def record_of_outcome(outcome: StepOutcome) -> RecordStatus:
     return RecordStatus.FAILED if outcome == StepOutcome.FAULT else RecordStatus.DONE
+
+
+def record_of_run(end: RunEnd) -> RecordStatus:
+    """A protocol run's registry status from how the runner ended it (a run that raised is
+    ``failed``: it has no end of its own)."""
+    return RecordStatus.ABORTED if end == RunState.ABORTED else RecordStatus.DONE
 
 
 @dataclass
