@@ -24,7 +24,7 @@ from hilctl.protocols.plan import (
     format_schedule,
     plan_protocol,
 )
-from hilctl.protocols.runner import Progress, ProtocolRunner, TrialExecutor
+from hilctl.protocols.runner import Progress, ProtocolRunner, RunState, TrialExecutor
 from hilctl.protocols.schema import (
     LoadedProtocol,
     ProtocolError,
@@ -32,9 +32,10 @@ from hilctl.protocols.schema import (
     load_protocol,
     load_yaml,
 )
-from hilctl.registry import Registry
+from hilctl.registry import RecordStatus, Registry
 from hilctl.runs.calibration import CalibrationWatcher
 from hilctl.runs.registered_executor import RegisteredExecutor
+from hilctl.runtime.status import record_of_run
 from hilctl.virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode
 
 LIBRARY = Path(hilctl.protocols.__file__).resolve().parent / "library"
@@ -156,12 +157,12 @@ def run_run(args: argparse.Namespace) -> int:
                 result = runner.run(resume=args.resume)
             except BaseException as exc:
                 if runner.progress is not None:
-                    _close_run(registry, schedule, runner.progress.run_id, "failed",
+                    _close_run(registry, schedule, runner.progress.run_id, RecordStatus.FAILED,
                                f"{type(exc).__name__}: {exc}")
                 raise
-        _close_run(registry, schedule, result.run_id,
-                   "aborted" if result.status == "aborted" else "done", result.reason or None)
-        if result.status == "finished" and not watcher.saved:
+        _close_run(registry, schedule, result.run_id, record_of_run(result.status),
+                   result.reason or None)
+        if result.status == RunState.FINISHED and not watcher.saved:
             watcher.save(result.run_dir, result.run_id)
     finally:
         registry.close()
@@ -170,7 +171,7 @@ def run_run(args: argparse.Namespace) -> int:
             close()
     print(f"run {result.run_id}: {result.status}; {len(result.ran)} steps run, "
           f"{len(result.skipped)} skipped; {result.run_dir}")
-    if result.status == "aborted":
+    if result.status == RunState.ABORTED:
         print(f"aborted: {result.reason}\nresume with: hilctl protocol run {args.file} "
               f"--resume {result.run_id}", file=sys.stderr)
         return 1
@@ -180,7 +181,7 @@ def run_run(args: argparse.Namespace) -> int:
 # -- helpers ---------------------------------------------------------------------------------------
 
 
-def _close_run(registry: Registry, schedule: Schedule, run_id: str, status: str,
+def _close_run(registry: Registry, schedule: Schedule, run_id: str, status: RecordStatus,
                error: str | None) -> None:
     if registry.get_protocol_run(run_id) is None:  # a run of rests only has no step rows
         registry.create_protocol_run(run_id, schedule.loaded.protocol.metadata.name,
@@ -219,7 +220,7 @@ class _ProgressBar:
 
     def update(self, p: Progress) -> None:
         self._bar.n = round(p.planned_done_s, 1)
-        where = "" if p.state == "finished" else f" {p.step_index + 1}/{p.n_steps} {p.kind}"
+        where = "" if p.state == RunState.FINISHED else f" {p.step_index + 1}/{p.n_steps} {p.kind}"
         self._bar.set_description(p.state + where)
         self._bar.refresh()
 
