@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from hilctl.commands.run import add_rig_arguments, coupling_from_args, limits_from_args
+from hilctl.commands.run import add_rig_arguments, loop_settings_from_args
 from hilctl.errors import UserError
 
 if TYPE_CHECKING:
@@ -42,9 +42,5 @@ def loop_config(args: argparse.Namespace) -> LoopConfig:
         return LoopConfig.model_validate_json(args.config_json)
     if args.socket is None:
         raise UserError("--socket is required (or --config-json)")
-    return LoopConfig(socket_path=Path(args.socket), data_dir=Path(args.data_dir), rig=args.rig,
-                      coupling=coupling_from_args(args), limits=limits_from_args(args),
-                      seed=args.seed, faults=args.faults, realtime=not args.no_realtime,
-                      sample_timeout_ticks=args.sample_timeout_ticks,
-                      lock_phase=not args.no_phase_lock, keep_cpu_awake=args.keep_cpu_awake,
-                      sim_transport=args.sim_transport)
+    return LoopConfig(**dict(loop_settings_from_args(args)), socket_path=Path(args.socket),
+                      data_dir=Path(args.data_dir))

@@ -8,7 +8,7 @@ import time
 from functools import partial
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import Field, ValidationError
 
 from hilctl.commands.simulate import add_trial_arguments, trial_from_args
 from hilctl.drivers.config import StimulationConfig, load_rig_config
@@ -19,13 +19,13 @@ from hilctl.errors import UserError
 from hilctl.recording.recorder import recording
 from hilctl.runtime.command_handlers import serve_command
 from hilctl.runtime.control import CommandServer
+from hilctl.runtime.daemon import LoopSettings
 from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.rigs import (
     DEFAULT_SIM_TRANSPORT,
     LOCKSTEP,
     SIM_TRANSPORTS,
     LockstepRing,
-    Transport,
     bench_file,
     lockstep_rig,
     rig_configuration,
@@ -182,34 +182,28 @@ def limits_from_args(args: argparse.Namespace) -> SafetyLimits:
     return SafetyLimits(overrun_mode=args.overrun_policy, allowed_overruns=args.allowed_overruns)
 
 
-class RealtimeRunOptions(BaseModel):
-    """How :func:`run_realtime_trial` runs a trial: the rig and the loop, as
-    :class:`~hilctl.runtime.daemon.LoopConfig` has them for the service's loop, with the
-    optional command socket of a single trial in place of the service's socket and data
-    directory. Built once from the flags (:func:`realtime_options_from_args`)."""
+class RealtimeRunOptions(LoopSettings):
+    """How :func:`run_realtime_trial` runs a trial: the rig and the loop, and the optional
+    command socket of a single trial. Built once from the flags
+    (:func:`realtime_options_from_args`)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    rig: str = Field("sim", description="'sim', 'lockstep' or a bench configuration file")
-    coupling: CouplingParams = Field(default_factory=CouplingParams)
-    limits: SafetyLimits = Field(default_factory=SafetyLimits)
-    seed: int = Field(0, description="the simulated rig's preparation and noise")
-    faults: str = Field("", description="the simulated rig's fault injection")
-    realtime: bool = True
-    sample_timeout_ticks: int | None = None
-    lock_phase: bool = True
-    keep_cpu_awake: bool = False
-    sim_transport: Transport = DEFAULT_SIM_TRANSPORT
     control_socket: Path | None = Field(None, description="accept live commands here")
+
+
+def loop_settings_from_args(args: argparse.Namespace) -> LoopSettings:
+    """The rig and loop flags that ``hilctl run``, ``hilctl bench loop`` and ``hilctl loop``
+    share."""
+    return LoopSettings(
+        rig=args.rig, coupling=coupling_from_args(args), limits=limits_from_args(args),
+        seed=args.seed, faults=args.faults, realtime=not args.no_realtime,
+        sample_timeout_ticks=args.sample_timeout_ticks, lock_phase=not args.no_phase_lock,
+        keep_cpu_awake=args.keep_cpu_awake, sim_transport=args.sim_transport)
 
 
 def realtime_options_from_args(args: argparse.Namespace) -> RealtimeRunOptions:
     """The options of ``hilctl run`` (and ``hilctl bench loop``) from its parsed flags."""
     return RealtimeRunOptions(
-        rig=args.rig, coupling=coupling_from_args(args), limits=limits_from_args(args),
-        seed=args.seed, faults=args.faults, realtime=not args.no_realtime,
-        sample_timeout_ticks=args.sample_timeout_ticks, lock_phase=not args.no_phase_lock,
-        keep_cpu_awake=args.keep_cpu_awake, sim_transport=args.sim_transport,
+        **dict(loop_settings_from_args(args)),
         control_socket=Path(args.control_socket) if args.control_socket else None)
 
 

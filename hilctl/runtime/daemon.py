@@ -31,15 +31,13 @@ _IDLE_POLL_S = 0.005
 log = logging.getLogger(__name__)
 
 
-class LoopConfig(BaseModel):
-    """Everything the loop process is given, handed over whole as JSON (``hilctl loop
-    --config-json``): the service builds it once, so nothing is rebuilt flag by flag."""
+class LoopSettings(BaseModel):
+    """The rig and the loop a real-time trial runs with: the service's loop process
+    (:class:`LoopConfig`) and a single ``hilctl run`` (``RealtimeRunOptions``) alike."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    socket_path: Path = Field(description="the command socket to create")
-    data_dir: Path = Field(description="trial files must lie inside it")
-    rig: str = Field("sim", description="'sim' or a bench configuration file")
+    rig: str = Field("sim", description="'sim', 'lockstep' or a bench configuration file")
     coupling: CouplingParams = Field(default_factory=CouplingParams)
     limits: SafetyLimits = Field(default_factory=SafetyLimits)
     seed: int = Field(0, description="the simulated rig's preparation and noise")
@@ -50,6 +48,14 @@ class LoopConfig(BaseModel):
     keep_cpu_awake: bool = False
     sim_transport: Transport = Field(DEFAULT_SIM_TRANSPORT,
                                      description="what carries the simulated rig's links")
+
+
+class LoopConfig(LoopSettings):
+    """Everything the loop process is given, handed over whole as JSON (``hilctl loop
+    --config-json``): the service builds it once, so nothing is rebuilt flag by flag."""
+
+    socket_path: Path = Field(description="the command socket to create")
+    data_dir: Path = Field(description="trial files must lie inside it")
 
 
 class LoopDaemon:
