@@ -101,8 +101,8 @@ def add_rig_arguments(p: argparse.ArgumentParser) -> None:
                         "preparation)")
     p.add_argument("--faults", default="", metavar="SPEC", help="simulated rig's fault injection")
     p.add_argument("--sim-transport", choices=SIM_TRANSPORTS, default=DEFAULT_SIM_TRANSPORT,
-                   help="what carries the simulated rig's links: pseudo-terminals or loopback "
-                        "TCP (default %(default)s; docs/reference/rig-sim.md)")
+                   help="what carries the simulated rig's links: pseudo-terminals, loopback "
+                        "TCP or Unix sockets (default %(default)s; docs/reference/rig-sim.md)")
     add_coupling_arguments(p)
     p.add_argument("--overrun-policy", choices=[m.value for m in OverrunMode],
                    default=OverrunMode.ALLOW.value, help="what a missed deadline does")
