@@ -18,11 +18,22 @@ import subprocess
 import time
 from collections import deque
 from collections.abc import Callable, Collection
+from enum import StrEnum
 from pathlib import Path
 
 from hilctl.api.loop_client import LoopClient, LoopRefused, LoopUnavailable
 from hilctl.children import child_env
 from hilctl.errors import UserError
+
+
+class LoopProcessState(StrEnum):
+    """The loop process as the service sees it (the loop's own lifecycle is
+    :class:`hilctl.runtime.status.LoopState`)."""
+
+    UP = "up"  # it answers
+    RESTARTING = "restarting"  # it exited and is being started again
+    DOWN = "down"  # not answering, and no restart pending
+
 
 _READY_TIMEOUT_S = 60.0
 _STOP_TIMEOUT_S = 10.0

@@ -6,13 +6,17 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
+from hilctl.api.loop_process import LoopProcessState
 from hilctl.registry import RecordStatus
 from hilctl.runtime.manager import LIVE_LIMIT_FIELDS, LIVE_MODEL_FIELDS
 from hilctl.runtime.safety import SafetyLimits
+from hilctl.runtime.status import LoopState
 from hilctl.virtual_env.params import ModelParams, Trial
 from hilctl.virtual_env.stimulation import Calibration, StimCode
 
-LoopState = Literal["unconfigured", "inactive", "active", "fault", "unavailable"]
+#: What GET /status says of the loop: its own lifecycle state, or unavailable when it does not
+#: answer.
+ReportedLoopState = LoopState | Literal["unavailable"]
 #: Trial ids are generated hex; the pattern keeps any path built from one inside the data dir.
 TRIAL_ID_PATTERN = r"^[0-9a-f]{32}$"
 PROTOCOL_NAME_PATTERN = r"^[a-z0-9][a-z0-9_\-]*$"
@@ -111,7 +115,7 @@ class ServiceEvent(BaseModel):
 class LoopInfo(BaseModel):
     """The loop process as the service sees it (``state`` above is the loop's own lifecycle)."""
 
-    state: Literal["up", "restarting", "down"] = Field(
+    state: LoopProcessState = Field(
         description="up: it answers; restarting: it exited and is being started again; down: "
                     "not answering and no restart pending")
     managed: bool = Field(description="the service started this loop and restarts it if it exits")
@@ -131,7 +135,7 @@ class StimulationInUse(BaseModel):
 
 
 class Status(BaseModel):
-    state: LoopState
+    state: ReportedLoopState
     loop: LoopInfo
     loop_error: str | None = Field(None, description="why the loop is unavailable")
     tick: int | None = None

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from hilctl.api.loop_client import LoopClient, LoopRefused, LoopUnavailable
-from hilctl.api.loop_process import LoopProcess, RestartPolicy, reap_orphans
+from hilctl.api.loop_process import LoopProcess, LoopProcessState, RestartPolicy, reap_orphans
 from hilctl.api.settings import Settings
 from hilctl.errors import UserError
 from hilctl.protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv
@@ -113,7 +113,8 @@ class Supervisor:
         self._restart_policy = RestartPolicy(
             settings.loop_restart_max, settings.loop_restart_window_s,
             settings.loop_restart_backoff_s, settings.loop_restart_backoff_max_s)
-        self._lost: str | None = None  # "restarting" or "down" once a loop we started exited
+        #: RESTARTING or DOWN once a loop the service started has exited
+        self._lost: LoopProcessState | None = None
         self.restarts = 0
         self.last_exit: str | None = None
         self.events: deque[dict[str, str]] = deque(maxlen=_MAX_LOOP_EVENTS)
@@ -345,10 +346,11 @@ class Supervisor:
         process = self.process
         if self._lost is None and process is not None and process.exited and not self._closing:
             self._loop_exited(process)
-        state = ("restarting" if self._lost == "restarting"  # up once it answered the restart
-                 else "up" if self.status is not None or (
+        state = (LoopProcessState.RESTARTING  # up once it answered the restart
+                 if self._lost == LoopProcessState.RESTARTING
+                 else LoopProcessState.UP if self.status is not None or (
                      self._lost is None and process is not None and process.alive)
-                 else "down")
+                 else LoopProcessState.DOWN)
         return {"state": state, "managed": process is not None,
                 "pid": process.pid if process is not None and process.alive else None,
                 "restarts": self.restarts, "last_exit": self.last_exit,
@@ -361,9 +363,9 @@ class Supervisor:
 
     def _unavailable(self, why: str) -> str:
         """Why the loop does not answer, with what the service is doing about it."""
-        if self._lost == "restarting":
+        if self._lost == LoopProcessState.RESTARTING:
             return f"the loop is restarting after it exited ({self.last_exit}): {why}"
-        if self._lost == "down":
+        if self._lost == LoopProcessState.DOWN:
             return self._down_text()
         return why
 
@@ -374,7 +376,7 @@ class Supervisor:
                 f"(HILCTL_LOOP_RESTART_MAX, HILCTL_LOOP_RESTART_WINDOW_S); restart the service")
 
     def _loop_exited(self, process: LoopProcess) -> None:
-        self._lost, self.last_exit = "restarting", process.exit_reason
+        self._lost, self.last_exit = LoopProcessState.RESTARTING, process.exit_reason
         self.status, self.status_error = None, self._unavailable("its process has ended")
         self._event("loop_exited", f"pid {process.pid}: {self.last_exit}")
         self._spawn(self._restart(process))
@@ -389,7 +391,7 @@ class Supervisor:
         while not self._closing:
             delay_s = self._restart_policy.next_delay()
             if delay_s is None:
-                self._lost = "down"
+                self._lost = LoopProcessState.DOWN
                 self.status_error = self._down_text()
                 self._event("loop_down", self.status_error)
                 return
@@ -423,11 +425,11 @@ class Supervisor:
 
     def _require_loop_up(self, what: str) -> None:
         """Refuse (503) to begin anything on a loop that is being restarted or stays down."""
-        if self._lost == "restarting":
+        if self._lost == LoopProcessState.RESTARTING:
             raise LoopUnavailable(f"{what}: the loop is restarting after it exited "
                                   f"({self.last_exit}); try again once GET /status says "
                                   f"loop.state 'up'")
-        if self._lost == "down":
+        if self._lost == LoopProcessState.DOWN:
             raise LoopUnavailable(f"{what}: {self._down_text()}")
 
     async def estop(self) -> dict[str, Any]:
@@ -442,8 +444,9 @@ class Supervisor:
             process = self.process
             if self._lost is None and (process is None or process.alive):
                 raise
-            why = {"down": "the loop is down", "restarting": "the loop is restarting"}.get(
-                self._lost or "", "the loop process has exited")
+            why = ("the loop is down" if self._lost == LoopProcessState.DOWN
+                   else "the loop is restarting" if self._lost == LoopProcessState.RESTARTING
+                   else "the loop process has exited")
             return {"ok": True, "tick": None, "delivered": False,
                     "message": f"e-stop not delivered: {why} (last exit: {self.last_exit}; "
                                f"{exc}); {RIG_SAFE_WITHOUT_LOOP}"}
