@@ -5,14 +5,21 @@ offline simulation and in replay. It reads only its arguments and the controller
 parameters, and writes only ``state``, which it advances in place rather than copying (the delay
 line alone is D floats): given the same state, sample and parameters it returns the same outputs,
 bit for bit. It never reads a clock; the virtual time advances by exactly dt per tick.
+
+The arithmetic is in the module's functions, :func:`hopper_tick` and the pieces it is made of,
+over plain floats and the integer codes of :class:`Phase` and :class:`Event`, so that the
+compiled engine (:mod:`hilctl.offline.sweep_engine`) runs this very code; the classes hold the
+state and the constants and pass them in.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import MutableSequence
 from enum import IntEnum
 from typing import NamedTuple
 
-from hilctl.virtual_env.leg import Leg
+from hilctl.virtual_env.leg import Leg, leg_step, mtc_length
 from hilctl.virtual_env.params import ModelParams, Trial
 
 
@@ -29,6 +36,112 @@ class Event(IntEnum):
     STANCE_START = 2  # end of the extended flight
     TAKEOFF = 3
     COLLAPSE = 4
+
+
+#: The codes the functions below carry for :class:`Phase` and :class:`Event`.
+FLIGHT, STANCE, EXT_FLIGHT, COLLAPSED = (int(p) for p in Phase)
+NO_EVENT, TOUCHDOWN, STANCE_START, TAKEOFF, COLLAPSE = (int(e) for e in Event)
+_PHASES = tuple(Phase)  # code → member, without Phase(code)'s lookup in the tick
+_EVENTS = tuple(Event)
+
+
+# -- the tick's arithmetic --------------------------------------------------------------------
+
+def switch_phase(phase: int, y: float, ydot: float, saved_ydot: float, ext_left: int,
+                 l_frozen: float, y_land: float, collapse_height: float, ext_ticks: int,
+                 l_at_theta0: float, r: float, half_inv_ls: float
+                 ) -> tuple[int, int, float, float, int, float]:
+    """§5's switches, checked once on the state at the start of the tick, in order.
+
+    Returns (phase, event, ẏ, the ẏ saved over the extended flight, its ticks left, the frozen
+    MTC length): touchdown holds the leg for ``ext_ticks`` when there is an extended flight,
+    takeoff freezes the MTC at the length it leaves the ground with, and a height below the
+    collapse height or a non-finite ẏ ends the trial from any phase.
+    """
+    event = NO_EVENT
+    if phase == FLIGHT and y <= y_land and ydot < 0.0:
+        event = TOUCHDOWN
+        if ext_ticks > 0:
+            phase = EXT_FLIGHT
+            ext_left = ext_ticks
+            saved_ydot = ydot
+            ydot = 0.0
+        else:
+            phase = STANCE
+    if phase == EXT_FLIGHT and ext_left == 0:
+        event = STANCE_START
+        phase = STANCE
+        ydot = saved_ydot
+    if phase == STANCE and y >= y_land and ydot > 0.0:
+        event = TAKEOFF
+        phase = FLIGHT
+        l_frozen = mtc_length(y, l_at_theta0, r, half_inv_ls)
+    if not (y >= collapse_height and abs(ydot) < math.inf):
+        event = COLLAPSE if phase != COLLAPSED else NO_EVENT
+        phase = COLLAPSED
+    return phase, event, ydot, saved_ydot, ext_left, l_frozen
+
+
+def reflex(phase: int, delay_buf: MutableSequence[float], tick: int, force: float,
+           offset: float, gain_per_n: float) -> tuple[float, float]:
+    """The delay line and positive force feedback: (F delayed, stim).
+
+    ``delay_buf`` (the one argument that is not a number: a list in the tick, an array in the
+    engine) holds the last D = len(delay_buf) samples, slot ``tick mod D`` the oldest: it is read,
+    then this tick's force written in its place. The stimulation, offset + gain F_del / F_max, is
+    clamped to [0, 1] and applied in stance only.
+    """
+    if len(delay_buf) > 0:
+        j = tick % len(delay_buf)
+        f_del = delay_buf[j]
+        delay_buf[j] = force
+    else:
+        f_del = force
+    if phase != STANCE:
+        return f_del, 0.0
+    stim = offset + gain_per_n * f_del
+    return f_del, (0.0 if stim < 0.0 else 1.0 if stim > 1.0 else stim)
+
+
+def advance_clock(phase: int, ext_left: int, model_time: float, dt: float
+                  ) -> tuple[int, float]:
+    """(extended-flight ticks left, model time) after the tick: model time excludes the
+    extended flight, which only counts down its ticks, and stops at a collapse."""
+    if phase == EXT_FLIGHT:
+        return ext_left - 1, model_time
+    if phase != COLLAPSED:
+        return ext_left, model_time + dt
+    return ext_left, model_time
+
+
+def hopper_tick(phase: int, y: float, ydot: float, saved_ydot: float, ext_left: int,
+                l_frozen: float, model_time: float, tick: int, delay_buf: MutableSequence[float],
+                force: float, dt: float, y_land: float, collapse_height: float, ext_ticks: int,
+                offset: float, gain_per_n: float, l_at_theta0: float, r: float,
+                half_inv_ls: float, r_over_m_ls: float, g: float) -> tuple:
+    """One controller tick (§6 1–5, 7): the state (the arguments from ``phase`` to ``delay_buf``,
+    which is advanced in place), this tick's force sample, then the controller's constants
+    (``HopperController.tick_constants``).
+
+    Returns what the tick sends out, as :class:`TickOutput` orders it (phase, event, y, ẏ after
+    the switches, stim, F delayed, this tick's MTC length, the next position command), then the
+    state after the tick (y, ẏ, saved ẏ, extended-flight ticks left, frozen MTC length, model
+    time). The leg moves in flight and stance only; in stance the MTC follows it, otherwise it
+    stays at its frozen length.
+    """
+    phase, event, ydot, saved_ydot, ext_left, l_frozen = switch_phase(
+        phase, y, ydot, saved_ydot, ext_left, l_frozen, y_land, collapse_height, ext_ticks,
+        l_at_theta0, r, half_inv_ls)
+    stance = phase == STANCE
+    l_mtc = mtc_length(y, l_at_theta0, r, half_inv_ls) if stance else l_frozen
+    f_del, stim = reflex(phase, delay_buf, tick, force, offset, gain_per_n)
+    y_next, ydot_next = y, ydot
+    if stance or phase == FLIGHT:
+        y_next, ydot_next = leg_step(y, ydot, force, stance, dt, r_over_m_ls, g, half_inv_ls)
+    l_cmd = mtc_length(y_next, l_at_theta0, r, half_inv_ls) if stance else l_frozen
+    ext_left, model_time = advance_clock(phase, ext_left, model_time, dt)
+    return (phase, event, y, ydot, stim, f_del, l_mtc, l_cmd,
+            y_next, ydot_next, saved_ydot, ext_left, l_frozen, model_time)
 
 
 class ControllerState:
@@ -96,12 +209,12 @@ class HopperController:
 
     __slots__ = (
         "collapse_height_m", "delay_ticks", "dt_s", "ext_ticks", "gain_per_n", "leg", "offset",
-        "params", "y_land_m",
+        "params", "switch_constants", "tick_constants", "y_land_m",
     )
 
     def __init__(self, params: ModelParams) -> None:
         self.params = params
-        self.leg = Leg(params)
+        self.leg = leg = Leg(params)
         self.dt_s = params.dt_s
         self.y_land_m = params.landing_height_m
         self.collapse_height_m = params.collapse_height_m
@@ -109,6 +222,13 @@ class HopperController:
         self.offset = params.offset
         self.delay_ticks = params.delay_ticks
         self.ext_ticks = params.ext_ticks
+        #: What :func:`switch_phase` takes after the state, in its order.
+        self.switch_constants = (self.y_land_m, self.collapse_height_m, self.ext_ticks,
+                                 leg.l_at_theta0, leg.r, leg.half_inv_ls)
+        #: What :func:`hopper_tick` takes after the state and the force, in its order.
+        self.tick_constants = (self.dt_s, self.y_land_m, self.collapse_height_m, self.ext_ticks,
+                               self.offset, self.gain_per_n, leg.l_at_theta0, leg.r,
+                               leg.half_inv_ls, leg.r_over_m_ls, leg.g)
 
     def initial_state(self, trial: Trial) -> ControllerState:
         """Dropped from rest at the initial height, in flight, leg at its landing configuration."""
@@ -120,63 +240,28 @@ class HopperController:
 
     def update(self, s: ControllerState, force_n: float) -> tuple[ControllerState, TickOutput]:
         """One tick: phase transitions, delay line, stimulation, one ode5 leg step (§6 1–5, 7)."""
-        event = self.transition(s)
-        phase = s.phase
-        stance = phase == Phase.STANCE
-        y, ydot = s.y_m, s.ydot_m_per_s
-        l_mtc = self.leg.mtc_length(y) if stance else s.l_mtc_frozen_m
-        f_del, stim = self.reflex(s, force_n)
-        if stance or phase == Phase.FLIGHT:
-            s.y_m, s.ydot_m_per_s = self.leg.step(y, ydot, force_n, stance, self.dt_s)
-        l_cmd = self.leg.mtc_length(s.y_m) if stance else s.l_mtc_frozen_m
-        self.advance_clock(s)
-        return s, TickOutput(phase, event, y, ydot, stim, f_del, l_mtc, l_cmd)
+        (phase, event, y, ydot, stim, f_del, l_mtc, l_cmd, s.y_m, s.ydot_m_per_s,
+         s.saved_ydot_m_per_s, s.ext_left, s.l_mtc_frozen_m, s.model_time_s) = hopper_tick(
+            s.phase, s.y_m, s.ydot_m_per_s, s.saved_ydot_m_per_s, s.ext_left, s.l_mtc_frozen_m,
+            s.model_time_s, s.tick, s.delay_buf, force_n, *self.tick_constants)
+        s.phase = phase = _PHASES[phase]
+        s.tick += 1
+        return s, TickOutput(phase, _EVENTS[event], y, ydot, stim, f_del, l_mtc, l_cmd)
 
     def transition(self, s: ControllerState) -> Event:
-        """§5's switches, checked once on the state at the start of the tick, in order."""
-        event = Event.NONE
-        phase = s.phase
-        if phase == Phase.FLIGHT and s.y_m <= self.y_land_m and s.ydot_m_per_s < 0.0:
-            event = Event.TOUCHDOWN
-            if self.ext_ticks > 0:
-                phase = Phase.EXT_FLIGHT
-                s.ext_left = self.ext_ticks
-                s.saved_ydot_m_per_s = s.ydot_m_per_s
-                s.ydot_m_per_s = 0.0
-            else:
-                phase = Phase.STANCE
-        if phase == Phase.EXT_FLIGHT and s.ext_left == 0:
-            event = Event.STANCE_START
-            phase = Phase.STANCE
-            s.ydot_m_per_s = s.saved_ydot_m_per_s
-        if phase == Phase.STANCE and s.y_m >= self.y_land_m and s.ydot_m_per_s > 0.0:
-            event = Event.TAKEOFF
-            phase = Phase.FLIGHT
-            s.l_mtc_frozen_m = self.leg.mtc_length(s.y_m)
-        if not (s.y_m >= self.collapse_height_m and abs(s.ydot_m_per_s) < float("inf")):
-            event = Event.COLLAPSE if phase != Phase.COLLAPSED else Event.NONE
-            phase = Phase.COLLAPSED
-        s.phase = phase
-        return event
+        """§5's switches (:func:`switch_phase`) on ``s``; returns the event."""
+        phase, event, s.ydot_m_per_s, s.saved_ydot_m_per_s, s.ext_left, s.l_mtc_frozen_m = (
+            switch_phase(s.phase, s.y_m, s.ydot_m_per_s, s.saved_ydot_m_per_s, s.ext_left,
+                         s.l_mtc_frozen_m, *self.switch_constants))
+        s.phase = _PHASES[phase]
+        return _EVENTS[event]
 
     def reflex(self, s: ControllerState, force_n: float) -> tuple[float, float]:
-        """Delay line (read, then write) and positive force feedback, clamped to [0, 1]."""
-        buf = s.delay_buf
-        if buf:
-            j = s.tick % len(buf)
-            f_del = buf[j]
-            buf[j] = force_n
-        else:
-            f_del = force_n
-        if s.phase != Phase.STANCE:
-            return f_del, 0.0
-        stim = self.offset + self.gain_per_n * f_del
-        return f_del, (0.0 if stim < 0.0 else 1.0 if stim > 1.0 else stim)
+        """The delay line and the reflex (:func:`reflex`) on ``s``: (F delayed, stim)."""
+        return reflex(s.phase, s.delay_buf, s.tick, force_n, self.offset, self.gain_per_n)
 
     def advance_clock(self, s: ControllerState) -> None:
-        """Model time excludes the extended flight, which only counts down its ticks."""
-        if s.phase == Phase.EXT_FLIGHT:
-            s.ext_left -= 1
-        elif s.phase != Phase.COLLAPSED:
-            s.model_time_s += self.dt_s
+        """:func:`advance_clock` on ``s``, and the tick count."""
+        s.ext_left, s.model_time_s = advance_clock(s.phase, s.ext_left, s.model_time_s,
+                                                   self.dt_s)
         s.tick += 1
