@@ -17,13 +17,13 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic.fields import FieldInfo
 
-from hilctl.drivers.calibration import EncoderCalibration, LoadCellCalibration
 from hilctl.drivers.can.budget import MAX_BUS_LOAD, bus_load
 from hilctl.drivers.can.codec import default_codecs
 from hilctl.drivers.can.slcan_fast import SLCAN_BITRATES
 from hilctl.drivers.interfaces import ConfigurationError
+from hilctl.drivers.sensor_calibration import EncoderCalibration, LoadCellCalibration
 from hilctl.drivers.socket_url import is_socket_url, socket_address
-from hilctl.drivers.stimulator.protocol import (
+from hilctl.drivers.stimulator.frames import (
     AMPLITUDE_MV_RANGE,
     PULSE_WIDTH_US_RANGE,
     PULSES_PER_TRIGGER_RANGE,

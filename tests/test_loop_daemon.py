@@ -6,7 +6,7 @@ import sys
 import pytest
 
 from hilctl.recording.trial_log import read_trial_log
-from hilctl.runtime.control import request
+from hilctl.runtime.command_socket import request
 
 
 @pytest.fixture

@@ -18,7 +18,7 @@ from hilctl.recording.recorder import RecorderStartError, start_recorder_process
 from hilctl.recording.recovery import is_complete
 from hilctl.recording.ring import TickRing
 from hilctl.recording.trial_log import read_trial_log
-from hilctl.runtime.control import request
+from hilctl.runtime.command_socket import request
 
 
 def _hilctl(*args: str) -> list[str]:

@@ -18,7 +18,7 @@ from hilctl.api.loop_process import group_members
 from hilctl.drivers.interfaces import Fault
 from hilctl.recording.recovery import is_complete, recover_trial_log
 from hilctl.recording.trial_log import read_trial_log
-from hilctl.runtime.control import request
+from hilctl.runtime.command_socket import request
 
 RUN_KEYS = {"ticks", "overruns", "lateness_us", "tet_us", "ring_drops", "faults", "out"}
 

@@ -16,12 +16,12 @@ from pathlib import Path
 
 import can
 
-from hilctl.drivers.calibration import EncoderCalibration, LoadCellCalibration
 from hilctl.drivers.can.codec import FrameData, default_codecs
 from hilctl.drivers.can.slcan_fast import FastSlcanBus
 from hilctl.drivers.config import CanConfig, RigConfig
 from hilctl.drivers.interfaces import ConfigurationError, LifecycleError, LifecycleState
 from hilctl.drivers.lifecycle import Lifecycle
+from hilctl.drivers.sensor_calibration import EncoderCalibration, LoadCellCalibration
 from hilctl.drivers.socket_url import is_socket_url
 
 

@@ -24,7 +24,7 @@ from hilctl.drivers.sim.plant import PlantConfig
 from hilctl.drivers.sim.ports import RigRunner, SlcanPort
 from hilctl.drivers.sim.pty import Pty
 from hilctl.drivers.sim.socket_link import TcpLink, UnixLink
-from hilctl.drivers.stimulator.protocol import slowest_baudrate
+from hilctl.drivers.stimulator.frames import slowest_baudrate
 
 log = logging.getLogger(__name__)
 

@@ -5,23 +5,24 @@ from __future__ import annotations
 import random
 
 from hilctl.drivers.sim.plant import Plant
-from hilctl.drivers.stimulator.protocol import (
+from hilctl.drivers.stimulator.frames import (
     AMPLITUDE_MV_RANGE,
     CONFIGURE_LAYOUT,
     PULSE_WIDTH_US_RANGE,
     PULSES_PER_TRIGGER_RANGE,
     STATUS_LAYOUT,
     TRIGGER_AT_LAYOUT,
-    Command,
     Frame,
     FrameParser,
     NackReason,
+    StimCommand,
     StimState,
     encode_frame,
 )
 
-_PAYLOAD_LEN = {Command.CONFIGURE: CONFIGURE_LAYOUT.size, Command.TRIGGER: 0, Command.STOP: 0,
-                Command.STATUS: 0, Command.TRIGGER_AT: TRIGGER_AT_LAYOUT.size}
+_PAYLOAD_LEN = {StimCommand.CONFIGURE: CONFIGURE_LAYOUT.size, StimCommand.TRIGGER: 0,
+                StimCommand.STOP: 0, StimCommand.STATUS: 0,
+                StimCommand.TRIGGER_AT: TRIGGER_AT_LAYOUT.size}
 
 
 class StimNode:
@@ -46,13 +47,13 @@ class StimNode:
 
     def _handle(self, frame: Frame) -> bytes:
         try:
-            cmd = Command(frame.cmd)
+            cmd = StimCommand(frame.cmd)
         except ValueError:
             return self._nack(frame, NackReason.UNKNOWN_COMMAND)
         if _PAYLOAD_LEN.get(cmd) != len(frame.payload):
             return self._nack(frame, NackReason.UNKNOWN_COMMAND if cmd not in _PAYLOAD_LEN
                               else NackReason.BAD_LENGTH)
-        if cmd is Command.CONFIGURE:
+        if cmd is StimCommand.CONFIGURE:
             width_us, amplitude_mv, pulses = CONFIGURE_LAYOUT.unpack(frame.payload)
             if not (PULSE_WIDTH_US_RANGE[0] <= width_us <= PULSE_WIDTH_US_RANGE[1]
                     and AMPLITUDE_MV_RANGE[0] <= amplitude_mv <= AMPLITUDE_MV_RANGE[1]
@@ -60,9 +61,9 @@ class StimNode:
                 return self._nack(frame, NackReason.OUT_OF_RANGE)
             self.pulses_per_trigger, self.state = pulses, StimState.ARMED
             self.pulse_width_s, self.amplitude_v = width_us * 1e-6, amplitude_mv * 1e-3
-        elif cmd in (Command.TRIGGER, Command.TRIGGER_AT):
+        elif cmd in (StimCommand.TRIGGER, StimCommand.TRIGGER_AT):
             amplitude_v = self.amplitude_v
-            if cmd is Command.TRIGGER_AT:
+            if cmd is StimCommand.TRIGGER_AT:
                 (amplitude_mv,) = TRIGGER_AT_LAYOUT.unpack(frame.payload)
                 if not AMPLITUDE_MV_RANGE[0] <= amplitude_mv <= AMPLITUDE_MV_RANGE[1]:
                     return self._nack(frame, NackReason.OUT_OF_RANGE)
@@ -73,16 +74,16 @@ class StimNode:
                 return self._nack(frame, NackReason.DEVICE_FAULT)
             self.plant.pulse(amplitude_v, self.pulse_width_s, self.pulses_per_trigger)
             self.pulses_delivered += self.pulses_per_trigger
-        elif cmd is Command.STOP:
+        elif cmd is StimCommand.STOP:
             if self.state is not StimState.UNCONFIGURED:
                 self.state = StimState.STOPPED
         else:
             payload = STATUS_LAYOUT.pack(self.state, self.pulses_delivered,
                                          min(self.parser.crc_errors, 0xFFFF),
                                          min(self.nacks_sent, 0xFFFF))
-            return encode_frame(frame.seq, Command.STATUS_REPLY, payload)
-        return encode_frame(frame.seq, Command.ACK, bytes((cmd,)))
+            return encode_frame(frame.seq, StimCommand.STATUS_REPLY, payload)
+        return encode_frame(frame.seq, StimCommand.ACK, bytes((cmd,)))
 
     def _nack(self, frame: Frame, reason: NackReason) -> bytes:
         self.nacks_sent += 1
-        return encode_frame(frame.seq, Command.NACK, bytes((frame.cmd, reason)))
+        return encode_frame(frame.seq, StimCommand.NACK, bytes((frame.cmd, reason)))

@@ -28,13 +28,13 @@ from hilctl.drivers.interfaces import (
     StimulatorTimeout,
 )
 from hilctl.drivers.lifecycle import Lifecycle
-from hilctl.drivers.stimulator.protocol import (
+from hilctl.drivers.stimulator.frames import (
     CONFIGURE_LAYOUT,
     STATUS_LAYOUT,
     TRIGGER_AT_LAYOUT,
-    Command,
     FrameParser,
     NackReason,
+    StimCommand,
     StimState,
     encode_frame,
 )
@@ -85,11 +85,11 @@ class SerialStimulator(Lifecycle):
     # -- lifecycle ---------------------------------------------------------------------------------
 
     def _on_configure(self) -> None:
-        self._request(Command.STATUS)
+        self._request(StimCommand.STATUS)
 
     def _on_activate(self) -> None:
         c = self.config
-        self._request(Command.CONFIGURE, CONFIGURE_LAYOUT.pack(
+        self._request(StimCommand.CONFIGURE, CONFIGURE_LAYOUT.pack(
             c.pulse_width_us, c.amplitude_mv, c.pulses_per_trigger))
 
     def _on_deactivate(self) -> None:
@@ -110,16 +110,16 @@ class SerialStimulator(Lifecycle):
         if self._state is not LifecycleState.ACTIVE:
             raise LifecycleError(f"SerialStimulator.trigger() in state {self._state.value}")
         if amplitude_mv is None:
-            self._send(Command.TRIGGER)
+            self._send(StimCommand.TRIGGER)
         else:
-            self._send(Command.TRIGGER_AT, TRIGGER_AT_LAYOUT.pack(amplitude_mv))
+            self._send(StimCommand.TRIGGER_AT, TRIGGER_AT_LAYOUT.pack(amplitude_mv))
         self.triggers_sent += 1
 
     def stop(self) -> None:
-        self._send(Command.STOP)
+        self._send(StimCommand.STOP)
 
     def request_status(self) -> None:
-        self._send(Command.STATUS)
+        self._send(StimCommand.STATUS)
 
     # -- tick path ---------------------------------------------------------------------------------
 
@@ -146,12 +146,13 @@ class SerialStimulator(Lifecycle):
         if data:
             for frame in self.parser.feed(data):
                 sent = self._pending.pop(frame.seq, None)
-                if frame.cmd == Command.ACK:
+                if frame.cmd == StimCommand.ACK:
                     self.acks += 1
-                elif frame.cmd == Command.NACK and len(frame.payload) == 2:
+                elif frame.cmd == StimCommand.NACK and len(frame.payload) == 2:
                     self.nacks += 1
                     self.last_nack_reason = _reason(frame.payload[1])
-                elif frame.cmd == Command.STATUS_REPLY and len(frame.payload) == STATUS_LAYOUT.size:
+                elif (frame.cmd == StimCommand.STATUS_REPLY
+                      and len(frame.payload) == STATUS_LAYOUT.size):
                     state, pulses, crc, nacks = STATUS_LAYOUT.unpack(frame.payload)
                     self.status = StimulatorStatus(StimState(state), pulses, crc, nacks)
                 elif sent is not None:
@@ -162,7 +163,7 @@ class SerialStimulator(Lifecycle):
                 del self._pending[seq]
                 self.ack_timeouts += 1
 
-    def _send(self, cmd: Command, payload: bytes = b"") -> int:
+    def _send(self, cmd: StimCommand, payload: bytes = b"") -> int:
         self._seq = seq = (self._seq + 1) & 0xFF
         frame = encode_frame(seq, cmd, payload)
         written = self._write(frame) or 0
@@ -171,7 +172,7 @@ class SerialStimulator(Lifecycle):
         self._pending[seq] = (cmd, self._tick)
         return seq
 
-    def _request(self, cmd: Command, payload: bytes = b"") -> None:
+    def _request(self, cmd: StimCommand, payload: bytes = b"") -> None:
         """Send and block (lifecycle only) until answered; retried, as line noise can eat a
         reply. A NACK, or silence on every attempt, raises."""
         for _ in range(REQUEST_ATTEMPTS):

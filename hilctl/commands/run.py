@@ -18,7 +18,7 @@ from hilctl.drivers.sim.faults import FaultSpec
 from hilctl.errors import UserError
 from hilctl.recording.recorder import recording
 from hilctl.runtime.command_handlers import serve_command
-from hilctl.runtime.control import CommandServer
+from hilctl.runtime.command_socket import CommandServer
 from hilctl.runtime.daemon import LoopSettings
 from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.rigs import (

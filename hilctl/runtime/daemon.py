@@ -19,7 +19,7 @@ from hilctl.drivers.rig import open_rig
 from hilctl.recording.recorder import RecorderStartError, recording
 from hilctl.runs.calibration import uncalibrated_bench
 from hilctl.runtime.command_handlers import serve_command
-from hilctl.runtime.control import CommandServer
+from hilctl.runtime.command_socket import CommandServer
 from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.rigs import DEFAULT_SIM_TRANSPORT, Transport, rig_configuration
 from hilctl.runtime.safety import SafetyLimits

@@ -25,7 +25,7 @@ class Rig(Protocol):
         """The I/O error that took a link down (reads then flag ``LINK_DOWN``), or None."""
 
 
-class Recorder(Protocol):
+class RecordSink(Protocol):
     """Where a trial's records go (hilctl.recording.ring.TickRing provides it)."""
 
     @property

@@ -21,7 +21,7 @@ from hilctl.runtime import phase_lock
 from hilctl.runtime.approach import ApproachEnded, approach
 from hilctl.runtime.controllers import HoppingControl, IsometricHold, TickController
 from hilctl.runtime.deadlines import TickGrid
-from hilctl.runtime.interfaces import Recorder, Rig
+from hilctl.runtime.interfaces import RecordSink, Rig
 from hilctl.runtime.rt import (
     DeadlineWaiter,
     Guarantees,
@@ -210,7 +210,7 @@ class LoopRuntime:
 
     # -- trials ----------------------------------------------------------------------------------
 
-    def run_trial(self, trial: Trial, recorder: Recorder | None,
+    def run_trial(self, trial: Trial, recorder: RecordSink | None,
                   on_tick_boundary: Callable[[int], None] | None = None) -> TrialSummary:
         """Run a hopping trial to its end, a collapse, a stop request or a fault."""
         self._require_inactive()
@@ -218,7 +218,7 @@ class LoopRuntime:
         return self._run_active(TrialRun(self, HoppingControl(self._hil, trial), trial.ticks,
                                          recorder, on_tick_boundary))
 
-    def run_isometric(self, trial: Trial, pulse_ticks: frozenset[int], recorder: Recorder | None,
+    def run_isometric(self, trial: Trial, pulse_ticks: frozenset[int], recorder: RecordSink | None,
                       amplitude_mv: int | None = None) -> TrialSummary:
         """An isometric contraction: the VCM held at the landing length, pulses on given ticks
         (at ``amplitude_mv``, or by default the stimulation map's, the calibration's amplitude)."""

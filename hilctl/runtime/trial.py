@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 from hilctl.runtime import phase_lock
 from hilctl.runtime.controllers import Command, TickController
-from hilctl.runtime.interfaces import Recorder
+from hilctl.runtime.interfaces import RecordSink
 from hilctl.runtime.safety import FaultReason, SafetyMonitor
 from hilctl.runtime.status import TrialStatus, TrialSummary
 from hilctl.runtime.timing import TickTimes
@@ -30,7 +30,7 @@ class TrialRun:
     """The state one trial owns, from its first tick to its summary."""
 
     def __init__(self, runtime: LoopRuntime, control: TickController, n_ticks: int,
-                 recorder: Recorder | None,
+                 recorder: RecordSink | None,
                  on_tick_boundary: Callable[[int], None] | None = None) -> None:
         self.runtime = runtime
         self.control = control

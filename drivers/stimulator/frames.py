@@ -34,7 +34,7 @@ CRC_LEN = 2
 BITS_PER_BYTE = 10
 
 
-class Command(IntEnum):
+class StimCommand(IntEnum):
     CONFIGURE = 0x01  # payload: pulse_width_us u16, amplitude_mv u16, pulses_per_trigger u8
     TRIGGER = 0x02  # no payload: deliver one train of pulses_per_trigger pulses now
     STOP = 0x03  # no payload: abort the current train, disarm outputs

@@ -8,12 +8,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hilctl.drivers.stimulator.protocol import (
+from hilctl.drivers.stimulator.frames import (
     MAX_PAYLOAD,
     START,
-    Command,
     Frame,
     FrameParser,
+    StimCommand,
     check_link_budget,
     crc16,
     encode_frame,
@@ -39,11 +39,11 @@ def test_crc16_check_value() -> None:
 
 
 def test_frame_layout() -> None:
-    raw = encode_frame(7, Command.TRIGGER)
-    assert raw[:4] == bytes((START, 0, 7, Command.TRIGGER))
+    raw = encode_frame(7, StimCommand.TRIGGER)
+    assert raw[:4] == bytes((START, 0, 7, StimCommand.TRIGGER))
     assert int.from_bytes(raw[4:], "little") == crc16(raw[1:4])
     with pytest.raises(ValueError, match="payload length = 17"):
-        encode_frame(0, Command.CONFIGURE, bytes(17))
+        encode_frame(0, StimCommand.CONFIGURE, bytes(17))
 
 
 @FUZZ
@@ -69,12 +69,12 @@ def test_parser_never_raises_and_accounts_for_every_byte(data, cuts) -> None:
 
 
 def test_errors_are_counted_and_the_next_frame_survives() -> None:
-    good = encode_frame(1, Command.STATUS)
-    bad = bytearray(encode_frame(2, Command.TRIGGER))
+    good = encode_frame(1, StimCommand.STATUS)
+    bad = bytearray(encode_frame(2, StimCommand.TRIGGER))
     bad[-1] ^= 0xFF
     parser = FrameParser()
     out = parser.feed(b"\x00\x01" + bytes(bad) + bytes((START, 200)) + good)
-    assert out == [Frame(1, Command.STATUS, b"")]
+    assert out == [Frame(1, StimCommand.STATUS, b"")]
     assert parser.crc_errors == 1
     assert parser.length_errors == 1
     assert parser.discarded_bytes == 2 + len(bad) + 2
