@@ -162,6 +162,19 @@ class RigIO(Lifecycle):
                          can_rig.encoder_cal.position_um(can_rig.encoder_counts),
                          can_rig.servo_state, can_rig.fault_bits, lag, fresh, faults)
 
+    def drain(self) -> None:
+        """Take in the CAN frames and stimulator replies that have arrived so far, between
+        ticks (the loop calls it while it waits for the next deadline): that tick's
+        :meth:`read` then finds them parsed and only looks for what came since, so the tick
+        spends its time on the newest bytes alone. Never waits; an I/O error takes the link
+        down, as in :meth:`read`."""
+        if self.link_error is None:
+            try:
+                self.can.poll()
+                self.stimulator.drain()
+            except (CanError, OSError) as exc:
+                self._link_down(exc)
+
     def write(self, setpoint_um: float, enable: bool, pulse: bool,
               amplitude_mv: int | None = None) -> None:
         """Setpoint out and, if ``pulse``, one stimulator trigger (at ``amplitude_mv``, or the

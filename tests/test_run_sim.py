@@ -251,7 +251,9 @@ def test_an_adapter_that_vanishes_mid_trial_is_a_fault_and_loses_no_tick(tmp_pat
     assert result["status"] == "failed" and len(result["faults"]) == 1, result
     fault = result["faults"][0]
     assert fault["reason"] == "sensor" and fault["driver_faults"] & Fault.LINK_DOWN
-    assert "adapter disconnected" in fault["detail"]
+    # both links die with rig-sim: whichever the loop reads first is named
+    assert "adapter disconnected" in fault["detail"] or (
+        "stimulator" in fault["detail"] and "disconnected" in fault["detail"])
     assert is_complete(out)
     log = read_trial_log(out)
     assert log.columns["tick"].tolist() == list(range(fault["tick"] + 1))

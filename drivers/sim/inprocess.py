@@ -72,6 +72,9 @@ class LockstepRig:
         self.sim.tick()
         return self.io.read()
 
+    def drain(self) -> None:
+        """Nothing arrives between reads: the in-process rig moves only when read."""
+
     def rest(self, duration_s: float) -> None:
         """A protocol's rest: the preparation recovers as if that much time had passed."""
         self.sim.emulator.plant.rest(duration_s)

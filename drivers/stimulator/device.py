@@ -12,6 +12,7 @@ not answer must stop the trial before it starts.
 
 from __future__ import annotations
 
+import errno
 import os
 import select
 import time
@@ -131,6 +132,12 @@ class SerialStimulator(Lifecycle):
     def pending(self) -> int:
         return len(self._pending)
 
+    def drain(self) -> None:
+        """Take in the replies that have arrived, between ticks, while some are awaited (the
+        tick's :meth:`poll` then finds them taken); never blocks."""
+        if self._pending:
+            self._receive()
+
     def poll(self, tick: int) -> None:
         """Take in replies, every ``reply_read_ticks`` while some are awaited and every
         ``IDLE_READ_TICKS`` otherwise (late or unsolicited bytes); never blocks."""
@@ -142,7 +149,12 @@ class SerialStimulator(Lifecycle):
 
     def _receive(self) -> None:
         """Parse what arrived, match replies to what was sent, expire the unanswered."""
-        data = self._read(4096)
+        try:
+            data = self._read(4096)
+        except OSError as exc:  # a hung-up tty or closed socket: say which link went
+            if exc.errno != errno.EIO:
+                raise
+            raise OSError(errno.EIO, f"stimulator {self.config.port}: disconnected") from None
         if data:
             for frame in self.parser.feed(data):
                 sent = self._pending.pop(frame.seq, None)

@@ -283,6 +283,7 @@ def run(args: argparse.Namespace) -> int:
               f"{summary.ring_drops} ring drops, {len(summary.faults)} faults\n"
               f"  lateness µs p50 {late['p50']:.1f} p99 {late['p99']:.1f} "
               f"p99.9 {late['p999']:.1f} max {late['max']:.1f}\n"
-              f"  TET µs      p50 {tet['p50']:.1f} p99 {tet['p99']:.1f} max {tet['max']:.1f}\n"
+              f"  TET µs      p50 {tet['p50']:.1f} p99 {tet['p99']:.1f} "
+              f"p99.9 {tet['p999']:.1f} max {tet['max']:.1f}\n"
               f"  wrote {out}")
     return 0 if summary.status in (TrialStatus.DONE, TrialStatus.COLLAPSED) else 1

@@ -23,13 +23,16 @@ import gc
 import os
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field, replace
 
 CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
 MCL_CURRENT, MCL_FUTURE = 1, 2
 _NS = 1_000_000_000
+#: The spin's idle work stops this long before the deadline, so that one more round of it (a
+#: read that found bytes: ≈ 10 µs) does not make the tick start late.
+IDLE_MARGIN_NS = 15_000
 
 
 class _Timespec(ctypes.Structure):
@@ -58,8 +61,13 @@ class DeadlineWaiter:
         """Now, on the deadlines' clock."""
         return time.monotonic_ns()
 
-    def wait_until(self, deadline_ns: int) -> int:
-        """Return the wake time (ns); it is never before ``deadline_ns``."""
+    def wait_until(self, deadline_ns: int, idle: Callable[[], None] | None = None) -> int:
+        """Return the wake time (ns); it is never before ``deadline_ns``.
+
+        ``idle`` is called over and over while the waiter spins, until ``IDLE_MARGIN_NS``
+        before the deadline: work the next tick would otherwise start with (taking in what the
+        rig has sent), done in time the loop spends waiting anyway.
+        """
         sleep_until = deadline_ns - self.spin_ns
         now = time.monotonic_ns()
         if now < sleep_until:
@@ -69,6 +77,11 @@ class DeadlineWaiter:
             else:  # pragma: no cover - non-Linux fallback
                 time.sleep((sleep_until - now) / _NS)
         now = time.monotonic_ns()
+        if idle is not None:
+            idle_until = deadline_ns - IDLE_MARGIN_NS
+            while now < idle_until:
+                idle()
+                now = time.monotonic_ns()
         while now < deadline_ns:
             now = time.monotonic_ns()
         return now
@@ -90,7 +103,8 @@ class VirtualClock:
     def __call__(self) -> int:
         return self.now_ns
 
-    def wait_until(self, deadline_ns: int) -> int:
+    def wait_until(self, deadline_ns: int, idle: Callable[[], None] | None = None) -> int:
+        """Jump to the deadline; ``idle`` is not called (a lock-step rig moves only when read)."""
         self.now_ns = max(self.now_ns, deadline_ns)
         return self.now_ns
 

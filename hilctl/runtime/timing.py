@@ -40,6 +40,11 @@ class LiveHistogram:
                 return min((i + 1) * _BUCKET_US, self.max_us)
         return self.max_us
 
+    def summary(self) -> dict[str, float]:
+        """The same quantiles as a trial's summary (:func:`_quantiles`), to the bucket."""
+        return {"p50": self.percentile(0.5), "p99": self.percentile(0.99),
+                "p999": self.percentile(0.999), "max": self.max_us}
+
 
 class TickTimes:
     """Lateness and TET of every tick of one trial, preallocated."""
@@ -50,15 +55,14 @@ class TickTimes:
         self.n = 0
 
     def summary(self) -> dict:
-        late = np.frombuffer(self.lateness_us, count=self.n)
-        tet = np.frombuffer(self.tet_us, count=self.n)
-        if not self.n:
-            zero = {"p50": 0.0, "p99": 0.0, "p999": 0.0, "max": 0.0}
-            return {"lateness_us": zero, "tet_us": {k: 0.0 for k in ("p50", "p99", "max")}}
-        lq = np.percentile(late, [50, 99, 99.9])
-        tq = np.percentile(tet, [50, 99])
-        return {
-            "lateness_us": {"p50": float(lq[0]), "p99": float(lq[1]), "p999": float(lq[2]),
-                            "max": float(late.max())},
-            "tet_us": {"p50": float(tq[0]), "p99": float(tq[1]), "max": float(tet.max())},
-        }
+        return {"lateness_us": _quantiles(np.frombuffer(self.lateness_us, count=self.n)),
+                "tet_us": _quantiles(np.frombuffer(self.tet_us, count=self.n))}
+
+
+def _quantiles(values: np.ndarray) -> dict[str, float]:
+    """The median, p99, p99.9 and maximum of a trial's per-tick times (zeros for none)."""
+    if not len(values):
+        return {"p50": 0.0, "p99": 0.0, "p999": 0.0, "max": 0.0}
+    q = np.percentile(values, [50, 99, 99.9])
+    return {"p50": float(q[0]), "p99": float(q[1]), "p999": float(q[2]),
+            "max": float(values.max())}

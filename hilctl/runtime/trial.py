@@ -49,6 +49,7 @@ class TrialRun:
         """Run the ticks until the trial's end, a collapse, a stop request or a fault."""
         rt = self.runtime
         rig, grid, waiter, dt = rt.rig, rt.grid, rt.waiter, rt.dt_s
+        drain = rig.drain
         control, summary = self.control, self.summary
         zero_m = control.hil.zero_m
         se_length = None if control.hil.virtual else control.hil.muscle.se_length
@@ -64,7 +65,7 @@ class TrialRun:
             if rt.pending:
                 rt.apply_pending(self, k)
             monitor = self.monitor
-            wake = waiter.wait_until(deadline)
+            wake = waiter.wait_until(deadline, drain)
             sample = rig.read()
             force = sample.force_n
             model_time = control.model_time_s
