@@ -56,3 +56,10 @@ def wait_until(condition, what: str) -> None:
 def wait_until_gone(pids: Iterable[int], what: str) -> None:
     pids = list(pids)
     wait_until(lambda: not any(map(alive, pids)), what)
+
+
+def names_a_lost_link(detail: str) -> bool:
+    """A link-down fault's detail names the link that went: rig-sim's death takes both, and the
+    loop reports the one it read first (the CAN adapter or the stimulator)."""
+    return "adapter disconnected" in detail or (
+        "stimulator" in detail and "disconnected" in detail)

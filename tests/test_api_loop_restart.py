@@ -14,7 +14,7 @@ import time
 
 import pytest
 from api_harness import Server, loop_available
-from proc_helpers import descendants, wait_until_gone
+from proc_helpers import descendants, names_a_lost_link, wait_until_gone
 from pydantic import ValidationError
 
 from hilctl.api.loop_process import RestartPolicy
@@ -173,7 +173,7 @@ def test_an_unplugged_rig_fails_its_trial_and_a_fresh_loop_reopens_it(tmp_path):
         assert trial["status"] == "failed", trial
         fault = trial["events"][-1]["detail"]
         assert trial["events"][-1]["kind"] == "fault" and fault["driver_faults"] & Fault.LINK_DOWN
-        assert "adapter disconnected" in fault["detail"]
+        assert names_a_lost_link(fault["detail"])
         # the same words whether the service saw the trial end or the loop exit first
         assert trial["error"].startswith(f"sensor at tick {fault['tick']} ({fault['detail']})")
         assert trial["metrics"]["ticks"] == fault["tick"] + 1  # every tick up to the fault

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from loop_helpers import stance_alternation_n
-from proc_helpers import descendants
+from proc_helpers import descendants, names_a_lost_link
 
 from hilctl.analysis.replay import replay, replay_log
 from hilctl.api.loop_process import group_members
@@ -251,9 +251,7 @@ def test_an_adapter_that_vanishes_mid_trial_is_a_fault_and_loses_no_tick(tmp_pat
     assert result["status"] == "failed" and len(result["faults"]) == 1, result
     fault = result["faults"][0]
     assert fault["reason"] == "sensor" and fault["driver_faults"] & Fault.LINK_DOWN
-    # both links die with rig-sim: whichever the loop reads first is named
-    assert "adapter disconnected" in fault["detail"] or (
-        "stimulator" in fault["detail"] and "disconnected" in fault["detail"])
+    assert names_a_lost_link(fault["detail"])
     assert is_complete(out)
     log = read_trial_log(out)
     assert log.columns["tick"].tolist() == list(range(fault["tick"] + 1))
