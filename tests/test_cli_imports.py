@@ -9,6 +9,7 @@ import pytest
 
 from hilctl.cli import COMMANDS, build_parser
 from hilctl.commands.simulate import TRIAL_DEFAULTS
+from hilctl.offline import sweep_engine
 from hilctl.virtual_env.params import ModelParams, Trial
 
 #: Libraries that take 0.05-2 s each to import here.
@@ -50,8 +51,15 @@ def test_version_reads_the_metadata_only_when_asked():
 
 
 def test_the_probe_sees_a_heavy_import():
-    assert {"pydantic", "numpy", "numba"} <= _heavy(
+    assert {"pydantic", "numpy"} <= _heavy(
         _loaded_after(["simulate", "--duration-s", "0.01", "--json"]))
+
+
+def test_simulate_on_the_kernel_built_ahead_of_time_never_imports_numba():
+    if sweep_engine.load_kernel() != sweep_engine.KernelKind.AHEAD_OF_TIME:
+        pytest.skip("the kernel could not be built ahead of time here")
+    loaded = _loaded_after(["simulate", "--duration-s", "0.01", "--json"])
+    assert "numba" not in loaded and "llvmlite" not in loaded
 
 
 def test_a_sweep_without_plots_loads_no_matplotlib(tmp_path):

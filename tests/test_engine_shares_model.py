@@ -21,6 +21,8 @@ from hilctl.virtual_env import controller, leg, muscle
 ENGINE_FUNCTIONS = {
     "_run_cell", "_code_objects", "_called_functions", "_fingerprint", "_compile", "compile_one",
     "cell_constants", "simulate_fast", "load_kernel", "simulate_batch", "batch_metrics",
+    "_numba_disabled", "_numba_installed", "jit_compiled", "_build_ahead_of_time",
+    "kernel_holds_gil", "_buffers",
 }
 #: The model's functions a trial needs; the kernel reaches them all.
 MODEL_FUNCTIONS = {
@@ -66,7 +68,7 @@ def test_the_kernel_calls_the_models_functions():
 
 @pytest.mark.skipif(not sweep_engine.COMPILED, reason="numba is not compiling here")
 def test_each_compiled_function_wraps_the_models_own_code_object():
-    compiled = sweep_engine.COMPILED_FUNCTIONS
+    kernel, compiled = sweep_engine.jit_compiled()
     assert set(compiled) >= MODEL_FUNCTIONS | {sweep_engine._run_cell}
     assert {f for f in compiled if f.__module__ == sweep_engine.__name__} == {
         sweep_engine._run_cell}
@@ -75,7 +77,7 @@ def test_each_compiled_function_wraps_the_models_own_code_object():
         # the copy calls compiled functions, never the interpreted ones
         for name, callee in sweep_engine._called_functions(f).items():
             assert dispatcher.py_func.__globals__[name] is compiled[callee]
-    assert sweep_engine._KERNEL is compiled[sweep_engine._run_cell]
+    assert kernel is compiled[sweep_engine._run_cell]
 
 
 def test_a_model_edit_renames_the_cached_kernel(monkeypatch):
@@ -105,8 +107,9 @@ print(sum(se._KERNEL.stats.cache_hits.values()), sum(se._KERNEL.stats.cache_miss
 
 @pytest.mark.skipif(not sweep_engine.COMPILED, reason="numba is not compiling here")
 def test_the_kernel_made_of_copies_is_cached_on_disk(tmp_path):
-    """Compiled once, then loaded from the cache by the next process (no 5 s compile a sweep)."""
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    """Compiled once, then loaded from the cache by the next process (no 5 s compile a sweep):
+    numba's JIT, which runs where the ahead-of-time module cannot be built."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path), "HILCTL_KERNEL": "jit"}
 
     def run() -> list[str]:
         return subprocess.run([sys.executable, "-c", _LOAD], env=env, capture_output=True,

@@ -10,9 +10,10 @@ import sys
 import numpy as np
 import pytest
 
+from hilctl.json_values import json_safe
 from hilctl.offline import sweep_engine
 from hilctl.offline.trials import run_offline
-from hilctl.recording.trial_log import TICK_FIELDS, json_safe
+from hilctl.recording.trial_log import TICK_FIELDS
 from hilctl.virtual_env.metrics import trial_metrics
 from hilctl.virtual_env.params import ModelParams, Trial
 from hilctl.virtual_env.simulation import COLUMNS, simulate
@@ -85,10 +86,12 @@ sys.stdout.buffer.write(pickle.dumps((sweep_engine.COMPILED,
 
 
 @pytest.mark.parametrize("how", ["NUMBA_DISABLE_JIT", "no numba"])
-def test_the_interpreted_kernel_gives_the_compiled_bits(how):
-    """The pure-Python path a platform without numba runs, against the compiled one here."""
+def test_the_interpreted_kernel_gives_the_compiled_bits(how, tmp_path):
+    """The pure-Python path a platform without numba runs (so with no module built ahead of
+    time in its cache), against the compiled one here."""
     code = ("import sys; sys.modules['numba'] = None\n" if how == "no numba" else "") + _CHILD
-    env = {**os.environ, "NUMBA_DISABLE_JIT": "1" if how == "NUMBA_DISABLE_JIT" else "0"}
+    env = {**os.environ, "NUMBA_DISABLE_JIT": "1" if how == "NUMBA_DISABLE_JIT" else "0",
+           "HILCTL_CACHE_DIR": str(tmp_path)}
     cases = CASES[:5]
     proc = subprocess.run([sys.executable, "-c", code], input=pickle.dumps(cases), env=env,
                           capture_output=True, check=True)

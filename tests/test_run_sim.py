@@ -1,11 +1,13 @@
 """``hilctl run`` on the simulated rig over pseudo-terminals: replay, live commands, crashes."""
 
+import contextlib
 import json
 import os
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +38,18 @@ def _start_live_run(out, sock, duration_s: int, *extra: str) -> subprocess.Popen
                                     "4000", *extra),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
+
+
+@contextlib.contextmanager
+def _live_run(out, sock, duration_s: int, *extra: str) -> Iterator[subprocess.Popen]:
+    """:func:`_start_live_run`, and whatever the test does, its session killed if still there."""
+    proc = _start_live_run(out, sock, duration_s, *extra)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
 
 
 def _wait_for_ticks(sock, proc, ticks: int) -> dict:
@@ -121,20 +135,16 @@ def _spinners(run_pid: int) -> dict[int, str]:
 
 def test_keep_cpu_awake_spins_both_cpus_at_idle_priority_during_the_trial_only(tmp_path):
     out, sock = tmp_path / "awake.mcap", tmp_path / "loop.sock"
-    proc = _start_live_run(out, sock, 3, "--keep-cpu-awake")
-    try:
+    cpus_here = len(os.sched_getaffinity(0))  # before the trial's shield moves this process
+    with _live_run(out, sock, 3, "--keep-cpu-awake") as proc:
         _wait_for_ticks(sock, proc, 400)
         spinners = _spinners(proc.pid)
         assert len(spinners) == 2, "one for the loop's CPU, one for rig-sim's"
         assert all(os.sched_getscheduler(pid) == os.SCHED_IDLE for pid in spinners)
         cpus = [os.sched_getaffinity(pid) for pid in spinners]
         assert all(len(c) == 1 for c in cpus), "each pinned to one CPU"
-        assert len(set.union(*cpus)) == min(2, len(os.sched_getaffinity(0))), "not the same one"
+        assert len(set.union(*cpus)) == min(2, cpus_here), "not the same one"
         stdout, stderr = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
     assert proc.returncode == 0, (stdout, stderr)
     assert _spinners(proc.pid) == {}, "no spinner outlives the run"
     guarantees = read_trial_log(out).metadata["hilctl.loop"]["guarantees"]
@@ -207,14 +217,10 @@ def test_a_signal_mid_trial_makes_the_rig_safe_and_finishes_the_file(tmp_path, s
     outputs safe, an ``interrupted`` event, the END record (the recorder did not have to be
     stopped), a complete file with every tick, rig-sim gone."""
     out, sock = tmp_path / "stopped.mcap", tmp_path / "loop.sock"
-    proc = _start_live_run(out, sock, 60)
-    try:
+    with _live_run(out, sock, 60) as proc:
         _wait_for_ticks(sock, proc, 1000)
         proc.send_signal(signum)
         _, stderr = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 130 and "hilctl run: interrupted" in stderr, stderr
     assert is_complete(out)
     log = read_trial_log(out)
@@ -236,16 +242,12 @@ def test_an_adapter_that_vanishes_mid_trial_is_a_fault_and_loses_no_tick(tmp_pat
     loop faults on that tick with the link named, instead of a traceback; every tick up to the
     fault is in a complete file."""
     out, sock = tmp_path / "unplugged.mcap", tmp_path / "loop.sock"
-    proc = _start_live_run(out, sock, 60, "--json")
-    try:
+    with _live_run(out, sock, 60, "--json") as proc:
         _wait_for_ticks(sock, proc, 1000)
         rig_sim = [p for p, cmdline in descendants(proc.pid).items() if "rig-sim" in cmdline]
         assert len(rig_sim) == 1
         os.kill(rig_sim[0], signal.SIGKILL)
         stdout, stderr = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
     assert "Traceback" not in stderr, stderr
     result = json.loads(stdout)
     assert result["status"] == "failed" and len(result["faults"]) == 1, result
@@ -277,3 +279,29 @@ def test_bad_run_arguments_are_refused_clearly(args, needle, tmp_path):
     result = subprocess.run(_hilctl("run", "--duration-s", "1", *args), capture_output=True,
                             text=True, timeout=60, check=False)
     assert result.returncode == 2 and needle in result.stderr and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("share", [False, True])
+def test_other_tasks_leave_the_loops_cpu_for_the_trial_unless_told_to_share(tmp_path, share):
+    """This test's own process is one of the other tasks: off the loop's CPU during the trial
+    (``tuna --isolate``), back on it after; with ``--share-cpu``, never moved."""
+    before = os.sched_getaffinity(0)
+    if len(before) < 2:
+        pytest.skip("one CPU: there is nowhere to move other tasks to")
+    out, sock = tmp_path / "shield.mcap", tmp_path / "loop.sock"
+    with _live_run(out, sock, 2, *(["--share-cpu"] if share else [])) as proc:
+        status = _wait_for_ticks(sock, proc, 400)
+        loop_cpu = status["guarantees"]["cpu"]
+        during = os.sched_getaffinity(0)
+        stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, (stdout, stderr)
+    assert loop_cpu is not None, "the loop was not pinned: nothing to shield"
+    assert during == (before if share else before - {loop_cpu})
+    assert os.sched_getaffinity(0) == before
+    log = read_trial_log(out)
+    assert log.metadata["hilctl.loop"]["guarantees"]["cpu_shielded"] is not share
+    start = next(e["detail"] for e in log.events if e["kind"] == "start")
+    if share:
+        assert "cpu_shield" not in start
+    else:
+        assert start["cpu_shield"]["cpu"] == loop_cpu and start["cpu_shield"]["tasks_moved"] >= 1

@@ -2,6 +2,7 @@
 
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -10,10 +11,10 @@ import pytest
 
 from hilctl.cli import main
 from hilctl.errors import UserError
+from hilctl.json_values import json_safe
 from hilctl.offline.sweep import AXES, SweepSpec, parse_values, run_sweep
 from hilctl.offline.sweep_engine import simulate_batch
 from hilctl.offline.trials import run_offline
-from hilctl.recording.trial_log import json_safe
 from hilctl.virtual_env.params import ModelParams, Trial
 from hilctl.virtual_env.simulation import simulate
 
@@ -86,7 +87,7 @@ def test_batch_columns_are_simulate_columns_bit_for_bit(changes):
             np.testing.assert_array_equal(column, series.columns[name], err_msg=name)
 
 
-def test_interpreted_fallback_without_numba_gives_the_same_columns():
+def test_interpreted_fallback_without_numba_gives_the_same_columns(tmp_path):
     code = (
         "import sys; sys.modules['numba'] = None\n"
         "import numpy as np\n"
@@ -97,8 +98,9 @@ def test_interpreted_fallback_without_numba_gives_the_same_columns():
         "r = se.simulate_batch([t])[0]; s = simulate(t)\n"
         "print(se.COMPILED, all(np.array_equal(r.columns[k], s.columns[k]) for k in r.columns))\n"
     )
+    env = {**os.environ, "HILCTL_CACHE_DIR": str(tmp_path)}  # no module built ahead of time
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True).stdout.split()
+                         env=env, check=True).stdout.split()
     assert out == ["False", "True"]
 
 

@@ -32,6 +32,7 @@ from hilctl.api.loop_client import LoopClient, LoopRefused, LoopUnavailable
 from hilctl.api.loop_process import LoopProcess, LoopProcessState, RestartPolicy, reap_orphans
 from hilctl.api.settings import Settings
 from hilctl.errors import UserError
+from hilctl.json_values import json_safe
 from hilctl.protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv
 from hilctl.protocols.plan import PlannedIsometric, PlannedTrial, Schedule
 from hilctl.protocols.runner import (
@@ -41,7 +42,7 @@ from hilctl.protocols.runner import (
     StepOutcome,
     TrialOutcome,
 )
-from hilctl.recording.trial_log import TrialFileError, json_safe, read_trial_log
+from hilctl.recording.trial_log import TrialFileError, read_trial_log
 from hilctl.registry import UNFINISHED, RecordStatus, Registry, default_recovery
 from hilctl.runs.calibration import CalibrationWatcher
 from hilctl.runtime.status import LoopState, TrialStatus, outcome_of_record, record_of_run

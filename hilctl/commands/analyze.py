@@ -9,7 +9,8 @@ from pathlib import Path
 
 from hilctl.analysis.scoring import TrialAnalysis, analyze_file
 from hilctl.errors import UserError
-from hilctl.recording.trial_log import TrialLog, json_safe
+from hilctl.json_values import json_safe
+from hilctl.recording.trial_log import TrialLog
 
 
 def configure(p: argparse.ArgumentParser) -> None:

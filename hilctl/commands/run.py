@@ -123,6 +123,9 @@ _LOOP_TIMING_FLAGS = (
     ("--keep-cpu-awake", "keep_cpu_awake",
      "during a trial, keep the loop's CPU (and the simulated rig's) from idling: a SCHED_IDLE "
      "spinner; for VM guests whose idle vCPUs wake late"),
+    ("--share-cpu", "share_cpu",
+     "during a trial, let other tasks run on the loop's CPU (by default they are moved off it "
+     "for the trial and back after, as 'tuna --isolate' does; docs/reliability.md)"),
 )
 
 
@@ -197,7 +200,8 @@ def loop_settings_from_args(args: argparse.Namespace) -> LoopSettings:
         rig=args.rig, coupling=coupling_from_args(args), limits=limits_from_args(args),
         seed=args.seed, faults=args.faults, realtime=not args.no_realtime,
         sample_timeout_ticks=args.sample_timeout_ticks, lock_phase=not args.no_phase_lock,
-        keep_cpu_awake=args.keep_cpu_awake, sim_transport=args.sim_transport)
+        keep_cpu_awake=args.keep_cpu_awake, shield_cpu=not args.share_cpu,
+        sim_transport=args.sim_transport)
 
 
 def realtime_options_from_args(args: argparse.Namespace) -> RealtimeRunOptions:
@@ -226,7 +230,8 @@ def run_realtime_trial(trial: Trial, options: RealtimeRunOptions, out: Path | No
             raise UserError(str(exc)) from None
         runtime = LoopRuntime(rig, coupling, limits, trial.params.dt_s,
                               realtime=options.realtime, lock_phase=options.lock_phase,
-                              keep_cpu_awake=options.keep_cpu_awake)
+                              keep_cpu_awake=options.keep_cpu_awake,
+                              shield_cpu=options.shield_cpu)
         server = None
         try:
             runtime.configure()

@@ -40,6 +40,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep-cpu-awake", action="store_true",
                    help="the loop keeps its CPU (and the simulated rig's) from idling during "
                         "trials (see hilctl run --help)")
+    p.add_argument("--share-cpu", action="store_true",
+                   help="let other tasks run on the loop's CPU during trials (by default they "
+                        "are moved off it for each trial; see hilctl run --help)")
     p.add_argument("--start-trial", type=float, default=None, metavar="DURATION_S",
                    help="once the loop is up, run one trial of the default parameters this "
                         "long (see it on the page and in GET /api/v1/trials)")
@@ -70,7 +73,8 @@ def service_loop_config(args: argparse.Namespace, rig: str, data_dir: Path, sock
     return LoopConfig(socket_path=socket_path, data_dir=data_dir, rig=rig,
                       coupling=coupling_from_args(args), limits=limits, seed=args.seed,
                       sample_timeout_ticks=args.sample_timeout_ticks,
-                      keep_cpu_awake=args.keep_cpu_awake, sim_transport=args.sim_transport)
+                      keep_cpu_awake=args.keep_cpu_awake, shield_cpu=not args.share_cpu,
+                      sim_transport=args.sim_transport)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -90,8 +90,8 @@ def parse_overrides(items: list[str]) -> dict[str, object]:
 
 def run(args: argparse.Namespace) -> int:
     from hilctl.errors import UserError
+    from hilctl.json_values import json_safe
     from hilctl.offline.trials import run_offline, write_offline_log
-    from hilctl.recording.trial_log import json_safe
 
     trial = trial_from_args(args)
     if args.n_sub is not None and args.n_sub < 1:

@@ -52,8 +52,8 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from hilctl.errors import UserError
+    from hilctl.json_values import json_safe
     from hilctl.offline.sweep import SweepSpec, parse_values, run_sweep
-    from hilctl.recording.trial_log import json_safe
 
     overrides = parse_overrides(args.set)
     swept = {"gain", "offset", "delay_ms"} & set(overrides)

@@ -9,32 +9,25 @@ stopped.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import itertools
 import json
 import math
-import multiprocessing
 import os
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import (
-    FIRST_COMPLETED,
-    Executor,
-    ProcessPoolExecutor,
-    ThreadPoolExecutor,
-    wait,
-)
+from concurrent.futures import FIRST_COMPLETED, Executor, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-from tqdm import tqdm
 
 from hilctl.errors import UserError, trial_problems
-from hilctl.offline.sweep_engine import COMPILED, batch_metrics, load_kernel
-from hilctl.recording.trial_log import json_safe
+from hilctl.json_values import json_safe
+from hilctl.offline.sweep_engine import batch_metrics, kernel_holds_gil
 from hilctl.virtual_env.params import Trial
 
 if TYPE_CHECKING:
@@ -154,8 +147,8 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, jobs: int = 1,
     todo = [c for c in cells if not (cell_dir / f"{c.key}.json").exists()]
     runner = _dask_runner(scheduler, worker_timeout_s) if scheduler else _pool_runner(jobs)
     chunks = _chunks(todo, max(1, jobs) * _CHUNKS_PER_JOB)
-    disable = None if progress is None else not progress  # None: a bar only on a terminal
-    with tqdm(total=len(todo), unit="cell", file=sys.stderr, disable=disable) as bar:
+    shown = sys.stderr.isatty() if progress is None else progress  # None: only on a terminal
+    with _progress_bar(len(todo), shown) as bar:
         for chunk, metrics in runner([[trials[c] for c in ch] for ch in chunks], chunks):
             for cell, m in zip(chunk, metrics, strict=True):
                 _write_json(cell_dir / f"{cell.key}.json", {**asdict(cell), **json_safe(m)})
@@ -181,6 +174,21 @@ def _prepare(out: Path, spec: SweepSpec) -> Path:
     return out / _CELLS_DIR
 
 
+class _NoBar:
+    def update(self, n: int) -> None:
+        pass
+
+
+def _progress_bar(total: int, shown: bool) -> contextlib.AbstractContextManager:
+    """tqdm's bar on stderr; where none is shown, tqdm is not even imported (a sweep's start
+    is part of its time)."""
+    if not shown:
+        return contextlib.nullcontext(_NoBar())
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="cell", file=sys.stderr)
+
+
 def _chunks(cells: list[Cell], n: int) -> list[list[Cell]]:
     size = max(1, math.ceil(len(cells) / n))
     return [cells[i:i + size] for i in range(0, len(cells), size)]
@@ -190,10 +198,11 @@ Runner = Callable[[list[list[Trial]], list[list[Cell]]], Iterator[tuple[list[Cel
 
 
 def _pool_runner(jobs: int) -> Runner:
-    """In this process for one job. Else threads when the kernel is compiled: it runs without
-    the GIL (``nogil``), so threads share the loaded kernel and start at no cost, where a
-    process pool's workers took longer to start than a 5 × 5 grid takes to run. Interpreted,
-    the kernel holds the GIL: a process pool, forked so the workers inherit what is imported."""
+    """In this process for one job. Else threads when the kernel is compiled (built ahead of
+    time, or numba's JIT): it runs without the GIL, so threads share the loaded kernel and
+    start at no cost, where a process pool's workers took longer to start than a 5 × 5 grid
+    takes to run. Interpreted, the kernel holds the GIL: a process pool, forked so the workers
+    inherit what is imported."""
     if jobs < 1:
         raise UserError(f"--jobs {jobs}: must be a whole number ≥ 1")
 
@@ -202,12 +211,14 @@ def _pool_runner(jobs: int) -> Runner:
             for trials, chunk in zip(work, chunks, strict=True):
                 yield chunk, batch_metrics(trials)
             return
-        load_kernel()  # once, before the workers start
         workers = min(jobs, len(work))
         pool: Executor
-        if COMPILED:
+        if not kernel_holds_gil():  # loads the kernel once, before the workers start
             pool = ThreadPoolExecutor(max_workers=workers)
         else:
+            import multiprocessing  # neither is imported for threads
+            from concurrent.futures import ProcessPoolExecutor
+
             methods = multiprocessing.get_all_start_methods()
             ctx = multiprocessing.get_context("fork" if "fork" in methods else None)
             pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)

@@ -19,24 +19,33 @@ the last bit for 4.6 % and 8.4 % of arguments on this machine (measured on 10⁶
 would break bit-equality; and a tick needs ~300 small-array operations once the Illinois
 iteration is counted, at ~0.8 µs each here, so ~250 µs per tick whatever the number of cells.
 
-numba is a default dependency; where it cannot be installed (or with ``NUMBA_DISABLE_JIT=1``)
-the same functions run interpreted: the same numbers, at about the speed of ``simulate``. The
-kernel is compiled on first use and cached on disk; nothing in the real-time loop calls it, so
-no trial on the rig ever waits for a compile. numba's cache checks only the kernel's own file,
-not the model files its code came from, so the cached kernel is named by a fingerprint of
-everything compiled into it (:func:`_fingerprint`): a model edit compiles afresh.
+numba is a default dependency. The kernel is compiled ahead of time the first time it runs on
+a machine, and later processes load that module without importing numba at all
+(:mod:`hilctl.offline.kernel_cache`); where it cannot be built, numba's JIT compiles it (cached
+on disk), and where numba cannot be installed (or with ``NUMBA_DISABLE_JIT=1``) the same
+functions run interpreted: the same numbers, at about the speed of ``simulate``. Nothing in the
+real-time loop calls the kernel, so no trial on the rig ever waits for a compile. numba's JIT
+cache checks only the kernel's own file, not the model files its code came from, so both the
+cached JIT kernel and the built module are named by a fingerprint of everything compiled into
+it (:func:`_fingerprint`): a model edit compiles afresh. ``HILCTL_KERNEL=jit`` skips the
+ahead-of-time module (to compare the two, or where building it misbehaves).
 """
 
 from __future__ import annotations
 
+import enum
 import hashlib
+import logging
+import os
 import sys
 import types
 from collections.abc import Callable, Sequence
+from importlib.util import find_spec
 from typing import cast
 
 import numpy as np
 
+from hilctl.offline import kernel_cache
 from hilctl.virtual_env.controller import (
     COLLAPSED,
     FLIGHT,
@@ -52,14 +61,7 @@ from hilctl.virtual_env.muscle import HillMuscle, se_force, step
 from hilctl.virtual_env.params import FlightMuscle, Trial
 from hilctl.virtual_env.simulation import TrialSeries
 
-try:
-    import numba
-except ImportError:  # a platform without numba wheels: run the same kernel interpreted
-    numba = None  # type: ignore[assignment]  # mypy's idiom for an optional import
-
-#: True when the kernel is compiled (numba installed and its JIT not disabled).
-# numba.config sets DISABLE_JIT at import, from the environment: its types do not list it
-COMPILED = numba is not None and not numba.config.DISABLE_JIT  # type: ignore[attr-defined]
+log = logging.getLogger(__name__)
 
 _EVENT_NAMES = {int(e): e.name.lower() for e in Event if e != Event.NONE}
 #: The float columns the kernel records, in its ``rec`` rows.
@@ -164,6 +166,8 @@ def _compile(kernel: types.FunctionType) -> tuple[Callable, dict[types.FunctionT
     be checked against its own file alone, and one calling into another file (the controller
     into the leg) could load stale. The callees compile only when the kernel does.
     """
+    import numba
+
     compiled: dict[types.FunctionType, Callable] = {}
 
     def compile_one(f: types.FunctionType, cache: bool, qualname: str) -> Callable:
@@ -182,12 +186,49 @@ def _compile(kernel: types.FunctionType) -> tuple[Callable, dict[types.FunctionT
     return compile_one(kernel, True, name), compiled
 
 
-#: The kernel :func:`simulate_fast` runs, and each function of ours it calls compiled, by the
-#: function; both ``_run_cell`` and the model's functions as they are without numba.
-_KERNEL: Callable = _run_cell
-COMPILED_FUNCTIONS: dict[types.FunctionType, Callable] = {}
-if COMPILED:
-    _KERNEL, COMPILED_FUNCTIONS = _compile(cast(types.FunctionType, _run_cell))
+class KernelKind(enum.StrEnum):
+    """What runs a cell: how the one kernel, :func:`_run_cell`, is executed."""
+
+    AHEAD_OF_TIME = "ahead-of-time"  # the module kernel_cache built (it releases the GIL)
+    JIT = "jit"  # numba's dispatcher (nogil), compiled or loaded from numba's cache
+    INTERPRETED = "interpreted"  # the Python functions themselves
+
+
+def _numba_disabled() -> bool:
+    """numba's own switch, read as numba reads it, without importing numba."""
+    try:
+        return int(os.environ.get("NUMBA_DISABLE_JIT") or 0) != 0
+    except ValueError:
+        return False
+
+
+def _numba_installed() -> bool:
+    try:
+        return find_spec("numba") is not None
+    except ValueError:  # sys.modules["numba"] is None: imports of it are refused
+        return False
+
+
+#: The built module's name: the code compiled into it, the numpy it is built against.
+KERNEL_NAME = kernel_cache.module_name(_fingerprint(cast(types.FunctionType, _run_cell)))
+_AHEAD_OF_TIME = None if _numba_disabled() or os.environ.get("HILCTL_KERNEL") == "jit" \
+    else kernel_cache.load(KERNEL_NAME)
+#: True when cells run compiled: the module is built and loaded, or numba can compile it.
+COMPILED = _AHEAD_OF_TIME is not None or (_numba_installed() and not _numba_disabled())
+#: The kernel :func:`simulate_fast` runs, and how; :func:`load_kernel` settles both.
+_KERNEL: Callable = _AHEAD_OF_TIME or _run_cell
+_KERNEL_KIND: KernelKind | None = KernelKind.AHEAD_OF_TIME if _AHEAD_OF_TIME is not None \
+    else None if COMPILED else KernelKind.INTERPRETED
+_JIT: tuple[Callable, dict[types.FunctionType, Callable]] | None = None
+
+
+def jit_compiled() -> tuple[Callable, dict[types.FunctionType, Callable]]:
+    """The kernel as numba's dispatcher, and each function of ours it calls compiled, by the
+    function (numba imported, nothing compiled until the first call)."""
+    global _JIT
+    if _JIT is None:
+        _JIT = _compile(cast(types.FunctionType, _run_cell))
+    return _JIT
 
 
 def cell_constants(trial: Trial) -> tuple:
@@ -201,15 +242,21 @@ def cell_constants(trial: Trial) -> tuple:
             mus.contract_constants)
 
 
-def simulate_fast(trial: Trial) -> TrialSeries:
-    """``simulate(trial)`` (the default scheme, software muscle), by the kernel."""
-    args = cell_constants(trial)
+def _buffers(trial: Trial) -> tuple:
+    """The kernel's delay line and its two record arrays, for ``trial``."""
     ticks, delay_ticks = trial.ticks, trial.params.delay_ticks
-    rec = np.zeros((len(_FLOAT_COLUMNS), ticks))
-    codes = np.zeros((2, ticks), dtype=np.int8)
     # interpreted, plain floats and lists avoid numpy-scalar arithmetic (5× faster)
     delay_buf = np.zeros(delay_ticks) if COMPILED else [0.0] * delay_ticks
-    n = _KERNEL(*args, delay_buf, rec, codes)
+    return (delay_buf, np.zeros((len(_FLOAT_COLUMNS), ticks)),
+            np.zeros((2, ticks), dtype=np.int8))
+
+
+def simulate_fast(trial: Trial) -> TrialSeries:
+    """``simulate(trial)`` (the default scheme, software muscle), by the kernel."""
+    if _KERNEL_KIND is None:
+        load_kernel()
+    delay_buf, rec, codes = _buffers(trial)
+    n = _KERNEL(*cell_constants(trial), delay_buf, rec, codes)
     columns = {"tick": np.arange(n, dtype=np.int64)}
     columns["time_s"] = columns["tick"] * trial.params.dt_s  # k·dt, as simulate computes it
     columns.update({name: rec[i, :n] for i, name in enumerate(_FLOAT_COLUMNS)})
@@ -219,24 +266,60 @@ def simulate_fast(trial: Trial) -> TrialSeries:
     return TrialSeries(trial.params, columns, collapsed, events)
 
 
-def load_kernel() -> None:
-    """Compile the kernel, or load it from the cache (0.2-0.3 s in a new process), now rather
-    than inside the first trial timed or run after a fork.
+def load_kernel() -> KernelKind:
+    """Settle what runs the cells, now rather than inside the first trial timed or run after a
+    fork: the built module if it loads, else build it (once per machine), else numba's JIT
+    kernel compiled or loaded from its cache (0.7 s in a new process), else interpreted.
 
-    numba's CPU target, started by the first call, looks for BLAS by importing
-    ``scipy.linalg``: 0.2 s of every ``hilctl simulate`` and sweep start (issue 17), for a
-    kernel that does no linear algebra. It is kept out while the target starts, unless this
-    process already has it; ``scipy.linalg`` imports normally afterwards, and only numba code
-    calling BLAS (there is none in hilctl) would miss it.
+    numba's CPU target, started by the JIT's first call, looks for BLAS by importing
+    ``scipy.linalg``: 0.2 s of every start (issue 17), for a kernel that does no linear algebra.
+    It is kept out while the target starts, unless this process already has it;
+    ``scipy.linalg`` imports normally afterwards, and only numba code calling BLAS (there is
+    none in hilctl) would miss it.
     """
-    keep_out = COMPILED and "scipy.linalg" not in sys.modules
+    global _KERNEL, _KERNEL_KIND
+    if _KERNEL_KIND is not None:
+        return _KERNEL_KIND
+    jit, _ = jit_compiled()
+    if os.environ.get("HILCTL_KERNEL") != "jit":
+        built = _build_ahead_of_time(jit)
+        if built is not None:
+            _KERNEL, _KERNEL_KIND = built, KernelKind.AHEAD_OF_TIME
+            return _KERNEL_KIND
+    keep_out = "scipy.linalg" not in sys.modules
     if keep_out:
         sys.modules["scipy.linalg"] = None  # type: ignore[assignment]  # import → ImportError
     try:
-        simulate_fast(Trial(duration_s=0.001))
+        trial = Trial(duration_s=0.001)
+        jit(*cell_constants(trial), *_buffers(trial))
+        _KERNEL = jit
     finally:
         if keep_out and sys.modules.get("scipy.linalg", 0) is None:
             del sys.modules["scipy.linalg"]
+    _KERNEL_KIND = KernelKind.JIT
+    return _KERNEL_KIND
+
+
+def _build_ahead_of_time(jit: Callable) -> Callable | None:
+    """Build the module from the JIT kernel's Python function (which calls the compiled model
+    functions), typed by a trial's own arguments; load it. None, and why said, if it fails."""
+    import numba
+
+    trial = Trial(duration_s=0.001)
+    args = (*cell_constants(trial), *_buffers(trial))
+    signature = numba.types.int64(*(numba.typeof(a) for a in args))
+    try:
+        kernel_cache.build(KERNEL_NAME, jit.py_func, signature)  # type: ignore[attr-defined]
+    except kernel_cache.BuildError as exc:
+        log.warning("could not compile the engine's kernel ahead of time (%s); numba's JIT "
+                    "runs it instead, with the same results (0.7 s more per process)", exc)
+        return None
+    return kernel_cache.load(KERNEL_NAME)
+
+
+def kernel_holds_gil() -> bool:
+    """Whether cells running in threads would take turns (so jobs need processes)."""
+    return load_kernel() == KernelKind.INTERPRETED
 
 
 def simulate_batch(trials: Sequence[Trial]) -> list[TrialSeries]:

@@ -16,7 +16,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import math
 import struct
 import zlib
 from collections.abc import Mapping, Sequence
@@ -505,14 +504,3 @@ def _columns(values: Mapping[str, Sequence | np.ndarray]) -> dict[str, np.ndarra
         order = np.argsort(columns["tick"], kind="stable")
         columns = {n: c[order] for n, c in columns.items()}
     return columns
-
-
-def json_safe(value: Any) -> Any:
-    """NaN and infinities (undefined metrics) become null, as JSON has neither."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_safe(v) for v in value]
-    return value

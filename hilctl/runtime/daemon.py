@@ -46,6 +46,7 @@ class LoopSettings(BaseModel):
     sample_timeout_ticks: int | None = Field(None, ge=1, le=100_000)
     lock_phase: bool = True
     keep_cpu_awake: bool = False
+    shield_cpu: bool = Field(True, description="other tasks kept off the loop's CPU in trials")
     sim_transport: Transport = Field(DEFAULT_SIM_TRANSPORT,
                                      description="what carries the simulated rig's links")
 
@@ -174,7 +175,8 @@ def run_daemon(config: LoopConfig) -> int:
                                config.sim_transport) as (rig_config, rig_meta):
             runtime = LoopRuntime(open_rig(rig_config), config.coupling, config.limits,
                                   realtime=config.realtime, lock_phase=config.lock_phase,
-                                  keep_cpu_awake=config.keep_cpu_awake)
+                                  keep_cpu_awake=config.keep_cpu_awake,
+                                  shield_cpu=config.shield_cpu)
             runtime.configure()
             daemon = LoopDaemon(runtime, config.data_dir, rig_meta)
             server = CommandServer(config.socket_path, daemon.handle)

@@ -29,6 +29,7 @@ from hilctl.runtime.rt import (
     acquire_guarantees,
     collector_paused,
     cpu_kept_awake,
+    cpu_shielded,
     release_guarantees,
 )
 from hilctl.runtime.safety import RECORDER_FAULT_DETAIL, FaultReason, SafetyLimits, SafetyMonitor
@@ -60,13 +61,15 @@ class LoopRuntime:
     def __init__(self, rig: Rig, coupling: CouplingParams, limits: SafetyLimits,
                  dt_s: float = ModelParams().dt_s, realtime: bool = True,
                  clock: DeadlineWaiter | VirtualClock | None = None,
-                 lock_phase: bool | None = None, keep_cpu_awake: bool = False) -> None:
+                 lock_phase: bool | None = None, keep_cpu_awake: bool = False,
+                 shield_cpu: bool = True) -> None:
         self.rig = rig
         self.coupling = coupling
         self.limits = limits
         self.dt_s = dt_s
         self.realtime = realtime
         self.keep_cpu_awake = keep_cpu_awake  # during trials (hilctl.runtime.rt.CpuAwake)
+        self.shield_cpu = shield_cpu  # during trials (hilctl.runtime.cpu_shield.CpuShield)
         self.state = LoopState.UNCONFIGURED
         self.guarantees = Guarantees()
         self.waiter = clock or DeadlineWaiter()  # now() and wait_until(deadline)
@@ -101,7 +104,8 @@ class LoopRuntime:
         """Open the rig and ask for the real-time guarantees (recorded in every trial)."""
         self.rig.configure()
         self.guarantees = acquire_guarantees(realtime=self.realtime,
-                                             keep_cpu_awake=self.keep_cpu_awake)
+                                             keep_cpu_awake=self.keep_cpu_awake,
+                                             shield_cpu=self.shield_cpu)
         for warning in self.guarantees.warnings:
             log.warning("%s; running with reduced guarantees", warning)
         self.state = LoopState.INACTIVE
@@ -240,10 +244,16 @@ class LoopRuntime:
         try:
             self.rig.activate()
             self.state = LoopState.ACTIVE
-            with cpu_kept_awake(self.guarantees):
+            with cpu_shielded(self.guarantees) as shield, cpu_kept_awake(self.guarantees):
+                if shield is not None and shield.tasks_refused:
+                    log.warning("CPU %d: %d tasks may not be moved off it (not permitted); "
+                                "they may delay the loop", shield.cpu, shield.tasks_refused)
                 approach(self, run.monitor, run.control.first_setpoint_um())
                 with collector_paused(self.guarantees):
-                    run.event(0, "start", {"guarantees": self.guarantees.as_dict()})
+                    start = {"guarantees": self.guarantees.as_dict()}
+                    if shield is not None:
+                        start["cpu_shield"] = shield.as_dict()
+                    run.event(0, "start", start)
                     if self.locked_phase is not None:
                         run.event(0, "phase_lock", self.locked_phase.as_dict())
                     run.run_ticks()

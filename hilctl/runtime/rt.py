@@ -10,8 +10,9 @@ Guarantees (SCHED_FIFO, CPU affinity, ``mlockall``, a frozen and disabled garbag
 requested, never assumed: each one that the system refuses is reported, so a trial's metadata says
 what it actually ran with. The processes the loop starts (a recorder per trial) must not share
 them: real-time priority is reset on fork, and :func:`leave_cpu` moves a child off the loop's CPU.
-While a trial runs, :class:`CpuAwake` keeps the loop's CPU from going idle (a VM guest's idle
-vCPU wakes late).
+While a trial runs, :class:`~hilctl.runtime.cpu_shield.CpuShield` keeps every other task off the
+loop's CPU, and :class:`CpuAwake` (opt-in) keeps that CPU from going idle (a VM guest's idle vCPU
+wakes late).
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field, replace
+
+from hilctl.runtime.cpu_shield import CpuShield
 
 CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
@@ -121,6 +124,7 @@ class Guarantees:
     warnings: list[str] = field(default_factory=list)
     previous_cpus: list[int] | None = field(default=None, repr=False)  # restored on release
     awake: CpuAwake | None = field(default=None, repr=False)
+    shield: CpuShield | None = field(default=None, repr=False)
 
     @property
     def full(self) -> bool:
@@ -131,19 +135,26 @@ class Guarantees:
         """The loop's CPU is kept from idling while a trial runs (:class:`CpuAwake`)."""
         return self.awake is not None
 
+    @property
+    def cpu_shielded(self) -> bool:
+        """Other tasks are moved off the loop's CPU while a trial runs (:class:`CpuShield`)."""
+        return self.shield is not None
+
     def as_dict(self) -> dict:
-        d = asdict(replace(self, awake=None))
-        del d["previous_cpus"], d["awake"]
-        return {**d, "cpu_awake": self.cpu_awake, "full": self.full}
+        d = asdict(replace(self, awake=None, shield=None))
+        del d["previous_cpus"], d["awake"], d["shield"]
+        return {**d, "cpu_awake": self.cpu_awake, "cpu_shielded": self.cpu_shielded,
+                "full": self.full}
 
 
 def acquire_guarantees(priority: int = 80, cpu: int | None = None, realtime: bool = True,
-                       keep_cpu_awake: bool = False) -> Guarantees:
+                       keep_cpu_awake: bool = False, shield_cpu: bool = True) -> Guarantees:
     """Ask for real-time scheduling, a pinned CPU and locked memory; report what was refused.
 
     ``cpu`` defaults to the last CPU this process may run on (the first is busiest with
     interrupts). ``realtime=False`` asks for nothing (tests, replay) and says so.
-    ``keep_cpu_awake`` readies a :class:`CpuAwake` for the pinned CPU (opt-in: see there).
+    ``keep_cpu_awake`` readies a :class:`CpuAwake` for the pinned CPU (opt-in: see there);
+    ``shield_cpu`` a :class:`CpuShield`, when there is another CPU for the other tasks.
     """
     g = Guarantees()
     if realtime:
@@ -169,6 +180,8 @@ def acquire_guarantees(priority: int = 80, cpu: int | None = None, realtime: boo
                 g.awake = CpuAwake(g.cpu)
             except OSError as exc:
                 g.warnings.append(f"cannot keep CPU {g.cpu} awake: {exc}")
+        if shield_cpu and g.cpu is not None and g.previous_cpus and len(g.previous_cpus) > 1:
+            g.shield = CpuShield(g.cpu)
     else:
         g.warnings.append("real-time scheduling not requested")
     return g
@@ -191,6 +204,9 @@ def leave_cpu(cpu: int) -> None:
 
 def release_guarantees(g: Guarantees) -> None:
     """Back to normal scheduling and the CPUs it had, when the process stops being real-time."""
+    if g.shield is not None:
+        g.shield.lift()
+        g.shield = None
     if g.awake is not None:
         g.awake.close()
         g.awake = None
@@ -297,3 +313,17 @@ def cpu_kept_awake(g: Guarantees) -> Iterator[None]:
         yield
     finally:
         g.awake.pause()
+
+
+@contextlib.contextmanager
+def cpu_shielded(g: Guarantees) -> Iterator[CpuShield | None]:
+    """The other tasks kept off the loop's CPU for the duration (when :class:`CpuShield` is
+    ready); yields the shield, which counts what it moved and what it was refused."""
+    if g.shield is None:
+        yield None
+        return
+    g.shield.engage()
+    try:
+        yield g.shield
+    finally:
+        g.shield.lift()
