@@ -71,13 +71,19 @@ class TrialFigures:
     guarantees: dict | None = None
 
 
-def start_load(tmp: Path) -> list[subprocess.Popen]:
+def start_load(tmp: Path, cpus: set[int] | None = None) -> list[subprocess.Popen]:
+    """The four load processes; on ``cpus`` only, if given (what the programs they start
+    inherit)."""
     parent = os.getpid()
     programs = [_SPIN, _SPIN, _FORK, _DISK]
-    return [subprocess.Popen([sys.executable, "-c", p.format(parent=parent,
-                                                             path=str(tmp / "disk_load.bin"))],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            for p in programs]
+    procs = [subprocess.Popen([sys.executable, "-c", p.format(parent=parent,
+                                                              path=str(tmp / "disk_load.bin"))],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+             for p in programs]
+    if cpus is not None:
+        for proc in procs:
+            os.sched_setaffinity(proc.pid, cpus)
+    return procs
 
 
 def stop_all(procs: list[subprocess.Popen]) -> None:

@@ -8,12 +8,12 @@ import pytest
 
 from hilctl.analysis.scoring import analyze_file, hop_table, return_map, timing_summary
 from hilctl.cli import main
+from hilctl.json_values import json_safe
 from hilctl.offline.trials import run_offline, write_offline_log
 from hilctl.recording.trial_log import (
     EVENTS_TOPIC,
     TICK_TOPIC,
     TrialLogWriter,
-    json_safe,
     read_trial_log,
 )
 from hilctl.virtual_env.controller import Phase

@@ -75,12 +75,21 @@ def test_a_module_that_will_not_load_is_reported_and_built_again(tmp_path):
 
 
 def test_where_it_cannot_be_built_numbas_jit_runs_the_same_numbers(tmp_path):
+    """Said once; the next process does not try again (a failed compile costs seconds) until
+    the failure's note is removed."""
     code = "import sys; sys.modules['numba.pycc'] = None\n" + _CHILD  # no ahead-of-time compiler
+    failed = tmp_path / kernel_cache.failure_path(sweep_engine.KERNEL_NAME).name
     kind, _, results, stderr = _run(tmp_path, code)
     assert kind == "jit"
     assert "could not compile the engine's kernel ahead of time" in stderr
-    assert list(tmp_path.iterdir()) == [], "nothing half-built is left"
+    assert f"remove {failed} to try again" in stderr
+    assert list(tmp_path.iterdir()) == [failed], "nothing half-built is left"
     _assert_the_models_bits(results)
+    kind, _, _, stderr = _run(tmp_path)  # a compiler now, but the note is there
+    assert kind == "jit" and "compil" not in stderr
+    failed.unlink()
+    kind, _, _, stderr = _run(tmp_path)
+    assert kind == "ahead-of-time" and "compiling the engine's kernel" in stderr
 
 
 def test_the_cache_directory_is_the_users_unless_told(monkeypatch, tmp_path):

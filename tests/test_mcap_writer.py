@@ -16,6 +16,7 @@ from library_mcap import LibraryLog
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 
+from hilctl.json_values import json_safe
 from hilctl.offline.trials import run_offline, trial_metadata
 from hilctl.recording.trial_log import (
     _CHUNK_BYTES,
@@ -24,7 +25,6 @@ from hilctl.recording.trial_log import (
     TICK_FIELDS,
     TICK_TOPIC,
     TrialLogWriter,
-    json_safe,
     read_trial_log,
     tick_messages,
 )

@@ -59,6 +59,12 @@ def module_path(name: str) -> Path:
     return cache_dir() / (name + importlib.machinery.EXTENSION_SUFFIXES[0])
 
 
+def failure_path(name: str) -> Path:
+    """Where a failed build leaves its reason, so that later processes do not build again (a
+    failed compile costs seconds); removing it makes the next process try once more."""
+    return cache_dir() / f"{name}.build-failed"
+
+
 def load(name: str) -> Callable | None:
     """The kernel from the built module, or None when there is none (or it will not load)."""
     path = module_path(name)
@@ -104,7 +110,10 @@ def build(name: str, kernel: Callable, signature: object) -> Path:
             cc.compile()
             os.replace(Path(tmp) / path.name, path)
     except Exception as exc:  # a compiler's failures (and distutils') have no common type
-        raise BuildError(f"{type(exc).__name__}: {exc}") from exc
+        reason = f"{type(exc).__name__}: {exc}"
+        with contextlib.suppress(OSError):  # no cache to write to: the next process tries again
+            failure_path(name).write_text(reason + "\n")
+        raise BuildError(reason) from exc
     return path
 
 

@@ -303,6 +303,8 @@ def load_kernel() -> KernelKind:
 def _build_ahead_of_time(jit: Callable) -> Callable | None:
     """Build the module from the JIT kernel's Python function (which calls the compiled model
     functions), typed by a trial's own arguments; load it. None, and why said, if it fails."""
+    if kernel_cache.failure_path(KERNEL_NAME).exists():  # said when it failed
+        return None
     import numba
 
     trial = Trial(duration_s=0.001)
@@ -312,7 +314,8 @@ def _build_ahead_of_time(jit: Callable) -> Callable | None:
         kernel_cache.build(KERNEL_NAME, jit.py_func, signature)  # type: ignore[attr-defined]
     except kernel_cache.BuildError as exc:
         log.warning("could not compile the engine's kernel ahead of time (%s); numba's JIT "
-                    "runs it instead, with the same results (0.7 s more per process)", exc)
+                    "runs it instead, with the same results (0.7 s more per process); "
+                    "remove %s to try again", exc, kernel_cache.failure_path(KERNEL_NAME))
         return None
     return kernel_cache.load(KERNEL_NAME)
 
