@@ -104,6 +104,18 @@ def test_a_killed_loop_leaves_nothing_narrowed(child):
     assert _mask(os.getpid()) == CPUS
 
 
+def test_a_dead_guard_leaves_the_lifting_to_the_shield(child):
+    shield = CpuShield(LOOP_CPU)
+    shield.engage()
+    try:
+        assert _mask(child.pid) == CPUS - {LOOP_CPU}
+        shield._guard.kill()  # the one process that would give the masks back
+        shield._guard.wait()
+    finally:
+        shield.lift()
+    assert _mask(child.pid) == CPUS
+
+
 def test_a_task_pinned_to_the_cpu_alone_is_left_there(child):
     child.ask(f"pin {LOOP_CPU}")
     shield = CpuShield(LOOP_CPU)

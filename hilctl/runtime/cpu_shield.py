@@ -28,6 +28,7 @@ the one way back is the one that is tested.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import signal
 import subprocess
@@ -35,10 +36,14 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 from hilctl.children import python_argv
 
+log = logging.getLogger(__name__)
 _PROC = Path("/proc")
+#: A guard gives a few hundred masks back in milliseconds; one that takes this long is stuck.
+_GUARD_TIMEOUT_S = 10.0
 _PF_KTHREAD = 0x00200000  # the task flag of a kernel thread (include/linux/sched.h)
 _CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 
@@ -56,56 +61,82 @@ class CpuShield:
 
     def __init__(self, cpu: int) -> None:
         self.cpu = cpu
-        self.tasks_moved = 0
         self.tasks_refused = 0
         self._guard: subprocess.Popen | None = None
+        self._engaged_ticks = 0
+        self._moves: dict[int, _Move] = {}  # what the guard was told, for a guard that died
 
     @property
     def engaged(self) -> bool:
         return self._guard is not None
+
+    @property
+    def tasks_moved(self) -> int:
+        return len(self._moves)
 
     def as_dict(self) -> dict:
         return {"cpu": self.cpu, "tasks_moved": self.tasks_moved,
                 "tasks_refused": self.tasks_refused}
 
     def engage(self) -> None:
-        """Move every movable task off the CPU; what was refused is in ``tasks_refused``."""
+        """Move every movable task off the CPU; what was refused is in ``tasks_refused``.
+        Without a guard (it cannot start, or it died) nothing is moved, or all is moved back."""
         self.lift()
-        self.tasks_moved = self.tasks_refused = 0
-        guard = self._guard = subprocess.Popen(
-            python_argv(__name__), stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
-            start_new_session=True)
+        self._moves, self.tasks_refused = {}, 0
+        self._engaged_ticks = _boot_ticks()
+        try:
+            guard = subprocess.Popen(
+                python_argv(__name__), stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                start_new_session=True)
+        except OSError as exc:
+            log.warning("CPU %d not shielded: its guard did not start (%s)", self.cpu, exc)
+            return
+        self._guard = guard
         assert guard.stdin is not None
-        tell = guard.stdin
-        tell.write(f"{_boot_ticks()}\n".encode())
+        try:
+            guard.stdin.write(f"{self._engaged_ticks}\n".encode())
+            self._move_all(guard.stdin)
+        except BrokenPipeError:
+            log.warning("CPU %d not shielded: its guard died", self.cpu)
+            self.lift()
+
+    def _move_all(self, tell: IO[bytes]) -> None:
         for task in _tasks(exclude_process=os.getpid()):
             if task.kernel_thread:
                 continue
             before = _affinity(task.tid)
             if before is None or self.cpu not in before or len(before) == 1:
                 continue
-            after = before - {self.cpu}
+            move = _Move(task.started_ticks, before, before - {self.cpu})
             # said before it is done: a loop killed between the two leaves nothing narrowed
-            tell.write(f"{task.tid} {task.started_ticks} {_cpus(before)} {_cpus(after)}\n"
-                       .encode())
+            tell.write(f"{task.tid} {move.started_ticks} {_cpus(move.before)} "
+                       f"{_cpus(move.after)}\n".encode())
             tell.flush()
             try:
-                os.sched_setaffinity(task.tid, after)
+                os.sched_setaffinity(task.tid, move.after)
             except PermissionError:
                 self.tasks_refused += 1
             except OSError:  # gone meanwhile, or a mask the system keeps for itself
                 continue
             else:
-                self.tasks_moved += 1
+                self._moves[task.tid] = move
 
     def lift(self) -> None:
-        """Have the guard give every mask back, and wait until it has."""
+        """Have the guard give every mask back, and wait until it has; if it cannot (it died,
+        or hangs), give them back here."""
         guard, self._guard = self._guard, None
         if guard is None:
             return
         assert guard.stdin is not None
-        guard.stdin.close()
-        guard.wait()
+        with contextlib.suppress(BrokenPipeError):
+            guard.stdin.close()
+        try:
+            returncode = guard.wait(_GUARD_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            guard.kill()
+            returncode = guard.wait()
+        if returncode != 0:
+            give_back(self._engaged_ticks, self._moves)
 
 
 @dataclass(frozen=True)
