@@ -19,11 +19,11 @@ import time
 from collections import deque
 from collections.abc import Callable, Collection
 from enum import StrEnum
-from pathlib import Path
 
 from hilctl.api.loop_client import LoopClient, LoopRefused, LoopUnavailable
 from hilctl.children import child_env
 from hilctl.errors import UserError
+from hilctl.procfs import processes
 
 
 class LoopProcessState(StrEnum):
@@ -139,18 +139,8 @@ def group_members(pgid: int) -> list[int]:
     Orphans of a killed loop are reparented away from us, so they cannot be waited for; a
     zombie no one reaps yet has ended and is not counted.
     """
-    members = []
-    for entry in os.scandir("/proc"):
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = Path(entry.path, "stat").read_text()
-        except OSError:  # it ended while we looked
-            continue
-        state, _ppid, pgrp = stat.rsplit(")", 1)[1].split()[:3]
-        if int(pgrp) == pgid and state != "Z":
-            members.append(int(entry.name))
-    return members
+    return [pid for pid, (state, _ppid, pgrp, *_) in processes()
+            if int(pgrp) == pgid and state != "Z"]
 
 
 def reap_orphans(keep: Collection[int]) -> list[int]:
@@ -161,17 +151,11 @@ def reap_orphans(keep: Collection[int]) -> list[int]:
     waits for itself are in ``keep``: their status is that ``Popen``'s to take.
     """
     me, reaped = os.getpid(), []
-    for entry in os.scandir("/proc"):
-        if not entry.name.isdigit() or int(entry.name) in keep:
-            continue
-        try:
-            state, ppid = Path(entry.path, "stat").read_text().rsplit(")", 1)[1].split()[:2]
-        except OSError:  # it ended while we looked
-            continue
-        if state == "Z" and int(ppid) == me:
+    for pid, (state, ppid, *_) in processes():
+        if pid not in keep and state == "Z" and int(ppid) == me:
             with contextlib.suppress(ChildProcessError):
-                os.waitpid(int(entry.name), os.WNOHANG)
-                reaped.append(int(entry.name))
+                os.waitpid(pid, os.WNOHANG)
+                reaped.append(pid)
     return reaped
 
 

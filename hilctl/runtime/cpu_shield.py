@@ -35,13 +35,12 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import IO
 
 from hilctl.children import python_argv
+from hilctl.procfs import PROC, processes, stat_fields
 
 log = logging.getLogger(__name__)
-_PROC = Path("/proc")
 #: A guard gives a few hundred masks back in milliseconds; one that takes this long is stuck.
 _GUARD_TIMEOUT_S = 10.0
 _PF_KTHREAD = 0x00200000  # the task flag of a kernel thread (include/linux/sched.h)
@@ -54,6 +53,13 @@ class _Task:
     creator: int  # the task that started it: its process's leader for a thread, else its parent
     started_ticks: int  # since boot; with the tid, tells a task from a later one reusing its id
     kernel_thread: bool
+
+
+@dataclass(frozen=True)
+class _Move:
+    started_ticks: int
+    before: frozenset[int]
+    after: frozenset[int]
 
 
 class CpuShield:
@@ -139,13 +145,6 @@ class CpuShield:
             give_back(self._engaged_ticks, self._moves)
 
 
-@dataclass(frozen=True)
-class _Move:
-    started_ticks: int
-    before: frozenset[int]
-    after: frozenset[int]
-
-
 def give_back(engaged_ticks: int, moves: dict[int, _Move]) -> None:
     """Give each moved task its mask back, and its own to each task one of them started since
     (in the order they started, so a grandchild finds its parent's); a task that changed its
@@ -204,26 +203,21 @@ def _affinity(tid: int) -> frozenset[int] | None:
 def _tasks(exclude_process: int) -> list[_Task]:
     """Every thread of every process but ``exclude_process``'s, as ``/proc`` lists them now."""
     found = []
-    for entry in _PROC.iterdir():
-        if not entry.name.isdigit() or int(entry.name) == exclude_process:
+    for leader, _ in processes():
+        if leader == exclude_process:
             continue
-        leader = int(entry.name)
         try:
-            tids = [int(t.name) for t in (entry / "task").iterdir()]
+            tids = [int(t.name) for t in (PROC / str(leader) / "task").iterdir()]
         except OSError:  # exited meanwhile
             continue
         for tid in tids:
-            try:
-                stat = (entry / "task" / str(tid) / "stat").read_text()
-            except OSError:
+            fields = stat_fields(PROC / str(leader) / "task" / str(tid) / "stat")
+            if fields is None:
                 continue
-            # pid (comm) state ppid ...: comm may hold spaces and parentheses; fields from 3 on
-            fields = stat[stat.rindex(")") + 2:].split()
             parent, flags, started = int(fields[1]), int(fields[6]), int(fields[19])
             found.append(_Task(tid, leader if tid != leader else parent, started,
                                bool(flags & _PF_KTHREAD)))
     return found
-
 
 if __name__ == "__main__":
     _guard()
