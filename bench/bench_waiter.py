@@ -69,6 +69,7 @@ def main() -> None:
     ticks = round(args.seconds * 1e9 / _PERIOD_NS)
     cpu = g.cpu if g.cpu is not None else 0
     with contextlib.ExitStack() as stack:
+        stack.callback(release_guarantees, g)
         if args.load != "none":
             from soak_load import start_load, stop_all
 
@@ -78,11 +79,6 @@ def main() -> None:
             load = start_load(Path(stack.enter_context(tempfile.TemporaryDirectory())), cpus)
             stack.callback(stop_all, load)
             print(f"load: the soak's four processes, on CPUs {sorted(cpus)}")
-        _runs(args, g, waiter, ticks, cpu)
-
-
-def _runs(args: argparse.Namespace, g, waiter: DeadlineWaiter, ticks: int, cpu: int) -> None:
-    try:
         for run in range(args.runs):
             for awake in (False, True):
                 keep = cpu_kept_awake(g) if awake else contextlib.nullcontext()
@@ -96,9 +92,6 @@ def _runs(args: argparse.Namespace, g, waiter: DeadlineWaiter, ticks: int, cpu: 
                       f"p99.9 {p999:8.1f}  max {late.max():8.0f}; "
                       f"{int((late > 500).sum())} of {ticks} over 500 µs; CPU {cpu} stolen by "
                       f"the host {stolen:.2f} s")
-    finally:
-        release_guarantees(g)
-
 
 if __name__ == "__main__":
     main()

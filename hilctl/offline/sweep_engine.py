@@ -281,8 +281,10 @@ def load_kernel() -> KernelKind:
     if _KERNEL_KIND is not None:
         return _KERNEL_KIND
     jit, _ = jit_compiled()
+    trial = Trial(duration_s=0.001)  # its arguments type the module and start the JIT
+    args = (*cell_constants(trial), *_buffers(trial))
     if os.environ.get("HILCTL_KERNEL") != "jit":
-        built = _build_ahead_of_time(jit)
+        built = _build_ahead_of_time(jit, args)
         if built is not None:
             _KERNEL, _KERNEL_KIND = built, KernelKind.AHEAD_OF_TIME
             return _KERNEL_KIND
@@ -290,8 +292,7 @@ def load_kernel() -> KernelKind:
     if keep_out:
         sys.modules["scipy.linalg"] = None  # type: ignore[assignment]  # import → ImportError
     try:
-        trial = Trial(duration_s=0.001)
-        jit(*cell_constants(trial), *_buffers(trial))
+        jit(*args)
         _KERNEL = jit
     finally:
         if keep_out and sys.modules.get("scipy.linalg", 0) is None:
@@ -300,15 +301,14 @@ def load_kernel() -> KernelKind:
     return _KERNEL_KIND
 
 
-def _build_ahead_of_time(jit: Callable) -> Callable | None:
+def _build_ahead_of_time(jit: Callable, args: tuple) -> Callable | None:
     """Build the module from the JIT kernel's Python function (which calls the compiled model
-    functions), typed by a trial's own arguments; load it. None, and why said, if it fails."""
+    functions), typed by a trial's own arguments ``args``; load it. None, and why said, if it
+    fails."""
     if kernel_cache.failure_path(KERNEL_NAME).exists():  # said when it failed
         return None
     import numba
 
-    trial = Trial(duration_s=0.001)
-    args = (*cell_constants(trial), *_buffers(trial))
     signature = numba.types.int64(*(numba.typeof(a) for a in args))
     try:
         kernel_cache.build(KERNEL_NAME, jit.py_func, signature)  # type: ignore[attr-defined]
