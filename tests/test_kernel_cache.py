@@ -98,3 +98,12 @@ def test_the_cache_directory_is_the_users_unless_told(monkeypatch, tmp_path):
     assert kernel_cache.cache_dir() == tmp_path / "hilctl"
     monkeypatch.setenv("HILCTL_CACHE_DIR", str(tmp_path / "mine"))
     assert kernel_cache.cache_dir() == tmp_path / "mine"
+
+
+def test_an_unknown_kernel_choice_is_refused_naming_it(tmp_path):
+    env = {**os.environ, "HILCTL_KERNEL": "fast", "HILCTL_CACHE_DIR": str(tmp_path)}
+    proc = subprocess.run([sys.executable, "-m", "hilctl.cli", "simulate", "--duration-s", "0.1",
+                           "--json"], env=env, capture_output=True, text=True, check=False)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert "HILCTL_KERNEL = 'fast': allowed 'jit'" in proc.stderr
+    assert "Traceback" not in proc.stderr

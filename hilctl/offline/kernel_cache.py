@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from hilctl.errors import UserError
+
 log = logging.getLogger(__name__)
 
 #: The name the module exports the kernel under.
@@ -38,6 +40,16 @@ EXPORTED = "run_cell"
 
 class BuildError(RuntimeError):
     """The ahead-of-time module could not be built here; the reason says why."""
+
+
+def wanted() -> bool:
+    """Whether the module built ahead of time is to run: not with ``HILCTL_KERNEL=jit`` (numba's
+    JIT kernel, to compare the two, or where building misbehaves). UserError on another value."""
+    choice = os.environ.get("HILCTL_KERNEL", "")
+    if choice not in ("", "jit"):
+        raise UserError(f"HILCTL_KERNEL = {choice!r}: allowed 'jit' (numba's JIT kernel), or "
+                        "unset (the kernel built ahead of time)")
+    return choice != "jit"
 
 
 def cache_dir() -> Path:

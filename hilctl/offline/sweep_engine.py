@@ -211,8 +211,8 @@ def _numba_installed() -> bool:
 
 #: The built module's name: the code compiled into it, the numpy it is built against.
 KERNEL_NAME = kernel_cache.module_name(_fingerprint(cast(types.FunctionType, _run_cell)))
-_AHEAD_OF_TIME = None if _numba_disabled() or os.environ.get("HILCTL_KERNEL") == "jit" \
-    else kernel_cache.load(KERNEL_NAME)
+_AHEAD_OF_TIME = kernel_cache.load(KERNEL_NAME) \
+    if kernel_cache.wanted() and not _numba_disabled() else None
 #: True when cells run compiled: the module is built and loaded, or numba can compile it.
 COMPILED = _AHEAD_OF_TIME is not None or (_numba_installed() and not _numba_disabled())
 #: The kernel :func:`simulate_fast` runs, and how; :func:`load_kernel` settles both.
@@ -283,7 +283,7 @@ def load_kernel() -> KernelKind:
     jit, _ = jit_compiled()
     trial = Trial(duration_s=0.001)  # its arguments type the module and start the JIT
     args = (*cell_constants(trial), *_buffers(trial))
-    if os.environ.get("HILCTL_KERNEL") != "jit":
+    if kernel_cache.wanted():
         built = _build_ahead_of_time(jit, args)
         if built is not None:
             _KERNEL, _KERNEL_KIND = built, KernelKind.AHEAD_OF_TIME
