@@ -10,10 +10,11 @@ low-pass and the implicit coupling must stop that and hop like the physical-tend
 from __future__ import annotations
 
 import pytest
-from loop_helpers import run_split_trial
+from loop_helpers import ListRecorder, make_runtime, run_split_trial
 
 from hilctl.drivers.sim.plant import Plant, PlantConfig
 from hilctl.offline.trials import run_offline
+from hilctl.runtime.safety import SafetyLimits
 from hilctl.virtual_env.calibration_data import default_calibration
 from hilctl.virtual_env.hil import CouplingParams, HilController
 from hilctl.virtual_env.metrics import trial_metrics
@@ -21,7 +22,7 @@ from hilctl.virtual_env.params import ModelParams, Trial
 from hilctl.virtual_env.preparation import PreparationParams, draw_preparation
 from hilctl.virtual_env.servo import ServoParams
 from hilctl.virtual_env.simulation import PulsedPreparation, simulate
-from hilctl.virtual_env.stimulation import NO_TRAIN, StimulationCode
+from hilctl.virtual_env.stimulation import NO_TRAIN, StimCode, StimulationCode
 
 TRIAL = Trial(params=ModelParams(gain=4.0, offset=0.1), duration_s=6.0)
 
@@ -116,3 +117,24 @@ def test_the_true_preparation_predicts_the_lockstep_trial() -> None:
     series = simulate(TRIAL, draw_preparation(2), CouplingParams().stimulation)
     predicted = trial_metrics(series.columns, TRIAL.params, series.collapsed)["steady_apex_m"]
     assert metrics["steady_apex_m"] == pytest.approx(predicted, rel=0.01)  # 4 % apart before
+
+
+@pytest.mark.parametrize("code", list(StimCode))
+def test_the_virtual_tendons_fibre_keeps_clear_of_both_ends_of_the_travel(code) -> None:
+    """The fibre is shortest in flight, where the still-active muscle stretches the tendon at
+    its full force, and that length moves with the force's noise: the default VCM zero must
+    leave it room. At 27.05 mm it came within 40 µm of the stop (a real-time trial's first
+    flight could end on ``vcm_range``); at 26.95 mm the short end keeps 0.13 mm and the long
+    end, reached in the deepest stances, 0.7 mm."""
+    coupling = CouplingParams(series_elastic="virtual", virtual_coupling="implicit",
+                              stimulation=default_calibration().stimulation_map(code))
+    runtime, _ = make_runtime(coupling=coupling)
+    rec = ListRecorder()
+    try:
+        summary = runtime.run_trial(TRIAL, rec)
+    finally:
+        runtime.close()
+    assert summary.status == "done", summary.faults
+    command_um = (rec.columns()["l_cmd_m"] - coupling.zero_m) * 1e6
+    travel_um = SafetyLimits().travel_um
+    assert travel_um - command_um.max() > 100.0 and travel_um + command_um.min() > 100.0

@@ -64,6 +64,18 @@ def _wait_for_ticks(sock, proc, ticks: int) -> dict:
             return status
 
 
+def _done_summary(result: subprocess.CompletedProcess) -> dict:
+    """The ``--json`` summary of a trial that must have ended ``done``. A failure shows the
+    faults first: the summary opens with its timing, and pytest cuts a long message short."""
+    try:
+        summary = json.loads(result.stdout)
+    except json.JSONDecodeError:
+        summary = {}
+    assert result.returncode == 0, (summary.get("faults"), summary.get("status"),
+                                    result.stderr[-2000:])
+    return summary
+
+
 def test_five_second_trial_logs_10000_contiguous_ticks_and_replays_exactly(tmp_path):
     out = tmp_path / "trial.mcap"
     # this test is about logging and replay: a loaded machine's stalls must not end it early
@@ -71,8 +83,7 @@ def test_five_second_trial_logs_10000_contiguous_ticks_and_replays_exactly(tmp_p
                                     "--overrun-policy", "skip", "--sample-timeout-ticks", "4000",
                                     "--json"),
                             capture_output=True, text=True, timeout=120, check=False)
-    assert result.returncode == 0, (result.stdout, result.stderr)
-    summary = json.loads(result.stdout)
+    summary = _done_summary(result)
     assert set(summary) >= RUN_KEYS and summary["ticks"] == 10_000
     assert set(summary["lateness_us"]) == {"p50", "p99", "p999", "max"}
     log = read_trial_log(out)
@@ -110,7 +121,7 @@ def test_the_thesis_split_with_the_implicit_coupling_over_ptys(tmp_path):
                                     "implicit", "--stim-code", "rate", "--overrun-policy", "skip",
                                     "--sample-timeout-ticks", "4000", "--json"),
                             capture_output=True, text=True, timeout=120, check=False)
-    assert result.returncode == 0, (result.stdout, result.stderr)
+    _done_summary(result)
     log = read_trial_log(out)
     coupling = log.metadata["hilctl.loop"]["coupling"]
     assert (coupling["virtual_coupling"], coupling["stimulation"]["code"]) == ("implicit", "rate")

@@ -48,11 +48,23 @@ class VirtualCoupling(StrEnum):
     IMPLICIT = "implicit"
 
 
-#: Centre of the ±3 mm VCM travel. The MTC starts each stance at its landing length, 31.39 mm,
-#: and the frog preparation's high hops land as deep as 37.4 mm (physical tendon): the travel
-#: is set to [31.3, 37.3] mm. The fibre (virtual tendon) starts a stance as short as 24.1 mm (the
-#: tendon stretched by the rising force) and reaches 30.2 mm: [24.05, 30.05] mm.
-DEFAULT_VCM_ZERO_M = {SeriesElastic.PHYSICAL: 0.0343, SeriesElastic.VIRTUAL: 0.02705}
+#: Muscle length at VCM position 0, chosen so each tendon's working span sits inside the ±3 mm
+#: travel. Physical tendon: the MTC is held at its takeoff length through flight, 31.34–31.39
+#: mm (bounded by the leg's geometry), and the default preparation's stances stretch it to
+#: 36.4 mm (G_n 1–8 × offset 0.1–0.3): the travel is [31.3, 37.3] mm. Virtual tendon: the fibre
+#: is shortest in flight, 24.07–24.27 mm in the hopping cells of the preparations of seeds 0–3
+#: (G_n 1–4 × offset 0.05–0.1), where the still-active muscle stretches the tendon at its full
+#: force, and longest in their deepest stances, 28.4–29.87 mm. The travel, [23.95, 29.95] mm, is
+#: centred on that span, ≈ 0.1 mm to spare at each end; the default preparation keeps 0.13 mm
+#: at the short end and 0.75 mm at the long one. (At 27.05 mm its flight length came within
+#: 40 µm of the stop, and a real-time trial's first flight could end on ``vcm_range``.)
+DEFAULT_VCM_ZERO_M = {SeriesElastic.PHYSICAL: 0.0343, SeriesElastic.VIRTUAL: 0.02695}
+
+
+def vcm_zero_defaults_mm() -> str:
+    """The defaults as the CLI's help states them, e.g. '34.3 physical, 26.95 virtual'."""
+    return ", ".join(f"{zero_m * 1e3:g} {tendon.value}" for tendon, zero_m in
+                     DEFAULT_VCM_ZERO_M.items())
 
 
 class CouplingParams(BaseModel):

@@ -10,6 +10,7 @@ from hilctl.drivers.sim.plant import PlantConfig, SeriesElastic
 from hilctl.drivers.sim.process import DEFAULT_TRANSPORT, TRANSPORTS, serve
 from hilctl.errors import UserError
 from hilctl.runtime.rt import CpuAwake
+from hilctl.virtual_env.hil import vcm_zero_defaults_mm
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -25,7 +26,7 @@ def configure(p: argparse.ArgumentParser) -> None:
                    default=SeriesElastic.PHYSICAL.value,
                    help="tendon in the plant (physical) or left to the controller (virtual)")
     p.add_argument("--vcm-zero-mm", type=float, default=None,
-                   help="muscle length at VCM position 0 (default 34.3 physical, 27.05 virtual)")
+                   help=f"muscle length at VCM position 0 (default {vcm_zero_defaults_mm()})")
     p.add_argument("--f-max-pps", type=float, default=PlantConfig().f_max_pps, metavar="PPS",
                    help="pulse rate that means full activation (default %(default)g); the "
                         "stimulator link's baud rate is sized for it")

@@ -34,7 +34,12 @@ from hilctl.runtime.rt import VirtualClock
 from hilctl.runtime.safety import OverrunMode, SafetyLimits
 from hilctl.runtime.status import TrialStatus, TrialSummary
 from hilctl.virtual_env.calibration_data import default_calibration
-from hilctl.virtual_env.hil import CouplingParams, SeriesElastic, VirtualCoupling
+from hilctl.virtual_env.hil import (
+    CouplingParams,
+    SeriesElastic,
+    VirtualCoupling,
+    vcm_zero_defaults_mm,
+)
 from hilctl.virtual_env.params import Trial, describe_validation_error
 from hilctl.virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode, StimulationMap
 
@@ -68,7 +73,7 @@ def add_coupling_arguments(p: argparse.ArgumentParser) -> None:
                    metavar="MS", help="implicit coupling's lead for the servo lag "
                                       "(default %(default)g)")
     p.add_argument("--vcm-zero-mm", type=float, default=None, metavar="MM",
-                   help="muscle length at VCM position 0 (default 34.3 physical, 27.05 virtual)")
+                   help=f"muscle length at VCM position 0 (default {vcm_zero_defaults_mm()})")
     p.add_argument("--stim-code", choices=[c.value for c in StimCode], default=None,
                    help="how u becomes pulses: rate (frequency, linearised by the calibration's "
                         "force-frequency curve) or recruitment (fused rate, amplitude through "
