@@ -132,7 +132,6 @@ def main() -> None:
     if args.json:
         print(json.dumps(res))
         return
-    cores = min(2, res["cpus"])
     print(f"machine: {res['machine']}, {res['cpus']} CPUs, engine "
           f"{'compiled (numba)' if COMPILED else 'interpreted (no numba)'}")
     print(f"5 × 5 grid ({GAINS} × {OFFSETS}), {DURATION_S:g} s each, "

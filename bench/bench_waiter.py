@@ -93,5 +93,6 @@ def main() -> None:
                       f"{int((late > 500).sum())} of {ticks} over 500 µs; CPU {cpu} stolen by "
                       f"the host {stolen:.2f} s")
 
+
 if __name__ == "__main__":
     main()

@@ -10,6 +10,7 @@ from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.rigs import lockstep_rig
 from hilctl.runtime.rt import VirtualClock
 from hilctl.runtime.safety import SafetyLimits
+from hilctl.runtime.status import TrialSummary
 from hilctl.virtual_env.hil import CouplingParams
 from hilctl.virtual_env.metrics import trial_metrics
 from hilctl.virtual_env.params import Trial
@@ -96,17 +97,24 @@ def stance_chatter_n(phase: np.ndarray, force_n: np.ndarray) -> float:
     return float(np.sqrt(np.mean(alternation ** 2))) if alternation.size else 0.0
 
 
-def run_split_trial(trial: Trial, coupling: CouplingParams, seed: int = 0
-                    ) -> tuple[str, float, dict]:
-    """One trial on the lock-step rig (preparation ``seed``) with ``coupling``: (status, RMS of
-    the stance Nyquist force in N, docs/design/model.md §9 metrics)."""
+def run_lockstep_trial(trial: Trial, coupling: CouplingParams, seed: int = 0
+                       ) -> tuple[TrialSummary, dict[str, np.ndarray]]:
+    """One trial on the lock-step rig (preparation ``seed``) with ``coupling``: its summary and
+    the columns it logged."""
     runtime, _ = make_runtime(coupling=coupling, seed=seed)
     rec = ListRecorder()
     try:
         summary = runtime.run_trial(trial, rec)
     finally:
         runtime.close()
-    columns = rec.columns()
+    return summary, rec.columns()
+
+
+def run_split_trial(trial: Trial, coupling: CouplingParams, seed: int = 0
+                    ) -> tuple[str, float, dict]:
+    """:func:`run_lockstep_trial`: (status, RMS of the stance Nyquist force in N,
+    docs/design/model.md §9 metrics)."""
+    summary, columns = run_lockstep_trial(trial, coupling, seed)
     chatter_n = stance_chatter_n(columns["phase"], columns["force_n"])
     return (outcome(summary.status, summary.faults, trial.params.dt_s), chatter_n,
             trial_metrics(columns, trial.params, summary.status == "collapsed"))

@@ -10,7 +10,7 @@ low-pass and the implicit coupling must stop that and hop like the physical-tend
 from __future__ import annotations
 
 import pytest
-from loop_helpers import ListRecorder, make_runtime, run_split_trial
+from loop_helpers import run_lockstep_trial, run_split_trial
 
 from hilctl.drivers.sim.plant import Plant, PlantConfig
 from hilctl.offline.trials import run_offline
@@ -128,13 +128,8 @@ def test_the_virtual_tendons_fibre_keeps_clear_of_both_ends_of_the_travel(code) 
     end, reached in the deepest stances, 0.7 mm."""
     coupling = CouplingParams(series_elastic="virtual", virtual_coupling="implicit",
                               stimulation=default_calibration().stimulation_map(code))
-    runtime, _ = make_runtime(coupling=coupling)
-    rec = ListRecorder()
-    try:
-        summary = runtime.run_trial(TRIAL, rec)
-    finally:
-        runtime.close()
+    summary, columns = run_lockstep_trial(TRIAL, coupling)
     assert summary.status == "done", summary.faults
-    command_um = (rec.columns()["l_cmd_m"] - coupling.zero_m) * 1e6
+    command_um = (columns["l_cmd_m"] - coupling.zero_m) * 1e6
     travel_um = SafetyLimits().travel_um
     assert travel_um - command_um.max() > 100.0 and travel_um + command_um.min() > 100.0

@@ -166,7 +166,7 @@ def give_back(engaged_ticks: int, moves: dict[int, _Move]) -> None:
             os.sched_setaffinity(tid, before)
 
 
-def _guard() -> None:
+def _run_guard() -> None:
     """The guard: read what the shield moves until the pipe closes, then give it all back."""
     for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(signum, signal.SIG_IGN)
@@ -219,5 +219,6 @@ def _tasks(exclude_process: int) -> list[_Task]:
                                bool(flags & _PF_KTHREAD)))
     return found
 
+
 if __name__ == "__main__":
-    _guard()
+    _run_guard()
