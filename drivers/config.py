@@ -125,6 +125,9 @@ class TimingConfig(BaseModel):
     max_lag_ticks: int = Field(3, ge=1, le=255, description="setpoint echo older → late")
     stale_after_samples: int = Field(10, ge=2, le=10_000, description="frozen counts → stale")
     ack_timeout_ticks: int = Field(40, ge=1, le=100_000, description="stimulator reply budget")
+    stim_refusal_ticks: int = Field(
+        200, ge=1, le=100_000, description="every pulse refused (no trigger acked) from the "
+        "first refusal for this many ticks → a stimulator fault")
     reply_read_ticks: int = Field(8, ge=1, le=1000,
                                   description="read stimulator replies every this many ticks")
 

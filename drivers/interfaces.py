@@ -77,6 +77,7 @@ class Fault(IntFlag):
     STIM_TIMEOUT = 64  # StimulatorTimeout
     DRIVE_FAULT = 128  # the VCM drive reports fault bits
     LINK_DOWN = 1 << 16  # LinkDown (above the loop's own bits 8–15 of a logged fault_bits)
+    REFUSING = 1 << 17  # StimulatorNack: every pulse refused for timing.stim_refusal_ticks
 
 
 FAULT_ERRORS: dict[Fault, type[DriverError]] = {
@@ -89,7 +90,33 @@ FAULT_ERRORS: dict[Fault, type[DriverError]] = {
     Fault.STIM_TIMEOUT: StimulatorTimeout,
     Fault.DRIVE_FAULT: DriverError,
     Fault.LINK_DOWN: LinkDown,
+    Fault.REFUSING: StimulatorNack,
 }
+
+#: What each flag means, in the words a fault's ``detail`` gives the operator.
+FAULT_WORDS: dict[Fault, str] = {
+    Fault.TIMEOUT: "no fresh load-cell sample for longer than timing.sample_timeout_ticks",
+    Fault.SEQUENCE_GAP: "CAN frames were lost: a sequence counter skipped",
+    Fault.STALE: "the load cell's counts froze: a stuck sensor",
+    Fault.LATE: "the sample's round trip took longer than timing.max_lag_ticks",
+    Fault.CRC: "stimulator frames failed their CRC",
+    Fault.NACK: "the stimulator refused a command",
+    Fault.STIM_TIMEOUT: "a stimulator command was not answered in time",
+    Fault.DRIVE_FAULT: "the VCM drive reports a fault: it holds after missing setpoints",
+    Fault.LINK_DOWN: "a link raised an I/O error: adapter unplugged, port gone",
+    Fault.REFUSING: "the stimulator refused every pulse for timing.stim_refusal_ticks",
+}
+
+
+def fault_names(bits: int) -> list[str]:
+    """The names of the driver flags set in ``bits`` (a sample's faults, a fault's
+    ``driver_faults`` or a logged ``fault_bits``, whose loop bits are ignored), lowest first."""
+    return [name for name, flag in Fault.__members__.items() if flag and bits & flag]
+
+
+def describe_faults(bits: int) -> str:
+    """The driver flags set in ``bits`` in words: 'TIMEOUT (no fresh load-cell sample ...)'."""
+    return "; ".join(f"{name} ({FAULT_WORDS[Fault[name]]})" for name in fault_names(bits))
 
 
 def error_for(faults: Fault) -> DriverError | None:

@@ -70,6 +70,9 @@ class RigIO(Lifecycle):
         self._gaps = 0
         self._crc = 0
         self._nacks = 0
+        self._acks = 0
+        #: The tick of the first refusal since the stimulator last acked a command, or None.
+        self._refused_since: int | None = None
         self._ack_timeouts = 0
         #: The I/O error that took a link down; from then on every read flags LINK_DOWN and
         #: nothing is sent (a port that raised once is gone until the rig is opened again).
@@ -87,6 +90,7 @@ class RigIO(Lifecycle):
         self.stimulator.activate()
         self.can.activate()
         self._last_fresh_tick = self.tick
+        self._acks, self._refused_since = self.stimulator.acks, None
 
     def _on_deactivate(self) -> None:
         self._on_each_link(self.can.deactivate, self.stimulator.deactivate)
@@ -148,9 +152,15 @@ class RigIO(Lifecycle):
         if crc != self._crc:
             faults |= Fault.CRC
             c.crc_errors, self._crc = c.crc_errors + crc - self._crc, crc
+        if stim.acks != self._acks:  # replies read in one batch: the acks count first
+            self._acks, self._refused_since = stim.acks, None
         if stim.nacks != self._nacks:
             faults |= Fault.NACK
             c.nacks, self._nacks = c.nacks + stim.nacks - self._nacks, stim.nacks
+            if self._refused_since is None:
+                self._refused_since = tick
+            elif tick - self._refused_since >= timing.stim_refusal_ticks:
+                faults |= Fault.REFUSING
         if stim.ack_timeouts != self._ack_timeouts:
             faults |= Fault.STIM_TIMEOUT
             c.ack_timeouts += stim.ack_timeouts - self._ack_timeouts

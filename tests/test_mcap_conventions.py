@@ -99,14 +99,18 @@ def test_event_details_are_json_objects_in_the_file(tmp_path, realtime):
     assert EVENTS_SCHEMA["properties"]["detail"]["type"] == "object"
     path = tmp_path / "events.mcap"
     with TrialLogWriter(path, TRIAL.params.dt_s, START_TIME_NS) as log:
-        log.write(EVENTS_TOPIC, 1, {"tick": 1, "kind": "fault", "detail": {"reason": "sensor"}})
+        log.write(EVENTS_TOPIC, 1, {"tick": 1, "kind": "fault",
+                                    "detail": {"reason": "sensor", "driver_faults": 4}})
         log.write(EVENTS_TOPIC, 2, {"tick": 2, "kind": "phase_lock",
                                     "detail": json.dumps({"shift_us": 12.5})})
         log.write(EVENTS_TOPIC, 3, {"tick": 3, "kind": "stop",
                                     "detail": "stopped by the operator"})
         log.write(EVENTS_TOPIC, 4, {"tick": 4, "kind": "ring_full", "detail": "8"})
         log.write(EVENTS_TOPIC, 5, {"tick": 5, "kind": "touchdown"})
-    expected = [{"tick": 1, "kind": "fault", "detail": {"reason": "sensor"}},
+    expected = [{"tick": 1, "kind": "fault", "detail": {  # the writer puts the words in
+                    "reason": "sensor", "driver_faults": 4, "driver_fault_names": ["STALE"],
+                    "text": "sensor: a driver fault; STALE (the load cell's counts froze: a "
+                            "stuck sensor)"}},
                 {"tick": 2, "kind": "phase_lock", "detail": {"shift_us": 12.5}},
                 {"tick": 3, "kind": "stop", "detail": {"text": "stopped by the operator"}},
                 {"tick": 4, "kind": "ring_full", "detail": {"text": "8"}},

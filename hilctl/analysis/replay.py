@@ -23,7 +23,12 @@ from hilctl.virtual_env.params import ModelParams, Trial, with_overrides
 
 #: Outputs compared bit for bit, by their /hil/tick names.
 COMPARED = ("phase", "y_m", "ydot_m_per_s", "stim", "pulse", "pulse_amplitude_v", "l_cmd_m")
-_LOOP_FAULTS = int(~FaultReason.NONE & ~0xFF)
+_LOOP_FAULTS = sum(map(int, FaultReason))  # every loop bit, none of the drivers'
+#: The tick columns a replay reads: its inputs and the outputs it compares.
+REPLAYED_COLUMNS = ("force_n", "encoder_um", "fault_bits", *COMPARED)
+#: Ticks turned into Python numbers at a time: a 10-minute trial's columns as lists of floats
+#: would take 30 bytes a value, four times their arrays.
+_REPLAY_BLOCK = 1 << 16
 
 
 @dataclass(frozen=True)
@@ -44,7 +49,7 @@ def replay(path: str | Path) -> ReplayReport:
     """Replay a real-time trial file; raises UserError if it is not one, or is damaged or cut
     short."""
     try:
-        log = read_trial_log(path)
+        log = read_trial_log(path, REPLAYED_COLUMNS)
     except (OSError, ValueError) as exc:
         raise UserError(f"{path}: cannot read the trial file ({exc})") from None
     if (problem := log.problem()) is not None:
@@ -58,7 +63,7 @@ def replay_log(log: TrialLog, name: str = "trial") -> ReplayReport:
         raise UserError(f"{name}: no real-time tick data (hilctl.loop metadata, l_cmd_m); "
                         f"only files written by 'hilctl run' can be replayed")
     missing = [n for n in ("hilctl.params", "hilctl.trial") if n not in meta] + [
-        c for c in ("force_n", "encoder_um", "fault_bits", *COMPARED) if c not in log.columns]
+        c for c in REPLAYED_COLUMNS if c not in log.columns]
     if missing:
         raise UserError(f"{name}: {', '.join(missing)} missing (the file is damaged, or "
                         f"'hilctl recover' had to leave it out); it cannot be replayed")
@@ -70,43 +75,50 @@ def replay_log(log: TrialLog, name: str = "trial") -> ReplayReport:
         "coupling")))
     state = hil.initial_state(trial)
     cols = log.columns
-    force = cols["force_n"].tolist()
-    position_um = cols["encoder_um"].tolist()
-    ticks = cols["tick"].tolist()
-    faults = cols["fault_bits"].tolist()
-    logged = {name: cols[name].tolist() for name in COMPARED}
     changes = _changes_by_tick(log.param_changes)
     mismatched, first = 0, None
     first_fields: tuple[str, ...] = ()
-    for i, k in enumerate(ticks):
-        if k != i:
-            raise UserError(f"{name}: ticks are not contiguous (tick {i} missing); "
-                            f"run 'hilctl recover' first if the trial was interrupted")
-        for change in changes.get(k, ()):
-            new = with_overrides(hil.params, **{f: v for f, v in change.items()
-                                                if f in ModelParams.model_fields})
-            if new.delay_ticks != hil.controller.delay_ticks:
-                state.controller.resize_delay(new.delay_ticks)
-            hil = hil.with_params(new)
-        if faults[i] & _LOOP_FAULTS:  # the fault tick: safe outputs, and the trial's end
-            held = logged["l_cmd_m"][i - 1] if i else logged["l_cmd_m"][i]
-            bad = [n for n, ok in (("stim", logged["stim"][i] == 0.0),
-                                   ("pulse", logged["pulse"][i] == 0),
-                                   ("pulse_amplitude_v", logged["pulse_amplitude_v"][i] == 0.0),
-                                   ("l_cmd_m", logged["l_cmd_m"][i] == held)) if not ok]
-        else:
-            state, out = hil.update(state, force[i], position_um[i])
-            actual = {"phase": int(out.tick.phase), "y_m": out.tick.y_m,
-                      "ydot_m_per_s": out.tick.ydot_m_per_s, "stim": out.tick.stim,
-                      "pulse": int(out.pulse),
-                      "pulse_amplitude_v": out.amplitude_mv * 1e-3 if out.pulse else 0.0,
-                      "l_cmd_m": hil.zero_m + out.setpoint_um * 1e-6}
-            bad = [n for n in COMPARED if actual[n] != logged[n][i]]
-        if bad:
-            mismatched += 1
-            if first is None:
-                first, first_fields = k, tuple(bad)
-    return ReplayReport(len(ticks), mismatched, first, first_fields, log.partial())
+    n_ticks = len(cols["tick"])
+    held_before: float | None = None  # the previous tick's command: what a fault holds
+    for start in range(0, n_ticks, _REPLAY_BLOCK):
+        block = slice(start, start + _REPLAY_BLOCK)
+        force = cols["force_n"][block].tolist()
+        position_um = cols["encoder_um"][block].tolist()
+        ticks = cols["tick"][block].tolist()
+        faults = cols["fault_bits"][block].tolist()
+        logged = {name: cols[name][block].tolist() for name in COMPARED}
+        for j, k in enumerate(ticks):
+            i = start + j
+            if k != i:
+                raise UserError(f"{name}: ticks are not contiguous (tick {i} missing); "
+                                f"run 'hilctl recover' first if the trial was interrupted")
+            for change in changes.get(k, ()):
+                new = with_overrides(hil.params, **{f: v for f, v in change.items()
+                                                    if f in ModelParams.model_fields})
+                if new.delay_ticks != hil.controller.delay_ticks:
+                    state.controller.resize_delay(new.delay_ticks)
+                hil = hil.with_params(new)
+            l_cmd = logged["l_cmd_m"][j]
+            if faults[j] & _LOOP_FAULTS:  # the fault tick: safe outputs, and the trial's end
+                held = l_cmd if held_before is None else held_before
+                bad = [n for n, ok in (("stim", logged["stim"][j] == 0.0),
+                                       ("pulse", logged["pulse"][j] == 0),
+                                       ("pulse_amplitude_v", logged["pulse_amplitude_v"][j] == 0.0),
+                                       ("l_cmd_m", l_cmd == held)) if not ok]
+            else:
+                state, out = hil.update(state, force[j], position_um[j])
+                actual = {"phase": int(out.tick.phase), "y_m": out.tick.y_m,
+                          "ydot_m_per_s": out.tick.ydot_m_per_s, "stim": out.tick.stim,
+                          "pulse": int(out.pulse),
+                          "pulse_amplitude_v": out.amplitude_mv * 1e-3 if out.pulse else 0.0,
+                          "l_cmd_m": hil.zero_m + out.setpoint_um * 1e-6}
+                bad = [n for n in COMPARED if actual[n] != logged[n][j]]
+            held_before = l_cmd
+            if bad:
+                mismatched += 1
+                if first is None:
+                    first, first_fields = k, tuple(bad)
+    return ReplayReport(n_ticks, mismatched, first, first_fields, log.partial())
 
 
 def _changes_by_tick(param_changes: list[dict]) -> dict[int, list[dict]]:

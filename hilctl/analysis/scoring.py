@@ -15,12 +15,15 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from collections.abc import Collection
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from hilctl.recording.trial_log import TrialFileError, TrialLog, read_trial_log
+from hilctl.runtime.hop_trend import hop_trend
+from hilctl.runtime.safety import LIMIT_REASON_NAMES, with_fault_words
 from hilctl.virtual_env.controller import Phase
 from hilctl.virtual_env.metrics import trial_metrics
 from hilctl.virtual_env.params import ModelParams
@@ -41,17 +44,29 @@ class TrialAnalysis:
     return_map: dict
     timing: dict | None
     note: str | None = None  # why the file may hold less than the trial ran (TrialLog.partial)
+    faults: list[dict] = field(default_factory=list)  # the trial's fault events, in words
+    hop_trend: dict | None = None  # the first hops against the last (hop_trend.hop_trend)
 
     def summary(self) -> dict:
         """The ``analyze --json`` object: ``simulate --json``'s keys plus the analyses."""
         return {**self.metrics, "initial_height_m": self.initial_height_m, "hops": self.hops,
                 "return_map": self.return_map, "timing": self.timing,
+                "faults": self.faults, "hop_trend": self.hop_trend,
                 "complete": self.note is None, "note": self.note}
 
 
-def analyze_file(path: str | Path) -> tuple[TrialLog, TrialAnalysis]:
-    """Read and score one file; TrialFileError if it is damaged or cut short."""
-    log = read_trial_log(path)
+#: The tick columns scoring reads (besides tick and phase): a long trial's other columns are
+#: parsed and dropped as the file is read.
+SCORED_COLUMNS = ("y_m", "ydot_m_per_s", "force_n", "stim", "model_time_s", "lateness_us",
+                  "tet_us", "lag_ticks")
+
+
+def analyze_file(path: str | Path, columns: Collection[str] | None = None
+                 ) -> tuple[TrialLog, TrialAnalysis]:
+    """Read and score one file, keeping the tick ``columns`` named (all when None, as the
+    figures need; :data:`SCORED_COLUMNS` is what the scores need); TrialFileError if it is
+    damaged or cut short."""
+    log = read_trial_log(path, columns)
     if (problem := log.problem()) is not None:
         raise TrialFileError(problem)
     return log, analyze_log(log)
@@ -67,11 +82,27 @@ def analyze_log(log: TrialLog) -> TrialAnalysis:
     metrics = trial_metrics(columns, params, collapsed)
     trial_meta = log.metadata.get("hilctl.trial", {})
     y0 = float(trial_meta.get("initial_height_m", columns["y_m"][0] if phase.size else math.nan))
-    return TrialAnalysis(params, y0, metrics,
-                         hop_table(columns, params,
-                                   [y0 - params.landing_height_m, *metrics["apex_heights_m"]]),
-                         return_map(metrics["apex_heights_m"]),
-                         timing_summary(log, params.dt_s), log.partial())
+    hops = hop_table(columns, params, [y0 - params.landing_height_m, *metrics["apex_heights_m"]])
+    trend = hop_trend(metrics["apex_heights_m"], [h["peak_force_n"] for h in hops
+                                                  if h["complete"]])
+    return TrialAnalysis(params, y0, metrics, hops, return_map(metrics["apex_heights_m"]),
+                         timing_summary(log, params.dt_s), log.partial(),
+                         trial_faults(log.events, trend), trend)
+
+
+def trial_faults(events: list[dict], trend: dict | None) -> list[dict]:
+    """The fault events' objects, in words; a limit that tripped after the preparation
+    fatigued says so with the file's own trend, also in files written before the loop said it."""
+    faults = []
+    for event in events:
+        if event.get("kind") != "fault":
+            continue
+        fault = dict(event.get("detail") or {})
+        if ("fatigue" not in fault and trend is not None and trend["fatigued"]
+                and fault.get("reason") in LIMIT_REASON_NAMES):
+            fault["fatigue"] = trend
+        faults.append(with_fault_words(fault))
+    return faults
 
 
 def with_model_time(columns: dict[str, np.ndarray], dt_s: float) -> dict[str, np.ndarray]:

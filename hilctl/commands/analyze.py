@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Collection
 from pathlib import Path
 
-from hilctl.analysis.scoring import TrialAnalysis, analyze_file
+from hilctl.analysis.scoring import SCORED_COLUMNS, TrialAnalysis, analyze_file
 from hilctl.errors import UserError
 from hilctl.json_values import json_safe
 from hilctl.recording.trial_log import TrialLog
+from hilctl.runtime.hop_trend import trend_words
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -26,19 +28,20 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.set_defaults(run=run)
 
 
-def load(path: str) -> tuple[TrialLog, TrialAnalysis]:
-    """The log and its analysis; unreadable files become one clear error."""
+def load(path: str, columns: Collection[str] | None = None) -> tuple[TrialLog, TrialAnalysis]:
+    """The log (its tick ``columns``, all when None) and its analysis; unreadable files become
+    one clear error."""
     if not Path(path).is_file():
         raise UserError(f"TRIAL {path!r}: no such file")
     try:
-        return analyze_file(path)
+        return analyze_file(path, columns)
     except (OSError, ValueError, KeyError) as exc:
         raise UserError(f"TRIAL {path!r}: cannot be analysed: {exc}") from None
 
 
 def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
-    log, a = load(args.trial)
+    log, a = load(args.trial, None if args.plots else SCORED_COLUMNS)  # figures plot them all
     wall_s = time.perf_counter() - start
     written = []
     if args.plots:
@@ -91,6 +94,9 @@ def human_summary(a: TrialAnalysis, path: str, wall_s: float) -> str:
         if a.timing["one_period_share"] is not None:
             lines.append(f"  round trip   {a.timing['one_period_share']:.1%} of samples saw the "
                          f"previous tick's setpoint")
+    if a.hop_trend is not None:
+        lines.append(f"  hops         {trend_words(a.hop_trend)}")
+    lines += [f"  fault        at tick {f['tick']}: {f['text']}" for f in a.faults]
     if a.note is not None:
         lines.append(f"  note: {a.note}")
     lines.append(f"  read and analysed in {wall_s:.2f} s")

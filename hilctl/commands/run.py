@@ -20,6 +20,7 @@ from hilctl.recording.recorder import recording
 from hilctl.runtime.command_handlers import serve_command
 from hilctl.runtime.command_socket import CommandServer
 from hilctl.runtime.daemon import LoopSettings
+from hilctl.runtime.hop_trend import trend_words
 from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.rigs import (
     DEFAULT_SIM_TRANSPORT,
@@ -31,7 +32,7 @@ from hilctl.runtime.rigs import (
     rig_configuration,
 )
 from hilctl.runtime.rt import VirtualClock
-from hilctl.runtime.safety import OverrunMode, SafetyLimits
+from hilctl.runtime.safety import OverrunMode, SafetyLimits, fault_text
 from hilctl.runtime.status import TrialStatus, TrialSummary
 from hilctl.virtual_env.calibration_data import default_calibration
 from hilctl.virtual_env.hil import (
@@ -290,8 +291,10 @@ def run(args: argparse.Namespace) -> int:
     else:
         late, tet = result["lateness_us"], result["tet_us"]
         print(f"{summary.status}: {summary.ticks} ticks, {summary.overruns} overruns, "
-              f"{summary.ring_drops} ring drops, {len(summary.faults)} faults\n"
-              f"  lateness µs p50 {late['p50']:.1f} p99 {late['p99']:.1f} "
+              f"{summary.ring_drops} ring drops\n"
+              + "".join(f"  fault at tick {f['tick']}: {fault_text(f)}\n" for f in summary.faults)
+              + (f"  hops        {trend_words(summary.hop_trend)}\n" if summary.hop_trend else "")
+              + f"  lateness µs p50 {late['p50']:.1f} p99 {late['p99']:.1f} "
               f"p99.9 {late['p999']:.1f} max {late['max']:.1f}\n"
               f"  TET µs      p50 {tet['p50']:.1f} p99 {tet['p99']:.1f} "
               f"p99.9 {tet['p999']:.1f} max {tet['max']:.1f}\n"

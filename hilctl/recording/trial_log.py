@@ -16,24 +16,23 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import os
 import struct
 import zlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Iterator, Mapping
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
 from time import time_ns
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Metadata
 from mcap.stream_reader import get_chunk_data_stream
-from mcap.writer import MCAP0_MAGIC
 
-from hilctl import __version__
-from hilctl.recording.mcap_writer import ChunkedWriter
+from hilctl.runtime.safety import with_fault_words
 from hilctl.virtual_env.tick_record import FIELDS, LOOP_FIELDS, MODEL_FIELDS
 
 TICK_TOPIC = "/hil/tick"
@@ -81,6 +80,8 @@ EVENTS_SCHEMA: dict[str, Any] = {
 }
 
 _CHUNK_BYTES = 64 * 1024
+#: The MCAP magic that opens (and closes) every file: mcap.writer's MCAP0_MAGIC.
+MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: The writer's own metadata: the wall-clock start of tick 0 and the tick period, in ns.
 TIME_METADATA = "hilctl.time"
 
@@ -146,6 +147,11 @@ class TrialLogWriter:
     """
 
     def __init__(self, path: str | Path, dt_s: float, start_time_ns: int | None = None) -> None:
+        # here, not at the top: the readers need no writer, and mcap.writer and the version
+        # import importlib.metadata, a tenth of a second of every `hilctl analyze`
+        from hilctl import __version__
+        from hilctl.recording.mcap_writer import ChunkedWriter
+
         self.path = Path(path)
         self._file = self.path.open("wb")
         self._writer = ChunkedWriter(self._file, _CHUNK_BYTES, library=f"hilctl {__version__}")
@@ -172,6 +178,8 @@ class TrialLogWriter:
     def write(self, topic: str, tick: int, record: Mapping[str, Any]) -> None:
         if topic == EVENTS_TOPIC:
             record = with_detail_object(record)
+            if record.get("kind") == "fault":  # the loop's ring slot had no room for the words
+                record = {**record, "detail": with_fault_words(record["detail"])}
         t = self._stamp(tick)
         self._writer.add_message(self._channels[topic], log_time=t, publish_time=t,
                                  data=json.dumps(record, allow_nan=False).encode(), sequence=tick)
@@ -292,41 +300,47 @@ class TrialLog:
             return None
 
 
-def read_trial_log(path: str | Path) -> TrialLog:
-    """Read a trial's MCAP file, decoding all ticks in one pass.
+def read_trial_log(path: str | Path, columns: Collection[str] | None = None) -> TrialLog:
+    """Read a trial's MCAP file, decoding its ticks block by block as it goes.
 
-    The file's records are walked once, in write order, and message payloads are cut straight
+    The file's records are read once, in write order, and message payloads are cut straight
     out of each decompressed chunk: the generic reader's per-message objects, its message-index
-    parsing and its log-time heap took 80 % of reading 120,000 ticks. Ticks, parameter changes
-    and events are put in tick order (a sort that costs nothing when, as usual, they were
-    written in order). A file whose writer was killed, or that is damaged, is read up to its
-    last intact record (chunks are checked against their CRC, and a finished file's data
-    section against its own, which covers the metadata) and says so (``closed``, ``damage``);
-    TrialFileError if it is not an MCAP file at all. Event details are objects, also in files
-    written before they were (:func:`event_detail`).
+    parsing and its log-time heap took 80 % of reading 120,000 ticks. Every
+    :data:`TICK_BLOCK` tick messages are parsed into columns and dropped, keeping only the
+    ``columns`` named (``tick`` and ``phase`` always; all when None), so a 10-minute trial is
+    read in the memory of the columns its reader uses, not of its file or its text. Ticks,
+    parameter changes and events are put in tick order (a sort that costs nothing when, as
+    usual, they were written in order). A file whose writer was killed, or that is damaged, is
+    read up to its last intact record (chunks are checked against their CRC, and a finished
+    file's data section against its own, which covers the metadata) and says so (``closed``,
+    ``damage``); TrialFileError if it is not an MCAP file at all. Event details are objects,
+    also in files written before they were (:func:`event_detail`).
     """
     payloads: dict[int, list[bytes]] = {}
     topics: dict[int, str] = {}
     metadata: dict[str, dict[str, Any]] = {}
-    data = Path(path).read_bytes()
-    if data[:len(MCAP0_MAGIC)] != MCAP0_MAGIC:
-        raise TrialFileError(f"{path}: not an MCAP file (bad magic)")
+    blocks = _TickBlocks(None if columns is None else {"tick", "phase", *columns})
     closed, damage = False, None
-    for opcode, body, pos in _records(data, len(MCAP0_MAGIC)):
-        if opcode == Opcode.DATA_END and _data_crc_fails(data, body, pos):
-            damage = (f"the data section fails its CRC (checked at byte {pos}): a record "
-                      f"outside the chunks, such as the metadata, is damaged")
-            break
-        try:
-            closed = _read_record(opcode, body, payloads, topics, metadata) or closed
-        except Exception as exc:  # damaged bytes fail in any decoder: zstd, struct, JSON, ...
-            damage = f"{_record_name(opcode)} at byte {pos} cannot be read ({_why(exc)})"
-            break
+    with Path(path).open("rb") as f:
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise TrialFileError(f"{path}: not an MCAP file (bad magic)")
+        for opcode, body, pos, crc in _file_records(f):
+            if opcode == Opcode.DATA_END and _data_crc_fails(body, crc):
+                damage = (f"the data section fails its CRC (checked at byte {pos}): a record "
+                          f"outside the chunks, such as the metadata, is damaged")
+                break
+            try:
+                closed = _read_record(opcode, body, payloads, topics, metadata) or closed
+                if opcode == Opcode.CHUNK:
+                    blocks.take(payloads, topics)
+            except Exception as exc:  # damaged bytes fail in any decoder: zstd, struct, JSON
+                damage = f"{_record_name(opcode)} at byte {pos} cannot be read ({_why(exc)})"
+                break
     by_topic: dict[str, list[bytes]] = {}
     for channel_id, messages in payloads.items():
         by_topic.setdefault(topics.get(channel_id, ""), []).extend(messages)
     try:
-        ticks = _tick_columns(by_topic.get(TICK_TOPIC, []))
+        ticks = blocks.columns(by_topic.get(TICK_TOPIC, []))
         changes = _by_tick(_decode_all(by_topic.get(PARAMS_TOPIC, [])))
         events = _by_tick([with_detail_object(e)
                            for e in _decode_all(by_topic.get(EVENTS_TOPIC, []))])
@@ -336,6 +350,52 @@ def read_trial_log(path: str | Path) -> TrialLog:
     return TrialLog(metadata, ticks, changes, events, closed=closed, damage=damage)
 
 
+#: Tick messages parsed into columns at a time: ≈ 6 MB of text, which the parse copies a few
+#: times; larger blocks are no faster.
+TICK_BLOCK = 1 << 13
+
+
+class _TickBlocks:
+    """The tick columns of a file, parsed :data:`TICK_BLOCK` messages at a time, keeping only
+    the columns asked for."""
+
+    def __init__(self, keep: set[str] | None) -> None:
+        self._keep = keep
+        self._blocks: list[dict[str, np.ndarray]] = []
+
+    def take(self, payloads: dict[int, list[bytes]], topics: dict[int, str]) -> None:
+        """Parse the tick messages held so far once a block's worth has come, and drop them."""
+        for channel_id, messages in payloads.items():
+            if len(messages) >= TICK_BLOCK and topics.get(channel_id) == TICK_TOPIC:
+                self._parse(messages)
+                messages.clear()
+
+    def _parse(self, messages: list[bytes]) -> None:
+        values = _tick_values(messages)
+        if values is None:
+            records = _decode_all(messages)
+            names = [n for n in _TICK_NAMES if n in records[0]]
+            values = {n: np.array([r[n] for r in records]) for n in names
+                      if self._keep is None or n in self._keep}
+        elif self._keep is not None:
+            values = {n: v for n, v in values.items() if n in self._keep}
+        self._blocks.append({n: np.asarray(v, dtype=_DTYPES.get(n)) for n, v in values.items()
+                             if n in _TICK_SET})
+
+    def columns(self, rest: list[bytes]) -> dict[str, np.ndarray]:
+        """Every block's columns, with the messages left over parsed too, joined."""
+        if rest:
+            self._parse(rest)
+        blocks, self._blocks = self._blocks, []
+        if not blocks:
+            return {name: np.empty(0) for name in TICK_FIELDS}
+        names = list(blocks[0])
+        if any(list(b) != names for b in blocks):
+            raise ValueError("tick messages do not all carry the same fields")
+        joined = {}
+        for name in names:  # one column at a time: the blocks' copies go as it is joined
+            joined[name] = np.concatenate([b.pop(name) for b in blocks])
+        return _in_tick_order(joined)
 def _read_record(opcode: int, body: bytes, payloads: dict[int, list[bytes]],
                  topics: dict[int, str], metadata: dict[str, dict[str, Any]]) -> bool:
     """Take one top-level record's contents; True for the footer (the writer finished)."""
@@ -353,11 +413,11 @@ def _read_record(opcode: int, body: bytes, payloads: dict[int, list[bytes]],
     return opcode == Opcode.FOOTER
 
 
-def _data_crc_fails(data: bytes, body: bytes, pos: int) -> bool:
-    """The Data End record (at ``pos``) holds the CRC of everything before it; 0 means its
-    writer computed none (hilctl before it did), which cannot fail."""
+def _data_crc_fails(body: bytes, crc_before: int) -> bool:
+    """The Data End record holds the CRC of everything before it (``crc_before``, as read); 0
+    means its writer computed none (hilctl before it did), which cannot fail."""
     expected = int.from_bytes(body[:4], "little")
-    return expected != 0 and zlib.crc32(memoryview(data)[:pos]) != expected
+    return expected != 0 and crc_before != expected
 
 
 def _record_name(opcode: int) -> str:
@@ -381,18 +441,24 @@ _MESSAGE_CHANNEL = struct.Struct("<H")
 _MESSAGE_HEADER_BYTES = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
 
 
-def _records(data: bytes, pos: int):
-    """(opcode, content, offset) of each complete record from ``pos`` on (a truncated tail is
-    dropped)."""
+def _file_records(f: IO[bytes]) -> Iterator[tuple[int, bytes, int, int]]:
+    """(opcode, content, offset, CRC-32 of the file before the record) of each complete record
+    from where ``f`` stands (a truncated tail, or a length beyond the file's end, is dropped)."""
     header = _RECORD_HEADER.size
-    size = len(data)
+    pos = f.tell()
+    size = os.fstat(f.fileno()).st_size
+    crc = zlib.crc32(MCAP_MAGIC) if pos == len(MCAP_MAGIC) else 0
     while pos + header <= size:
-        opcode, length = _RECORD_HEADER.unpack_from(data, pos)
-        body = pos + header
-        if body + length > size:
+        head = f.read(header)
+        opcode, length = _RECORD_HEADER.unpack(head)
+        if pos + header + length > size:
             return
-        yield opcode, data[body:body + length], pos
-        pos = body + length
+        body = f.read(length)
+        if len(body) < length:
+            return
+        yield opcode, body, pos, crc
+        crc = zlib.crc32(body, zlib.crc32(head, crc))
+        pos += header + length
 
 
 def _take_chunk(data: bytes, payloads: dict[int, list[bytes]], topics: dict[int, str]) -> None:
@@ -438,13 +504,7 @@ def _decode_all(messages: list[bytes]) -> list[dict]:
 def _tick_columns(messages: list[bytes]) -> dict[str, np.ndarray]:
     """The tick columns of ``messages``, decoded as :func:`_decode_all` decodes them, by
     :func:`_tick_values` when their layout allows, else record by record."""
-    if not messages:
-        return {name: np.empty(0) for name in TICK_FIELDS}
-    values: Mapping[str, Sequence | np.ndarray] | None = _tick_values(messages)
-    if values is None:
-        records = _decode_all(messages)
-        values = {n: [r[n] for r in records] for n in _TICK_NAMES if n in records[0]}
-    return _columns(values)
+    return _TickBlocks(None).columns(messages)
 
 
 #: Tick messages as one table of text: a record's separators become spaces, its end a new line.
@@ -495,11 +555,12 @@ def _tick_values(messages: list[bytes]) -> dict[str, np.ndarray] | None:
 _TICK_NAMES = (*TICK_FIELDS, *REALTIME_TICK_FIELDS)
 
 
-def _columns(values: Mapping[str, Sequence | np.ndarray]) -> dict[str, np.ndarray]:
-    """The schema's columns among ``values``, with numpy's types for the values JSON gave."""
-    columns = {n: np.array(values[n]) for n in _TICK_NAMES if n in values}
-    for name in ("tick", "phase"):
-        columns[name] = columns[name].astype(np.int64 if name == "tick" else np.int8)
+_TICK_SET = frozenset(_TICK_NAMES)
+#: numpy's types for the integer columns JSON gives as numbers.
+_DTYPES = {"tick": np.int64, "phase": np.int8}
+
+
+def _in_tick_order(columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     if np.any(np.diff(columns["tick"]) < 0):
         order = np.argsort(columns["tick"], kind="stable")
         columns = {n: c[order] for n, c in columns.items()}

@@ -32,7 +32,14 @@ from hilctl.runtime.rt import (
     cpu_shielded,
     release_guarantees,
 )
-from hilctl.runtime.safety import RECORDER_FAULT_DETAIL, FaultReason, SafetyLimits, SafetyMonitor
+from hilctl.runtime.safety import (
+    RECORDER_FAULT_DETAIL,
+    FaultReason,
+    SafetyLimits,
+    SafetyMonitor,
+    reason_name,
+    with_fault_words,
+)
 from hilctl.runtime.status import LoopState, TrialStatus, TrialSummary
 from hilctl.runtime.timing import LiveHistogram
 from hilctl.runtime.trial import TrialRun
@@ -161,7 +168,8 @@ class LoopRuntime:
         self.estop_requested = True
         if self.state != LoopState.ACTIVE:
             self.state = LoopState.FAULT
-            self.faults.append({"tick": self.tick, "reason": "estop", "driver_faults": 0})
+            self.faults.append(with_fault_words({"tick": self.tick, "reason": "estop",
+                                                 "driver_faults": 0}))
 
     def apply_pending(self, run: TrialRun | None, tick: int) -> None:
         """Apply every queued change at this tick boundary, in arrival order, atomically each."""
@@ -287,17 +295,20 @@ class LoopRuntime:
                       "stopped by the operator during the approach, before the first tick")
 
     def fault(self, reason: FaultReason, tick: int, sample: RigSample,
-              detail: str | None = None) -> dict:
-        """Latch FAULT; the fault as the summary, the status and the event name it."""
+              detail: str | None = None, fatigue: dict | None = None) -> dict:
+        """Latch FAULT; the fault as the summary, the status and the event name it, in words
+        (:func:`~hilctl.runtime.safety.with_fault_words`)."""
         if detail is None and reason & FaultReason.RECORDER:
             detail = RECORDER_FAULT_DETAIL
-        names = [name.lower() for name, r in FaultReason.__members__.items() if r and r & reason]
-        fault: dict[str, Any] = {"tick": tick, "reason": names[0] if names else "unknown",
+        fault: dict[str, Any] = {"tick": tick, "reason": reason_name(reason),
                                  "driver_faults": int(sample.faults)}
+        if fatigue is not None:
+            fault["fatigue"] = fatigue
         if self.rig.link_error is not None:
             detail = self.rig.link_error if detail is None else f"{detail}: {self.rig.link_error}"
         if detail is not None:
             fault["detail"] = detail
+        fault = with_fault_words(fault)
         self.faults.append(fault)
         self.state = LoopState.FAULT
         return fault

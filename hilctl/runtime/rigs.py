@@ -26,6 +26,7 @@ from hilctl.drivers.sim.process import DEFAULT_TRANSPORT, TRANSPORTS, Transport
 from hilctl.errors import UserError
 from hilctl.recording.ring import TickRing
 from hilctl.virtual_env.hil import CouplingParams
+from hilctl.virtual_env.preparation import PreparationParams
 
 #: ``--rig lockstep``: the rig emulator in-process, deterministic and faster than real time.
 LOCKSTEP = "lockstep"
@@ -144,11 +145,12 @@ def _ready_line(proc: subprocess.Popen[str]) -> dict:
 
 
 def lockstep_rig(coupling: CouplingParams, seed: int = 0, faults: FaultSpec | None = None,
-                 rig_cls: type[LockstepRig] = LockstepRig) -> tuple[LockstepRig, dict]:
+                 rig_cls: type[LockstepRig] = LockstepRig,
+                 preparation: PreparationParams | None = None) -> tuple[LockstepRig, dict]:
     """The rig emulator in this process, one rig tick per loop tick (run the loop on a
-    :class:`~hilctl.runtime.rt.VirtualClock`), its plant matching ``coupling``; and its
-    description."""
-    plant = plant_for(coupling)
+    :class:`~hilctl.runtime.rt.VirtualClock`), its plant matching ``coupling``, its preparation
+    ``preparation`` (default: drawn from ``seed``); and its description."""
+    plant = plant_for(coupling).model_copy(update={"preparation": preparation})
     # in-process the serial link has no real baud rate: size it for the pulse rate
     rig = rig_cls(InProcessRig(seed, faults, plant), stimulator={
         "max_pulse_rate_pps": coupling.f_max_pps, "baudrate": 2_000_000,

@@ -9,15 +9,19 @@ validated when they are loaded or changed live.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from enum import IntFlag, StrEnum
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from hilctl.drivers.interfaces import Fault
+from hilctl.drivers.interfaces import Fault, describe_faults, fault_names
+from hilctl.runtime.hop_trend import trend_words
 
 
 class FaultReason(IntFlag):
-    """Loop-level fault bits; logged in ``fault_bits`` above the drivers' own (<< 8)."""
+    """Loop-level fault bits; logged in ``fault_bits`` beside the drivers' own (bits 8–15 and
+    24–31; the drivers have 0–7 and 16–23)."""
 
     NONE = 0
     SENSOR = 1 << 8  # a fatal driver fault: timeout, stuck sensor, drive fault
@@ -28,19 +32,78 @@ class FaultReason(IntFlag):
     ESTOP = 1 << 13
     OVERRUNS = 1 << 14
     RECORDER = 1 << 15  # the recorder fell behind: the trial stops rather than lose a tick
+    STIMULATOR = 1 << 24  # it refused every pulse (bits 16–23 are the drivers' too)
 
 
 #: What a ``recorder`` fault says, for the operator who reads it in the trial's events.
 RECORDER_FAULT_DETAIL = "the recorder fell behind (tick ring full): stopped rather than lose a tick"
 
+#: What each reason means, by its name in a fault's ``reason``.
+REASON_WORDS: dict[str, str] = {
+    "sensor": "a driver fault",
+    "over_range": "the load cell read beyond ±force_max_n",
+    "vcm_range": "the VCM command went beyond ±travel_um of its zero",
+    "vcm_slew": "the VCM command moved faster than slew_m_per_s",
+    "non_finite": "a force, command or state was not finite",
+    "estop": "the operator's e-stop",
+    "overruns": "missed deadlines beyond the overrun policy",
+    "recorder": "the recorder could not keep every tick",
+    "stimulator": "the stimulator stopped delivering pulses",
+}
+#: Reasons a preparation's failing force can cause: the leg sinks until a limit trips.
+LIMIT_REASONS = (FaultReason.OVER_RANGE | FaultReason.VCM_RANGE | FaultReason.VCM_SLEW
+                 | FaultReason.NON_FINITE)
+
+
+def reason_name(reason: FaultReason) -> str:
+    """The name a fault's ``reason`` gives: the first reason bit set, lower case."""
+    return next((name.lower() for name, r in FaultReason.__members__.items()
+                 if r and r & reason), "unknown")
+
+
+def fault_text(fault: Mapping[str, Any]) -> str:
+    """A fault object in words, from its fields: the reason, the driver flags by name
+    (:class:`~hilctl.drivers.interfaces.Fault`), the preparation's fatigue with its trend, and
+    the detail. Files written before faults carried words read the same."""
+    reason = str(fault.get("reason", "unknown"))
+    words = [f"{reason}: {REASON_WORDS.get(reason, 'a fault')}"]
+    bits = fault.get("driver_faults")
+    if isinstance(bits, int) and bits and reason in ("sensor", "stimulator"):
+        words.append(describe_faults(bits))
+    if isinstance(fatigue := fault.get("fatigue"), Mapping):
+        words.insert(0, f"the preparation fatigued: {trend_words(fatigue)}; the leg sank "
+                        f"until a limit tripped")
+    if fault.get("detail"):
+        words.append(str(fault["detail"]))
+    return "; ".join(words)
+
+
+#: :data:`LIMIT_REASONS` as a fault's ``reason`` names them.
+LIMIT_REASON_NAMES = frozenset(name.lower() for name, r in FaultReason.__members__.items()
+                               if r and r & LIMIT_REASONS)
+
+
+def with_fault_words(fault: Mapping[str, Any]) -> dict[str, Any]:
+    """``fault`` with its driver flags' names (``driver_fault_names``) and its words
+    (``text``): what the summary, the status and the file's fault event carry."""
+    bits = fault.get("driver_faults")
+    names = fault_names(bits) if isinstance(bits, int) else []
+    return {**fault, "driver_fault_names": names, "text": fault_text(fault)}
+
+
+def without_words(fault: Mapping[str, Any]) -> dict[str, Any]:
+    """``fault`` without what :func:`with_fault_words` adds: its fields alone, for a ring slot."""
+    return {k: v for k, v in fault.items() if k not in ("driver_fault_names", "text")}
+
 
 #: Driver faults that stop a trial; the others (CRC, nack, sequence gap, late) are counted.
 #: The drivers debounce timeouts and stuck sensors themselves; a drive fault (the drive holding
 #: after missing setpoints) stops the trial once it persists for ``drive_fault_ticks``.
-FATAL_DRIVER_FAULTS = Fault.TIMEOUT | Fault.STALE | Fault.LINK_DOWN
+FATAL_DRIVER_FAULTS = Fault.TIMEOUT | Fault.STALE | Fault.LINK_DOWN | Fault.REFUSING
 #: The same masks as plain ints for the tick: an IntFlag's own ``&`` builds a new member, which
 #: costs microseconds on every tick.
 _FATAL_BITS = int(FATAL_DRIVER_FAULTS)
+_STIMULATOR_BITS = int(Fault.REFUSING)
 _DRIVE_FAULT_BIT = int(Fault.DRIVE_FAULT)
 
 
@@ -79,7 +142,8 @@ class SafetyMonitor:
     def check_sample(self, force_n: float, driver_faults: int) -> FaultReason:
         bits = int(driver_faults)
         if bits & _FATAL_BITS:
-            return FaultReason.SENSOR
+            return (FaultReason.STIMULATOR if (bits & _FATAL_BITS) == _STIMULATOR_BITS
+                    else FaultReason.SENSOR)
         if bits & _DRIVE_FAULT_BIT:
             self.drive_fault_run += 1
             if self.drive_fault_run >= self.limits.drive_fault_ticks:

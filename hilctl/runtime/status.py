@@ -78,8 +78,10 @@ class TrialSummary:
     faults: list[dict] = field(default_factory=list)
     status: TrialStatus = TrialStatus.RUNNING
     timing: dict = field(default_factory=dict)
+    #: The first hops against the last (peak force, apex): hilctl.runtime.hop_trend.hop_trend
+    hop_trend: dict | None = None
 
     def as_json(self, out: str | None) -> dict:
         return {"ticks": self.ticks, "overruns": self.overruns, **self.timing,
                 "ring_drops": self.ring_drops, "faults": self.faults,
-                "status": self.status.value, "out": out}
+                "hop_trend": self.hop_trend, "status": self.status.value, "out": out}

@@ -14,8 +14,9 @@ from typing import TYPE_CHECKING
 
 from hilctl.runtime import phase_lock
 from hilctl.runtime.controllers import Command, TickController
+from hilctl.runtime.hop_trend import HopTracker
 from hilctl.runtime.interfaces import RecordSink
-from hilctl.runtime.safety import FaultReason, SafetyMonitor
+from hilctl.runtime.safety import LIMIT_REASONS, FaultReason, SafetyMonitor, without_words
 from hilctl.runtime.status import TrialStatus, TrialSummary
 from hilctl.runtime.timing import TickTimes
 from hilctl.virtual_env.controller import Phase
@@ -42,6 +43,7 @@ class TrialRun:
         self.times = TickTimes(n_ticks)
         self._drops_at_start = recorder.drops if recorder is not None else 0
         self._kept_last_tick = False
+        self.hops = HopTracker(control.hil.params)
 
     # -- the tick loop ---------------------------------------------------------------------------
 
@@ -61,6 +63,7 @@ class TrialRun:
         track = (phase_lock.PhaseTracker(phase_lock.step_ns(grid.period_ns)).update
                  if rt.locked_phase is not None else None)
         is_prompt = phase_lock.is_prompt
+        track_hop = self.hops.update
         for k in range(self.n_ticks):
             if rt.pending:
                 rt.apply_pending(self, k)
@@ -98,6 +101,7 @@ class TrialRun:
                 return
             last_setpoint = rt.setpoint_um = cmd.setpoint_um
             rt.phase = cmd.phase
+            track_hop(cmd.phase, cmd.y_m, cmd.ydot_m_per_s, force)
             if cmd.phase == Phase.COLLAPSED:
                 summary.status = TrialStatus.COLLAPSED
                 self.event(k, "collapse", "the hopper fell below collapse_height_m")
@@ -161,10 +165,13 @@ class TrialRun:
 
     def enter_fault(self, reason: FaultReason, tick: int, sample: RigSample,
                     detail: str | None = None) -> None:
-        fault = self.runtime.fault(reason, tick, sample, detail)
+        trend = self.hops.trend()
+        fatigue = trend if trend and trend["fatigued"] and reason & LIMIT_REASONS else None
+        fault = self.runtime.fault(reason, tick, sample, detail, fatigue)
         self.summary.faults.append(fault)
         self.summary.status = TrialStatus.FAILED
-        self.event(tick, "fault", fault)
+        self.event(tick, "fault", without_words(fault))  # a ring slot is small: the file's
+        # writer puts the words back (TrialLogWriter.write)
 
     def event(self, tick: int, kind: str, detail: str | dict) -> None:
         if self.recorder is not None:
@@ -175,6 +182,7 @@ class TrialRun:
         summary = self.summary
         self.times.n = summary.ticks
         summary.timing = self.times.summary()
+        summary.hop_trend = self.hops.trend()
         if summary.status == TrialStatus.RUNNING:
             summary.status = TrialStatus.DONE
         if self.recorder is not None:
