@@ -14,6 +14,7 @@ from hilctl.runtime.status import TrialSummary
 from hilctl.virtual_env.hil import CouplingParams
 from hilctl.virtual_env.metrics import trial_metrics
 from hilctl.virtual_env.params import Trial
+from hilctl.virtual_env.preparation import PreparationParams
 from hilctl.virtual_env.tick_record import TickRecord
 
 
@@ -74,9 +75,11 @@ class ListRecorder:
 
 
 def make_runtime(limits: SafetyLimits | None = None, faults: str = "", seed: int = 0,
-                 coupling: CouplingParams | None = None) -> tuple[LoopRuntime, SteppedRig]:
+                 coupling: CouplingParams | None = None,
+                 preparation: PreparationParams | None = None
+                 ) -> tuple[LoopRuntime, SteppedRig]:
     coupling = coupling or CouplingParams()
-    rig, _ = lockstep_rig(coupling, seed, FaultSpec.parse(faults), SteppedRig)
+    rig, _ = lockstep_rig(coupling, seed, FaultSpec.parse(faults), SteppedRig, preparation)
     runtime = LoopRuntime(rig, coupling, limits or SafetyLimits(overrun_mode="skip"),
                           realtime=False, clock=VirtualClock())
     runtime.configure()

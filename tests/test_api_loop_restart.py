@@ -175,7 +175,8 @@ def test_an_unplugged_rig_fails_its_trial_and_a_fresh_loop_reopens_it(tmp_path):
         assert trial["events"][-1]["kind"] == "fault" and fault["driver_faults"] & Fault.LINK_DOWN
         assert names_a_lost_link(fault["detail"])
         # the same words whether the service saw the trial end or the loop exit first
-        assert trial["error"].startswith(f"sensor at tick {fault['tick']} ({fault['detail']})")
+        assert trial["error"].startswith(f"sensor at tick {fault['tick']}: {fault['text']}")
+        assert "LINK_DOWN (a link raised an I/O error" in trial["error"]  # the flag in words
         assert trial["metrics"]["ticks"] == fault["tick"] + 1  # every tick up to the fault
         status = _status_until(c, lambda s: s["loop"]["state"] == "up"
                                and s["loop"]["restarts"] == 1, "a fresh loop")

@@ -21,9 +21,10 @@ from hilctl.drivers.sim.inprocess import InProcessRig
 from hilctl.offline.trials import run_offline
 from hilctl.recording.trial_log import read_trial_log
 from hilctl.runtime.hop_trend import FATIGUE_FORCE_RATIO, TREND_HOPS, HopTracker, hop_trend
-from hilctl.runtime.safety import FaultReason, fault_text, with_fault_words
+from hilctl.runtime.safety import LIMIT_REASON_NAMES, FaultReason, fault_text, with_fault_words
 from hilctl.virtual_env.metrics import trial_metrics
 from hilctl.virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.preparation import PreparationParams
 
 REFUSAL_TICKS = TimingConfig().stim_refusal_ticks
 
@@ -180,3 +181,35 @@ def test_fault_bits_column_keeps_the_stimulator_reason_apart(refused_trial):
     last = int(columns["fault_bits"][-1])
     assert last & int(FaultReason.STIMULATOR) and last & int(Fault.REFUSING)
     assert not np.any(columns["fault_bits"][:-1] & int(FaultReason.STIMULATOR))
+
+
+#: The default preparation tiring ten times as fast: it sinks past the VCM's travel within
+#: 20 s, as the default one does after about 140 s.
+TIRING = PreparationParams(fatigue_fast_per_s=0.04, fatigue_slow_per_s=0.2)
+#: The default preparation without fatigue: one that holds.
+UNTIRING = PreparationParams(fatigue_fast_per_s=0.0, fatigue_slow_per_s=0.0)
+
+
+def _lockstep_trial(preparation: PreparationParams, duration_s: float):
+    runtime, _ = make_runtime(preparation=preparation)
+    rec = ListRecorder()
+    try:
+        return runtime.run_trial(Trial(params=ModelParams(), duration_s=duration_s), rec), rec
+    finally:
+        runtime.close()
+
+
+def test_a_trial_whose_preparation_fatigues_ends_naming_it_and_one_that_holds_ends_done():
+    tired, rec = _lockstep_trial(TIRING, 20.0)
+    assert tired.status == "failed"
+    [fault] = tired.faults
+    assert fault["reason"] in LIMIT_REASON_NAMES and fault["fatigue"]["fatigued"]
+    first_n, last_n = fault["fatigue"]["peak_force_n"]
+    assert last_n < FATIGUE_FORCE_RATIO * first_n
+    assert fault["text"].startswith(f"the preparation fatigued: peak force {first_n:.2f} → "
+                                    f"{last_n:.2f} N, apex ")
+    [event] = [e for e in rec.events if e["kind"] == "fault"]
+    assert event["detail"]["fatigue"] == fault["fatigue"]  # the file's event carries the trend
+    held, _ = _lockstep_trial(UNTIRING, 20.0)
+    assert held.status == "done" and held.faults == []
+    assert held.hop_trend is not None and not held.hop_trend["fatigued"]

@@ -132,3 +132,17 @@ def test_start_a_trial_see_it_move_and_finish(page, tmp_path):
         assert outcome == "done", (outcome, page.get_attribute(ended + " td", "title"))
         row = page.text_content(ended)
         assert "done" in row and "MCAP" in row
+
+
+@pytest.mark.skipif(not loop_available(),
+                    reason="needs the real loop: `hilctl loop` is not available yet")
+def test_a_fault_is_shown_in_the_words_the_loop_gave_it(page, tmp_path):
+    with Server(tmp_path / "data", sim=True) as server:
+        page.goto(server.url + "/")
+        page.wait_for_selector("#state[data-state='inactive']", timeout=GUARD_MS)
+        page.fill("#token", server.token)
+        page.click("#estop")
+        page.wait_for_selector("#faults:not([hidden])", timeout=GUARD_MS)
+        shown = page.text_content("#faults")
+        assert shown.startswith("fault at tick ") and "estop: the operator's e-stop" in shown
+        assert "{" not in shown  # words, not the fault object's JSON

@@ -45,6 +45,7 @@ from hilctl.protocols.runner import (
 from hilctl.recording.trial_log import TrialFileError, read_trial_log
 from hilctl.registry import UNFINISHED, RecordStatus, Registry, default_recovery
 from hilctl.runs.calibration import CalibrationWatcher
+from hilctl.runtime.safety import fault_text
 from hilctl.runtime.status import LoopState, TrialStatus, outcome_of_record, record_of_run
 from hilctl.virtual_env.controller import Phase
 from hilctl.virtual_env.metrics import trial_metrics
@@ -668,11 +669,13 @@ def _recorded(loop_status: Any) -> RecordStatus:
 
 
 def _fault_text(fault: Any) -> str:
+    """A fault as a trial's ``error`` says it: its reason and tick, then its words (the driver
+    flags by name, the preparation's fatigue, the detail: :func:`fault_text`)."""
     if isinstance(fault, dict):
         text = str(fault.get("reason", "fault"))
         if "tick" in fault:
             text += f" at tick {fault['tick']}"
-        return text + (f" ({fault['detail']})" if "detail" in fault else "")
+        return f"{text}: {fault_text(fault)}"
     return str(fault)
 
 

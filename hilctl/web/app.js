@@ -40,6 +40,13 @@ async function act(label, fn) {
 
 // -- status ----------------------------------------------------------------------------------
 
+// a fault in the words the loop gave it (its `text`: the driver flags by name, the
+// preparation's fatigue); an object from an older loop as it came
+function faultWords(f) {
+  if (typeof f === "string") return "fault: " + f;
+  return `fault at tick ${f.tick}: ` + (f.text || JSON.stringify(f));
+}
+
 function fmt(v, digits = 1) { return v === null || v === undefined ? "–" : Number(v).toFixed(digits); }
 
 async function refreshStatus() {
@@ -55,7 +62,7 @@ async function refreshStatus() {
   $("tet").textContent = fmt((t.tet_us || {}).p99);
   const faults = s.faults || [];
   $("faults").hidden = faults.length === 0 && !s.loop_error;
-  $("faults").textContent = faults.length ? "faults: " + faults.map((f) => typeof f === "string" ? f : JSON.stringify(f)).join("; ")
+  $("faults").textContent = faults.length ? faults.map(faultWords).join("; ")
     : (s.loop_error ? "loop: " + s.loop_error : "");
   const active = s.active_trial;
   $("active-trial").textContent = active ? `${active.id.slice(0, 8)} (${active.status})` : "none";
