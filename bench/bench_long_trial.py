@@ -32,6 +32,8 @@ from hilctl.virtual_env.hil import CouplingParams
 from hilctl.virtual_env.params import ModelParams, Trial
 from hilctl.virtual_env.preparation import PreparationParams
 
+#: Issue 26 item 9's bound on each command's peak resident memory.
+TARGET_MB = 300
 #: The default preparation without its fatigue: what a preparation that holds looks like.
 UNTIRING = PreparationParams(fatigue_fast_per_s=0.0, fatigue_slow_per_s=0.0)
 
@@ -91,7 +93,8 @@ def main() -> None:
                                                              "--json"])
         res["replay_mb"], res["replay_s"], replayed = child_peak(
             [*cli, "replay", str(path), "--verify", "--json"])
-        res["ticks"] = json.loads(replayed)["ticks"]
+        report = json.loads(replayed)
+        res["ticks"], res["mismatched_ticks"] = report["ticks"], report["mismatched_ticks"]
         res["baseline_mb"], _, _ = child_peak([sys.executable, "-c", "import hilctl.analysis."
                                                "replay, hilctl.analysis.scoring"])
     if args.json:
@@ -102,8 +105,11 @@ def main() -> None:
           f"MCAP ({made})")
     print(f"  imports alone       peak RSS {res['baseline_mb']:6.1f} MB")
     for name in ("analyze", "replay"):
-        print(f"  {name:8s} --json    peak RSS {res[f'{name}_mb']:6.1f} MB "
-              f"({res[f'{name}_mb'] / 300:.2f}x the 300 MB target), {res[f'{name}_s']:.1f} s")
+        peak_mb = res[f"{name}_mb"]
+        print(f"  {name:8s} --json    peak RSS {peak_mb:6.1f} MB ({peak_mb / TARGET_MB:.2f}x the "
+              f"{TARGET_MB} MB target: {'met' if peak_mb <= TARGET_MB else 'NOT MET'}), "
+              f"{res[f'{name}_s']:.1f} s")
+    print(f"  replay: {res['mismatched_ticks']} mismatched ticks")
 
 
 if __name__ == "__main__":
