@@ -29,6 +29,7 @@ from hilctl.drivers.stimulator.frames import (
     PULSES_PER_TRIGGER_RANGE,
     check_link_budget,
 )
+from hilctl.input_files import InputFileError, read_input
 from hilctl.virtual_env.params import TICK_S, allowed_range
 from hilctl.virtual_env.stimulation import StimCode
 
@@ -251,13 +252,10 @@ def load_rig_config(path: Path) -> RigConfig:
     """Load a TOML rig file (tables ``[can]``, ``[stimulator]``, ``[timing]``, ...)."""
     where = f"rig config = {str(path)!r}"
     try:
-        with path.open("rb") as f:
-            raw = f.read(MAX_RIG_FILE_BYTES + 1)
-    except OSError as exc:
-        raise ConfigurationError(f"{where}: {exc.strerror}") from None
-    if len(raw) > MAX_RIG_FILE_BYTES:
-        raise ConfigurationError(f"{where}: larger than {MAX_RIG_FILE_BYTES} bytes; allowed a "
-                                 "TOML text file of a few KiB")
+        raw = read_input(path, "rig config", MAX_RIG_FILE_BYTES)
+    except InputFileError as exc:
+        raise ConfigurationError(f"{where}: {exc.reason}; allowed a TOML text file of a few "
+                                 "KiB") from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:

@@ -100,6 +100,8 @@ def _user_message(exc: Exception) -> str | None:
 
     from hilctl.drivers.interfaces import ConfigurationError
     from hilctl.errors import UserError
+    from hilctl.input_files import InputFileError
+    from hilctl.output_paths import OutputPathError
     from hilctl.protocols.errors import ProtocolInputError
 
     if isinstance(exc, ValidationError):
@@ -111,7 +113,8 @@ def _user_message(exc: Exception) -> str | None:
         return "invalid parameters:\n" + describe_validation_error(
             exc, (CouplingParams, SafetyLimits))
     # a rig file's or a protocol's problems, one line each
-    if isinstance(exc, UserError | ConfigurationError | ProtocolInputError):
+    if isinstance(exc, UserError | ConfigurationError | ProtocolInputError | OutputPathError
+                  | InputFileError):
         return str(exc)
     return None
 

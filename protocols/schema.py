@@ -27,7 +27,8 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
-from hilctl.protocols.errors import ProtocolError, ProtocolInputError
+from hilctl.input_files import InputFileError, read_input
+from hilctl.protocols.errors import ProtocolError
 from hilctl.virtual_env.params import ModelParams, Trial, with_overrides
 
 #: Trial fields that are not model parameters; everything else must be a ModelParams name.
@@ -293,10 +294,9 @@ def load_protocol(path: str | Path) -> LoadedProtocol:
     """Read and structurally validate one YAML file; raise :class:`ProtocolError` listing all."""
     path = Path(path)
     try:
-        with path.open("rb") as f:
-            raw = f.read(MAX_PROTOCOL_BYTES + 1)  # never more than the limit, whatever the file
-    except OSError as exc:
-        raise ProtocolInputError(f"{path}: cannot read: {exc.strerror}") from exc
+        raw = read_input(path, "protocol", MAX_PROTOCOL_BYTES)
+    except InputFileError as exc:
+        raise ProtocolError(str(path), [f"(file): {exc.reason}"]) from None
     return parse_protocol(raw, source=str(path), path=path)
 
 

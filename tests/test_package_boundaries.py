@@ -13,10 +13,13 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 LOWER = ("virtual_env", "drivers", "protocols")
+#: Modules of the top package that import nothing of ours, so that every layer may use them:
+#: how a file the user names is read, and how a refusal echoes a value.
+LEAVES = ("hilctl.input_files", "hilctl.echo")
 ALLOWED = {
-    "virtual_env": {"hilctl.virtual_env"},
-    "drivers": {"hilctl.drivers", "hilctl.virtual_env"},
-    "protocols": {"hilctl.protocols", "hilctl.virtual_env"},
+    "virtual_env": {"hilctl.virtual_env", *LEAVES},
+    "drivers": {"hilctl.drivers", "hilctl.virtual_env", *LEAVES},
+    "protocols": {"hilctl.protocols", "hilctl.virtual_env", *LEAVES},
 }
 
 
@@ -38,9 +41,18 @@ def _layer(module: str) -> str | None:
         return parts[0]
     if parts[0] != "hilctl":
         return None
+    if module in LEAVES:
+        return module
     if len(parts) > 1 and parts[1] in LOWER:
         return f"hilctl.{parts[1]}"
     return "hilctl"
+
+
+@pytest.mark.parametrize("leaf", LEAVES)
+def test_a_leaf_module_imports_nothing_of_ours_but_leaves(leaf):
+    path = ROOT / (leaf.replace(".", "/") + ".py")
+    layers = {_layer(m) for m in _imported_modules(path)} - {None}
+    assert layers <= set(LEAVES)
 
 
 @pytest.mark.parametrize("package", sorted(ALLOWED))

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from hilctl.errors import UserError
+from hilctl.input_files import MAX_DDF_BYTES, InputFileError, read_input
 
 #: Channels that carry the muscle's length change and force (workloopR's columns 2 and 3).
 POSITION_CHANNEL = "AI0"
@@ -182,13 +183,9 @@ def read_ddf(path: str | Path) -> DdfRecording:
     """Parse a ``.ddf`` file; any structural problem is a :class:`UserError` naming the file."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="latin-1")
-    except FileNotFoundError:
-        raise UserError(f"{path}: file not found") from None
-    except IsADirectoryError:
-        raise UserError(f"{path}: is a directory, expected a .ddf file") from None
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read ({exc.strerror})") from None
+        text = read_input(path, ".ddf file", MAX_DDF_BYTES).decode("latin-1")
+    except InputFileError as exc:
+        raise UserError(str(exc)) from None
     lines = _Lines(text, path)
 
     version = lines.take("first line").strip()

@@ -10,6 +10,7 @@ from pathlib import Path
 from hilctl.analysis.scoring import TrialAnalysis, analyze_file
 from hilctl.errors import UserError
 from hilctl.json_values import json_safe
+from hilctl.output_paths import output_dir
 from hilctl.recording.trial_log import TrialLog
 
 
@@ -22,14 +23,13 @@ def configure(p: argparse.ArgumentParser) -> None:
         "and, for real-time logs, a timing summary.")
     p.add_argument("trial", metavar="TRIAL.mcap")
     p.add_argument("--json", action="store_true", help="print everything as one JSON object")
-    p.add_argument("--plots", metavar="DIR", help="write the trial's figures (PNG) to DIR")
+    p.add_argument("--plots", type=output_dir, metavar="DIR",
+                   help="write the trial's figures (PNG) to DIR")
     p.set_defaults(run=run)
 
 
 def load(path: str) -> tuple[TrialLog, TrialAnalysis]:
     """The log and its analysis; unreadable files become one clear error."""
-    if not Path(path).is_file():
-        raise UserError(f"TRIAL {path!r}: no such file")
     try:
         return analyze_file(path)
     except (OSError, ValueError, KeyError) as exc:

@@ -13,6 +13,7 @@ from mcap.writer import Writer
 from hilctl.analysis.aurora import FORCE_CHANNEL, POSITION_CHANNEL, DdfRecording, read_ddf
 from hilctl.analysis.workloop import IsometricTiming, isometric_timing
 from hilctl.errors import UserError
+from hilctl.output_paths import trial_file
 
 SAMPLE_TOPIC = "/ddf/sample"
 
@@ -24,7 +25,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         "contraction (workloopR's isometric_timing).")
     p.add_argument("file", metavar="FILE.ddf", help="the .ddf file")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    p.add_argument("--out", metavar="FILE.mcap",
+    p.add_argument("--out", type=trial_file, metavar="FILE.mcap",
                    help="write the samples (one message per sample) and metadata to MCAP")
     p.set_defaults(run=run)
 

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 
 from hilctl.commands.run import add_rig_arguments, loop_settings_from_args
 from hilctl.errors import UserError
+from hilctl.output_paths import output_dir, socket_path
 
 if TYPE_CHECKING:
     from hilctl.runtime.daemon import LoopConfig
@@ -18,8 +19,8 @@ def configure(p: argparse.ArgumentParser) -> None:
         "Own one rig and run trials on command over a Unix socket (newline-"
         "delimited JSON: status, start_trial, set_params, estop, recover, stop_trial, "
         "shutdown).")
-    p.add_argument("--socket", metavar="PATH", help="command socket to create")
-    p.add_argument("--data-dir", default="data", metavar="DIR",
+    p.add_argument("--socket", type=socket_path, metavar="PATH", help="command socket to create")
+    p.add_argument("--data-dir", type=output_dir, default="data", metavar="DIR",
                    help="trial files must lie inside it (default ./data)")
     p.add_argument("--config-json", metavar="JSON",
                    help="the whole configuration as one JSON object (how hilctl serve starts "

@@ -15,6 +15,8 @@ from pydantic import ValidationError
 import hilctl.protocols
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
 from hilctl.errors import UserError
+from hilctl.input_files import read_input
+from hilctl.output_paths import output_dir
 from hilctl.protocols.errors import ProtocolInputError
 from hilctl.protocols.plan import (
     RigLimits,
@@ -26,6 +28,7 @@ from hilctl.protocols.plan import (
 )
 from hilctl.protocols.runner import Progress, ProtocolRunner, RunState, TrialExecutor
 from hilctl.protocols.schema import (
+    MAX_PROTOCOL_BYTES,
     LoadedProtocol,
     ProtocolError,
     describe_errors,
@@ -91,7 +94,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     run.add_argument("--time-scale", type=float, default=1.0, metavar="K",
                      help="divide rests by K (simulated rigs only; default %(default)s)")
     run.add_argument("--resume", metavar="RUN_ID", help="continue a run; completed steps skip")
-    run.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, metavar="DIR",
+    run.add_argument("--data-dir", type=output_dir, default=str(DEFAULT_DATA_DIR), metavar="DIR",
                      help="run directories go to DIR/protocol_runs, registry rows to "
                           "DIR/registry.sqlite (default %(default)s)")
     run.add_argument("--seed", type=int, default=0, help="simulation noise seed (default 0)")
@@ -201,10 +204,8 @@ def load_limits(path: Path | None) -> RigLimits:
     if path is None:
         return RigLimits()
     try:
-        data = load_yaml(path.read_bytes(), f"--limits {path}") or {}
-        return RigLimits.model_validate(data)
-    except OSError as exc:
-        raise UserError(f"--limits {path}: cannot read: {exc.strerror}") from exc
+        data = load_yaml(read_input(path, "--limits", MAX_PROTOCOL_BYTES), f"--limits {path}")
+        return RigLimits.model_validate(data or {})
     except ValidationError as exc:
         raise ProtocolError(str(path), describe_errors(exc)) from exc
 

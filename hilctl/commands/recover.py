@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from hilctl.errors import UserError
+from hilctl.output_paths import trial_file
 from hilctl.recording.recovery import recover_trial_log
 
 
@@ -16,17 +17,14 @@ def configure(p: argparse.ArgumentParser) -> None:
         "In place by default, keeping the original as TRIAL.mcap.bak; a complete "
         "file is left alone.")
     p.add_argument("path", metavar="TRIAL.mcap")
-    p.add_argument("--out", metavar="FIXED.mcap",
+    p.add_argument("--out", type=trial_file, metavar="FIXED.mcap",
                    help="write the rebuilt file here and leave TRIAL.mcap untouched")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    path = Path(args.path)
-    if not path.is_file():
-        raise UserError(f"TRIAL.mcap = {str(path)!r}: no such file")
     try:
-        report = recover_trial_log(path, args.out)
+        report = recover_trial_log(Path(args.path), args.out)
     except ValueError as exc:
         raise UserError(str(exc)) from exc
     print(report.describe())

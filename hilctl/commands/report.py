@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from hilctl.errors import UserError
+from hilctl.output_paths import report_file
 
 #: Where ``hilctl protocol run`` keeps run directories: DATA_DIR/protocol_runs/RUN_ID.
 _DEFAULT_DATA_DIR = Path("data")
@@ -19,7 +20,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         "with convergence across their initial heights), or the RUN_ID of a "
         "protocol run under DATA_DIR/protocol_runs/.")
     p.add_argument("target", metavar="TRIAL.mcap|DIR|RUN_ID")
-    p.add_argument("--out", metavar="REPORT.html",
+    p.add_argument("--out", type=report_file, metavar="REPORT.html",
                    help="output file (default: report.html beside the trial, or in the run "
                         "directory)")
     p.add_argument("--data-dir", type=Path, default=_DEFAULT_DATA_DIR, metavar="DIR",
@@ -52,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     if not trials:
         reasons = "; ".join(f"{p.name}: {why}" for p, why in skipped)
         raise UserError(f"TARGET {args.target!r}: no readable hilctl trial ({reasons})")
-    out = Path(args.out) if args.out else default_out
+    out = args.out or report_file(str(default_out))
     out.write_text(build_report(f"hilctl report — {args.target}", trials, skipped))
     print(f"wrote {out} ({len(trials)} trial(s)"
           + (f", {len(skipped)} file(s) not reported" if skipped else "") + ")")

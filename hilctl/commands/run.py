@@ -16,6 +16,7 @@ from hilctl.drivers.interfaces import DriverError
 from hilctl.drivers.rig import open_rig
 from hilctl.drivers.sim.faults import FaultSpec
 from hilctl.errors import UserError
+from hilctl.output_paths import socket_path, trial_file
 from hilctl.recording.recorder import recording
 from hilctl.runtime.command_handlers import serve_command
 from hilctl.runtime.command_socket import CommandServer
@@ -50,9 +51,9 @@ def configure(p: argparse.ArgumentParser) -> None:
         "rig-sim) or a bench (--rig CONFIG.toml), recorded to one MCAP file.")
     add_trial_arguments(p)
     add_rig_arguments(p)
-    p.add_argument("--out", metavar="TRIAL.mcap",
+    p.add_argument("--out", type=trial_file, metavar="TRIAL.mcap",
                    help="the trial's file (default hilctl-trial-<time>.mcap here)")
-    p.add_argument("--control-socket", metavar="PATH",
+    p.add_argument("--control-socket", type=socket_path, metavar="PATH",
                    help="accept live commands (set_params, estop, stop_trial, status) here")
     p.add_argument("--json", action="store_true", help="print the timing summary as JSON")
     p.set_defaults(run=run)
@@ -280,9 +281,7 @@ def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | N
 
 def run(args: argparse.Namespace) -> int:
     trial = trial_from_args(args)
-    out = Path(args.out or time.strftime("hilctl-trial-%Y%m%d-%H%M%S.mcap"))
-    if not out.parent.is_dir():
-        raise UserError(f"--out {str(out)!r}: no such directory {str(out.parent)!r}")
+    out = args.out or trial_file(time.strftime("hilctl-trial-%Y%m%d-%H%M%S.mcap"))
     summary = run_realtime_trial(trial, realtime_options_from_args(args), out)
     result = summary.as_json(str(out))
     if args.json:

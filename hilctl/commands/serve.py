@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 from hilctl.children import check_data_dir_free, python_argv
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
 from hilctl.errors import UserError
+from hilctl.output_paths import output_dir
 from hilctl.runtime.rigs import DEFAULT_SIM_TRANSPORT, SIM_TRANSPORTS
 from hilctl.runtime.safety import OverrunMode
 
@@ -30,7 +31,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     rig.add_argument("--rig", metavar="CONFIG.toml", help="bench rig configuration")
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="port (default 8000)")
-    p.add_argument("--data-dir", default=None, metavar="DIR",
+    p.add_argument("--data-dir", type=output_dir, default=None, metavar="DIR",
                    help="registry, trial files, protocols and the token (default ./data)")
     p.add_argument("--overrun-policy", choices=[m.value for m in OverrunMode],
                    help="the loop's policy for missed deadlines (default: the loop's)")

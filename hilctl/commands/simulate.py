@@ -6,6 +6,8 @@ import argparse
 import json
 from typing import TYPE_CHECKING
 
+from hilctl.output_paths import trial_file
+
 if TYPE_CHECKING:
     from hilctl.virtual_env.params import Trial
     from hilctl.virtual_env.preparation import PreparationParams
@@ -24,7 +26,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     add_trial_arguments(p)
     p.add_argument("--n-sub", type=int, metavar="N",
                    help="use the monolithic ode5 reference with N sub-steps per tick")
-    p.add_argument("--out", metavar="TRIAL.mcap", help="write every tick to an MCAP file")
+    p.add_argument("--out", type=trial_file, metavar="TRIAL.mcap",
+                   help="write every tick to an MCAP file")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     p.add_argument("--calibration", metavar="RUN_ID|FILE",
                    help="run the hopper on the preparation this calibration fitted, through "

@@ -10,6 +10,7 @@ from importlib.util import find_spec
 from pathlib import Path
 
 from hilctl.commands.simulate import TRIAL_DEFAULTS, parse_overrides
+from hilctl.output_paths import output_dir
 
 _ENGINE = "compiled (numba)" if find_spec("numba") else "interpreted (numba not installed)"
 _LIST = "LIST"
@@ -43,7 +44,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--worker-timeout-s", type=float, default=60.0, metavar="S",
                    help="with --scheduler: give up once the cluster has had no worker for this "
                         "long (default %(default)g)")
-    p.add_argument("--out", required=True, metavar="DIR", help="results directory")
+    p.add_argument("--out", type=output_dir, required=True, metavar="DIR", help="results directory")
     p.add_argument("--no-plots", action="store_true", help="skip the contour and curve PNGs")
     p.add_argument("--json", action="store_true",
                    help='print {"cells": [...], "wall_s": ...} as one JSON object')

@@ -32,6 +32,7 @@ from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import MAGIC_SIZE, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
+from hilctl.input_files import MAX_TRIAL_FILE_BYTES, check_input
 from hilctl.recording.trial_log import (
     EVENTS_TOPIC,
     PARAMS_TOPIC,
@@ -102,6 +103,7 @@ def recover_trial_log(path: str | Path, out: str | Path | None = None) -> Recove
     MCAP file at all. The api service calls this on every trial file when it starts.
     """
     path = Path(path)
+    check_input(path, "trial file", MAX_TRIAL_FILE_BYTES)
     contents = _read_intact(path)
     if contents.problem is None and not contents.dropped_metadata and is_complete(path):
         return _tally_all(RecoveryReport(path, "complete"), contents)

@@ -33,6 +33,7 @@ from mcap.stream_reader import get_chunk_data_stream
 from mcap.writer import MCAP0_MAGIC
 
 from hilctl import __version__
+from hilctl.input_files import MAX_TRIAL_FILE_BYTES, read_input
 from hilctl.recording.mcap_writer import ChunkedWriter
 from hilctl.virtual_env.tick_record import FIELDS, LOOP_FIELDS, MODEL_FIELDS
 
@@ -308,7 +309,7 @@ def read_trial_log(path: str | Path) -> TrialLog:
     payloads: dict[int, list[bytes]] = {}
     topics: dict[int, str] = {}
     metadata: dict[str, dict[str, Any]] = {}
-    data = Path(path).read_bytes()
+    data = read_input(path, "trial file", MAX_TRIAL_FILE_BYTES)
     if data[:len(MCAP0_MAGIC)] != MCAP0_MAGIC:
         raise TrialFileError(f"{path}: not an MCAP file (bad magic)")
     closed, damage = False, None

@@ -19,6 +19,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from hilctl.errors import UserError
+from hilctl.input_files import MAX_CALIBRATION_BYTES, InputFileError, read_input
 from hilctl.protocols.plan import PlannedIsometric, PlannedTrial, Schedule, expand
 from hilctl.protocols.runner import Progress, RunState, StepOutcome
 from hilctl.registry import Registry, now_iso
@@ -146,9 +147,9 @@ def parse_calibration(data: Any, source: str) -> Calibration:
 
 def load_calibration_file(path: Path) -> Calibration:
     try:
-        data = json.loads(path.read_bytes())
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read ({exc.strerror})") from None
+        data = json.loads(read_input(path, "calibration", MAX_CALIBRATION_BYTES))
+    except InputFileError as exc:
+        raise UserError(str(exc)) from None
     except (ValueError, UnicodeDecodeError) as exc:
         raise UserError(f"{path}: not a calibration file (not JSON: {exc})") from None
     return parse_calibration(data, str(path))

@@ -17,6 +17,7 @@ import socket
 from collections.abc import Callable
 from pathlib import Path
 
+from hilctl.output_paths import claim_socket
 from hilctl.runtime.rt import monotonic_ns
 
 _MAX_LINE = 64 * 1024
@@ -42,8 +43,7 @@ class CommandServer:
 
     def __init__(self, path: str | Path, handler: Handler) -> None:
         self.path = Path(path)
-        with contextlib.suppress(FileNotFoundError):
-            self.path.unlink()
+        claim_socket(self.path)  # only a stale socket is ever removed
         self._listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         self._listener.bind(str(self.path))
         os.chmod(self.path, 0o600)

@@ -23,6 +23,7 @@ from hilctl.drivers.sim.faults import FaultSpec
 from hilctl.drivers.sim.inprocess import InProcessRig, LockstepRig
 from hilctl.drivers.sim.plant import PlantConfig
 from hilctl.drivers.sim.process import DEFAULT_TRANSPORT, TRANSPORTS, Transport
+from hilctl.echo import echo
 from hilctl.errors import UserError
 from hilctl.recording.ring import TickRing
 from hilctl.virtual_env.hil import CouplingParams
@@ -37,9 +38,10 @@ DEFAULT_SIM_TRANSPORT = DEFAULT_TRANSPORT
 
 
 def bench_file(rig: str | None) -> Path | None:
-    """The bench's configuration file ``rig`` names, or None for a simulated rig (or a file
-    that does not exist, which ``rig_configuration`` refuses as such)."""
-    if rig is None or rig in SIMULATED_RIGS or not Path(rig).is_file():
+    """The bench's configuration file ``rig`` names, or None for a simulated rig (or a path
+    where nothing stands, which ``rig_configuration`` refuses as such; anything else that stands
+    there, a directory or a device, is the rig file loader's to refuse by its type)."""
+    if rig is None or rig in SIMULATED_RIGS or not Path(rig).exists():
         return None
     return Path(rig)
 _READY_TIMEOUT_S = 30.0
@@ -60,8 +62,8 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
     """
     if rig != "sim":
         path = Path(rig)
-        if not path.is_file():
-            raise UserError(f"--rig {rig!r}: not 'sim' and no such configuration file")
+        if not path.exists():
+            raise UserError(f"--rig {echo(rig)}: not 'sim' and no such configuration file")
         config = load_rig_config(path)
         if config.stimulator.max_pulse_rate_pps < coupling.f_max_pps:
             raise UserError(
