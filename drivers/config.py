@@ -254,8 +254,7 @@ def load_rig_config(path: Path) -> RigConfig:
     try:
         raw = read_input(path, "rig config", MAX_RIG_FILE_BYTES)
     except InputFileError as exc:
-        raise ConfigurationError(f"{where}: {exc.reason}; allowed a TOML text file of a few "
-                                 "KiB") from None
+        raise ConfigurationError(f"{where}: {exc.reason}") from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:

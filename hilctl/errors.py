@@ -15,6 +15,12 @@ class UserError(Exception):
     """Bad input or configuration; the message names the field, the value and what is allowed."""
 
 
+class RigStartError(UserError):
+    """The rig did not come up for a trial: a device did not answer its configuration (the
+    stimulator's STATUS, a CAN node). No trial ran and no file was started; the message names
+    the device and what it did not answer."""
+
+
 #: The project's cross-field messages start with the field they blame: ``delay_ms = 0.3: ...``.
 _BLAMED_FIELD = re.compile(r"^(?:Value error, )?(\w+) = ")
 

@@ -18,6 +18,7 @@ may use it.
 
 from __future__ import annotations
 
+import argparse
 import functools
 import os
 import stat
@@ -125,3 +126,23 @@ def _pseudo_devices() -> frozenset[int]:
         except OSError:
             continue
     return frozenset(devices)
+
+
+class InputDirError(InputFileError, argparse.ArgumentTypeError):
+    """A directory flag naming something that is not a directory (argparse prints it as is)."""
+
+
+def input_dir(text: str) -> Path:
+    """A directory a command reads (a data directory it looks a calibration or a run up in): a
+    directory, or nothing (as an empty one); never a file, a FIFO or a device. The argparse
+    ``type`` of the reading commands' ``--data-dir``."""
+    try:
+        st = os.stat(text)
+    except FileNotFoundError:
+        return Path(text)
+    except OSError as exc:
+        raise InputDirError("directory", text, _cannot_read(exc)) from None
+    if not stat.S_ISDIR(st.st_mode):
+        raise InputDirError("directory", text, f"is {file_kind(st.st_mode)}; expected a "
+                                               "directory")
+    return Path(text)

@@ -8,6 +8,10 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
+#: The most problems a refusal lists; the rest are counted. A thousand aliases of one bad value
+#: are a thousand problems, and a refusal is for reading (it was 102 MB on stderr).
+MAX_LISTED_PROBLEMS = 50
+
 
 class ProtocolInputError(ValueError):
     """Bad input to a protocol run: its file or a run's options. The message names the field,
@@ -15,9 +19,13 @@ class ProtocolInputError(ValueError):
 
 
 class ProtocolError(ProtocolInputError):
-    """A protocol file that cannot run; ``errors`` holds one path-qualified line per problem."""
+    """A protocol file that cannot run; ``errors`` holds one path-qualified line per problem,
+    the first :data:`MAX_LISTED_PROBLEMS` of them (``unlisted`` counts the others)."""
 
     def __init__(self, source: str, errors: Iterable[str]) -> None:
-        self.errors = list(dict.fromkeys(errors))  # ordered, without duplicates
+        every = list(dict.fromkeys(errors))  # ordered, without duplicates
+        self.errors = every[:MAX_LISTED_PROBLEMS]
+        self.unlisted = len(every) - len(self.errors)
         lines = "\n".join(f"  {e}" for e in self.errors)
-        super().__init__(f"{source}: {len(self.errors)} error(s):\n{lines}")
+        more = f"\n  … and {self.unlisted} more" if self.unlisted else ""
+        super().__init__(f"{source}: {len(every)} error(s):\n{lines}{more}")

@@ -33,6 +33,9 @@ from hilctl.protocols.errors import ProtocolInputError
 from hilctl.protocols.plan import PlannedIsometric, PlannedRest, PlannedTrial, Schedule
 
 JOURNAL = "journal.jsonl"
+#: The factor rests may be divided by on a simulated rig: past these a rest's length is no longer
+#: a finite number of seconds (1e-320 made it overflow) or is shorter than anything measured.
+TIME_SCALE_RANGE = (1e-3, 1e9)
 PROTOCOL_COPY = "protocol.yaml"
 _RUN_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 
@@ -164,8 +167,11 @@ class ProtocolRunner:
     def __init__(self, schedule: Schedule, executor: TrialExecutor, runs_dir: str | Path, *,
                  time_scale: float = 1.0, on_progress: Callable[[Progress], None] | None = None
                  ) -> None:
-        if not time_scale > 0.0:
-            raise ProtocolInputError(f"--time-scale = {time_scale!r}: must be > 0")
+        low, high = TIME_SCALE_RANGE
+        if not low <= time_scale <= high:
+            raise ProtocolInputError(f"--time-scale = {time_scale!r}: must be from {low:g} to "
+                                     f"{high:g} (rests are divided by it; 1 keeps them as "
+                                     "written)")
         if time_scale != 1.0 and not executor.simulated:
             raise ProtocolInputError(f"--time-scale = {time_scale!r}: rests can be shortened "
                                      "only on a simulated rig (the tissue needs its full rest)")

@@ -21,12 +21,14 @@ import hashlib
 import math
 import re
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
+from hilctl.echo import echo
 from hilctl.input_files import InputFileError, read_input
 from hilctl.protocols.errors import ProtocolError
 from hilctl.virtual_env.params import ModelParams, Trial, with_overrides
@@ -41,6 +43,11 @@ MAX_YAML_DEPTH = 32  # nested YAML collections (a step nested 8 deep uses 17)
 MAX_YAML_NODES = 100_000  # YAML nodes, aliases counted as the nodes they repeat
 MAX_STEP_DEPTH = 8  # levels of steps: the top list is 1, each repeat or set holding steps adds 1
 MAX_EXPANDED_STEPS = 10_000  # planned steps after expansion (a 12 h day has a few hundred)
+MAX_LABEL_CHARS = 200  # one step's label
+MAX_DESCRIPTION_CHARS = 4_000  # the metadata's description (and reproduces)
+#: Label characters over every planned step: each carries its step's label into the plan, the
+#: API's answer and the run's journal, so a label under a repeat is multiplied by its count.
+MAX_EXPANDED_LABEL_CHARS = 200_000
 #: Keys of a step that are not trial fields.
 _STEP_KEYS = ("kind", "label")
 _SET_KEYS = (*_STEP_KEYS, "mode", "values", "between")
@@ -84,19 +91,21 @@ class _Stim(_Strict):
 
 # -- steps -----------------------------------------------------------------------------------------
 
+Label = Annotated[str, Field(max_length=MAX_LABEL_CHARS)] | None
+
 
 class TrialStep(_TrialLike):
     """One hopping trial: the protocol defaults overridden by the fields given here."""
 
     kind: Literal["trial"]
-    label: str | None = None
+    label: Label = None
 
 
 class RestStep(_Strict):
     """Wall-clock rest against fatigue and potentiation (the thesis waited ≈ 5 min per trial)."""
 
     kind: Literal["rest"]
-    label: str | None = None
+    label: Label = None
     duration_s: float = Field(ge=0.0, le=86400.0)
 
 
@@ -108,7 +117,7 @@ class SetStep(_TrialLike):
     """
 
     kind: Literal["set"]
-    label: str | None = None
+    label: Label = None
     mode: Literal["product", "zip"] = "product"
     values: dict[str, Annotated[list[Any], Field(min_length=1)]] = Field(min_length=1)
     between: list[Step] = []
@@ -131,7 +140,7 @@ class RepeatStep(_Strict):
     """``count`` passes over ``steps``, with ``between`` inserted between passes."""
 
     kind: Literal["repeat"]
-    label: str | None = None
+    label: Label = None
     count: int = Field(ge=1, le=1000)
     steps: list[Step] = Field(min_length=1)
     between: list[Step] = []
@@ -145,7 +154,7 @@ class TwitchStep(_Stim):
     """
 
     kind: Literal["twitch"]
-    label: str | None = None
+    label: Label = None
     record_s: float = Field(0.3, gt=0.0, le=10.0)
     reference: bool = False
 
@@ -154,7 +163,7 @@ class TetanusStep(_Stim):
     """An isometric pulse train at ``rate_pps`` for ``train_s``, recorded until ``record_s``."""
 
     kind: Literal["tetanus"]
-    label: str | None = None
+    label: Label = None
     rate_pps: float = Field(gt=0.0, le=1000.0)
     train_s: float = Field(0.2, gt=0.0, le=10.0)
     record_s: float | None = Field(None, gt=0.0, le=20.0)
@@ -164,7 +173,7 @@ class ForceFrequencyStep(_Stim):
     """A tetanus at each pulse rate, in order, with ``rest_s`` between them (tetanic fusion)."""
 
     kind: Literal["force_frequency"]
-    label: str | None = None
+    label: Label = None
     rates_pps: list[Annotated[float, Field(gt=0.0, le=1000.0)]] = Field(min_length=1)
     train_s: float = Field(0.2, gt=0.0, le=10.0)
     record_s: float | None = Field(None, gt=0.0, le=20.0)
@@ -175,7 +184,7 @@ class AmplitudeStep(_Strict):
     """A contraction at each pulse amplitude: twitches, or tetani when ``rate_pps`` is given."""
 
     kind: Literal["amplitude"]
-    label: str | None = None
+    label: Label = None
     amplitudes_v: list[Annotated[float, Field(gt=0.0, le=100.0)]] = Field(min_length=1)
     pulse_width_ms: float | None = Field(None, gt=0.0, le=10.0)
     rate_pps: float | None = Field(None, gt=0.0, le=1000.0)
@@ -200,8 +209,9 @@ RepeatStep.model_rebuild()
 class Metadata(_Strict):
     name: str = Field(pattern=r"^[a-z0-9][a-z0-9_\-]*$", max_length=80)
     version: str = Field(pattern=r"^\d+(\.\d+){0,2}$")
-    description: str = Field(min_length=1)
-    reproduces: str | None = None  # the thesis section / figure the protocol rebuilds
+    description: str = Field(min_length=1, max_length=MAX_DESCRIPTION_CHARS)
+    # the thesis section / figure the protocol rebuilds
+    reproduces: Annotated[str, Field(max_length=MAX_DESCRIPTION_CHARS)] | None = None
 
 
 class Defaults(_TrialLike):
@@ -234,11 +244,16 @@ class Protocol(_Strict):
         if depth > MAX_STEP_DEPTH:
             raise ValueError(f"steps: nested {depth} levels deep (repeat and set steps hold "
                              f"steps); the limit is {MAX_STEP_DEPTH} levels (MAX_STEP_DEPTH)")
-        count = expanded_step_count(self.steps)
-        if count > MAX_EXPANDED_STEPS:
-            raise ValueError(f"steps: expands to {count} planned steps; the limit is "
+        size = expansion(self.steps)
+        if size.steps > MAX_EXPANDED_STEPS:
+            raise ValueError(f"steps: expands to {size.steps} planned steps; the limit is "
                              f"{MAX_EXPANDED_STEPS} (MAX_EXPANDED_STEPS): lower a repeat count "
                              "or split the protocol")
+        if size.label_chars > MAX_EXPANDED_LABEL_CHARS:
+            raise ValueError(f"steps: their labels come to {size.label_chars} characters over "
+                             f"the planned steps; the limit is {MAX_EXPANDED_LABEL_CHARS} "
+                             "(MAX_EXPANDED_LABEL_CHARS): shorten the labels under repeats and "
+                             "sets")
         return self
 
 
@@ -255,26 +270,44 @@ def _children(step: Any) -> list[Any]:
     return []
 
 
+@dataclass(frozen=True)
+class Expansion:
+    """What :func:`hilctl.protocols.plan.expand` makes of some steps, counted without making
+    them (exact: a test holds the two equal): planned steps, and label characters over them."""
+
+    steps: int
+    label_chars: int
+
+    def __add__(self, other: Expansion) -> Expansion:
+        return Expansion(self.steps + other.steps, self.label_chars + other.label_chars)
+
+    def __mul__(self, times: int) -> Expansion:
+        return Expansion(self.steps * times, self.label_chars * times)
+
+
+def expansion(steps: Iterable[Any]) -> Expansion:
+    return sum((_step_expansion(s) for s in steps), Expansion(0, 0))
+
+
 def expanded_step_count(steps: Iterable[Any]) -> int:
-    """The number of planned steps :func:`hilctl.protocols.plan.expand` makes of ``steps``, counted
-    without making them (exact: a test holds the two equal)."""
-    return sum(_step_count(s) for s in steps)
+    """The number of planned steps :func:`hilctl.protocols.plan.expand` makes of ``steps``."""
+    return expansion(steps).steps
 
 
-def _step_count(step: Any) -> int:
+def _step_expansion(step: Any) -> Expansion:
+    labelled = Expansion(1, len(step.label or ""))  # one planned step carrying the label
     if isinstance(step, RepeatStep):
         passes = step.count
-        return passes * expanded_step_count(step.steps) + \
-            (passes - 1) * expanded_step_count(step.between)
+        return expansion(step.steps) * passes + expansion(step.between) * (passes - 1)
     if isinstance(step, SetStep):
         lengths = [len(v) for v in step.values.values()]
         trials = lengths[0] if step.mode == "zip" else math.prod(lengths)
-        return trials + (trials - 1) * expanded_step_count(step.between)
+        return labelled * trials + expansion(step.between) * (trials - 1)
     if isinstance(step, ForceFrequencyStep | AmplitudeStep):
         contractions = len(step.rates_pps if isinstance(step, ForceFrequencyStep)
                            else step.amplitudes_v)
-        return contractions + (contractions - 1 if step.rest_s else 0)
-    return 1  # trial, rest, twitch, tetanus
+        return labelled * contractions + Expansion(contractions - 1 if step.rest_s else 0, 0)
+    return labelled  # trial, rest, twitch, tetanus
 
 
 class LoadedProtocol(BaseModel):
@@ -472,7 +505,7 @@ def _fmt(value: Any) -> str:
         return repr(value)
     if isinstance(value, int | float):
         return format(value, ".12g")
-    return repr(value)
+    return echo(value)
 
 
 def loc_path(loc: Iterable[Any]) -> str:

@@ -162,7 +162,7 @@ def test_toml_round_trip_and_errors(tmp_path: Path) -> None:
         load_rig_config(bad)
     assert "timing.loop_hz = -1: Input should be greater than 0" in str(info.value)
     assert "encoder.speed = 3: Extra inputs are not permitted" in str(info.value)
-    with pytest.raises(ConfigurationError, match="No such file"):
+    with pytest.raises(ConfigurationError, match=r"(?i)No such file"):
         load_rig_config(tmp_path / "none.toml")
 
 

@@ -152,8 +152,9 @@ def test_rests_are_time_scaled_only_on_a_simulated_rig(schedule, tmp_path):
     assert rig.rests == [3.0, 3.0, 3.0]
     with pytest.raises(ProtocolInputError, match="only on a simulated rig"):
         ProtocolRunner(schedule, ScriptedExecutor(simulated=False), tmp_path, time_scale=10.0)
-    with pytest.raises(ProtocolInputError, match="must be > 0"):
-        ProtocolRunner(schedule, rig, tmp_path, time_scale=0.0)
+    for bad in (0.0, 1e-320, 1e10, float("nan")):
+        with pytest.raises(ProtocolInputError, match=r"must be from 0\.001 to 1e\+09"):
+            ProtocolRunner(schedule, rig, tmp_path, time_scale=bad)
 
 
 def test_progress_reports_every_step_and_ends_at_the_planned_total(schedule, tmp_path):

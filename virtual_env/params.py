@@ -14,6 +14,8 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from hilctl.echo import echo
+
 #: Geyer's human: 80 kg carried by a 22 kN isometric maximum; the frog scales it by F_max (§4).
 _HUMAN_MASS_KG = 80.0
 _HUMAN_F_MAX_N = 22000.0
@@ -180,5 +182,5 @@ def describe_validation_error(exc: ValidationError,
         name = str(err["loc"][-1]) if err["loc"] else ""
         ranges = [r for m in models if (r := allowed_range(m, name))]
         allowed = f"; allowed {ranges[0]}" if ranges and err["type"] != "extra_forbidden" else ""
-        lines.append(f"{field} = {err.get('input')!r}: {msg}{allowed}")
+        lines.append(f"{field} = {echo(err.get('input'))}: {msg}{allowed}")
     return "\n".join(lines)

@@ -15,13 +15,12 @@ from hilctl.api.loop_client import LoopRefused, LoopUnavailable
 from hilctl.api.models import ParamsPatch, TrialRequest
 from hilctl.api.problems import all_problems
 from hilctl.api.supervisor import TrialConflict
+from hilctl.echo import echo
 from hilctl.protocols.errors import ProtocolError
 from hilctl.runtime.safety import SafetyLimits
 from hilctl.virtual_env.params import ModelParams, Trial, allowed_range
 
 _RANGE_MODELS = (TrialRequest, ParamsPatch, ModelParams, Trial, SafetyLimits)
-#: An echoed value is cut to this many characters: a refusal must stay readable (and small).
-_SHOWN_CHARS = 200
 
 
 def describe(err: dict[str, Any]) -> str:
@@ -36,12 +35,7 @@ def describe(err: dict[str, Any]) -> str:
     name = loc[-1] if loc else ""
     ranges = [r for m in _RANGE_MODELS if (r := _range(m, name))]
     allowed = f"; allowed {ranges[0]}" if ranges and err.get("type") != "extra_forbidden" else ""
-    return f"{where} = {_shown(err.get('input'))}: {msg}{allowed}"
-
-
-def _shown(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= _SHOWN_CHARS else f"{text[:_SHOWN_CHARS]}… ({len(text)} chars)"
+    return f"{where} = {echo(err.get('input'))}: {msg}{allowed}"
 
 
 def _json_safe(value: Any) -> Any:
@@ -69,8 +63,8 @@ async def _validation(request: Request, exc: RequestValidationError) -> JSONResp
     for err in errors:
         item = {k: v for k, v in err.items() if k in ("type", "loc", "msg", "ctx")}
         if "input" in err:
-            item["input"] = err["input"] if len(repr(err["input"])) <= _SHOWN_CHARS \
-                else _shown(err["input"])
+            shown = echo(err["input"])
+            item["input"] = err["input"] if shown == repr(err["input"]) else shown
         item["message"] = describe(err)
         detail.append(item)
     content = jsonable_encoder(

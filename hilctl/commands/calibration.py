@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
+from hilctl.input_files import input_dir
 from hilctl.runs.calibration import list_calibrations, resolve_calibration
 from hilctl.virtual_env.stimulation import Calibration
 
@@ -22,7 +22,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     show = sub.add_parser("show", help="one calibration (default: the latest)")
     show.add_argument("ref", nargs="?", metavar="RUN_ID|FILE")
     for q in (ls, show):
-        q.add_argument("--data-dir", type=Path, default=Path("data"), metavar="DIR",
+        q.add_argument("--data-dir", type=input_dir, default="data", metavar="DIR",
                        help="the registry's directory (default %(default)s)")
         q.add_argument("--json", action="store_true", help="print JSON")
     ls.set_defaults(run=run_list)

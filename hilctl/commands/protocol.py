@@ -64,7 +64,8 @@ def _executor(args: argparse.Namespace) -> TrialExecutor:
     in-process, deterministic) or a bench's CONFIG.toml."""
     if args.rig == "offline":
         return _offline(args)
-    if args.rig in ("sim", "lockstep") or Path(args.rig).is_file():
+    # anything standing at RIG is the rig file loader's to read or refuse by its type
+    if args.rig in ("sim", "lockstep") or Path(args.rig).exists():
         return _realtime(args)
     raise UserError(f"--rig {args.rig}: unknown rig; choose offline, sim, lockstep or a "
                     f"CONFIG.toml file")

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from hilctl.echo import echo
 from hilctl.errors import UserError
+from hilctl.input_files import MAX_TRIAL_FILE_BYTES, check_input, input_dir
 from hilctl.output_paths import report_file
 
 #: Where ``hilctl protocol run`` keeps run directories: DATA_DIR/protocol_runs/RUN_ID.
@@ -23,7 +25,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=report_file, metavar="REPORT.html",
                    help="output file (default: report.html beside the trial, or in the run "
                         "directory)")
-    p.add_argument("--data-dir", type=Path, default=_DEFAULT_DATA_DIR, metavar="DIR",
+    p.add_argument("--data-dir", type=input_dir, default=str(_DEFAULT_DATA_DIR), metavar="DIR",
                    help="where protocol runs live, as for `hilctl protocol run` "
                         "(default %(default)s)")
     p.set_defaults(run=run)
@@ -34,14 +36,15 @@ def resolve(target: str, data_dir: Path) -> tuple[list[Path], Path]:
     path = Path(target)
     if not path.exists() and not any(sep in target for sep in "/\\"):
         path = data_dir / _RUNS_SUBDIR / target
-    if path.is_file():
-        return [path], path.with_suffix(".html")
     if path.is_dir():
         files = sorted(path.glob("*.mcap"))
         if not files:
-            raise UserError(f"TARGET {target!r}: {path} holds no .mcap files")
+            raise UserError(f"TARGET {echo(target)}: {echo(str(path))} holds no .mcap files")
         return files, path / "report.html"
-    raise UserError(f"TARGET {target!r}: neither a file, a directory, nor a run under "
+    if path.exists():  # a trial file, or a FIFO or a device refused as such
+        check_input(path, "trial file", MAX_TRIAL_FILE_BYTES)
+        return [path], path.with_suffix(".html")
+    raise UserError(f"TARGET {echo(target)}: neither a file, a directory, nor a run under "
                     f"{data_dir / _RUNS_SUBDIR}")
 
 
@@ -52,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     trials, skipped = load_trials(files)
     if not trials:
         reasons = "; ".join(f"{p.name}: {why}" for p, why in skipped)
-        raise UserError(f"TARGET {args.target!r}: no readable hilctl trial ({reasons})")
+        raise UserError(f"TARGET {echo(args.target)}: no readable hilctl trial ({reasons})")
     out = args.out or report_file(str(default_out))
     out.write_text(build_report(f"hilctl report — {args.target}", trials, skipped))
     print(f"wrote {out} ({len(trials)} trial(s)"

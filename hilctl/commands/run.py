@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from functools import partial
 from pathlib import Path
@@ -15,7 +16,7 @@ from hilctl.drivers.config import StimulationConfig, load_rig_config
 from hilctl.drivers.interfaces import DriverError
 from hilctl.drivers.rig import open_rig
 from hilctl.drivers.sim.faults import FaultSpec
-from hilctl.errors import UserError
+from hilctl.errors import RigStartError, UserError
 from hilctl.output_paths import socket_path, trial_file
 from hilctl.recording.recorder import recording
 from hilctl.runtime.command_handlers import serve_command
@@ -240,7 +241,7 @@ def run_realtime_trial(trial: Trial, options: RealtimeRunOptions, out: Path | No
                               shield_cpu=options.shield_cpu)
         server = None
         try:
-            runtime.configure()
+            configure_rig(runtime)
             if options.control_socket is not None:
                 server = CommandServer(options.control_socket, partial(serve_command, runtime))
                 runtime.idle_hook = server.poll
@@ -256,6 +257,16 @@ def run_realtime_trial(trial: Trial, options: RealtimeRunOptions, out: Path | No
     return summary
 
 
+def configure_rig(runtime: LoopRuntime) -> None:
+    """Configure the rig, a device that does not answer being a :class:`RigStartError`: a
+    stimulator whose link corrupts its replies ended ``hilctl run`` in a traceback."""
+    try:
+        runtime.configure()
+    except DriverError as exc:
+        raise RigStartError(f"the rig did not start: {exc}; no trial ran and no file was "
+                            "written") from None
+
+
 def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | None
                         ) -> TrialSummary:
     """The rig emulator in this process, one rig tick per loop tick on a virtual clock: the
@@ -269,7 +280,7 @@ def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | N
     runtime = LoopRuntime(rig, options.coupling, options.limits, trial.params.dt_s,
                           realtime=False, clock=VirtualClock())
     try:
-        runtime.configure()
+        configure_rig(runtime)
         if out is None:
             return runtime.run_trial(trial, None)
         metadata = runtime.trial_metadata(trial, rig_meta, "lockstep")
@@ -282,7 +293,14 @@ def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | N
 def run(args: argparse.Namespace) -> int:
     trial = trial_from_args(args)
     out = args.out or trial_file(time.strftime("hilctl-trial-%Y%m%d-%H%M%S.mcap"))
-    summary = run_realtime_trial(trial, realtime_options_from_args(args), out)
+    try:
+        summary = run_realtime_trial(trial, realtime_options_from_args(args), out)
+    except RigStartError as exc:  # a failed trial of no ticks, said as such
+        if args.json:
+            print(json.dumps({"status": TrialStatus.FAILED.value, "ticks": 0, "faults": [],
+                              "error": str(exc), "out": None}))
+        print(f"hilctl run: failed: {exc}", file=sys.stderr)
+        return 1
     result = summary.as_json(str(out))
     if args.json:
         print(json.dumps(result))

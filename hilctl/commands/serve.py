@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 
 from hilctl.children import check_data_dir_free, python_argv
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
+from hilctl.echo import echo
 from hilctl.errors import UserError
 from hilctl.output_paths import output_dir
 from hilctl.runtime.rigs import DEFAULT_SIM_TRANSPORT, SIM_TRANSPORTS
@@ -90,8 +91,9 @@ def run(args: argparse.Namespace) -> int:
                                    ("start_trial_s", args.start_trial)) if v is not None}
     settings = Settings(**overrides)
     settings = settings.model_copy(update={"data_dir": settings.data_dir.resolve()})
-    if args.rig is not None and not Path(args.rig).is_file():
-        raise UserError(f"--rig {args.rig}: no such file")
+    # anything standing there is the rig file loader's to read or refuse by its type
+    if args.rig is not None and not Path(args.rig).exists():
+        raise UserError(f"--rig {echo(args.rig)}: no such file")
     rig = "sim" if args.sim else str(Path(args.rig).resolve()) if args.rig else None
     if rig is not None:
         settings = settings.model_copy(update={

@@ -6,6 +6,7 @@ import argparse
 import json
 from typing import TYPE_CHECKING
 
+from hilctl.input_files import input_dir
 from hilctl.output_paths import trial_file
 
 if TYPE_CHECKING:
@@ -17,6 +18,9 @@ if TYPE_CHECKING:
 #: the parser loads no pydantic (tests/test_cli_imports.py checks that they are the models').
 TRIAL_DEFAULTS = {"gain": 4.0, "offset": 0.1, "delay_ms": 20.0, "t_ext_s": 0.0,
                   "initial_height_m": 1.2, "duration_s": 15.0}
+#: The ode5 reference's sub-steps per tick, each multiplying the trial's cost: it converges from
+#: about 50 (docs/design/model.md §7), and 1000 already takes minutes for a 15 s trial.
+MAX_N_SUB = 1_000
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -34,7 +38,7 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "its stimulation code: the prediction of that preparation's HIL trial")
     p.add_argument("--stim-code", choices=["rate", "recruitment"], default=None,
                    help="with --calibration: the code (default the rig's default)")
-    p.add_argument("--data-dir", default="data", metavar="DIR",
+    p.add_argument("--data-dir", type=input_dir, default="data", metavar="DIR",
                    help="where --calibration RUN_ID is looked up (default %(default)s)")
     p.set_defaults(run=run)
 
@@ -72,6 +76,7 @@ def trial_from_args(args: argparse.Namespace) -> Trial:
 
 def parse_overrides(items: list[str]) -> dict[str, object]:
     """``NAME=VALUE`` pairs; values are read as JSON numbers or taken as text."""
+    from hilctl.echo import echo
     from hilctl.errors import UserError
     from hilctl.virtual_env.params import ModelParams
 
@@ -81,9 +86,9 @@ def parse_overrides(items: list[str]) -> dict[str, object]:
         name, sep, text = item.partition("=")
         name = name.strip()
         if not sep or not name:
-            raise UserError(f"--set {item!r}: expected NAME=VALUE")
+            raise UserError(f"--set {echo(item)}: expected NAME=VALUE")
         if name not in known:
-            raise UserError(f"--set {name}: unknown parameter; known: {', '.join(known)}")
+            raise UserError(f"--set {echo(name)}: unknown parameter; known: {', '.join(known)}")
         try:
             changes[name] = json.loads(text)
         except json.JSONDecodeError:
@@ -97,8 +102,10 @@ def run(args: argparse.Namespace) -> int:
     from hilctl.offline.trials import run_offline, write_offline_log
 
     trial = trial_from_args(args)
-    if args.n_sub is not None and args.n_sub < 1:
-        raise UserError(f"--n-sub = {args.n_sub}: must be a whole number ≥ 1")
+    if args.n_sub is not None and not 1 <= args.n_sub <= MAX_N_SUB:
+        raise UserError(f"--n-sub = {args.n_sub}: must be a whole number from 1 to {MAX_N_SUB} "
+                        "(MAX_N_SUB: sub-steps per 0.5 ms tick; the reference converges "
+                        "from about 50)")
     if args.calibration is not None and args.n_sub is not None:
         raise UserError("--calibration and --n-sub: the ode5 reference has the software muscle "
                         "only; choose one")

@@ -17,6 +17,7 @@ import math
 import os
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Executor, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass
@@ -25,6 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from hilctl.echo import cut, echo
 from hilctl.errors import UserError, trial_problems
 from hilctl.json_values import json_safe
 from hilctl.offline.sweep_engine import batch_metrics, kernel_holds_gil
@@ -44,30 +46,42 @@ _DASK_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx")
 _DASK_POLL_S = 1.0
 #: How long a Dask sweep waits with no worker at all before it gives up (``--worker-timeout-s``).
 DEFAULT_WORKER_TIMEOUT_S = 60.0
+#: Values on one axis (the thesis's finest grid has 41), and cells in the whole grid (the grid's
+#: rows and files are built before any cell runs): checked before either is made.
+MAX_AXIS_VALUES = 1_000
+MAX_SWEEP_CELLS = 100_000
 
 
 def parse_values(flag: str, text: str) -> list[float]:
     """``a,b,c`` or ``start:stop:count`` (evenly spaced, both ends included) as a list of floats."""
     text = text.strip()
+    if text.count(",") >= MAX_AXIS_VALUES:
+        raise UserError(f"{flag}: {text.count(',') + 1} values; the limit is {MAX_AXIS_VALUES} "
+                        "per axis (MAX_AXIS_VALUES)")
     if ":" in text:
         parts = text.split(":")
         if len(parts) != 3:
-            raise UserError(f"{flag} {text!r}: expected start:stop:count, e.g. 1:4:4")
+            raise UserError(f"{flag} {echo(text)}: expected start:stop:count, e.g. 1:4:4")
         start, stop = (_number(flag, text, p) for p in parts[:2])
         try:
             count = int(parts[2])
         except ValueError:
             count = 0
         if count < 1 or str(count) != parts[2].strip():
-            raise UserError(f"{flag} {text!r}: count {parts[2]!r} must be a whole number ≥ 1")
+            raise UserError(f"{flag} {echo(text)}: count {echo(parts[2])} must be a whole "
+                            "number ≥ 1")
+        if count > MAX_AXIS_VALUES:
+            raise UserError(f"{flag} {echo(text)}: count {count}; the limit is "
+                            f"{MAX_AXIS_VALUES} values per axis (MAX_AXIS_VALUES)")
         if count == 1 and start != stop:
-            raise UserError(f"{flag} {text!r}: a count of 1 needs start = stop")
+            raise UserError(f"{flag} {echo(text)}: a count of 1 needs start = stop")
         values = [float(f"{v:.12g}") for v in np.linspace(start, stop, count)]
     else:
         values = [_number(flag, text, p) for p in text.split(",")]
-    repeated = sorted({v for v in values if values.count(v) > 1})
+    repeated = sorted(v for v, n in Counter(values).items() if n > 1)
     if repeated:
-        raise UserError(f"{flag} {text!r}: repeated value(s) {', '.join(map(repr, repeated))}")
+        raise UserError(f"{flag} {echo(text)}: repeated value(s) "
+                        f"{cut(', '.join(map(repr, repeated)))}")
     return values
 
 
@@ -75,9 +89,9 @@ def _number(flag: str, text: str, item: str) -> float:
     try:
         value = float(item)
     except ValueError:
-        raise UserError(f"{flag} {text!r}: {item.strip()!r} is not a number") from None
+        raise UserError(f"{flag} {echo(text)}: {echo(item.strip())} is not a number") from None
     if not math.isfinite(value):
-        raise UserError(f"{flag} {text!r}: {item.strip()!r} is not a finite number")
+        raise UserError(f"{flag} {echo(text)}: {echo(item.strip())} is not a finite number")
     return value
 
 
@@ -102,6 +116,13 @@ class SweepSpec:
     axes: dict[str, list[float]]
     duration_s: float
     overrides: dict[str, object]
+
+    def __post_init__(self) -> None:
+        cells = math.prod(len(self.axes[a]) for a in AXES)
+        if cells > MAX_SWEEP_CELLS:
+            sizes = " × ".join(str(len(self.axes[a])) for a in AXES)
+            raise UserError(f"the grid has {cells} cells ({sizes}); the limit is "
+                            f"{MAX_SWEEP_CELLS} (MAX_SWEEP_CELLS): split the sweep")
 
     def cells(self) -> list[Cell]:
         return [Cell(*values) for values in itertools.product(*(self.axes[a] for a in AXES))]
@@ -243,10 +264,10 @@ def scheduler_address(text: str) -> str:
     scheme = scheme if sep else "tcp"
     host, colon, port = rest.rpartition(":")
     if scheme not in _DASK_SCHEMES:
-        raise UserError(f"--scheduler {text}: unknown protocol {scheme!r}; allowed "
+        raise UserError(f"--scheduler {echo(text)}: unknown protocol {scheme!r}; allowed "
                         f"{', '.join(_DASK_SCHEMES)} (e.g. tcp://127.0.0.1:8786)")
     if not (colon and host and port.isdigit() and 1 <= int(port) <= 65535):
-        raise UserError(f"--scheduler {text}: expected [tcp://]HOST:PORT with PORT a whole "
+        raise UserError(f"--scheduler {echo(text)}: expected [tcp://]HOST:PORT with PORT a whole "
                         "number in [1, 65535], e.g. tcp://127.0.0.1:8786")
     return f"{scheme}://{host}:{int(port)}"
 

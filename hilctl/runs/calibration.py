@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -156,8 +157,11 @@ def load_calibration_file(path: Path) -> Calibration:
 
 
 def resolve_calibration(ref: str | None, data_dir: Path) -> Calibration:
-    """``ref`` as a file, else a run id in ``data_dir``'s registry; None: the latest there."""
-    if ref is not None and (Path(ref).is_file() or ref.endswith(".json")):
+    """``ref`` as a file, else a run id in ``data_dir``'s registry; None: the latest there.
+
+    Anything but a directory standing at ``ref`` is taken as the file meant (and a FIFO or a
+    device refused as such, not looked up as a run id); a directory may be a run's own."""
+    if ref is not None and (_names_a_file(ref) or ref.endswith(".json")):
         return load_calibration_file(Path(ref))
     registry_path = data_dir / "registry.sqlite"
     found = None
@@ -173,6 +177,10 @@ def resolve_calibration(ref: str | None, data_dir: Path) -> Calibration:
         raise UserError(f"--calibration: {what} in {registry_path} (make one with 'hilctl "
                         f"protocol run {CALIBRATION_PROTOCOL} --data-dir {data_dir}')")
     return parse_calibration(found, f"calibration {found.get('run_id', ref)!r}")
+
+
+def _names_a_file(ref: str) -> bool:
+    return os.path.lexists(ref) and not os.path.isdir(ref)
 
 
 def list_calibrations(data_dir: Path) -> list[Calibration]:
