@@ -13,12 +13,17 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import httpx
 
 TOKEN = "test-token-0123456789abcdef"
 READY_TIMEOUT_S = 90.0  # a failure guard only; start-up takes a second or two
+GUARD_S = 120.0  # a failure guard only: how long a trial's end or a loop's state may take
+#: Only paces the polling: /status is a cache the service refreshes every 0.1 s, and a busy poll
+#: would take the CPU from the loop and rig-sim. Pass or fail never depends on it.
+_POLL_PACE_S = 0.1
 
 
 def free_port() -> int:
@@ -108,3 +113,15 @@ class Server:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def status_until(c: httpx.Client, condition, what: str) -> dict:
+    """Poll ``GET /status`` until ``condition(status)`` holds (the loop's state is another
+    process's: there is no event to wait on)."""
+    deadline = time.monotonic() + GUARD_S
+    while time.monotonic() < deadline:
+        status = c.get("/status").json()
+        if condition(status):
+            return status
+        time.sleep(_POLL_PACE_S)
+    raise AssertionError(f"no {what} within {GUARD_S:g} s; last status: {status}")

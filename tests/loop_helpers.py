@@ -56,6 +56,9 @@ class ListRecorder:
         columns["phase"] = columns["phase"].astype(np.int8)
         return columns
 
+    def reader_gone(self) -> str | None:
+        return None  # a list in this process cannot die apart from the loop
+
     def push_tick(self, values: tuple) -> bool:
         self.ticks.append(values)
         return True

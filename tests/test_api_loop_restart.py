@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import os
 import signal
-import time
 
 import pytest
-from api_harness import Server, loop_available
+from api_harness import GUARD_S, Server, loop_available, status_until
 from proc_helpers import descendants, names_a_lost_link, wait_until_gone
 from pydantic import ValidationError
 
@@ -24,23 +23,9 @@ from hilctl.drivers.interfaces import Fault
 from hilctl.recording.trial_log import read_trial_log
 from hilctl.registry import Registry
 
-GUARD_S = 120.0
-#: Only paces the polling: /status is a cache the service refreshes every 0.1 s, and a busy poll
-#: would take the CPU from the loop and rig-sim. Pass or fail never depends on it.
-_POLL_PACE_S = 0.1
 IN_FLIGHT_TICKS = 200  # 0.1 s: the default drop from 1.2 m lands at tick ≈ 414
 needs_loop = pytest.mark.skipif(not loop_available(),
                                 reason="needs the real loop: `hilctl loop` is not available yet")
-
-
-def _status_until(c, condition, what: str) -> dict:
-    deadline = time.monotonic() + GUARD_S
-    while time.monotonic() < deadline:
-        status = c.get("/status").json()
-        if condition(status):
-            return status
-        time.sleep(_POLL_PACE_S)
-    raise AssertionError(f"no {what} within {GUARD_S:g} s; last status: {status}")
 
 
 def _kill_loop(c) -> tuple[int, list[int]]:
@@ -64,7 +49,7 @@ def test_a_killed_loop_fails_its_trial_and_comes_back(tmp_path):
         # Killed and run again within the first flight (touchdown is at tick ≈ 414): on a badly
         # loaded machine a stance can end in a real safety fault (vcm_range) before the kill.
         trial_id = c.post("/trials", json={"duration_s": 60.0}).json()["id"]
-        _status_until(c, lambda s: (s["loop_trial"] or {}).get("id") == trial_id
+        status_until(c, lambda s: (s["loop_trial"] or {}).get("id") == trial_id
                       and s["tick"] >= IN_FLIGHT_TICKS, "first 0.1 s of the trial recorded")
         old_pid, old_members = _kill_loop(c)
 
@@ -76,7 +61,7 @@ def test_a_killed_loop_fails_its_trial_and_comes_back(tmp_path):
         ticks = len(read_trial_log(path).columns["tick"])
         assert ticks >= IN_FLIGHT_TICKS and trial["metrics"]["ticks"] == ticks
 
-        status = _status_until(c, lambda s: s["loop"]["state"] == "up", "loop back up")
+        status = status_until(c, lambda s: s["loop"]["state"] == "up", "loop back up")
         assert status["state"] == "inactive"
         loop = status["loop"]
         assert (loop["restarts"], loop["last_exit"]) == (1, "killed by SIGKILL")
@@ -105,7 +90,7 @@ def test_without_a_loop_trials_are_refused_and_estop_still_answers(tmp_path, env
     with Server(tmp_path, sim=True, env=env) as server, \
             server.client(headers=server.auth, timeout=GUARD_S + 10) as c:
         _, old_members = _kill_loop(c)
-        status = _status_until(c, lambda s: s["loop"]["state"] == state, f"loop {state}")
+        status = status_until(c, lambda s: s["loop"]["state"] == state, f"loop {state}")
         assert status["state"] == "unavailable" and status["loop"]["pid"] is None
         assert f"the loop is {state}" in status["loop_error"]
 
@@ -162,7 +147,7 @@ def test_an_unplugged_rig_fails_its_trial_and_a_fresh_loop_reopens_it(tmp_path):
     with Server(tmp_path, sim=True) as server, \
             server.client(headers=server.auth, timeout=GUARD_S + 10) as c:
         trial_id = c.post("/trials", json={"duration_s": 60.0}).json()["id"]
-        _status_until(c, lambda s: (s["loop_trial"] or {}).get("id") == trial_id
+        status_until(c, lambda s: (s["loop_trial"] or {}).get("id") == trial_id
                       and s["tick"] >= IN_FLIGHT_TICKS, "first 0.1 s of the trial recorded")
         loop_pid = c.get("/status").json()["loop"]["pid"]
         rig_sim = [p for p, cmdline in descendants(loop_pid).items() if "rig-sim" in cmdline]
@@ -177,7 +162,7 @@ def test_an_unplugged_rig_fails_its_trial_and_a_fresh_loop_reopens_it(tmp_path):
         # the same words whether the service saw the trial end or the loop exit first
         assert trial["error"].startswith(f"sensor at tick {fault['tick']} ({fault['detail']})")
         assert trial["metrics"]["ticks"] == fault["tick"] + 1  # every tick up to the fault
-        status = _status_until(c, lambda s: s["loop"]["state"] == "up"
+        status = status_until(c, lambda s: s["loop"]["state"] == "up"
                                and s["loop"]["restarts"] == 1, "a fresh loop")
         assert status["loop"]["last_exit"] == "exit status 1"  # the loop left: its link was down
         r = c.post("/trials", json={"duration_s": 0.1})
@@ -194,7 +179,7 @@ def test_stopping_the_service_mid_trial_ends_that_trial_aborted_with_its_file(tm
     with Server(tmp_path, sim=True) as server, \
             server.client(headers=server.auth, timeout=GUARD_S + 10) as c:
         trial_id = c.post("/trials", json={"duration_s": 60.0}).json()["id"]
-        _status_until(c, lambda s: (s["loop_trial"] or {}).get("id") == trial_id
+        status_until(c, lambda s: (s["loop_trial"] or {}).get("id") == trial_id
                       and s["tick"] >= IN_FLIGHT_TICKS, "first 0.1 s of the trial recorded")
         server.process.send_signal(signum)
         assert server.process.wait(GUARD_S) == 0

@@ -16,16 +16,15 @@ from hilctl.drivers.interfaces import DriverError
 from hilctl.drivers.rig import open_rig
 from hilctl.drivers.sim.faults import FaultSpec
 from hilctl.errors import UserError
-from hilctl.recording.recorder import recording
 from hilctl.runtime.command_handlers import serve_command
 from hilctl.runtime.command_socket import CommandServer
 from hilctl.runtime.daemon import LoopSettings
 from hilctl.runtime.manager import LoopRuntime
+from hilctl.runtime.recorded import run_recorded
 from hilctl.runtime.rigs import (
     DEFAULT_SIM_TRANSPORT,
     LOCKSTEP,
     SIM_TRANSPORTS,
-    LockstepRing,
     bench_file,
     lockstep_rig,
     rig_configuration,
@@ -246,8 +245,8 @@ def run_realtime_trial(trial: Trial, options: RealtimeRunOptions, out: Path | No
             if out is None:
                 return runtime.run_trial(trial, None)
             metadata = runtime.trial_metadata(trial, rig_meta, "realtime")
-            with recording(out, metadata, trial.params.dt_s) as ring:
-                summary = runtime.run_trial(trial, ring)
+            summary = run_recorded(out, metadata, trial.params.dt_s,
+                                   partial(runtime.run_trial, trial))
         finally:
             if server is not None:
                 server.close()
@@ -272,8 +271,8 @@ def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | N
         if out is None:
             return runtime.run_trial(trial, None)
         metadata = runtime.trial_metadata(trial, rig_meta, "lockstep")
-        with recording(out, metadata, trial.params.dt_s) as ring:
-            return runtime.run_trial(trial, LockstepRing(ring))
+        return run_recorded(out, metadata, trial.params.dt_s, partial(runtime.run_trial, trial),
+                            lockstep=True)
     finally:
         runtime.close()
 
@@ -296,4 +295,9 @@ def run(args: argparse.Namespace) -> int:
               f"  TET µs      p50 {tet['p50']:.1f} p99 {tet['p99']:.1f} "
               f"p99.9 {tet['p999']:.1f} max {tet['max']:.1f}\n"
               f"  wrote {out}")
+        for fault in summary.faults:
+            print(f"  fault at tick {fault['tick']}: {fault['reason']}"
+                  + (f": {fault['detail']}" if "detail" in fault else ""))
+            if "recover" in fault:
+                print(f"  {fault['file']}: run `{fault['recover']}`")
     return 0 if summary.status in (TrialStatus.DONE, TrialStatus.COLLAPSED) else 1

@@ -225,19 +225,65 @@ def _wait_ready(proc: subprocess.Popen[bytes], stdout: IO[bytes],
     raise RecorderStartError(f"recorder for {out_path}: {reason}")
 
 
+class RecorderLink:
+    """One trial's records on their way to its recorder process: the ring the loop pushes into
+    (a :class:`~hilctl.runtime.interfaces.RecordSink`) and the process that drains it.
+
+    The loop asks :meth:`reader_gone` every tick, so a recorder that dies mid-trial (killed, out
+    of memory) ends the trial on a ``recorder`` fault on the tick it is seen: without that the
+    ring would take the ticks nobody reads and the trial end ``done`` with a short, unfinished
+    file. The check is one ``poll`` of a pidfd (readable once the process has exited), made
+    after the tick's execution time is measured.
+    """
+
+    def __init__(self, ring: TickRing, process: subprocess.Popen[bytes], out_path: Path) -> None:
+        self.ring, self.process, self.out_path = ring, process, out_path
+        self.push_tick, self.push_last_tick = ring.push_tick, ring.push_last_tick
+        self.push_params, self.push_event, self.push_end = (ring.push_params, ring.push_event,
+                                                            ring.push_end)
+        self._pidfd = os.pidfd_open(process.pid)
+        self._exited = select.poll()
+        self._exited.register(self._pidfd, select.POLLIN)
+
+    @property
+    def drops(self) -> int:
+        return self.ring.drops
+
+    def reader_gone(self) -> str | None:
+        """Why the recorder is gone, short enough for the fault event's ring slot (the trial's
+        summary then adds the file's count and the recovery command); None while it records."""
+        if not self._exited.poll(0):
+            return None
+        return f"{exit_text(self.process.wait())} mid-trial: the trial file is unfinished"
+
+    def close(self) -> None:
+        os.close(self._pidfd)
+
+
+def exit_text(status: int) -> str:
+    """'the recorder exited with status 1' or '... was killed by SIGKILL'."""
+    if status < 0:
+        with contextlib.suppress(ValueError):
+            return f"the recorder was killed by {signal.Signals(-status).name}"
+    return f"the recorder exited with status {status}"
+
+
 @contextlib.contextmanager
 def recording(out_path: str | Path, metadata: Mapping[str, Mapping[str, Any]],
-              dt_s: float = TICK_S) -> Iterator[TickRing]:
+              dt_s: float = TICK_S) -> Iterator[RecorderLink]:
     """A fresh ring with a recorder process draining it into ``out_path``, for one trial.
 
     On exit the recorder is given the time to drain the ring and finish the file (it stops at
     the END record the loop pushes); if END never came it is stopped with SIGTERM, which also
-    finishes the file: at once when the body raised, else after a timeout.
+    finishes the file: at once when the body raised, else after a timeout. How the recorder
+    ended is then ``link.process.returncode``: :func:`hilctl.runtime.recorded.run_recorded`
+    turns anything but 0 into the trial's ``recorder`` fault.
     """
     with TickRing.create() as ring:
         proc = start_recorder_process(ring.name, out_path, metadata, dt_s, time.time_ns())
+        link = RecorderLink(ring, proc, Path(out_path))
         try:
-            yield ring
+            yield link
         except BaseException:
             proc.terminate()  # the trial broke off: no END may come, so finish the file now
             raise
@@ -247,8 +293,9 @@ def recording(out_path: str | Path, metadata: Mapping[str, Mapping[str, Any]],
             except subprocess.TimeoutExpired:
                 proc.terminate()
                 proc.wait(timeout=_FINISH_TIMEOUT_S)
+            link.close()
             if proc.returncode != 0:
-                log.warning("the recorder exited with status %d (%s)", proc.returncode, out_path)
+                log.warning("%s (%s)", exit_text(proc.returncode), out_path)
 
 
 def main(argv: list[str] | None = None) -> int:

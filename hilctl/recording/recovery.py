@@ -49,7 +49,7 @@ class RecoveryReport:
     """What ``recover_trial_log`` found and did."""
 
     path: Path
-    status: str  # "complete" (left alone) or "recovered"
+    status: str  # "complete" (left alone), "recovered", or "unfinished" (surveyed only)
     ticks: int = 0
     last_tick: int | None = None
     expected_ticks: int | None = None  # the ticks the trial was to run, if its metadata says
@@ -93,6 +93,19 @@ def is_complete(path: str | Path) -> bool:
             return make_reader(f).get_summary() is not None
         except Exception:  # a damaged summary fails in any of its decoders: not complete
             return False
+
+
+def survey_trial_log(path: str | Path) -> RecoveryReport:
+    """What ``path`` holds intact (its ticks and the trial's expected count), writing nothing: how
+    a trial whose recorder died says how much of it the file keeps before anyone recovers it.
+    Raises ValueError if ``path`` is not an MCAP file at all."""
+    path = Path(path)
+    contents = _read_intact(path)
+    complete = contents.problem is None and not contents.dropped_metadata and is_complete(path)
+    return _tally_all(RecoveryReport(path, "complete" if complete else "unfinished",
+                                     kept_bytes=contents.kept_bytes,
+                                     discarded_bytes=contents.size - contents.kept_bytes,
+                                     problem=contents.problem), contents)
 
 
 def recover_trial_log(path: str | Path, out: str | Path | None = None) -> RecoveryReport:

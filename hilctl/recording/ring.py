@@ -150,6 +150,11 @@ class TickRing:
 
     # --- producer (single process, hot path) -------------------------------------------------
 
+    def reader_gone(self) -> str | None:
+        """A bare ring does not watch its reader: that is a recorder in this process (the tests)
+        or a recorder process, which :class:`~hilctl.recording.recorder.RecorderLink` watches."""
+        return None
+
     def push_tick(self, values: Sequence[float | int]) -> bool:
         """Publish one tick (values in :data:`TICK_RECORD_FIELDS` order); False if the ring is full
         (only the end reserve left): the recorder has fallen behind.

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+from functools import partial
 from pathlib import Path
 
 from hilctl.drivers.rig import open_rig
@@ -18,14 +19,13 @@ from hilctl.errors import UserError
 from hilctl.protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv
 from hilctl.protocols.plan import PlannedIsometric, PlannedTrial
 from hilctl.protocols.runner import Provenance, TrialOutcome
-from hilctl.recording.recorder import recording
 from hilctl.recording.trial_log import read_trial_log
 from hilctl.runs.calibration import uncalibrated_bench
 from hilctl.runtime.manager import LoopRuntime
+from hilctl.runtime.recorded import run_recorded
 from hilctl.runtime.rigs import (
     LOCKSTEP,
     SIMULATED_RIGS,
-    LockstepRing,
     lockstep_rig,
     rig_configuration,
 )
@@ -73,8 +73,8 @@ class RealtimeExecutor:
         runtime = self._loop()
         metadata = runtime.trial_metadata(trial, self._rig_meta, "protocol-realtime")
         metadata["hilctl.protocol"] = provenance.model_dump(mode="json")
-        with recording(out, metadata, trial.params.dt_s) as ring:
-            return run(runtime, LockstepRing(ring) if self._rig == LOCKSTEP else ring)
+        return run_recorded(out, metadata, trial.params.dt_s, partial(run, runtime),
+                            lockstep=self._rig == LOCKSTEP)
 
     def run_trial(self, step: PlannedTrial, out_path: Path, provenance: Provenance
                   ) -> TrialOutcome:

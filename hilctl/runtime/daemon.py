@@ -10,17 +10,20 @@ from __future__ import annotations
 
 import logging
 import os
+from functools import partial
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from hilctl.children import die_with_parent, lock_data_dir
 from hilctl.drivers.rig import open_rig
-from hilctl.recording.recorder import RecorderStartError, recording
+from hilctl.recording.recorder import RecorderLink, RecorderStartError
 from hilctl.runs.calibration import uncalibrated_bench
 from hilctl.runtime.command_handlers import serve_command
 from hilctl.runtime.command_socket import CommandServer
+from hilctl.runtime.interfaces import RecordSink
 from hilctl.runtime.manager import LoopRuntime
+from hilctl.runtime.recorded import run_recorded
 from hilctl.runtime.rigs import DEFAULT_SIM_TRANSPORT, Transport, rig_configuration
 from hilctl.runtime.safety import SafetyLimits
 from hilctl.runtime.status import LoopState, TrialStatus, TrialSummary
@@ -136,6 +139,19 @@ class LoopDaemon:
                 continue
             self._run(self.pending)
 
+    def _name_ring(self, link: RecorderLink) -> None:
+        self.ring_name = link.ring.name  # the service's telemetry reads the trial from it
+
+    def _run_ticks(self, pending: dict, sink: RecordSink) -> TrialSummary:
+        try:
+            if pending["pulses"] is None:
+                return self.runtime.run_trial(pending["trial"], sink)
+            # isometric: VCM held, pulses on the given ticks
+            return self.runtime.run_isometric(pending["trial"], pending["pulses"], sink,
+                                              pending["amplitude_mv"])
+        finally:
+            self.ring_name = None
+
     def _run(self, pending: dict) -> None:
         trial, out = pending["trial"], pending["out"]
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -144,16 +160,8 @@ class LoopDaemon:
         metadata = self.runtime.trial_metadata(trial, self.rig_meta, "realtime")
         metadata["hilctl.trial"]["trial_id"] = pending["id"]
         try:
-            with recording(out, metadata, trial.params.dt_s) as ring:
-                self.ring_name = ring.name
-                try:
-                    if pending["pulses"] is None:
-                        summary = self.runtime.run_trial(trial, ring)
-                    else:  # isometric: VCM held, pulses on the given ticks
-                        summary = self.runtime.run_isometric(trial, pending["pulses"], ring,
-                                                             pending["amplitude_mv"])
-                finally:
-                    self.ring_name = None
+            summary = run_recorded(out, metadata, trial.params.dt_s,
+                                   partial(self._run_ticks, pending), on_start=self._name_ring)
         except RecorderStartError as exc:  # no tick ran: the rig was never activated
             summary = TrialSummary(status=TrialStatus.FAILED, faults=[
                 {"tick": 0, "reason": "recorder", "detail": str(exc)}])

@@ -33,6 +33,10 @@ class RecordSink(Protocol):
     def drops(self) -> int:
         """Records refused since the ring was made (a full ring)."""
 
+    def reader_gone(self) -> str | None:
+        """Why the reader of these records is gone (its process exited), or None while it
+        reads: asked every tick, after the push."""
+
     def push_tick(self, values: TickRecord) -> bool: ...
     def push_last_tick(self, values: TickRecord) -> bool: ...
     def push_params(self, change: dict) -> bool: ...

@@ -16,6 +16,7 @@ import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from hilctl.children import child_env, python_argv
 from hilctl.drivers.config import RigConfig, load_rig_config, rig_config
@@ -24,8 +25,10 @@ from hilctl.drivers.sim.inprocess import InProcessRig, LockstepRig
 from hilctl.drivers.sim.plant import PlantConfig
 from hilctl.drivers.sim.process import DEFAULT_TRANSPORT, TRANSPORTS, Transport
 from hilctl.errors import UserError
-from hilctl.recording.ring import TickRing
 from hilctl.virtual_env.hil import CouplingParams
+
+if TYPE_CHECKING:
+    from hilctl.recording.recorder import RecorderLink
 
 #: ``--rig lockstep``: the rig emulator in-process, deterministic and faster than real time.
 LOCKSTEP = "lockstep"
@@ -157,19 +160,20 @@ def lockstep_rig(coupling: CouplingParams, seed: int = 0, faults: FaultSpec | No
 
 
 class LockstepRing:
-    """A tick ring the lock-step loop may wait on: with no real time to keep, a full ring means
-    "let the recorder catch up", not "the recorder fell behind"."""
+    """A recorder the lock-step loop may wait on: with no real time to keep, a full ring means
+    "let the recorder catch up", not "the recorder fell behind" — while the recorder lives."""
 
-    def __init__(self, ring: TickRing) -> None:
-        self._ring = ring
-        self.push_params, self.push_event = ring.push_params, ring.push_event
-        self.push_end, self.push_last_tick = ring.push_end, ring.push_last_tick
+    def __init__(self, link: RecorderLink) -> None:
+        self._link, self._ring = link, link.ring
+        self.push_params, self.push_event = link.push_params, link.push_event
+        self.push_end, self.push_last_tick = link.push_end, link.push_last_tick
+        self.reader_gone = link.reader_gone
 
     @property
     def drops(self) -> int:
         return self._ring.drops
 
     def push_tick(self, values: tuple) -> bool:
-        while self._ring.backlog >= self._ring.tick_capacity:
+        while self._ring.backlog >= self._ring.tick_capacity and self.reader_gone() is None:
             time.sleep(0.001)  # the recorder is another process: nothing to wake on here
         return self._ring.push_tick(values)

@@ -54,6 +54,7 @@ class TrialRun:
         zero_m = control.hil.zero_m
         se_length = None if control.hil.virtual else control.hil.muscle.se_length
         push = self.recorder.push_tick if self.recorder is not None else None
+        recorder_gone = self.recorder.reader_gone if self.recorder is not None else None
         late_hist, tet_hist = rt.lateness, rt.tet
         lateness_arr, tet_arr = self.times.lateness_us, self.times.tet_us
         t0 = deadline = grid.first_deadline()
@@ -93,6 +94,9 @@ class TrialRun:
                     int(sample.faults) | int(reason), zero_m, se_length)):
                 reason |= self._keep_last_tick(record)
             summary.ticks = k + 1
+            if recorder_gone is not None and (lost := recorder_gone()) is not None:
+                self.enter_fault(reason | FaultReason.RECORDER, k, sample, lost)
+                return
             if reason:
                 self.enter_fault(reason, k, sample)
                 return
