@@ -160,6 +160,16 @@ class Journal:
             os.fsync(f.fileno())
 
 
+def check_time_scale(time_scale: float) -> float:
+    """``time_scale`` if within :data:`TIME_SCALE_RANGE`, else a :class:`ProtocolInputError`
+    naming it (the CLI checks it as its flag is read, before a run directory is made)."""
+    low, high = TIME_SCALE_RANGE
+    if not low <= time_scale <= high:
+        raise ProtocolInputError(f"--time-scale = {time_scale!r}: must be from {low:g} to "
+                                 f"{high:g} (rests are divided by it; 1 keeps them as written)")
+    return time_scale
+
+
 class ProtocolRunner:
     """Walks a :class:`~hilctl.protocols.plan.Schedule` on one executor; see the module
     docstring."""
@@ -167,11 +177,7 @@ class ProtocolRunner:
     def __init__(self, schedule: Schedule, executor: TrialExecutor, runs_dir: str | Path, *,
                  time_scale: float = 1.0, on_progress: Callable[[Progress], None] | None = None
                  ) -> None:
-        low, high = TIME_SCALE_RANGE
-        if not low <= time_scale <= high:
-            raise ProtocolInputError(f"--time-scale = {time_scale!r}: must be from {low:g} to "
-                                     f"{high:g} (rests are divided by it; 1 keeps them as "
-                                     "written)")
+        check_time_scale(time_scale)
         if time_scale != 1.0 and not executor.simulated:
             raise ProtocolInputError(f"--time-scale = {time_scale!r}: rests can be shortened "
                                      "only on a simulated rig (the tissue needs its full rest)")

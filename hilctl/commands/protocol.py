@@ -14,6 +14,7 @@ from pydantic import ValidationError
 
 import hilctl.protocols
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
+from hilctl.echo import echo
 from hilctl.errors import UserError
 from hilctl.input_files import read_input
 from hilctl.output_paths import output_dir
@@ -26,7 +27,13 @@ from hilctl.protocols.plan import (
     format_schedule,
     plan_protocol,
 )
-from hilctl.protocols.runner import Progress, ProtocolRunner, RunState, TrialExecutor
+from hilctl.protocols.runner import (
+    Progress,
+    ProtocolRunner,
+    RunState,
+    TrialExecutor,
+    check_time_scale,
+)
 from hilctl.protocols.schema import (
     MAX_PROTOCOL_BYTES,
     LoadedProtocol,
@@ -92,7 +99,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     run.add_argument("--rig", default="offline", metavar="RIG",
                      help="offline (the pure model), sim (hilctl rig-sim), lockstep (the rig "
                           "emulator in-process) or a bench CONFIG.toml (default %(default)s)")
-    run.add_argument("--time-scale", type=float, default=1.0, metavar="K",
+    run.add_argument("--time-scale", type=_time_scale, default=1.0, metavar="K",
                      help="divide rests by K (simulated rigs only; default %(default)s)")
     run.add_argument("--resume", metavar="RUN_ID", help="continue a run; completed steps skip")
     run.add_argument("--data-dir", type=output_dir, default=str(DEFAULT_DATA_DIR), metavar="DIR",
@@ -102,6 +109,16 @@ def configure(p: argparse.ArgumentParser) -> None:
     add_coupling_arguments(run)
     _add_limits(run)
     run.set_defaults(run=run_run)
+
+
+def _time_scale(text: str) -> float:
+    """``--time-scale``'s type: a number within the runner's range, checked before the run's
+    directory and registry are made."""
+    try:
+        return check_time_scale(float(text))
+    except ValueError as exc:  # a ProtocolInputError, or not a number at all
+        message = str(exc) if isinstance(exc, ProtocolInputError) else f"{echo(text)}: not a number"
+        raise argparse.ArgumentTypeError(message) from None
 
 
 def _add_limits(p: argparse.ArgumentParser) -> None:
