@@ -17,8 +17,8 @@ class UserError(Exception):
 
 class RigStartError(UserError):
     """The rig did not come up for a trial: a device did not answer its configuration (the
-    stimulator's STATUS, a CAN node). No trial ran and no file was started; the message names
-    the device and what it did not answer."""
+    stimulator's STATUS, a CAN node). No tick ran; the message names the device and what it did
+    not answer (``hilctl run`` keeps the attempt as a failed trial, its file included)."""
 
 
 #: The project's cross-field messages start with the field they blame: ``delay_ms = 0.3: ...``.

@@ -21,6 +21,7 @@ from hilctl.offline.sweep import MAX_AXIS_VALUES, MAX_SWEEP_CELLS
 from hilctl.protocols.errors import MAX_LISTED_PROBLEMS
 from hilctl.protocols.runner import TIME_SCALE_RANGE
 from hilctl.protocols.schema import MAX_EXPANDED_LABEL_CHARS, MAX_LABEL_CHARS
+from hilctl.recording.trial_log import read_trial_log
 
 #: The longest refusal any of these may make (the issue's were 92 and 102 MB): at most
 #: MAX_LISTED_PROBLEMS problems of one cut value each, which the API's answer gives three times
@@ -144,6 +145,8 @@ def test_a_time_scale_out_of_range_is_refused_before_the_run_starts(scale, tmp_p
 
 
 def test_a_rig_that_does_not_answer_its_configuration_is_a_failed_trial(tmp_path, capsys):
+    """The stimulator's replies corrupted: a failed trial of no ticks, said in the JSON and kept
+    in its file (its fault event and END), not a traceback with neither."""
     out = tmp_path / "t.mcap"
     status = main(["run", "--rig", "lockstep", "--faults", "corrupt=0.5", "--duration-s", "0.1",
                    "--out", str(out), "--json"])
@@ -151,6 +154,11 @@ def test_a_rig_that_does_not_answer_its_configuration_is_a_failed_trial(tmp_path
     assert status == 1
     assert "Traceback" not in captured.err
     result = json.loads(captured.out)
-    assert result["status"] == "failed" and result["ticks"] == 0
-    assert "no reply to STATUS" in result["error"]
-    assert captured.err.strip().splitlines() == [f"hilctl run: failed: {result['error']}"]
+    assert (result["status"], result["ticks"], result["out"]) == ("failed", 0, str(out))
+    [fault] = result["faults"]
+    assert fault["reason"] == "rig_start" and "no reply to STATUS" in fault["detail"]
+    log = read_trial_log(out)
+    assert [e["detail"] for e in log.events if e["kind"] == "fault"] == [fault]
+    summary = log.metadata["hilctl.summary"]
+    assert (summary["status"], summary["tick"]) == ("failed", 0), summary
+    assert log.problem() is None  # a whole file, finished by its recorder

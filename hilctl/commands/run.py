@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from functools import partial
 from pathlib import Path
@@ -21,6 +20,7 @@ from hilctl.output_paths import socket_path, trial_file
 from hilctl.runtime.command_handlers import serve_command
 from hilctl.runtime.command_socket import CommandServer
 from hilctl.runtime.daemon import LoopSettings
+from hilctl.runtime.interfaces import RecordSink
 from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.recorded import run_recorded
 from hilctl.runtime.rigs import (
@@ -34,6 +34,7 @@ from hilctl.runtime.rigs import (
 from hilctl.runtime.rt import VirtualClock
 from hilctl.runtime.safety import OverrunMode, SafetyLimits
 from hilctl.runtime.status import TrialStatus, TrialSummary
+from hilctl.runtime.timing import TickTimes
 from hilctl.virtual_env.calibration_data import default_calibration
 from hilctl.virtual_env.hil import (
     CouplingParams,
@@ -240,7 +241,12 @@ def run_realtime_trial(trial: Trial, options: RealtimeRunOptions, out: Path | No
                               shield_cpu=options.shield_cpu)
         server = None
         try:
-            configure_rig(runtime)
+            try:
+                configure_rig(runtime)
+            except RigStartError as exc:
+                if out is None:
+                    raise
+                return record_start_failure(runtime, trial, rig_meta, "realtime", out, exc)
             if options.control_socket is not None:
                 server = CommandServer(options.control_socket, partial(serve_command, runtime))
                 runtime.idle_hook = server.poll
@@ -262,8 +268,26 @@ def configure_rig(runtime: LoopRuntime) -> None:
     try:
         runtime.configure()
     except DriverError as exc:
-        raise RigStartError(f"the rig did not start: {exc}; no trial ran and no file was "
-                            "written") from None
+        raise RigStartError(f"the rig did not start: {exc}; no tick ran") from None
+
+
+def record_start_failure(runtime: LoopRuntime, trial: Trial, rig_meta: dict, mode: str,
+                         out: Path, error: RigStartError) -> TrialSummary:
+    """The trial file of a trial whose rig did not start: its metadata, a ``fault`` event at
+    tick 0 (``rig_start``, naming the device that did not answer) and the END of a failed trial
+    of no ticks. The attempt is kept like any trial: the file says what was tried and why it
+    did not run."""
+    fault = {"tick": 0, "reason": "rig_start", "driver_faults": 0, "detail": str(error)}
+
+    def record(sink: RecordSink) -> TrialSummary:
+        sink.push_event({"tick": 0, "kind": "fault", "detail": fault})
+        sink.push_end({"tick": 0, "status": TrialStatus.FAILED.value, "overruns": 0,
+                       "faults": 1, "ring_drops": 0})
+        return TrialSummary(faults=[fault], status=TrialStatus.FAILED,
+                            timing=TickTimes(0).summary())
+
+    return run_recorded(out, runtime.trial_metadata(trial, rig_meta, mode), trial.params.dt_s,
+                        record)
 
 
 def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | None
@@ -279,7 +303,12 @@ def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | N
     runtime = LoopRuntime(rig, options.coupling, options.limits, trial.params.dt_s,
                           realtime=False, clock=VirtualClock())
     try:
-        configure_rig(runtime)
+        try:
+            configure_rig(runtime)
+        except RigStartError as exc:
+            if out is None:
+                raise
+            return record_start_failure(runtime, trial, rig_meta, "lockstep", out, exc)
         if out is None:
             return runtime.run_trial(trial, None)
         metadata = runtime.trial_metadata(trial, rig_meta, "lockstep")
@@ -292,14 +321,7 @@ def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | N
 def run(args: argparse.Namespace) -> int:
     trial = trial_from_args(args)
     out = args.out or trial_file(time.strftime("hilctl-trial-%Y%m%d-%H%M%S.mcap"))
-    try:
-        summary = run_realtime_trial(trial, realtime_options_from_args(args), out)
-    except RigStartError as exc:  # a failed trial of no ticks, said as such
-        if args.json:
-            print(json.dumps({"status": TrialStatus.FAILED.value, "ticks": 0, "faults": [],
-                              "error": str(exc), "out": None}))
-        print(f"hilctl run: failed: {exc}", file=sys.stderr)
-        return 1
+    summary = run_realtime_trial(trial, realtime_options_from_args(args), out)
     result = summary.as_json(str(out))
     if args.json:
         print(json.dumps(result))
