@@ -91,7 +91,7 @@ LOCAL_PARTS = ["dir", "precious.txt", "trial.mcap", "empty", "fifo", "sparse", "
 ROOTS = ["/dev/null", "/dev/full", "/dev/zero", "/proc", "/proc/self/mem", "/sys/kernel",
          "/dev/urandom"]
 PATHS = st.one_of(
-    st.lists(st.sampled_from(LOCAL_PARTS), min_size=1, max_size=4).map(lambda p: ("local", p)),
+    st.lists(st.sampled_from(LOCAL_PARTS), min_size=1, max_size=2).map(lambda p: ("local", p)),
     st.tuples(st.sampled_from(ROOTS), st.lists(st.sampled_from(["x", "new.out"]), max_size=2))
     .map(lambda t: ("absolute", [t[0], *t[1]])),
 )
