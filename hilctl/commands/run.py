@@ -15,25 +15,27 @@ from hilctl.drivers.config import StimulationConfig, load_rig_config
 from hilctl.drivers.interfaces import DriverError
 from hilctl.drivers.rig import open_rig
 from hilctl.drivers.sim.faults import FaultSpec
-from hilctl.errors import UserError
-from hilctl.recording.recorder import recording
+from hilctl.errors import RigStartError, UserError
+from hilctl.output_paths import socket_path, trial_file
 from hilctl.runtime.command_handlers import serve_command
 from hilctl.runtime.command_socket import CommandServer
 from hilctl.runtime.daemon import LoopSettings
 from hilctl.runtime.hop_trend import trend_words
+from hilctl.runtime.interfaces import RecordSink
 from hilctl.runtime.manager import LoopRuntime
+from hilctl.runtime.recorded import run_recorded
 from hilctl.runtime.rigs import (
     DEFAULT_SIM_TRANSPORT,
     LOCKSTEP,
     SIM_TRANSPORTS,
-    LockstepRing,
     bench_file,
     lockstep_rig,
     rig_configuration,
 )
 from hilctl.runtime.rt import VirtualClock
-from hilctl.runtime.safety import OverrunMode, SafetyLimits, fault_text
+from hilctl.runtime.safety import OverrunMode, SafetyLimits, fault_text, with_fault_words
 from hilctl.runtime.status import TrialStatus, TrialSummary
+from hilctl.runtime.timing import TickTimes
 from hilctl.virtual_env.calibration_data import default_calibration
 from hilctl.virtual_env.hil import (
     CouplingParams,
@@ -51,9 +53,9 @@ def configure(p: argparse.ArgumentParser) -> None:
         "rig-sim) or a bench (--rig CONFIG.toml), recorded to one MCAP file.")
     add_trial_arguments(p)
     add_rig_arguments(p)
-    p.add_argument("--out", metavar="TRIAL.mcap",
+    p.add_argument("--out", type=trial_file, metavar="TRIAL.mcap",
                    help="the trial's file (default hilctl-trial-<time>.mcap here)")
-    p.add_argument("--control-socket", metavar="PATH",
+    p.add_argument("--control-socket", type=socket_path, metavar="PATH",
                    help="accept live commands (set_params, estop, stop_trial, status) here")
     p.add_argument("--json", action="store_true", help="print the timing summary as JSON")
     p.set_defaults(run=run)
@@ -240,20 +242,54 @@ def run_realtime_trial(trial: Trial, options: RealtimeRunOptions, out: Path | No
                               shield_cpu=options.shield_cpu)
         server = None
         try:
-            runtime.configure()
+            try:
+                configure_rig(runtime)
+            except RigStartError as exc:
+                if out is None:
+                    raise
+                return record_start_failure(runtime, trial, rig_meta, "realtime", out, exc)
             if options.control_socket is not None:
                 server = CommandServer(options.control_socket, partial(serve_command, runtime))
                 runtime.idle_hook = server.poll
             if out is None:
                 return runtime.run_trial(trial, None)
             metadata = runtime.trial_metadata(trial, rig_meta, "realtime")
-            with recording(out, metadata, trial.params.dt_s) as ring:
-                summary = runtime.run_trial(trial, ring)
+            summary = run_recorded(out, metadata, trial.params.dt_s,
+                                   partial(runtime.run_trial, trial))
         finally:
             if server is not None:
                 server.close()
             runtime.close()
     return summary
+
+
+def configure_rig(runtime: LoopRuntime) -> None:
+    """Configure the rig, a device that does not answer being a :class:`RigStartError`: a
+    stimulator whose link corrupts its replies ended ``hilctl run`` in a traceback."""
+    try:
+        runtime.configure()
+    except DriverError as exc:
+        raise RigStartError(f"the rig did not start: {exc}; no tick ran") from None
+
+
+def record_start_failure(runtime: LoopRuntime, trial: Trial, rig_meta: dict, mode: str,
+                         out: Path, error: RigStartError) -> TrialSummary:
+    """The trial file of a trial whose rig did not start: its metadata, a ``fault`` event at
+    tick 0 (``rig_start``, naming the device that did not answer) and the END of a failed trial
+    of no ticks. The attempt is kept like any trial: the file says what was tried and why it
+    did not run."""
+    fault = with_fault_words({"tick": 0, "reason": "rig_start", "driver_faults": 0,
+                              "detail": str(error)})
+
+    def record(sink: RecordSink) -> TrialSummary:
+        sink.push_event({"tick": 0, "kind": "fault", "detail": fault})
+        sink.push_end({"tick": 0, "status": TrialStatus.FAILED.value, "overruns": 0,
+                       "faults": 1, "ring_drops": 0})
+        return TrialSummary(faults=[fault], status=TrialStatus.FAILED,
+                            timing=TickTimes(0).summary())
+
+    return run_recorded(out, runtime.trial_metadata(trial, rig_meta, mode), trial.params.dt_s,
+                        record)
 
 
 def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | None
@@ -269,21 +305,24 @@ def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | N
     runtime = LoopRuntime(rig, options.coupling, options.limits, trial.params.dt_s,
                           realtime=False, clock=VirtualClock())
     try:
-        runtime.configure()
+        try:
+            configure_rig(runtime)
+        except RigStartError as exc:
+            if out is None:
+                raise
+            return record_start_failure(runtime, trial, rig_meta, "lockstep", out, exc)
         if out is None:
             return runtime.run_trial(trial, None)
         metadata = runtime.trial_metadata(trial, rig_meta, "lockstep")
-        with recording(out, metadata, trial.params.dt_s) as ring:
-            return runtime.run_trial(trial, LockstepRing(ring))
+        return run_recorded(out, metadata, trial.params.dt_s, partial(runtime.run_trial, trial),
+                            lockstep=True)
     finally:
         runtime.close()
 
 
 def run(args: argparse.Namespace) -> int:
     trial = trial_from_args(args)
-    out = Path(args.out or time.strftime("hilctl-trial-%Y%m%d-%H%M%S.mcap"))
-    if not out.parent.is_dir():
-        raise UserError(f"--out {str(out)!r}: no such directory {str(out.parent)!r}")
+    out = args.out or trial_file(time.strftime("hilctl-trial-%Y%m%d-%H%M%S.mcap"))
     summary = run_realtime_trial(trial, realtime_options_from_args(args), out)
     result = summary.as_json(str(out))
     if args.json:
@@ -299,4 +338,9 @@ def run(args: argparse.Namespace) -> int:
               f"  TET µs      p50 {tet['p50']:.1f} p99 {tet['p99']:.1f} "
               f"p99.9 {tet['p999']:.1f} max {tet['max']:.1f}\n"
               f"  wrote {out}")
+        for fault in summary.faults:
+            print(f"  fault at tick {fault['tick']}: {fault['reason']}"
+                  + (f": {fault['detail']}" if "detail" in fault else ""))
+            if "recover" in fault:
+                print(f"  {fault['file']}: run `{fault['recover']}`")
     return 0 if summary.status in (TrialStatus.DONE, TrialStatus.COLLAPSED) else 1

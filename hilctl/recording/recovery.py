@@ -32,6 +32,7 @@ from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import MAGIC_SIZE, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
+from hilctl.input_files import MAX_TRIAL_FILE_BYTES, check_input
 from hilctl.recording.trial_log import (
     EVENTS_TOPIC,
     PARAMS_TOPIC,
@@ -49,7 +50,7 @@ class RecoveryReport:
     """What ``recover_trial_log`` found and did."""
 
     path: Path
-    status: str  # "complete" (left alone) or "recovered"
+    status: str  # "complete" (left alone), "recovered", or "unfinished" (surveyed only)
     ticks: int = 0
     last_tick: int | None = None
     expected_ticks: int | None = None  # the ticks the trial was to run, if its metadata says
@@ -95,6 +96,19 @@ def is_complete(path: str | Path) -> bool:
             return False
 
 
+def survey_trial_log(path: str | Path) -> RecoveryReport:
+    """What ``path`` holds intact (its ticks and the trial's expected count), writing nothing: how
+    a trial whose recorder died says how much of it the file keeps before anyone recovers it.
+    Raises ValueError if ``path`` is not an MCAP file at all."""
+    path = Path(path)
+    contents = _read_intact(path)
+    complete = contents.problem is None and not contents.dropped_metadata and is_complete(path)
+    return _tally_all(RecoveryReport(path, "complete" if complete else "unfinished",
+                                     kept_bytes=contents.kept_bytes,
+                                     discarded_bytes=contents.size - contents.kept_bytes,
+                                     problem=contents.problem), contents)
+
+
 def recover_trial_log(path: str | Path, out: str | Path | None = None) -> RecoveryReport:
     """Rebuild ``path`` (in place, keeping ``.bak``; or into ``out``) if it is incomplete.
 
@@ -102,6 +116,7 @@ def recover_trial_log(path: str | Path, out: str | Path | None = None) -> Recove
     MCAP file at all. The api service calls this on every trial file when it starts.
     """
     path = Path(path)
+    check_input(path, "trial file", MAX_TRIAL_FILE_BYTES)
     contents = _read_intact(path)
     if contents.problem is None and not contents.dropped_metadata and is_complete(path):
         return _tally_all(RecoveryReport(path, "complete"), contents)

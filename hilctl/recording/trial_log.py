@@ -32,6 +32,7 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Metadata
 from mcap.stream_reader import get_chunk_data_stream
 
+from hilctl.input_files import MAX_TRIAL_FILE_BYTES, open_input
 from hilctl.runtime.safety import with_fault_words
 from hilctl.virtual_env.tick_record import FIELDS, LOOP_FIELDS, MODEL_FIELDS
 
@@ -321,7 +322,7 @@ def read_trial_log(path: str | Path, columns: Collection[str] | None = None) -> 
     metadata: dict[str, dict[str, Any]] = {}
     blocks = _TickBlocks(None if columns is None else {"tick", "phase", *columns})
     closed, damage = False, None
-    with Path(path).open("rb") as f:
+    with open_input(path, "trial file", MAX_TRIAL_FILE_BYTES) as f:
         if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
             raise TrialFileError(f"{path}: not an MCAP file (bad magic)")
         for opcode, body, pos, crc in _file_records(f):

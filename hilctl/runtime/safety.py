@@ -49,6 +49,7 @@ REASON_WORDS: dict[str, str] = {
     "overruns": "missed deadlines beyond the overrun policy",
     "recorder": "the recorder could not keep every tick",
     "stimulator": "the stimulator stopped delivering pulses",
+    "rig_start": "the rig failed as the trial began",
 }
 #: Reasons a preparation's failing force can cause: the leg sinks until a limit trips.
 LIMIT_REASONS = (FaultReason.OVER_RANGE | FaultReason.VCM_RANGE | FaultReason.VCM_SLEW
@@ -75,6 +76,10 @@ def fault_text(fault: Mapping[str, Any]) -> str:
                         f"until a limit tripped")
     if fault.get("detail"):
         words.append(str(fault["detail"]))
+    if fault.get("file"):  # a recorder fault: what the file holds, and what rebuilds it
+        words.append(str(fault["file"]))
+    if fault.get("recover"):
+        words.append(f"rebuild its index with '{fault['recover']}'")
     return "; ".join(words)
 
 
