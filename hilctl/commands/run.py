@@ -33,7 +33,13 @@ from hilctl.runtime.rigs import (
     rig_configuration,
 )
 from hilctl.runtime.rt import VirtualClock
-from hilctl.runtime.safety import OverrunMode, SafetyLimits, fault_text, with_fault_words
+from hilctl.runtime.safety import (
+    OverrunMode,
+    SafetyLimits,
+    fault_text,
+    with_fault_words,
+    without_words,
+)
 from hilctl.runtime.status import TrialStatus, TrialSummary
 from hilctl.runtime.timing import TickTimes
 from hilctl.virtual_env.calibration_data import default_calibration
@@ -282,7 +288,8 @@ def record_start_failure(runtime: LoopRuntime, trial: Trial, rig_meta: dict, mod
                               "detail": str(error)})
 
     def record(sink: RecordSink) -> TrialSummary:
-        sink.push_event({"tick": 0, "kind": "fault", "detail": fault})
+        sink.push_event({"tick": 0, "kind": "fault", "detail": without_words(fault)})  # the
+        # file's writer puts the words back (a ring slot has no room for them)
         sink.push_end({"tick": 0, "status": TrialStatus.FAILED.value, "overruns": 0,
                        "faults": 1, "ring_drops": 0})
         return TrialSummary(faults=[fault], status=TrialStatus.FAILED,
