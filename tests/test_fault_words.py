@@ -19,8 +19,10 @@ from hilctl.drivers.interfaces import FAULT_WORDS, Fault, fault_names
 from hilctl.drivers.sim.faults import FaultSpec
 from hilctl.drivers.sim.inprocess import InProcessRig
 from hilctl.offline.trials import run_offline
+from hilctl.recording.recorder import recording
 from hilctl.recording.trial_log import read_trial_log
 from hilctl.runtime.hop_trend import FATIGUE_FORCE_RATIO, TREND_HOPS, HopTracker, hop_trend
+from hilctl.runtime.rigs import LockstepRing
 from hilctl.runtime.safety import LIMIT_REASON_NAMES, FaultReason, fault_text, with_fault_words
 from hilctl.virtual_env.metrics import trial_metrics
 from hilctl.virtual_env.params import ModelParams, Trial
@@ -190,17 +192,21 @@ TIRING = PreparationParams(fatigue_fast_per_s=0.04, fatigue_slow_per_s=0.2)
 UNTIRING = PreparationParams(fatigue_fast_per_s=0.0, fatigue_slow_per_s=0.0)
 
 
-def _lockstep_trial(preparation: PreparationParams, duration_s: float):
+def _recorded_trial(preparation: PreparationParams, duration_s: float, out):
+    """One lock-step trial recorded to ``out`` through the real recorder and its ring."""
     runtime, _ = make_runtime(preparation=preparation)
-    rec = ListRecorder()
+    trial = Trial(params=ModelParams(), duration_s=duration_s)
     try:
-        return runtime.run_trial(Trial(params=ModelParams(), duration_s=duration_s), rec), rec
+        with recording(out, runtime.trial_metadata(trial, None, "lockstep"),
+                       trial.params.dt_s) as ring:
+            return runtime.run_trial(trial, LockstepRing(ring))
     finally:
         runtime.close()
 
 
-def test_a_trial_whose_preparation_fatigues_ends_naming_it_and_one_that_holds_ends_done():
-    tired, rec = _lockstep_trial(TIRING, 20.0)
+def test_a_trial_whose_preparation_fatigues_ends_naming_it_and_one_that_holds_ends_done(
+        tmp_path, capsys):
+    tired = _recorded_trial(TIRING, 20.0, tmp_path / "tired.mcap")
     assert tired.status == "failed"
     [fault] = tired.faults
     assert fault["reason"] in LIMIT_REASON_NAMES and fault["fatigue"]["fatigued"]
@@ -208,8 +214,10 @@ def test_a_trial_whose_preparation_fatigues_ends_naming_it_and_one_that_holds_en
     assert last_n < FATIGUE_FORCE_RATIO * first_n
     assert fault["text"].startswith(f"the preparation fatigued: peak force {first_n:.2f} → "
                                     f"{last_n:.2f} N, apex ")
-    [event] = [e for e in rec.events if e["kind"] == "fault"]
-    assert event["detail"]["fatigue"] == fault["fatigue"]  # the file's event carries the trend
-    held, _ = _lockstep_trial(UNTIRING, 20.0)
+    [event] = [e for e in read_trial_log(tmp_path / "tired.mcap").events if e["kind"] == "fault"]
+    assert event["detail"] == fault  # the file's event carries the trend and the words
+    assert main(["analyze", str(tmp_path / "tired.mcap")]) == 0
+    assert f"fault        at tick {fault['tick']}: {fault['text']}" in capsys.readouterr().out
+    held = _recorded_trial(UNTIRING, 20.0, tmp_path / "held.mcap")
     assert held.status == "done" and held.faults == []
     assert held.hop_trend is not None and not held.hop_trend["fatigued"]
