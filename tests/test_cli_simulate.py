@@ -12,7 +12,8 @@ from hilctl.recording.trial_log import read_trial_log
 from hilctl.virtual_env.params import ModelParams
 
 KEYS = {"steady_apex_m", "apex_spread_m", "apex_heights_m", "cycle", "hop_frequency_hz",
-        "leg_stiffness_n_per_m", "max_compression", "collapsed", "ticks", "wall_s", "work_loop"}
+        "leg_stiffness_n_per_m", "max_compression", "collapsed", "ticks", "wall_s", "work_loop",
+        "status", "faults"}
 LOOP_KEYS = {"w_in_j", "w_out_j", "net_j", "lobe_absorb_j", "lobe_return_j", "hysteresis",
              "linearity_r2"}
 

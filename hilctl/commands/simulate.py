@@ -7,6 +7,7 @@ import json
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from hilctl.virtual_env.hil import CouplingParams
     from hilctl.virtual_env.params import Trial
     from hilctl.virtual_env.preparation import PreparationParams
     from hilctl.virtual_env.stimulation import StimulationMap
@@ -33,6 +34,12 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="with --calibration: the code (default the rig's default)")
     p.add_argument("--data-dir", default="data", metavar="DIR",
                    help="where --calibration RUN_ID is looked up (default %(default)s)")
+    p.add_argument("--series-elastic", choices=["physical", "virtual"], default="physical",
+                   help="with --calibration: the rig's coupling whose VCM travel and slew the "
+                        "prediction is held to (default %(default)s)")
+    p.add_argument("--vcm-zero-mm", type=float, default=None, metavar="MM",
+                   help="with --calibration: muscle length at VCM position 0 (default the "
+                        "coupling's)")
     p.set_defaults(run=run)
 
 
@@ -99,11 +106,12 @@ def run(args: argparse.Namespace) -> int:
     if args.calibration is not None and args.n_sub is not None:
         raise UserError("--calibration and --n-sub: the ode5 reference has the software muscle "
                         "only; choose one")
-    result = run_offline(trial, args.n_sub, prediction=_prediction(args))
+    result = run_offline(trial, args.n_sub, prediction=_prediction(args),
+                         coupling=_rig_coupling(args))
     if args.out:
         mode = "simulate" if args.n_sub is None else "simulate-reference"
         write_offline_log(args.out, trial, result.series, mode, n_sub=args.n_sub)
-    summary = {**result.metrics, "wall_s": result.wall_s}
+    summary = {**result.summary(), "wall_s": result.wall_s}
     if args.json:
         print(json.dumps(json_safe(summary)))
     else:
@@ -130,6 +138,14 @@ def _prediction(args: argparse.Namespace) -> tuple[PreparationParams, Stimulatio
             calibration.stimulation_map(code))
 
 
+def _rig_coupling(args: argparse.Namespace) -> CouplingParams:
+    """The coupling whose VCM zero places the prediction's commands in the rig's travel."""
+    from hilctl.virtual_env.hil import CouplingParams, SeriesElastic
+
+    zero_m = None if args.vcm_zero_mm is None else args.vcm_zero_mm * 1e-3
+    return CouplingParams(series_elastic=SeriesElastic(args.series_elastic), vcm_zero_m=zero_m)
+
+
 def _human_summary(m: dict, trial: Trial, out: str | None) -> str:
     p = trial.params
     sim_s = m["ticks"] * p.dt_s
@@ -147,6 +163,9 @@ def _human_summary(m: dict, trial: Trial, out: str | None) -> str:
         f"  {m['ticks']} ticks ({sim_s:.1f} s) in {m['wall_s']:.2f} s wall "
         f"({sim_s / m['wall_s']:.0f}× real time)",
     ]
+    for fault in m["faults"]:
+        lines.append(f"  FAILED on the rig: {fault['reason']} at {fault['tick'] * p.dt_s:.2f} s "
+                     f"(tick {fault['tick']}): the rig's safety check would end the trial there")
     if out:
         lines.append(f"  wrote {out}")
     return "\n".join(lines)

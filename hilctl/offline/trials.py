@@ -7,8 +7,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hilctl import __version__
+from hilctl.offline.rig_check import rig_outcome
 from hilctl.offline.sweep_engine import load_kernel, simulate_fast
 from hilctl.recording.trial_log import EVENTS_TOPIC, TICK_FIELDS, TrialLogWriter
+from hilctl.runtime.safety import SafetyLimits
+from hilctl.runtime.status import TrialStatus
+from hilctl.virtual_env.hil import CouplingParams
 from hilctl.virtual_env.metrics import trial_metrics
 from hilctl.virtual_env.params import Trial
 from hilctl.virtual_env.preparation import PreparationParams
@@ -21,13 +25,24 @@ class OfflineResult:
     series: TrialSeries
     metrics: dict
     wall_s: float
+    #: How the trial ended, in ``hilctl run``'s words: a prediction held to the rig's limits
+    #: may end ``failed``, with its ``faults`` (:mod:`hilctl.offline.rig_check`).
+    status: TrialStatus = TrialStatus.DONE
+    faults: tuple[dict, ...] = ()
+
+    def summary(self) -> dict:
+        """The metrics with the trial's ``status`` and ``faults``, as ``run --json`` has them."""
+        return {"status": self.status.value, "faults": list(self.faults), **self.metrics}
 
 
 def run_offline(trial: Trial, n_sub: int | None = None,
-                prediction: tuple[PreparationParams, StimulationMap] | None = None
+                prediction: tuple[PreparationParams, StimulationMap] | None = None,
+                coupling: CouplingParams | None = None, limits: SafetyLimits | None = None
                 ) -> OfflineResult:
     """Simulate ``trial`` (the default scheme, or the ode5 reference with ``n_sub`` sub-steps);
-    with ``prediction``, on that fitted preparation through that stimulation map.
+    with ``prediction``, on that fitted preparation through that stimulation map, held to the
+    limits of a rig with ``coupling`` (default: the simulated rigs') and ``limits`` (default:
+    the loop's), so that it ends as the HIL trial would.
 
     The default scheme runs on the compiled engine, which returns ``simulate``'s series bit for
     bit at 40× its speed; the preparation and the reference have only their model code. The
@@ -43,8 +58,12 @@ def run_offline(trial: Trial, n_sub: int | None = None,
     else:
         series = simulate_fast(trial)
     wall_s = time.perf_counter() - start
+    if prediction is not None:
+        status, faults = rig_outcome(series, coupling or CouplingParams(), limits)
+    else:
+        status, faults = (TrialStatus.COLLAPSED if series.collapsed else TrialStatus.DONE), []
     return OfflineResult(series, trial_metrics(series.columns, trial.params, series.collapsed),
-                         wall_s)
+                         wall_s, status, tuple(faults))
 
 
 def trial_metadata(trial: Trial, mode: str, **extra: object) -> dict[str, dict]:

@@ -32,7 +32,13 @@ from hilctl.runtime.rt import (
     cpu_shielded,
     release_guarantees,
 )
-from hilctl.runtime.safety import RECORDER_FAULT_DETAIL, FaultReason, SafetyLimits, SafetyMonitor
+from hilctl.runtime.safety import (
+    RECORDER_FAULT_DETAIL,
+    FaultReason,
+    SafetyLimits,
+    SafetyMonitor,
+    fault_name,
+)
 from hilctl.runtime.status import LoopState, TrialStatus, TrialSummary
 from hilctl.runtime.timing import LiveHistogram
 from hilctl.runtime.trial import TrialRun
@@ -291,8 +297,7 @@ class LoopRuntime:
         """Latch FAULT; the fault as the summary, the status and the event name it."""
         if detail is None and reason & FaultReason.RECORDER:
             detail = RECORDER_FAULT_DETAIL
-        names = [name.lower() for name, r in FaultReason.__members__.items() if r and r & reason]
-        fault: dict[str, Any] = {"tick": tick, "reason": names[0] if names else "unknown",
+        fault: dict[str, Any] = {"tick": tick, "reason": fault_name(reason),
                                  "driver_faults": int(sample.faults)}
         if self.rig.link_error is not None:
             detail = self.rig.link_error if detail is None else f"{detail}: {self.rig.link_error}"

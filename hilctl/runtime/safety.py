@@ -30,6 +30,13 @@ class FaultReason(IntFlag):
     RECORDER = 1 << 15  # the recorder fell behind: the trial stops rather than lose a tick
 
 
+def fault_name(reason: FaultReason) -> str:
+    """The name a fault goes by in summaries, events and ``--json``: its first bit's, lower
+    case (``vcm_range``)."""
+    names = [name.lower() for name, r in FaultReason.__members__.items() if r and r & reason]
+    return names[0] if names else "unknown"
+
+
 #: What a ``recorder`` fault says, for the operator who reads it in the trial's events.
 RECORDER_FAULT_DETAIL = "the recorder fell behind (tick ring full): stopped rather than lose a tick"
 
