@@ -90,7 +90,8 @@ class TrialOutcome(BaseModel):
 
 
 class TrialExecutor(Protocol):
-    """A rig that runs planned steps. ``simulated`` rigs may have their rests time-scaled."""
+    """A rig that runs planned steps. ``simulated`` rigs may have their rests time-scaled; a
+    bench's only with ``allow_short_rests`` (the tissue's own rest is then cut short)."""
 
     simulated: bool
 
@@ -101,9 +102,11 @@ class TrialExecutor(Protocol):
                       ) -> TrialOutcome: ...
 
     def rest(self, duration_s: float, wait_s: float) -> None:
-        """A rest of ``duration_s`` for the tissue, waited out in ``wait_s`` of wall-clock time
-        (shorter under ``--time-scale`` on a simulated rig, whose preparation still gets the
-        whole rest)."""
+        """A rest of ``duration_s`` for the tissue, waited out in ``wait_s`` of wall-clock time.
+
+        Under ``--time-scale`` a simulated rig waits ``wait_s`` and its preparation still
+        recovers for the whole ``duration_s`` (the lock-step rig waits not at all: it has no
+        wall clock); a bench's tissue, which cannot be told, rests only ``wait_s``."""
         ...
 
 
@@ -162,17 +165,21 @@ class ProtocolRunner:
     docstring."""
 
     def __init__(self, schedule: Schedule, executor: TrialExecutor, runs_dir: str | Path, *,
-                 time_scale: float = 1.0, on_progress: Callable[[Progress], None] | None = None
-                 ) -> None:
+                 time_scale: float = 1.0, allow_short_rests: bool = False,
+                 on_progress: Callable[[Progress], None] | None = None) -> None:
         if not time_scale > 0.0:
             raise ProtocolInputError(f"--time-scale = {time_scale!r}: must be > 0")
-        if time_scale != 1.0 and not executor.simulated:
-            raise ProtocolInputError(f"--time-scale = {time_scale!r}: rests can be shortened "
-                                     "only on a simulated rig (the tissue needs its full rest)")
+        if time_scale > 1.0 and not executor.simulated and not allow_short_rests:
+            raise ProtocolInputError(
+                f"--time-scale = {time_scale!r}: shortens the protocol's rests, which on a bench "
+                "cuts the tissue's recovery short; allowed only with --allow-short-rests "
+                "(recorded in the run's journal)")
         self.schedule = schedule
         self.executor = executor
         self.runs_dir = Path(runs_dir)
         self.time_scale = time_scale
+        #: A bench run whose rests are shorter than the protocol's (``--allow-short-rests``).
+        self.short_rests = time_scale > 1.0 and not executor.simulated
         self.on_progress = on_progress
         self.progress: Progress | None = None
 
@@ -221,8 +228,9 @@ class ProtocolRunner:
     def _run_step(self, run_id: str, journal: Journal, step: Any) -> TrialOutcome:
         key = {"index": step.index, "hash": step.content_hash(), "kind": step.kind}
         if isinstance(step, PlannedRest):
-            journal.append("step_started", **key, attempt=1)
-            self.executor.rest(step.duration_s, step.duration_s / self.time_scale)
+            wait_s = step.duration_s / self.time_scale
+            journal.append("step_started", **key, attempt=1, wait_s=wait_s)
+            self.executor.rest(step.duration_s, wait_s)
             outcome = TrialOutcome(status=StepOutcome.COMPLETED)
         else:
             attempt = 1 + sum(1 for r in journal.records() if r["event"] == "step_started"
@@ -308,7 +316,7 @@ class ProtocolRunner:
             protocol_version=meta.version, protocol_sha256=loaded.sha256,
             protocol_path=str(loaded.path) if loaded.path else None,
             n_steps=len(self.schedule.steps), time_scale=self.time_scale,
-            simulated=self.executor.simulated,
+            simulated=self.executor.simulated, short_rests=self.short_rests,
         )
         return run_id
 

@@ -18,7 +18,14 @@ from hilctl.commands.protocol import LIBRARY
 from hilctl.protocols.errors import ProtocolInputError
 from hilctl.protocols.isometric import contraction_metrics
 from hilctl.protocols.plan import PlannedIsometric, PlannedTrial, plan_protocol
-from hilctl.protocols.runner import JOURNAL, Progress, ProtocolRunner, RunState, TrialOutcome
+from hilctl.protocols.runner import (
+    JOURNAL,
+    Journal,
+    Progress,
+    ProtocolRunner,
+    RunState,
+    TrialOutcome,
+)
 from hilctl.protocols.schema import load_protocol, parse_protocol
 from hilctl.recording.trial_log import read_trial_log
 from hilctl.registry import Registry
@@ -146,12 +153,26 @@ def test_a_force_above_the_limit_or_a_rig_fault_aborts(schedule, tmp_path):
     assert result.status == "aborted" and "the rig faulted" in result.reason
 
 
-def test_rests_are_time_scaled_only_on_a_simulated_rig(schedule, tmp_path):
+def test_rests_are_shortened_on_a_bench_only_when_allowed_and_that_is_journaled(schedule,
+                                                                                tmp_path):
     rig = ScriptedExecutor()
-    ProtocolRunner(schedule, rig, tmp_path, time_scale=100.0).run()
+    result = ProtocolRunner(schedule, rig, tmp_path, time_scale=100.0).run()
     assert rig.rests == [3.0, 3.0, 3.0]
-    with pytest.raises(ProtocolInputError, match="only on a simulated rig"):
+    run = Journal(result.run_dir / JOURNAL).records()[0]
+    assert run["time_scale"] == 100.0 and run["short_rests"] is False
+    with pytest.raises(ProtocolInputError, match="--allow-short-rests"):
         ProtocolRunner(schedule, ScriptedExecutor(simulated=False), tmp_path, time_scale=10.0)
+    bench = ScriptedExecutor(simulated=False)
+    result = ProtocolRunner(schedule, bench, tmp_path, time_scale=10.0,
+                            allow_short_rests=True).run()
+    assert bench.rests == [30.0, 30.0, 30.0]
+    records = Journal(result.run_dir / JOURNAL).records()
+    assert records[0]["short_rests"] is True and records[0]["time_scale"] == 10.0
+    assert [r["wait_s"] for r in records if r.get("kind") == "rest"
+            and r["event"] == "step_started"] == [30.0, 30.0, 30.0]
+    longer = ScriptedExecutor(simulated=False)  # longer rests than the protocol's need no flag
+    ProtocolRunner(schedule, longer, tmp_path, time_scale=0.5).run()
+    assert longer.rests == [600.0, 600.0, 600.0]
     with pytest.raises(ProtocolInputError, match="must be > 0"):
         ProtocolRunner(schedule, rig, tmp_path, time_scale=0.0)
 

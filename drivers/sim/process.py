@@ -23,6 +23,7 @@ from hilctl.drivers.sim.frame_link import FrameLink
 from hilctl.drivers.sim.plant import PlantConfig
 from hilctl.drivers.sim.ports import RigRunner, SlcanPort
 from hilctl.drivers.sim.pty import Pty
+from hilctl.drivers.sim.rest_channel import RestChannel
 from hilctl.drivers.sim.socket_link import TcpLink, UnixLink
 from hilctl.drivers.stimulator.frames import slowest_baudrate
 
@@ -34,6 +35,7 @@ _REPHASE_TICKS = 20
 
 
 _PARENT_CHECK_TICKS = 2000  # once a second
+_REST_CHECK_TICKS = 20  # every 10 ms: a rest request waits at most that for its answer
 #: ``--transport``: what carries each link (see docs/reference/rig-sim.md for the default's why).
 Transport = Literal["pty", "tcp", "unix"]
 TRANSPORTS: dict[Transport, type[FrameLink]] = {"pty": Pty, "tcp": TcpLink, "unix": UnixLink}
@@ -54,10 +56,11 @@ Handler = Callable[[int, object], None]
 def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.stdout, *,
           die_with_parent: Callable[[Handler], None],
           keep_awake: Callable[[int], KeepsAwake] | None = None,
-          transport: Transport = DEFAULT_TRANSPORT) -> int:
+          transport: Transport = DEFAULT_TRANSPORT, rests_fd: int | None = None) -> int:
     """Run the rig until a signal or the parent's death (``die_with_parent`` asks the kernel to
     call the handler then), its links on ``transport`` (a key of :data:`TRANSPORTS`); with
-    ``keep_awake``, its CPU is kept from idling while driven.
+    ``keep_awake``, its CPU is kept from idling while driven; with ``rests_fd``, protocol rests
+    are read from that descriptor (:mod:`hilctl.drivers.sim.rest_channel`).
     The caller hands both in: they are the host's process controls, not the rig's."""
     stim_baudrate = slowest_baudrate(plant.f_max_pps)
     stopping = []
@@ -75,6 +78,7 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
              "stimulator": {"port": stim_port.path, "baudrate": stim_baudrate}}
     out.write(json.dumps(ready) + "\n")
     out.flush()
+    rests = RestChannel(rests_fd, out) if rests_fd is not None else None
     awake = _like_hardware(keep_awake)
     period_ns = round(TICK_S * 1e9)
     deadline = time.monotonic_ns()
@@ -92,6 +96,10 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
             elif now - deadline > _REPHASE_TICKS * period_ns:
                 deadline, rephased = now, rephased + 1
             runner.tick()
+            if rests is not None and runner.emulator.ticks % _REST_CHECK_TICKS == 0:
+                for rest_s in rests.poll():
+                    runner.emulator.plant.rest(rest_s)
+                    rests.answer(rest_s)
             if awake is not None and runner.emulator.can_node.driven != spinning:
                 spinning = not spinning
                 if spinning:

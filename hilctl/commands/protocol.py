@@ -7,6 +7,7 @@ list every problem with its path in the file and run nothing.
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from pathlib import Path
 
@@ -89,7 +90,12 @@ def configure(p: argparse.ArgumentParser) -> None:
                      help="offline (the pure model), sim (hilctl rig-sim), lockstep (the rig "
                           "emulator in-process) or a bench CONFIG.toml (default %(default)s)")
     run.add_argument("--time-scale", type=float, default=1.0, metavar="K",
-                     help="divide rests by K (simulated rigs only; default %(default)s)")
+                     help="wait each rest out in 1/K of its time: a simulated preparation still "
+                          "recovers for the whole rest (lockstep waits not at all); on a bench, "
+                          "K > 1 needs --allow-short-rests (default %(default)s)")
+    run.add_argument("--allow-short-rests", action="store_true",
+                     help="on a bench, let --time-scale cut the tissue's rests short (recorded "
+                          "in the run's journal)")
     run.add_argument("--resume", metavar="RUN_ID", help="continue a run; completed steps skip")
     run.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, metavar="DIR",
                      help="run directories go to DIR/protocol_runs, registry rows to "
@@ -97,7 +103,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     run.add_argument("--seed", type=int, default=0, help="simulation noise seed (default 0)")
     add_coupling_arguments(run)
     _add_limits(run)
-    run.set_defaults(run=run_run)
+    run.set_defaults(run=run_run, parser=run)
 
 
 def _add_limits(p: argparse.ArgumentParser) -> None:
@@ -152,7 +158,9 @@ def run_run(args: argparse.Namespace) -> int:
                 watcher.update(p)
 
             runner = ProtocolRunner(schedule, executor, args.data_dir / "protocol_runs",
-                                    time_scale=args.time_scale, on_progress=progress)
+                                    time_scale=args.time_scale,
+                                    allow_short_rests=args.allow_short_rests,
+                                    on_progress=progress)
             try:
                 result = runner.run(resume=args.resume)
             except BaseException as exc:
@@ -172,13 +180,28 @@ def run_run(args: argparse.Namespace) -> int:
     print(f"run {result.run_id}: {result.status}; {len(result.ran)} steps run, "
           f"{len(result.skipped)} skipped; {result.run_dir}")
     if result.status == RunState.ABORTED:
-        print(f"aborted: {result.reason}\nresume with: hilctl protocol run {args.file} "
-              f"--resume {result.run_id}", file=sys.stderr)
+        print(f"aborted: {result.reason}\nresume with: "
+              f"{shlex.join(resume_argv(args, result.run_id))}", file=sys.stderr)
         return 1
     return 0
 
 
 # -- helpers ---------------------------------------------------------------------------------------
+
+
+def resume_argv(args: argparse.Namespace, run_id: str) -> list[str]:
+    """The command that continues run ``run_id``: every flag the run was started with that is
+    not its default (the rig, the time scale, the preparation, the coupling), then
+    ``--resume``."""
+    argv = ["hilctl", "protocol", "run", args.file]
+    for action in args.parser._actions:
+        value = getattr(args, action.dest, None)
+        if not action.option_strings or action.dest in ("help", "resume") \
+                or value == action.default:
+            continue
+        flag = action.option_strings[-1]
+        argv += [flag] if isinstance(action, argparse._StoreTrueAction) else [flag, str(value)]
+    return [*argv, "--resume", run_id]
 
 
 def _close_run(registry: Registry, schedule: Schedule, run_id: str, status: RecordStatus,

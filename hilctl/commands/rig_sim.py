@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from hilctl.children import die_with_parent
 from hilctl.drivers.sim.faults import FaultSpec
@@ -40,6 +41,10 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="pty: a pseudo-terminal per link; tcp: a 127.0.0.1 port per link "
                         "(socket://127.0.0.1:PORT); unix: a Unix socket per link "
                         "(unix://PATH: no kernel worker in the path) (default %(default)s)")
+    p.add_argument("--rests-on-stdin", action="store_true",
+                   help="read protocol rests as JSON lines on stdin ({\"rest_s\": S}: the "
+                        "preparation recovers S more seconds) and answer each on stdout; how "
+                        "a time-scaled protocol run gives the simulated tissue its whole rest")
     p.set_defaults(run=run, log_prefix="rig-sim")
 
 
@@ -56,4 +61,5 @@ def run(args: argparse.Namespace) -> int:
                             vcm_zero_m=zero_m, f_max_pps=args.f_max_pps)
     return serve(args.seed, faults, plant, die_with_parent=die_with_parent,
                  keep_awake=CpuAwake if args.keep_cpu_awake else None,
-                 transport=args.transport)
+                 transport=args.transport,
+                 rests_fd=sys.stdin.fileno() if args.rests_on_stdin else None)

@@ -26,8 +26,11 @@ from hilctl.runtime.rigs import (
     LOCKSTEP,
     SIMULATED_RIGS,
     LockstepRing,
+    SimRigProcess,
     lockstep_rig,
     rig_configuration,
+    sim_rig_configuration,
+    sim_rig_process,
 )
 from hilctl.runtime.rt import VirtualClock
 from hilctl.runtime.safety import SafetyLimits
@@ -48,15 +51,22 @@ class RealtimeExecutor:
         self._stack = contextlib.ExitStack()
         self._runtime: LoopRuntime | None = None
         self._rig_meta: dict = {}
+        self._sim: SimRigProcess | None = None
 
     def _loop(self) -> LoopRuntime:
         if self._runtime is None:
             if self._rig == LOCKSTEP:
                 runtime = self._lockstep_runtime()
             else:
-                config, self._rig_meta = self._stack.enter_context(
-                    rig_configuration(self._rig, self._coupling, self._seed,
-                                      sample_timeout_ticks=self._sample_timeout_ticks))
+                if self._rig == "sim":
+                    self._sim = self._stack.enter_context(
+                        sim_rig_process(self._coupling, self._seed))
+                    config, self._rig_meta = sim_rig_configuration(
+                        self._sim, self._coupling, self._sample_timeout_ticks)
+                else:
+                    config, self._rig_meta = self._stack.enter_context(
+                        rig_configuration(self._rig, self._coupling, self._seed,
+                                          sample_timeout_ticks=self._sample_timeout_ticks))
                 runtime = LoopRuntime(open_rig(config), self._coupling, self._limits,
                                       realtime=self._realtime)
             runtime.configure()
@@ -111,13 +121,19 @@ class RealtimeExecutor:
             self._runtime.coupling = self._coupling
 
     def rest(self, duration_s: float, wait_s: float) -> None:
-        """The rig stays configured, outputs safe; an in-process rig's preparation rests the
-        whole ``duration_s`` in model time (rig-sim's and a bench's rest in real time)."""
-        if self._runtime is not None and self._rig == LOCKSTEP:
-            self._runtime.rig.rest(duration_s)  # type: ignore[attr-defined]
+        """The rig stays configured, outputs safe. The lock-step rig's preparation rests the
+        whole ``duration_s`` at once, in model time, with no wait (it has no wall clock).
+        rig-sim's rests ``wait_s`` on its own clock and is told the rest of ``duration_s``
+        over its rest channel; a bench's tissue rests what is waited, ``wait_s``."""
+        if self._rig == LOCKSTEP:
+            if self._runtime is not None:  # before the first step the preparation is fresh
+                self._runtime.rig.rest(duration_s)  # type: ignore[attr-defined]
+            return
+        if self._sim is not None and duration_s > wait_s:
+            self._sim.rest(duration_s - wait_s)
         time.sleep(wait_s)
 
     def close(self) -> None:
         self._stack.close()
-        self._runtime = None
+        self._runtime = self._sim = None
 

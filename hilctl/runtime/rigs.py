@@ -15,6 +15,7 @@ import signal
 import subprocess
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 from hilctl.children import child_env, python_argv
@@ -23,6 +24,7 @@ from hilctl.drivers.sim.faults import FaultSpec
 from hilctl.drivers.sim.inprocess import InProcessRig, LockstepRig
 from hilctl.drivers.sim.plant import PlantConfig
 from hilctl.drivers.sim.process import DEFAULT_TRANSPORT, TRANSPORTS, Transport
+from hilctl.drivers.sim.rest_channel import RESTED_KEY, rest_request
 from hilctl.errors import UserError
 from hilctl.recording.ring import TickRing
 from hilctl.virtual_env.hil import CouplingParams
@@ -73,23 +75,30 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
                 **config.timing.model_dump(), "sample_timeout_ticks": sample_timeout_ticks}})
         yield config, {"kind": "bench", "file": str(path), **config.model_dump(mode="json")}
         return
-    with sim_rig_process(coupling, seed, faults, keep_cpu_awake, sim_transport) as ready:
-        config = rig_config({
-            "can": {"interface": ready["can"]["interface"], "channel": ready["can"]["channel"],
-                    "bitrate": ready["can"]["bitrate"]},
-            "stimulator": {"port": ready["stimulator"]["port"],
-                           "baudrate": ready["stimulator"]["baudrate"],
-                           "max_pulse_rate_pps": coupling.f_max_pps,
-                           "amplitude_mv": round(coupling.stimulation.amplitude_v * 1e3)},
-            "load_cell": PlantConfig().load_cell_section(),
-            # a pty's tty worker runs at normal priority, with tails of ≈ 5 ms
-            # (docs/design/architecture.md); kept for tcp, so that the two compare
-            "timing": {"sample_timeout_ticks": sample_timeout_ticks or _SIM_SAMPLE_TIMEOUT_TICKS},
-        })
-        yield config, {"kind": "sim", "seed": seed, "faults": faults, "transport": sim_transport,
-                       "series_elastic": coupling.series_elastic.value,
-                       "vcm_zero_m": coupling.zero_m, "f_max_pps": coupling.f_max_pps,
-                       **config.model_dump(mode="json")}
+    with sim_rig_process(coupling, seed, faults, keep_cpu_awake, sim_transport) as sim:
+        yield sim_rig_configuration(sim, coupling, sample_timeout_ticks)
+
+
+def sim_rig_configuration(sim: SimRigProcess, coupling: CouplingParams,
+                          sample_timeout_ticks: int | None = None) -> tuple[RigConfig, dict]:
+    """(rig configuration, description for the trial metadata) of a running rig-sim."""
+    ready = sim.ready
+    config = rig_config({
+        "can": {"interface": ready["can"]["interface"], "channel": ready["can"]["channel"],
+                "bitrate": ready["can"]["bitrate"]},
+        "stimulator": {"port": ready["stimulator"]["port"],
+                       "baudrate": ready["stimulator"]["baudrate"],
+                       "max_pulse_rate_pps": coupling.f_max_pps,
+                       "amplitude_mv": round(coupling.stimulation.amplitude_v * 1e3)},
+        "load_cell": PlantConfig().load_cell_section(),
+        # a pty's tty worker runs at normal priority, with tails of ≈ 5 ms
+        # (docs/design/architecture.md); kept for tcp, so that the two compare
+        "timing": {"sample_timeout_ticks": sample_timeout_ticks or _SIM_SAMPLE_TIMEOUT_TICKS},
+    })
+    return config, {"kind": "sim", "seed": sim.seed, "faults": sim.faults,
+                    "transport": sim.transport, "series_elastic": coupling.series_elastic.value,
+                    "vcm_zero_m": coupling.zero_m, "f_max_pps": coupling.f_max_pps,
+                    **config.model_dump(mode="json")}
 
 
 def plant_for(coupling: CouplingParams) -> PlantConfig:
@@ -99,23 +108,53 @@ def plant_for(coupling: CouplingParams) -> PlantConfig:
                        f_max_pps=coupling.f_max_pps)
 
 
+@dataclass(frozen=True)
+class SimRigProcess:
+    """A running ``hilctl rig-sim``: what it serves (its ready line) and its rest channel."""
+
+    proc: subprocess.Popen[str]
+    ready: dict
+    seed: int
+    faults: str
+    transport: Transport
+
+    def rest(self, duration_s: float) -> None:
+        """Let the simulated preparation rest ``duration_s`` more than its clock has run, and
+        wait until it has (:mod:`hilctl.drivers.sim.rest_channel`)."""
+        assert self.proc.stdin is not None and self.proc.stdout is not None  # both piped
+        try:
+            self.proc.stdin.write(rest_request(duration_s).decode())
+            self.proc.stdin.flush()
+        except OSError as exc:
+            raise UserError(f"rig-sim: cannot send it the rest ({exc})") from None
+        with selectors.DefaultSelector() as sel:
+            sel.register(self.proc.stdout, selectors.EVENT_READ)
+            if not sel.select(_READY_TIMEOUT_S):
+                raise UserError(f"rig-sim: no answer to a rest within {_READY_TIMEOUT_S:g} s")
+        line = self.proc.stdout.readline()
+        if RESTED_KEY not in line:
+            raise UserError(f"rig-sim: exited during a rest (status {self.proc.poll()})")
+
+
 @contextlib.contextmanager
 def sim_rig_process(coupling: CouplingParams, seed: int = 0, faults: str = "",
                     keep_cpu_awake: bool = False, transport: Transport = DEFAULT_SIM_TRANSPORT
-                    ) -> Iterator[dict]:
-    """Start ``hilctl rig-sim``, yield its ready line, stop it with SIGTERM."""
+                    ) -> Iterator[SimRigProcess]:
+    """Start ``hilctl rig-sim`` (its rests on its stdin), yield it ready, stop it with
+    SIGTERM."""
     cmd = python_argv("hilctl.cli", "rig-sim", "--seed", str(seed), "--transport", transport,
-                      "--plant-json", plant_for(coupling).model_dump_json())
+                      "--plant-json", plant_for(coupling).model_dump_json(), "--rests-on-stdin")
     if faults:
         cmd += ["--faults", faults]
     if keep_cpu_awake:
         cmd.append("--keep-cpu-awake")
     # a session of its own: a terminal's Ctrl-C is for the loop, which ends the trial; rig-sim
     # ends with it (die_with_parent), its port never closed under the loop's last ticks
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=child_env(), start_new_session=True)
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=child_env(),
+                            start_new_session=True)
     try:
-        yield _ready_line(proc)
+        yield SimRigProcess(proc, _ready_line(proc), seed, faults, transport)
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
@@ -124,9 +163,10 @@ def sim_rig_process(coupling: CouplingParams, seed: int = 0, faults: str = "",
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-        for stream in (proc.stdout, proc.stderr):
+        for stream in (proc.stdin, proc.stdout, proc.stderr):
             if stream is not None:
-                stream.close()
+                with contextlib.suppress(OSError):  # stdin's flush: rig-sim may be gone
+                    stream.close()
 
 
 def _ready_line(proc: subprocess.Popen[str]) -> dict:
