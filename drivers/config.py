@@ -32,7 +32,7 @@ from hilctl.drivers.stimulator.frames import (
 from hilctl.virtual_env.params import TICK_S, allowed_range
 from hilctl.virtual_env.stimulation import StimCode
 
-CAN_INTERFACES = ("socketcan", "slcan", "virtual")
+CAN_INTERFACES = ("socketcan", "slcan", "virtual", "lockstep")
 SLCAN_IMPLEMENTATIONS = ("fast", "python-can")
 #: A rig file is a few hundred bytes; this bound only keeps a wrong file from being read whole.
 MAX_RIG_FILE_BYTES = 1 << 20

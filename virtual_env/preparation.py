@@ -51,7 +51,13 @@ import random
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from hilctl.virtual_env.muscle import HillMuscle
+from hilctl.virtual_env.muscle import (
+    HillMuscle,
+    contract,
+    force_length,
+    force_velocity,
+    se_force,
+)
 from hilctl.virtual_env.params import ModelParams, with_overrides
 
 #: The calibration protocol's pulse width; recruitment thresholds are quoted at it.
@@ -157,6 +163,7 @@ class Preparation:
         "activation",
         "c",
         "e",
+        "excite_constants",
         "fatigue_fast",
         "fatigue_slow",
         "force_n",
@@ -177,6 +184,12 @@ class Preparation:
         self._h_over_tau_c = dt_s / params.tau_c_s
         self._fast_decay = math.exp(-dt_s / params.recovery_fast_s)
         self._slow_decay = math.exp(-dt_s / params.recovery_slow_s)
+        #: What :func:`excite` takes after its state, in its order.
+        self.excite_constants = (
+            self.muscle.dt_s, self._tau_c_decay, self._h_over_tau_c, self._fast_decay,
+            self._slow_decay, params.k_m, params.tau_1_s, params.tau_2_s, params.fatigue_slowing,
+            params.fatigue_fast_per_s, params.recovery_fast_s, params.fatigue_slow_per_s,
+            params.recovery_slow_s)
         self.e = self.c = self.a = 0.0
         self.recruited = self.recruited_target = 0.0
         self.fatigue_fast = self.fatigue_slow = 0.0
@@ -204,18 +217,22 @@ class Preparation:
 
     def advance(self, l_mtc_m: float) -> float:
         """One sub-step, tendon on the rig: the MTC ends at ``l_mtc_m``; the tendon's force."""
-        act = self._excite()
-        self.l_ce_m = self.muscle.contract(self.l_ce_m, act, l_mtc_m)
-        self.force_n = self.muscle.se_force(l_mtc_m - self.l_ce_m)
+        self.deliver_pulses()
+        (self.l_ce_m, self.force_n, self.e, self.c, self.a, self.recruited, self.fatigue_fast,
+         self.fatigue_slow, self.activation) = mtc_step(
+            l_mtc_m, self.l_ce_m, *self.excite_state(), self.excite_constants,
+            self.muscle.contract_constants)
+        self.time_s += self.muscle.dt_s
         return self.force_n
 
     def advance_fibre(self, l_ce_m: float, v_m_per_s: float) -> float:
         """One sub-step, tendon in software: the fibre at ``l_ce_m`` moving at ``v``; its force."""
-        act = self._excite()
-        m = self.muscle
-        self.l_ce_m = l_ce_m
-        self.force_n = max(0.0, act * m.f_max_n * m.force_length(l_ce_m)
-                           * m.force_velocity(v_m_per_s))
+        self.deliver_pulses()
+        (self.l_ce_m, self.force_n, self.e, self.c, self.a, self.recruited, self.fatigue_fast,
+         self.fatigue_slow, self.activation) = fibre_step(
+            l_ce_m, v_m_per_s, *self.excite_state(), self.excite_constants,
+            self.muscle.contract_constants)
+        self.time_s += self.muscle.dt_s
         return self.force_n
 
     def rest(self, duration_s: float) -> None:
@@ -226,35 +243,77 @@ class Preparation:
         self.fatigue_slow *= math.exp(-duration_s / p.recovery_slow_s)
         self.time_s += duration_s
 
-    def _excite(self) -> float:
-        """Deliver pending pulses, advance the calcium, force and fatigue states one sub-step;
-        the activation over it."""
+    def deliver_pulses(self) -> None:
+        """The pulses whose action potentials reach the fibres in this sub-step: each releases
+        its calcium and sets the recruited fraction (the sub-step's arithmetic is
+        :func:`excite`'s)."""
+        pending = self._pending
+        if not pending:
+            return
         p = self.params
         h = self.muscle.dt_s
-        pending = self._pending
         while pending and pending[0][0] <= self.time_s + 0.5 * h:
             _, fraction = pending.pop(0)
             interval = self.time_s - self.last_pulse_s
             self.e += 1.0 + (p.r0 - 1.0) * math.exp(-interval / p.tau_c_s)
             self.recruited_target = fraction
             self.last_pulse_s = self.time_s
-        decay = self._tau_c_decay
-        # E(t) = E₀ e^(−t/τ_c) feeding dC/dt = (E − C)/τ_c: C(t) = (C₀ + E₀ t/τ_c) e^(−t/τ_c)
-        self.c = (self.c + self.e * self._h_over_tau_c) * decay
-        self.e *= decay
-        self.recruited = self.recruited_target + (self.recruited - self.recruited_target) * decay
-        x = self.c / (p.k_m + self.c)
-        lost = self.fatigue_fast + self.fatigue_slow
-        tau_1 = p.tau_1_s * (1.0 + p.fatigue_slowing * lost)
-        tau_f = tau_1 + p.tau_2_s * x
-        a_ss = x * tau_f / (tau_1 + p.tau_2_s)  # 1 when fused (x → 1), fatigued or not
-        self.a = a_ss + (self.a - a_ss) * math.exp(-h / tau_f)
-        # what the Hill element takes: recruited fraction × developed force × capacity
-        act = self.activation = self.recruited * self.a * self.capacity
-        # dD/dt = α·act − D/τ_rec, act held over the sub-step
-        self.fatigue_fast = (self.fatigue_fast * self._fast_decay + p.fatigue_fast_per_s
-                             * p.recovery_fast_s * act * (1.0 - self._fast_decay))
-        self.fatigue_slow = (self.fatigue_slow * self._slow_decay + p.fatigue_slow_per_s
-                             * p.recovery_slow_s * act * (1.0 - self._slow_decay))
-        self.time_s += h
-        return act
+
+    def excite_state(self) -> tuple[float, float, float, float, float, float, float]:
+        """:func:`excite`'s state arguments, in its order."""
+        return (self.e, self.c, self.a, self.recruited, self.recruited_target, self.fatigue_fast,
+                self.fatigue_slow)
+
+
+def excite(e: float, c: float, a: float, recruited: float, recruited_target: float,
+           fatigue_fast: float, fatigue_slow: float, h: float, tau_c_decay: float,
+           h_over_tau_c: float, fast_decay: float, slow_decay: float, k_m: float,
+           tau_1_s: float, tau_2_s: float, fatigue_slowing: float, fatigue_fast_per_s: float,
+           recovery_fast_s: float, fatigue_slow_per_s: float, recovery_slow_s: float
+           ) -> tuple[float, float, float, float, float, float, float]:
+    """Advance the calcium, force and fatigue states one sub-step of ``h`` (the pulses already
+    delivered): (E, C, a, recruited, fast fatigue, slow fatigue, the activation over it). The
+    constants after ``fatigue_slow`` are :attr:`Preparation.excite_constants`."""
+    # E(t) = E₀ e^(−t/τ_c) feeding dC/dt = (E − C)/τ_c: C(t) = (C₀ + E₀ t/τ_c) e^(−t/τ_c)
+    c = (c + e * h_over_tau_c) * tau_c_decay
+    e *= tau_c_decay
+    recruited = recruited_target + (recruited - recruited_target) * tau_c_decay
+    x = c / (k_m + c)
+    lost = fatigue_fast + fatigue_slow
+    tau_1 = tau_1_s * (1.0 + fatigue_slowing * lost)
+    tau_f = tau_1 + tau_2_s * x
+    a_ss = x * tau_f / (tau_1 + tau_2_s)  # 1 when fused (x → 1), fatigued or not
+    a = a_ss + (a - a_ss) * math.exp(-h / tau_f)
+    # what the Hill element takes: recruited fraction × developed force × capacity
+    act = recruited * a * max(0.0, 1.0 - fatigue_fast - fatigue_slow)
+    # dD/dt = α·act − D/τ_rec, act held over the sub-step
+    fatigue_fast = (fatigue_fast * fast_decay + fatigue_fast_per_s
+                    * recovery_fast_s * act * (1.0 - fast_decay))
+    fatigue_slow = (fatigue_slow * slow_decay + fatigue_slow_per_s
+                    * recovery_slow_s * act * (1.0 - slow_decay))
+    return e, c, a, recruited, fatigue_fast, fatigue_slow, act
+
+
+def mtc_step(l_mtc: float, l_ce: float, e: float, c: float, a: float, recruited: float,
+             recruited_target: float, fatigue_fast: float, fatigue_slow: float,
+             excite_constants: tuple, contract_constants: tuple) -> tuple:
+    """One sub-step with the tendon on the rig, the MTC ending at ``l_mtc``: (l_ce, the tendon's
+    force, then :func:`excite`'s results)."""
+    e, c, a, recruited, fatigue_fast, fatigue_slow, act = excite(
+        e, c, a, recruited, recruited_target, fatigue_fast, fatigue_slow, *excite_constants)
+    l_ce = contract(l_ce, act, l_mtc, *contract_constants)
+    force = se_force(l_mtc - l_ce, contract_constants[1], contract_constants[2])
+    return l_ce, force, e, c, a, recruited, fatigue_fast, fatigue_slow, act
+
+
+def fibre_step(l_ce: float, v: float, e: float, c: float, a: float, recruited: float,
+               recruited_target: float, fatigue_fast: float, fatigue_slow: float,
+               excite_constants: tuple, contract_constants: tuple) -> tuple:
+    """One sub-step with the tendon in software, the fibre at ``l_ce`` moving at ``v``: (l_ce,
+    the fibre's force, then :func:`excite`'s results)."""
+    e, c, a, recruited, fatigue_fast, fatigue_slow, act = excite(
+        e, c, a, recruited, recruited_target, fatigue_fast, fatigue_slow, *excite_constants)
+    _, _, _, l_opt, inv_w, fl_c, n, k, v_max, _, f_max, _ = contract_constants
+    force = max(0.0, act * f_max * force_length(l_ce, l_opt, inv_w, fl_c)
+                * force_velocity(v, n, k, v_max))
+    return l_ce, force, e, c, a, recruited, fatigue_fast, fatigue_slow, act

@@ -44,26 +44,39 @@ class PositionServo:
         self.velocity_m_per_s = 0.0
         self.slew_limited = False
 
+    @property
+    def constants(self) -> tuple[float, float, float, float, float]:
+        """What :func:`servo_advance` takes after the duration, in its order."""
+        return (self.params.step_s, self._w2, self._two_zw, self.params.slew_m_per_s,
+                self.travel_m)
+
     def advance(self, target_m: float, duration_s: float) -> float:
         """Move toward ``target_m`` for ``duration_s``; the position then."""
-        steps = max(1, round(duration_s / self.params.step_s))
-        h = duration_s / steps
-        w2, two_zw = self._w2, self._two_zw
-        slew, travel = self.params.slew_m_per_s, self.travel_m
-        x, v = self.position_m, self.velocity_m_per_s
-        limited = False
-        for _ in range(steps):
-            v += (w2 * (target_m - x) - two_zw * v) * h
-            if v > slew or v < -slew:
-                v = slew if v > 0 else -slew
-                limited = True
-            x += v * h
-            if x > travel or x < -travel:
-                x = travel if x > 0 else -travel
-                v = 0.0
-        self.position_m, self.velocity_m_per_s, self.slew_limited = x, v, limited
-        return x
+        self.position_m, self.velocity_m_per_s, self.slew_limited = servo_advance(
+            self.position_m, self.velocity_m_per_s, target_m, duration_s, *self.constants)
+        return self.position_m
 
     def hold(self) -> None:
         """Coil off: the model has no passive VCM dynamics, the drive stops where it is."""
         self.velocity_m_per_s = 0.0
+
+
+def servo_advance(x: float, v: float, target_m: float, duration_s: float, step_s: float,
+                  w2: float, two_zw: float, slew: float, travel: float
+                  ) -> tuple[float, float, bool]:
+    """The drive at position ``x`` and velocity ``v`` moved toward ``target_m`` for
+    ``duration_s`` in whole steps of at most ``step_s``: (position, velocity, whether the slew
+    limit held it back)."""
+    steps = max(1, round(duration_s / step_s))
+    h = duration_s / steps
+    limited = False
+    for _ in range(steps):
+        v += (w2 * (target_m - x) - two_zw * v) * h
+        if v > slew or v < -slew:
+            v = slew if v > 0 else -slew
+            limited = True
+        x += v * h
+        if x > travel or x < -travel:
+            x = travel if x > 0 else -travel
+            v = 0.0
+    return x, v, limited

@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Protocol, runtime_checkable
 
 import can
 
@@ -23,6 +24,15 @@ from hilctl.drivers.interfaces import ConfigurationError, LifecycleError, Lifecy
 from hilctl.drivers.lifecycle import Lifecycle
 from hilctl.drivers.sensor_calibration import EncoderCalibration, LoadCellCalibration
 from hilctl.drivers.socket_url import is_socket_url
+
+
+@runtime_checkable
+class RawFrameBus(Protocol):
+    """A bus with a hot path of plain frames beside python-can's Messages: FastSlcanBus (one
+    syscall for everything the adapter sent), the lock-step rig's LockstepBus (no copies)."""
+
+    def send_frame(self, frame_id: int, data: bytes) -> None: ...
+    def recv_frames(self) -> Sequence[Frame]: ...
 
 
 def open_bus(config: CanConfig) -> can.BusABC:
@@ -39,6 +49,10 @@ def open_bus(config: CanConfig) -> can.BusABC:
                            sleep_after_open=0.0)
         if config.interface == "socketcan":
             return can.Bus(interface="socketcan", channel=config.channel)
+        if config.interface == "lockstep":  # the lock-step rig's in-process channel
+            from hilctl.drivers.sim.lockstep_bus import LockstepBus
+
+            return LockstepBus(channel=config.channel)
         return can.Bus(interface="virtual", channel=config.channel)
     except (can.CanError, OSError, ValueError) as exc:
         raise ConfigurationError(f"can.channel = {config.channel!r} "
@@ -101,7 +115,7 @@ class CanRig(Lifecycle):
         self.bus = bus = open_bus(self._can_config)
         self._send_frame: Callable[[int, bytes], None]
         self._recv_frames: Callable[[], Sequence[Frame]]
-        if isinstance(bus, FastSlcanBus):  # its raw hot path: no Message objects, one syscall
+        if isinstance(bus, RawFrameBus):  # its raw hot path: no Message objects
             self._send_frame, self._recv_frames = bus.send_frame, bus.recv_frames
         else:
             self._send_frame = functools.partial(_send_message, bus)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 
 from hilctl.drivers.config import RigConfig, rig_config
 from hilctl.drivers.rig import RigIO, RigSample, open_rig
@@ -10,7 +11,7 @@ from hilctl.drivers.sim.emulator import RigEmulator
 from hilctl.drivers.sim.faults import FaultSpec
 from hilctl.drivers.sim.memory_serial import serial_pair
 from hilctl.drivers.sim.plant import PlantConfig
-from hilctl.drivers.sim.ports import MemoryBytePort, RigRunner, VirtualCanPort
+from hilctl.drivers.sim.ports import CanPort, MemoryBytePort, RigRunner, VirtualCanPort
 
 _CHANNELS = itertools.count()
 
@@ -18,18 +19,23 @@ _CHANNELS = itertools.count()
 class InProcessRig:
     """``rig.open()`` gives the driver-side RigIO; ``rig.tick()`` runs one rig tick (0.5 ms)."""
 
+    #: The CAN bus between the drivers and the emulator: python-can's interface name, and the
+    #: emulator's port on it (drivers/sim/lockstep_bus.py has the copy-free one).
+    can_interface = "virtual"
+    can_port: Callable[[str], CanPort] = VirtualCanPort
+
     def __init__(self, seed: int = 0, faults: FaultSpec | None = None,
                  plant: PlantConfig | None = None) -> None:
         self.channel = f"hilrig-inprocess-{next(_CHANNELS)}"
         self.emulator = RigEmulator(seed, plant, faults)
         self.host_serial, device_serial = serial_pair(self.channel)
-        self.runner = RigRunner(self.emulator, VirtualCanPort(self.channel),
+        self.runner = RigRunner(self.emulator, self.can_port(self.channel),
                                 MemoryBytePort(device_serial))
 
     def config(self, **sections: dict) -> RigConfig:
         """The drivers' configuration for this rig; the load cell calibrated for its plant
         unless ``load_cell`` is given."""
-        return rig_config({"can": {"interface": "virtual", "channel": self.channel},
+        return rig_config({"can": {"interface": self.can_interface, "channel": self.channel},
                            "load_cell": self.emulator.plant.config.load_cell_section(),
                            **sections})
 

@@ -24,6 +24,7 @@ import random
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from hilctl.drivers.sim.plant_step import substep_function
 from hilctl.virtual_env.hil import DEFAULT_VCM_ZERO_M, SeriesElastic
 from hilctl.virtual_env.params import ModelParams
 from hilctl.virtual_env.preparation import Preparation, PreparationParams, draw_preparation
@@ -80,6 +81,10 @@ class Plant:
                                        config.substep_s, l_ce_m, base=params)
         self.muscle = self.preparation.muscle
         self.force_n = 0.0
+        self._step = substep_function()
+        self._servo_constants = self.servo.constants
+        self._contract_constants = self.muscle.contract_constants
+        self._substep_s = self.muscle.dt_s
         self.pulses_seen = 0
 
     # -- inputs ------------------------------------------------------------------------------------
@@ -106,16 +111,19 @@ class Plant:
             self._substep()
 
     def _substep(self) -> None:
-        servo = self.servo
-        if self.enabled:
-            servo.advance(self.target_m, self.config.substep_s)
-        else:
-            servo.hold()
-        length_m = self._zero_m + servo.position_m
-        if self._physical:
-            self.force_n = self.preparation.advance(length_m)
-        else:
-            self.force_n = self.preparation.advance_fibre(length_m, servo.velocity_m_per_s)
+        """:func:`~hilctl.drivers.sim.plant_step.plant_substep` on this plant's state (compiled
+        unless ``HILCTL_RIG_STEP=interpreted``)."""
+        servo, prep = self.servo, self.preparation
+        prep.deliver_pulses()
+        (servo.position_m, servo.velocity_m_per_s, servo.slew_limited, prep.l_ce_m, force,
+         prep.e, prep.c, prep.a, prep.recruited, prep.fatigue_fast, prep.fatigue_slow,
+         prep.activation) = self._step(
+            self.enabled, self._physical, self.target_m, self.config.substep_s, self._zero_m,
+            servo.position_m, servo.velocity_m_per_s, servo.slew_limited, self._servo_constants,
+            prep.l_ce_m, *prep.excite_state(), prep.excite_constants,
+            self._contract_constants)
+        prep.force_n = self.force_n = force
+        prep.time_s += self._substep_s
 
     @property
     def position_m(self) -> float:

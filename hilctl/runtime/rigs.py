@@ -21,7 +21,8 @@ from pathlib import Path
 from hilctl.children import child_env, python_argv
 from hilctl.drivers.config import RigConfig, load_rig_config, rig_config
 from hilctl.drivers.sim.faults import FaultSpec
-from hilctl.drivers.sim.inprocess import InProcessRig, LockstepRig
+from hilctl.drivers.sim.inprocess import LockstepRig
+from hilctl.drivers.sim.lockstep_bus import lockstep_rig_class
 from hilctl.drivers.sim.plant import PlantConfig
 from hilctl.drivers.sim.process import DEFAULT_TRANSPORT, TRANSPORTS, Transport
 from hilctl.drivers.sim.rest_channel import RESTED_KEY, rest_request
@@ -186,11 +187,11 @@ def _ready_line(proc: subprocess.Popen[str]) -> dict:
 def lockstep_rig(coupling: CouplingParams, seed: int = 0, faults: FaultSpec | None = None,
                  rig_cls: type[LockstepRig] = LockstepRig) -> tuple[LockstepRig, dict]:
     """The rig emulator in this process, one rig tick per loop tick (run the loop on a
-    :class:`~hilctl.runtime.rt.VirtualClock`), its plant matching ``coupling``; and its
-    description."""
+    :class:`~hilctl.runtime.rt.VirtualClock`), its plant matching ``coupling``, its CAN frames
+    on the copy-free in-process bus (``HILCTL_LOCKSTEP_BUS``); and its description."""
     plant = plant_for(coupling)
     # in-process the serial link has no real baud rate: size it for the pulse rate
-    rig = rig_cls(InProcessRig(seed, faults, plant), stimulator={
+    rig = rig_cls(lockstep_rig_class()(seed, faults, plant), stimulator={
         "max_pulse_rate_pps": coupling.f_max_pps, "baudrate": 2_000_000,
         "amplitude_mv": round(coupling.stimulation.amplitude_v * 1e3)})
     return rig, {"kind": "lockstep", "seed": seed, **plant.model_dump(mode="json")}
