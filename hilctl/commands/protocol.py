@@ -81,6 +81,13 @@ def configure(p: argparse.ArgumentParser) -> None:
 
     plan = sub.add_parser("plan", help="print the schedule and its total duration; runs nothing")
     plan.add_argument("file", metavar="FILE")
+    plan.add_argument("--rig", choices=["offline"], default=None,
+                      help="offline: also predict each trial on the calibration's fitted "
+                           "preparation and flag those the rig's safety check would stop (VCM "
+                           "travel, slew, load-cell range)")
+    plan.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, metavar="DIR",
+                      help="where --calibration RUN_ID is looked up (default %(default)s)")
+    add_coupling_arguments(plan)
     _add_limits(plan)
     plan.set_defaults(run=run_plan)
 
@@ -140,8 +147,30 @@ def run_validate(args: argparse.Namespace) -> int:
 
 
 def run_plan(args: argparse.Namespace) -> int:
-    print(format_schedule(plan_protocol(resolve(args.file), load_limits(args.limits))))
+    schedule = plan_protocol(resolve(args.file), load_limits(args.limits))
+    print(format_schedule(schedule))
+    if args.rig == "offline":
+        print(_predicted_plan(schedule, args))
     return 0
+
+
+def _predicted_plan(schedule: Schedule, args: argparse.Namespace) -> str:
+    """``plan --rig offline``'s prediction section: the trials the rig would stop."""
+    from hilctl.offline.plan_check import format_predictions, predict_schedule
+    from hilctl.runs.calibration import resolve_calibration
+    from hilctl.virtual_env.calibration_data import default_calibration
+    from hilctl.virtual_env.preparation import PreparationParams
+
+    calibration = (default_calibration() if args.calibration is None
+                   else resolve_calibration(args.calibration, args.data_dir))
+    if calibration.model_fit is None:
+        raise UserError(f"--calibration {args.calibration}: it has no model fit to predict with")
+    coupling = coupling_from_args(args)
+    preparation = PreparationParams.model_validate(calibration.model_fit.params)
+    cells = predict_schedule(schedule, (preparation, coupling.stimulation), coupling)
+    what = (f"calibration {args.calibration or 'the default preparation'}, "
+            f"{coupling.series_elastic.value} tendon, VCM zero {coupling.zero_m * 1e3:.2f} mm")
+    return format_predictions(cells, what)
 
 
 def run_run(args: argparse.Namespace) -> int:
