@@ -259,6 +259,19 @@ class Preparation:
             self.recruited_target = fraction
             self.last_pulse_s = self.time_s
 
+    def pulse_free_substeps(self, n: int) -> int:
+        """How many of the next ``n`` sub-steps can run before one a pending pulse arrives in
+        (at least 1: this sub-step's pulses are delivered)."""
+        pending = self._pending
+        if not pending:
+            return n
+        due, h, t = pending[0][0], self.muscle.dt_s, self.time_s
+        for m in range(1, n):
+            t += h
+            if due <= t + 0.5 * h:  # deliver_pulses' test at the m-th sub-step from now
+                return m
+        return n
+
     def excite_state(self) -> tuple[float, float, float, float, float, float, float]:
         """:func:`excite`'s state arguments, in its order."""
         return (self.e, self.c, self.a, self.recruited, self.recruited_target, self.fatigue_fast,

@@ -107,23 +107,30 @@ class Plant:
     # -- physics -----------------------------------------------------------------------------------
 
     def advance(self, dt_s: float) -> None:
-        for _ in range(max(1, round(dt_s / self.config.substep_s))):
-            self._substep()
+        """Advance ``dt_s`` in whole sub-steps: as many in one call as no pulse arrives in."""
+        prep = self.preparation
+        left = max(1, round(dt_s / self.config.substep_s))
+        while left:
+            prep.deliver_pulses()
+            run = prep.pulse_free_substeps(left)
+            self._substeps(run)
+            left -= run
 
-    def _substep(self) -> None:
-        """:func:`~hilctl.drivers.sim.plant_step.plant_substep` on this plant's state (compiled
-        unless ``HILCTL_RIG_STEP=interpreted``)."""
+    def _substeps(self, n: int) -> None:
+        """:func:`~hilctl.drivers.sim.plant_step.plant_substeps` on this plant's state (compiled
+        unless ``HILCTL_RIG_STEP=interpreted``), the pulses of the first already delivered."""
         servo, prep = self.servo, self.preparation
-        prep.deliver_pulses()
         (servo.position_m, servo.velocity_m_per_s, servo.slew_limited, prep.l_ce_m, force,
          prep.e, prep.c, prep.a, prep.recruited, prep.fatigue_fast, prep.fatigue_slow,
          prep.activation) = self._step(
-            self.enabled, self._physical, self.target_m, self.config.substep_s, self._zero_m,
+            n, self.enabled, self._physical, self.target_m, self.config.substep_s, self._zero_m,
             servo.position_m, servo.velocity_m_per_s, servo.slew_limited, self._servo_constants,
             prep.l_ce_m, *prep.excite_state(), prep.excite_constants,
             self._contract_constants)
         prep.force_n = self.force_n = force
-        prep.time_s += self._substep_s
+        h = self._substep_s
+        for _ in range(n):  # the clock the pulses are timed on, summed as one sub-step at a time
+            prep.time_s += h
 
     @property
     def position_m(self) -> float:

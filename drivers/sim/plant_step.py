@@ -10,7 +10,9 @@ not written here: :func:`plant_substep` is the sequence of :class:`~hilctl.drive
 their code objects as it does the engine's kernel (:func:`hilctl.offline.sweep_engine._compile`:
 the same float operations in the same order, libm's ``exp``), so the compiled sub-step is the
 interpreted one bit for bit (tested). Only the pulses' delivery, a list of rare events, stays in
-Python (:meth:`~hilctl.virtual_env.preparation.Preparation.deliver_pulses`).
+Python (:meth:`~hilctl.virtual_env.preparation.Preparation.deliver_pulses`): a rig tick's
+sub-steps run in one compiled call (:func:`plant_substeps`) up to the sub-step a pulse arrives
+in.
 
 ``HILCTL_RIG_STEP=interpreted`` runs the same functions interpreted (the benchmark's baseline),
 as does a machine without numba or with ``NUMBA_DISABLE_JIT=1``. The compiled sub-step is cached
@@ -57,6 +59,23 @@ def plant_substep(enabled: bool, physical: bool, target_m: float, h: float, zero
     return (x, v, limited, *step)
 
 
+def plant_substeps(n: int, enabled: bool, physical: bool, target_m: float, h: float,
+                   zero_m: float, x: float, v: float, limited: bool, servo_constants: tuple,
+                   l_ce: float, e: float, c: float, a: float, recruited: float,
+                   recruited_target: float, fatigue_fast: float, fatigue_slow: float,
+                   excite_constants: tuple, contract_constants: tuple) -> tuple:
+    """``n`` ≥ 1 sub-steps of :func:`plant_substep` in which no pulse arrives (one call per
+    rig tick, not one per sub-step: a compiled call's arguments cost more than its physics);
+    the last one's results."""
+    force = act = 0.0
+    for _ in range(n):
+        (x, v, limited, l_ce, force, e, c, a, recruited, fatigue_fast, fatigue_slow,
+         act) = plant_substep(enabled, physical, target_m, h, zero_m, x, v, limited,
+                              servo_constants, l_ce, e, c, a, recruited, recruited_target,
+                              fatigue_fast, fatigue_slow, excite_constants, contract_constants)
+    return x, v, limited, l_ce, force, e, c, a, recruited, fatigue_fast, fatigue_slow, act
+
+
 _SUBSTEP: Callable | None = None
 
 
@@ -70,17 +89,17 @@ def step_choice() -> str:
 
 
 def substep_function() -> Callable:
-    """What runs :func:`plant_substep` in this process: compiled (loaded from numba's cache, or
+    """What runs :func:`plant_substeps` in this process: compiled (loaded from numba's cache, or
     compiled once), or the function itself when asked for, or when numba cannot."""
     global _SUBSTEP
     if _SUBSTEP is None:
-        _SUBSTEP = plant_substep
+        _SUBSTEP = plant_substeps
         if step_choice() == COMPILED:
             from hilctl.offline import sweep_engine
 
             if sweep_engine._numba_installed() and not sweep_engine._numba_disabled():
                 try:
-                    _SUBSTEP, _ = sweep_engine._compile(cast(types.FunctionType, plant_substep))
+                    _SUBSTEP, _ = sweep_engine._compile(cast(types.FunctionType, plant_substeps))
                 except ImportError as exc:  # numba is not importable after all
                     log.warning("the rig emulator's sub-step runs interpreted (%s)", exc)
     return _SUBSTEP
