@@ -29,6 +29,9 @@ class DriveFault(IntFlag):
     SLEW_LIMIT = 4
 
 
+_SLEW_LIMIT = int(DriveFault.SLEW_LIMIT)
+
+
 class LoadCellStatus(IntFlag):
     NONE = 0
     OVERRANGE = 1
@@ -84,7 +87,8 @@ class RigCanNode:
             plant.command(plant.position_m, True)
             self._state = ServoState.HOLDING
             self._faults |= DriveFault.SETPOINT_TIMEOUT
-        faults = self._faults | (DriveFault.SLEW_LIMIT if plant.slew_limited else 0)
+        # plain ints: an IntFlag's | and the codec's & would each build a member, every tick
+        faults = int(self._faults) | (_SLEW_LIMIT if plant.slew_limited else 0)
         counts, over = plant.loadcell_counts()
         start_s = self.stream_start_s  # set once streaming
         if self.stuck_after_s is not None and start_s is not None and \
