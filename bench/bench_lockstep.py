@@ -11,8 +11,8 @@ Each process first runs a 0.1 s trial (numba's cache loaded, the kernels typed),
 one; it prints the trial's wall and CPU time and × real time, and how long the process took to
 be ready. The paths' logged columns are compared bit for bit (the same trial must come out of
 both). ``--calibration`` also runs ``hilctl protocol run stimulation_calibration --rig lockstep``
-end to end (its rests in model time) and prints its wall time. Figures only; nothing passes or
-fails on time.
+end to end (its rests in model time) and prints its wall and CPU time. Figures only; nothing
+passes or fails on time.
 
     python bench/bench_lockstep.py [--duration-s 15] [--repeat 3] [--calibration]
 """
@@ -23,6 +23,7 @@ import argparse
 import hashlib
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -65,16 +66,22 @@ def run_path(name: str, duration_s: float) -> dict:
     return json.loads(out.stdout.splitlines()[-1])
 
 
+def _children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def calibration() -> None:
     with tempfile.TemporaryDirectory() as tmp:
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), _children_cpu_s()
         out = subprocess.run([sys.executable, "-m", "hilctl.cli", "protocol", "run",
                               "stimulation_calibration", "--rig", "lockstep", "--data-dir", tmp],
                              capture_output=True, text=True, check=False)
-        wall_s = time.perf_counter() - start
+        wall_s, cpu_s = time.perf_counter() - start, _children_cpu_s() - cpu
     last = out.stdout.strip().splitlines()[-1] if out.stdout.strip() else out.stderr[-300:]
-    print(f"stimulation_calibration --rig lockstep: {wall_s:.1f} s wall end to end (planned "
-          f"18 min 09 s, of which 17.5 min rests); exit {out.returncode}: {last}")
+    print(f"stimulation_calibration --rig lockstep: {wall_s:.1f} s wall, {cpu_s:.1f} s CPU "
+          f"(its recorders included) end to end (planned 18 min 09 s, of which 17.5 min "
+          f"rests); exit {out.returncode}: {last}")
 
 
 def main() -> None:
