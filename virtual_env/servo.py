@@ -56,10 +56,6 @@ class PositionServo:
             self.position_m, self.velocity_m_per_s, target_m, duration_s, *self.constants)
         return self.position_m
 
-    def hold(self) -> None:
-        """Coil off: the model has no passive VCM dynamics, the drive stops where it is."""
-        self.velocity_m_per_s = 0.0
-
 
 def servo_advance(x: float, v: float, target_m: float, duration_s: float, step_s: float,
                   w2: float, two_zw: float, slew: float, travel: float

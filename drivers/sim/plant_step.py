@@ -48,7 +48,7 @@ def plant_substep(enabled: bool, physical: bool, target_m: float, h: float, zero
     if enabled:
         x, v, limited = servo_advance(x, v, target_m, h, *servo_constants)
     else:
-        v = 0.0  # PositionServo.hold: the model has no passive VCM dynamics
+        v = 0.0  # coil off: the model has no passive VCM dynamics, the drive stops there
     length = zero_m + x
     if physical:
         step = mtc_step(length, l_ce, e, c, a, recruited, recruited_target, fatigue_fast,
