@@ -173,8 +173,9 @@ def test_rests_are_shortened_on_a_bench_only_when_allowed_and_that_is_journaled(
     longer = ScriptedExecutor(simulated=False)  # longer rests than the protocol's need no flag
     ProtocolRunner(schedule, longer, tmp_path, time_scale=0.5).run()
     assert longer.rests == [600.0, 600.0, 600.0]
-    with pytest.raises(ProtocolInputError, match="must be > 0"):
-        ProtocolRunner(schedule, rig, tmp_path, time_scale=0.0)
+    for bad in (0.0, 1e-320, 1e10, float("nan")):
+        with pytest.raises(ProtocolInputError, match=r"must be from 0\.001 to 1e\+09"):
+            ProtocolRunner(schedule, rig, tmp_path, time_scale=bad)
 
 
 def test_progress_reports_every_step_and_ends_at_the_planned_total(schedule, tmp_path):
