@@ -36,6 +36,7 @@ nav:
       - The operator service: guide/service.md
       - Trials and the real-time loop: guide/trials.md
       - Experiment protocols: guide/protocols.md
+      - A study, the thesis's campaign: guide/study.md
       - The simulated preparation and calibration: guide/calibration.md
       - Analysis and reports: guide/analysis.md
       - Sweeps: guide/sweeps.md

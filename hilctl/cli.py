@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("run", "run one real-time trial on a rig"),
     "serve": ("serve", "run the operator service (API, web page) with the loop under it"),
     "protocol": ("protocol", "list, validate, plan and run experiment protocols"),
+    "study": ("study", "run a study (the thesis's campaign), each trial predicted first"),
     "calibration": ("calibration", "list and show stimulation calibrations"),
     "analyze": ("analyze", "metrics, hop table, return map and timing of a trial log"),
     "report": ("report", "write an HTML report (figures and tables) of a trial or a run"),

@@ -57,6 +57,7 @@ class StepOutcome(StrEnum):
     COMPLETED = "completed"  # data valid
     COLLAPSED = "collapsed"  # a trial the hopper ended by collapsing: its data is valid too
     FAULT = "fault"  # the rig faulted: the run aborts
+    NOT_RUN = "not_run"  # a study's trial its prediction ends on a rig limit: no data, no tissue
 
 
 class RunState(StrEnum):
@@ -78,7 +79,8 @@ class TrialOutcome(BaseModel):
     """What an executor reports for one trial or isometric contraction.
 
     ``status``: ``completed`` (data valid), ``collapsed`` (a trial the hopper ended by collapsing;
-    its data is valid too), ``fault`` (the rig faulted: the run aborts). ``metrics`` go to the
+    its data is valid too), ``fault`` (the rig faulted: the run aborts), ``not_run`` (a study
+    left the trial out, its prediction ending on a rig limit). ``metrics`` go to the
     journal and the registry; ``peak_force_n`` is read for the force limit and the fatigue rule.
     """
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from pydantic import ValidationError
@@ -37,7 +38,7 @@ from hilctl.registry import RecordStatus, Registry
 from hilctl.runs.calibration import CalibrationWatcher
 from hilctl.runs.registered_executor import RegisteredExecutor
 from hilctl.runtime.status import record_of_run
-from hilctl.virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode
+from hilctl.virtual_env.stimulation import DEFAULT_STIM_CODE, Calibration, StimCode
 
 LIBRARY = Path(hilctl.protocols.__file__).resolve().parent / "library"
 DEFAULT_DATA_DIR = Path("data")  # as the service's data_dir: protocol_runs/, registry.sqlite
@@ -86,6 +87,13 @@ def configure(p: argparse.ArgumentParser) -> None:
 
     run = sub.add_parser("run", help="run a protocol, one MCAP per trial, resumable")
     run.add_argument("file", metavar="FILE")
+    add_run_arguments(run)
+    run.set_defaults(run=run_run, parser=run)
+
+
+def add_run_arguments(run: argparse.ArgumentParser) -> None:
+    """The rig, rests, resume, data and coupling options of a run (``protocol run``, ``study
+    run``)."""
     run.add_argument("--rig", default="offline", metavar="RIG",
                      help="offline (the pure model), sim (hilctl rig-sim), lockstep (the rig "
                           "emulator in-process) or a bench CONFIG.toml (default %(default)s)")
@@ -103,7 +111,6 @@ def configure(p: argparse.ArgumentParser) -> None:
     run.add_argument("--seed", type=int, default=0, help="simulation noise seed (default 0)")
     add_coupling_arguments(run)
     _add_limits(run)
-    run.set_defaults(run=run_run, parser=run)
 
 
 def _add_limits(p: argparse.ArgumentParser) -> None:
@@ -145,12 +152,24 @@ def run_plan(args: argparse.Namespace) -> int:
 
 
 def run_run(args: argparse.Namespace) -> int:
-    schedule = plan_protocol(resolve(args.file), load_limits(args.limits))
+    return run_schedule(args, plan_protocol(resolve(args.file), load_limits(args.limits)))
+
+
+def run_schedule(args: argparse.Namespace, schedule: Schedule,
+                 wrap: Callable[[TrialExecutor], TrialExecutor] | None = None,
+                 on_calibration: Callable[[Calibration], None] | None = None,
+                 command: tuple[str, ...] = ("protocol", "run")) -> int:
+    """Run ``schedule`` on ``args.rig`` as ``hilctl protocol run`` does; ``wrap`` puts an
+    executor around the rig's (a study's predictions), ``on_calibration`` is given the run's
+    calibration once made, and ``command`` is what the resume hint repeats."""
     inner = _executor(args)
     registry = Registry(args.data_dir / "registry.sqlite")
-    executor = RegisteredExecutor(inner, registry)
+    executor: TrialExecutor = RegisteredExecutor(inner, registry)
+    if wrap is not None:
+        executor = wrap(executor)
     watcher = CalibrationWatcher(schedule, args.data_dir / "protocol_runs", inner, registry,
-                                 args.rig, StimCode(args.stim_code or DEFAULT_STIM_CODE))
+                                 args.rig, StimCode(args.stim_code or DEFAULT_STIM_CODE),
+                                 on_calibration=on_calibration)
     try:
         with _ProgressBar(schedule) as bar:
             def progress(p: Progress) -> None:
@@ -181,7 +200,7 @@ def run_run(args: argparse.Namespace) -> int:
           f"{len(result.skipped)} skipped; {result.run_dir}")
     if result.status == RunState.ABORTED:
         print(f"aborted: {result.reason}\nresume with: "
-              f"{shlex.join(resume_argv(args, result.run_id))}", file=sys.stderr)
+              f"{shlex.join(resume_argv(args, result.run_id, command))}", file=sys.stderr)
         return 1
     return 0
 
@@ -189,11 +208,12 @@ def run_run(args: argparse.Namespace) -> int:
 # -- helpers ---------------------------------------------------------------------------------------
 
 
-def resume_argv(args: argparse.Namespace, run_id: str) -> list[str]:
+def resume_argv(args: argparse.Namespace, run_id: str,
+                command: tuple[str, ...] = ("protocol", "run")) -> list[str]:
     """The command that continues run ``run_id``: every flag the run was started with that is
     not its default (the rig, the time scale, the preparation, the coupling), then
     ``--resume``."""
-    argv = ["hilctl", "protocol", "run", args.file]
+    argv = ["hilctl", *command, args.file]
     for action in args.parser._actions:
         value = getattr(args, action.dest, None)
         if not action.option_strings or action.dest in ("help", "resume") \

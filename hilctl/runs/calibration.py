@@ -212,12 +212,15 @@ class CalibrationWatcher:
     """A protocol that calibrates the stimulation and then runs trials: once its last
     calibration sweep is done, the calibration is made and saved, and the run's later trials
     use it on an executor that can change its stimulation map (``use_stimulation``: the
-    real-time rigs, the service's loop). ``report`` is told what was made and used."""
+    real-time rigs, the service's loop). ``report`` is told what was made and used, and
+    ``on_calibration`` is given it (a study predicts its later trials from it)."""
 
     def __init__(self, schedule: Schedule, runs_dir: Path, executor: object, registry: Registry,
-                 rig: str, code: StimCode, report: Callable[[str], None] = print) -> None:
+                 rig: str, code: StimCode, report: Callable[[str], None] = print,
+                 on_calibration: Callable[[Calibration], None] | None = None) -> None:
         self.schedule, self.runs_dir, self.executor = schedule, runs_dir, executor
         self.registry, self.rig, self.code, self.report = registry, rig, code, report
+        self.on_calibration = on_calibration
         sweeps = [s.index for s in schedule.steps if isinstance(s, PlannedIsometric)
                   and ("amplitudes_v[" in s.path_of("amplitude_v")
                        or "rates_pps[" in s.path_of("rate_pps"))]
@@ -231,6 +234,8 @@ class CalibrationWatcher:
         if self.saved or p.state != RunState.DONE or p.step_index != self.last_index:
             return
         calibration = self.save(self.runs_dir / p.run_id, p.run_id)
+        if calibration is not None and self.on_calibration is not None:
+            self.on_calibration(calibration)
         use = getattr(self.executor, "use_stimulation", None)
         if calibration is not None and self.trials_after and use is not None:
             use(calibration.stimulation_map(self.code))
