@@ -5,6 +5,7 @@ small protocols, so every rule is seen in seconds."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -192,3 +193,55 @@ def test_the_thesis_study_is_a_protocol_of_the_library():
     assert len(trials) == 15
     assert {s.label for s in trials} == {"initial height", "feedback gain", "stimulation offset"}
     assert schedule.loaded.protocol.abort.fatigue.min_fraction == 0.7
+
+
+# -- the report ------------------------------------------------------------------------------------
+
+SMALL_STUDY = """
+metadata: {name: small_study, version: "1.0", description: the thesis's three sets in miniature}
+defaults: {delay_ms: 20.0, duration_s: 3.0}
+steps:
+  - kind: set
+    label: initial height
+    gain: 4.0
+    offset: 0.1
+    values: {initial_height_m: [1.1, 1.15, 1.2]}
+  - kind: set
+    label: feedback gain
+    offset: 0.1
+    initial_height_m: 1.2
+    values: {gain: [3.0, 4.0, 5.0]}
+  - kind: set
+    label: stimulation offset
+    gain: 4.0
+    initial_height_m: 1.2
+    values: {offset: [0.08, 0.1, 0.12]}
+"""
+
+
+def test_the_report_redraws_the_sets_and_judges_each_hypothesis(tmp_path):
+    study = _write(tmp_path, SMALL_STUDY)
+    assert main(["study", "run", str(study), "--rig", "lockstep",
+                 "--data-dir", str(tmp_path)]) == 0
+    (run_dir,) = (tmp_path / "protocol_runs").iterdir()
+    assert main(["study", "report", run_dir.name, "--data-dir", str(tmp_path)]) == 0
+    page = (run_dir / "study-report.html").read_text()
+    for hypothesis in ("1. the leg is spring-like", "2. one energy state",
+                       "3. height and frequency modulated by gain and offset"):
+        assert hypothesis in page
+    # three set figures, the convergence plot, two work loops
+    assert page.count("data:image/png;base64,") == 6
+    assert "Figs. 4-3, 4-8" in page and "Figs. 4-4, 4-10" in page and "Figs. 4-5, 4-11" in page
+    assert page.count("<tr>") >= 9 + 1  # a row per trial
+
+
+def test_trend_statistics_on_constructed_series():
+    from hilctl.analysis.study_report import trend
+
+    x = [1.0, 2.0, 3.0, 4.0, 5.0]
+    clear = trend(x, [2.0 * v + e for v, e in zip(x, [0.01, -0.02, 0.0, 0.02, -0.01], strict=True)])
+    assert clear["slope"] == pytest.approx(2.0, abs=0.02) and clear["p"] < 1e-4
+    assert clear["per_point"] == 1.0
+    noisy = trend(x, [1.0, 1.3, 0.8, 1.2, 1.1])
+    assert noisy["p"] > 0.05 and noisy["per_point"] > 1.0
+    assert math.isnan(trend([1.0, 2.0], [1.0, 2.0])["p"])  # too few points

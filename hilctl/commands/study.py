@@ -55,6 +55,14 @@ def configure(p: argparse.ArgumentParser) -> None:
     add_run_arguments(run)
     run.set_defaults(run=run_run, parser=run)
 
+    report = sub.add_parser("report", help="the study's HTML report: figures and hypotheses")
+    report.add_argument("study_run", metavar="RUN_ID|RUN_DIR", help="a study run")
+    report.add_argument("--out", type=Path, metavar="REPORT.html",
+                        help="where to write it (default RUN_DIR/study-report.html)")
+    report.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, metavar="DIR",
+                        help="where RUN_ID is looked up (default %(default)s)")
+    report.set_defaults(run=run_report)
+
 
 def _predictor(args: argparse.Namespace) -> Predictor:
     """The prediction before the study's own calibration: ``--calibration``'s, else the
@@ -128,3 +136,24 @@ def run_run(args: argparse.Namespace) -> int:
 
     return run_schedule(args, schedule, wrap=wrap, on_calibration=on_calibration,
                         command=("study", "run"))
+
+
+def run_report(args: argparse.Namespace) -> int:
+    from hilctl.analysis.study_report import build_study_report
+    from hilctl.errors import UserError
+    from hilctl.protocols.runner import JOURNAL
+    from hilctl.runs.calibration import CALIBRATION_FILE, load_calibration_file
+    from hilctl.virtual_env.calibration_data import default_calibration
+
+    run_dir = Path(args.study_run)
+    if not (run_dir / JOURNAL).is_file():
+        run_dir = args.data_dir / "protocol_runs" / args.study_run
+    if not (run_dir / JOURNAL).is_file():
+        raise UserError(f"{args.study_run}: not a study run (no {JOURNAL} there, nor under "
+                        f"{args.data_dir / 'protocol_runs'})")
+    own = run_dir / CALIBRATION_FILE
+    calibration = load_calibration_file(own) if own.is_file() else default_calibration()
+    out = args.out or run_dir / "study-report.html"
+    out.write_text(build_study_report(run_dir, calibration))
+    print(f"wrote {out}")
+    return 0
