@@ -14,12 +14,22 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 from pydantic.fields import FieldInfo
 
 from hilctl.drivers.can.budget import MAX_BUS_LOAD, bus_load
 from hilctl.drivers.can.codec import default_codecs
 from hilctl.drivers.can.slcan_fast import SLCAN_BITRATES
+from hilctl.drivers.canopen.config import CanopenConfig
+from hilctl.drivers.canopen.plan import CanopenPlan, PlanError, build_plan, eds_path
 from hilctl.drivers.interfaces import ConfigurationError
 from hilctl.drivers.sensor_calibration import EncoderCalibration, LoadCellCalibration
 from hilctl.drivers.socket_url import is_socket_url, socket_address
@@ -33,6 +43,8 @@ from hilctl.virtual_env.params import TICK_S, allowed_range
 from hilctl.virtual_env.stimulation import StimCode
 
 CAN_INTERFACES = ("socketcan", "slcan", "virtual")
+#: ``[rig] kind``: hilctl's own frames (the DBC and the serial stimulator), or CANopen devices.
+RIG_KINDS = ("hilrig", "canopen")
 SLCAN_IMPLEMENTATIONS = ("fast", "python-can")
 #: A rig file is a few hundred bytes; this bound only keeps a wrong file from being read whole.
 MAX_RIG_FILE_BYTES = 1 << 20
@@ -151,21 +163,42 @@ class StimulationConfig(BaseModel):
                                     description="run id or calibration.json path")
 
 
+class RigKindConfig(BaseModel):
+    model_config = _FROZEN
+
+    kind: Literal["hilrig", "canopen"] = Field("hilrig", description="RIG_KINDS")
+
+
 class RigConfig(BaseModel):
     """Everything the drivers need; logged with every trial (calibration included)."""
 
     model_config = _FROZEN
 
+    rig: RigKindConfig = RigKindConfig()
     can: CanConfig = CanConfig()
     stimulator: StimulatorConfig = StimulatorConfig()
     timing: TimingConfig = TimingConfig()
     load_cell: LoadCellCalibration = LoadCellCalibration()
     encoder: EncoderCalibration = EncoderCalibration()
     stimulation: StimulationConfig = StimulationConfig()
+    canopen: CanopenConfig | None = None
     travel_um: float = Field(3000.0, gt=0.0, le=20_000.0, description="VCM travel, ± from zero")
 
     @model_validator(mode="after")
-    def _bus_budget(self) -> RigConfig:
+    def _bus_budget(self, info: ValidationInfo) -> RigConfig:
+        if self.rig.kind == "canopen":
+            if self.canopen is None:
+                raise ValueError("rig.kind = 'canopen': needs the [canopen] tables "
+                                 "([canopen.nodes.NAME] and [canopen.signals.*])")
+            where = (info.context or {}).get("rig_file", "")
+            try:
+                self.canopen_plan(where)
+            except PlanError as exc:
+                raise ValueError(str(exc)) from None
+            return self
+        if self.canopen is not None:
+            raise ValueError("rig.kind = 'hilrig': the [canopen] tables are for rig.kind = "
+                             "'canopen'; allowed one of " + ", ".join(RIG_KINDS))
         load = bus_load(default_codecs().values(), self.timing.loop_hz, self.can.bitrate)
         if load > MAX_BUS_LOAD:
             raise ValueError(
@@ -176,7 +209,18 @@ class RigConfig(BaseModel):
 
     @property
     def bus_load(self) -> float:
+        if self.rig.kind == "canopen":
+            return self.canopen_plan().budget.load
         return bus_load(default_codecs().values(), self.timing.loop_hz, self.can.bitrate)
+
+    def canopen_plan(self, where: str = "") -> CanopenPlan:
+        """The nodes' dictionaries, PDOs and bus budget of a CANopen rig (its EDS files read
+        again); PlanError lists every problem, each line ending with ``where``."""
+        if self.canopen is None:
+            raise PlanError(f"rig.kind = {self.rig.kind!r}: not a CANopen rig")
+        return build_plan(self.canopen, loop_hz=self.timing.loop_hz, bitrate=self.can.bitrate,
+                          max_pulse_rate_pps=self.stimulator.max_pulse_rate_pps,
+                          max_lag_ticks=self.timing.max_lag_ticks, where=where)
 
 
 def describe(exc: ValidationError) -> str:
@@ -197,7 +241,7 @@ def describe(exc: ValidationError) -> str:
 _TYPE_NAMES = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
 STIM_CODES = tuple(c.value for c in StimCode)
 _CHOICES = {("can", "interface"): CAN_INTERFACES, ("can", "slcan_impl"): SLCAN_IMPLEMENTATIONS,
-            ("stimulation", "code"): STIM_CODES}
+            ("stimulation", "code"): STIM_CODES, ("rig", "kind"): RIG_KINDS}
 
 
 def _optional_of(annotation: Any) -> Any:
@@ -231,18 +275,19 @@ def _allowed(loc: tuple[str, ...], kind: str) -> str | None:
 
 
 def _model_of(info: FieldInfo | None) -> type[BaseModel] | None:
-    kind = info.annotation if info is not None else None
+    kind = _optional_of(info.annotation) if info is not None else None
     return kind if isinstance(kind, type) and issubclass(kind, BaseModel) else None
 
 
-def rig_config(data: dict[str, Any], *, strict: bool = False) -> RigConfig:
+def rig_config(data: dict[str, Any], *, strict: bool = False, rig_file: str = "") -> RigConfig:
     """Validate a mapping; bad input raises ConfigurationError with one line per problem.
 
     ``strict`` refuses values of the wrong type instead of converting them: TOML values carry
     their type, so ``bitrate = true`` or ``bitrate = "500000"`` in a file is a mistake to report.
+    ``rig_file`` is named at the end of a CANopen rig's problems.
     """
     try:
-        return RigConfig.model_validate(data, strict=strict)
+        return RigConfig.model_validate(data, strict=strict, context={"rig_file": rig_file})
     except ValidationError as exc:
         raise ConfigurationError(describe(exc)) from None
 
@@ -267,4 +312,16 @@ def load_rig_config(path: Path) -> RigConfig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigurationError(f"{where}: not TOML ({exc})") from None
-    return rig_config(data, strict=True)
+    return rig_config(_resolve_eds_paths(data, path.parent), strict=True, rig_file=str(path))
+
+
+def _resolve_eds_paths(data: dict[str, Any], rig_dir: Path) -> dict[str, Any]:
+    """``data`` with each ``[canopen.nodes.NAME] eds`` resolved against the rig file's folder
+    (the configuration is logged and validated again elsewhere: its paths must stand alone)."""
+    nodes = data.get("canopen", {}).get("nodes") if isinstance(data.get("canopen"), dict) else None
+    if not isinstance(nodes, dict):
+        return data
+    resolved = {name: {**node, "eds": eds_path(node["eds"], rig_dir)}
+                if isinstance(node, dict) and isinstance(node.get("eds"), str) else node
+                for name, node in nodes.items()}
+    return {**data, "canopen": {**data["canopen"], "nodes": resolved}}
