@@ -69,3 +69,5 @@ SUPPORTED_DRIVE_MODES = Address(0x6502, 0)
 #: Mode of operation 8, cyclic synchronous position, and its bit in 0x6502.
 CSP_MODE = 8
 CSP_SUPPORTED_BIT = 1 << 7
+POSITION_ACTUAL = Address(0x6064, 0)
+TARGET_POSITION = Address(0x607A, 0)
