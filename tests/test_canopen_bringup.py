@@ -186,8 +186,8 @@ def test_a_drive_in_fault_is_reset_first(bench):
     b.master.enable()
     assert b.drive.states == [State.FAULT, State.SWITCH_ON_DISABLED, State.READY_TO_SWITCH_ON,
                               State.SWITCHED_ON, State.OPERATION_ENABLED]
-    assert [s.action for s in b.master.steps if s.object == "0x6040:00"][0] == \
-        "controlword fault reset"
+    walked = [s.action for s in b.master.steps if s.object == "0x6040:00"]
+    assert walked[0] == "controlword fault reset"
 
 
 def test_disable_walks_back_to_switch_on_disabled_and_pre_operational(bench):
@@ -225,7 +225,7 @@ def test_a_node_that_does_not_answer_fails_bring_up(bench):
                          ids=[s.name for s in STATUSWORDS])
 def test_each_state_is_read_from_its_statusword(state, word):
     assert state_of(word) is state
-    assert state_of(word | 0xFF00 & ~0x0000) is state  # the high bits never change the state
+    assert state_of(word | 0xFF00) is state  # the high bits never change the state
 
 
 def test_the_commands_on_the_way_to_each_goal():
