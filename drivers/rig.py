@@ -192,11 +192,17 @@ class RigIO(Lifecycle):
 
 def open_rig(config: RigConfig, stimulator_port: Any = None,
              pump: Callable[[], None] | None = None) -> RigIO:
-    """Build (unconfigured) the rig the configuration names.
+    """Build (unconfigured) the rig the configuration names: hilctl's own frames, or CANopen
+    devices (``[rig] kind = "canopen"``, which has no serial stimulator).
 
     ``stimulator_port`` replaces opening ``config.stimulator.port`` (in-process rigs pass their
     in-memory end); ``pump`` steps an in-process rig while a lifecycle call waits for a reply.
     """
+    if config.rig.kind == "canopen":
+        # imported here: it builds on this module's RigIO and RigSample
+        from hilctl.drivers.canopen.rig import CanopenRig
+
+        return CanopenRig(config, pump)
     if stimulator_port is None:
         stimulator_port = open_serial(config.stimulator.port, config.stimulator.baudrate)
     timing = config.timing

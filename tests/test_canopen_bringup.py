@@ -5,116 +5,12 @@ record it; the state machine's transitions, fault reset included, as the drive w
 
 from __future__ import annotations
 
-import itertools
-import struct
-from pathlib import Path
-
-import can
 import canopen
 import pytest
+from canopen_master_helpers import STATUSWORDS, Bench, next_channel
 
-from hilctl.drivers.canopen.bringup import BringupError, Master, interpolation_period
+from hilctl.drivers.canopen.bringup import BringupError, interpolation_period
 from hilctl.drivers.canopen.cia402 import Command, State, next_command, state_of
-from hilctl.drivers.config import load_rig_config, rig_config
-
-ROOT = Path(__file__).resolve().parent.parent
-EXAMPLE = ROOT / "docs" / "examples" / "bench-canopen.toml"
-_channels = itertools.count()
-
-#: statusword of each state, as a drive reports it (bits 0-3, 5, 6; voltage enabled, bit 4)
-STATUSWORDS = {State.NOT_READY_TO_SWITCH_ON: 0x0000, State.SWITCH_ON_DISABLED: 0x0240,
-               State.READY_TO_SWITCH_ON: 0x0231, State.SWITCHED_ON: 0x0233,
-               State.OPERATION_ENABLED: 0x0237, State.QUICK_STOP_ACTIVE: 0x0217,
-               State.FAULT_REACTION_ACTIVE: 0x021F, State.FAULT: 0x0218}
-
-
-class Drive:
-    """A LocalNode drive whose controlword writes move a CiA 402 power state machine."""
-
-    def __init__(self, node: canopen.LocalNode, start: State = State.SWITCH_ON_DISABLED,
-                 refuse_enable: bool = False) -> None:
-        self.node, self.refuse_enable = node, refuse_enable
-        self.states = [start]
-        self._set(start)
-        self._controlword = 0
-        node.add_write_callback(self._on_write)
-
-    @property
-    def state(self) -> State:
-        return self.states[-1]
-
-    def _set(self, state: State) -> None:
-        if state is not self.states[-1]:
-            self.states.append(state)
-        self.node.set_data(0x6041, 0, struct.pack("<H", STATUSWORDS[state]))
-
-    def _on_write(self, index: int, subindex: int, od: object, data: bytes) -> None:
-        if index == 0x6060:
-            self.node.set_data(0x6061, 0, data)
-        if index != 0x6040:
-            return
-        word = struct.unpack("<H", data)[0]
-        rising_reset = word & 0x80 and not self._controlword & 0x80
-        self._controlword = word
-        state = self.state
-        if state is State.FAULT:
-            if rising_reset:
-                self._set(State.SWITCH_ON_DISABLED)
-        elif word & 0x02 == 0:
-            self._set(State.SWITCH_ON_DISABLED)  # disable voltage
-        elif word & 0x04 == 0:
-            if state is State.OPERATION_ENABLED:  # quick stop, option code 2: then disabled
-                self._set(State.QUICK_STOP_ACTIVE)
-                self._set(State.SWITCH_ON_DISABLED)
-            else:
-                self._set(State.SWITCH_ON_DISABLED)
-        elif word & 0x8F == 0x06 and state in (State.SWITCH_ON_DISABLED, State.SWITCHED_ON,
-                                               State.OPERATION_ENABLED):
-            self._set(State.READY_TO_SWITCH_ON)
-        elif word & 0x8F == 0x07 and state is State.READY_TO_SWITCH_ON:
-            self._set(State.SWITCHED_ON)
-        elif word & 0x8F == 0x0F and state is State.SWITCHED_ON and not self.refuse_enable:
-            self._set(State.OPERATION_ENABLED)
-
-
-def _boot_up_on_reset(node: canopen.LocalNode):
-    """A device answers NMT reset with its boot-up message (the library's LocalNode only
-    changes its state)."""
-    def on_command(can_id: int, data: bytearray, timestamp: float) -> None:
-        if data[0] in (0x81, 0x82) and data[1] in (0, node.id):
-            node.nmt.send_command(data[0])
-    return on_command
-
-
-class Bench:
-    """The example rig's two nodes as LocalNodes on a virtual bus, and hilctl's master."""
-
-    def __init__(self, start: State = State.SWITCH_ON_DISABLED, refuse_enable: bool = False,
-                 state_timeout_s: float = 1.0) -> None:
-        config = load_rig_config(EXAMPLE)
-        assert config.canopen is not None
-        canopen_section = config.canopen.model_dump()
-        canopen_section["state_timeout_s"] = state_timeout_s
-        self.config = rig_config({**config.model_dump(), "canopen": canopen_section})
-        self.plan = self.config.canopen_plan()
-        channel = f"bringup-{next(_channels)}"
-        self.devices = canopen.Network()
-        self.devices.connect(interface="virtual", channel=channel)
-        self.drive_node = canopen.LocalNode(1, self.plan.node("drive").eds)
-        self.io_node = canopen.LocalNode(2, self.plan.node("io").eds)
-        for node in (self.drive_node, self.io_node):
-            self.devices.add_node(node)
-            self.devices.subscribe(0, _boot_up_on_reset(node))
-        self.drive = Drive(self.drive_node, start, refuse_enable)
-        self.bus = can.Bus(interface="virtual", channel=channel)
-        assert self.config.canopen is not None
-        self.master = Master(self.bus, self.plan, self.config.canopen, 1.0 / 2000)
-        self.master.attach()
-
-    def close(self) -> None:
-        self.master.detach()
-        self.bus.shutdown()
-        self.devices.disconnect()
 
 
 @pytest.fixture
@@ -212,10 +108,10 @@ def test_a_drive_that_will_not_enable_fails_bring_up_naming_the_step(bench):
 
 
 def test_a_node_that_does_not_answer_fails_bring_up(bench):
-    b = bench(state_timeout_s=0.2)
+    b = bench(state_timeout_s=0.2, with_master=True)
     b.devices.disconnect()  # the bus is quiet
     b.devices = canopen.Network()  # (closed again by the fixture)
-    b.devices.connect(interface="virtual", channel="nobody-" + str(next(_channels)))
+    b.devices.connect(interface="virtual", channel=next_channel("nobody"))
     with pytest.raises(BringupError, match=r"node 1 \(drive\) NMT: reset node → no boot-up "
                                            r"message in 0.2 s"):
         b.master.configure()

@@ -61,6 +61,15 @@ def _recv_messages(bus: can.BusABC) -> list[Frame]:
     return frames
 
 
+def frame_io(bus: can.BusABC) -> tuple[Callable[[int, bytes], None],
+                                       Callable[[], Sequence[Frame]]]:
+    """(send one frame, receive every frame that has arrived) on ``bus``: the fast SLCAN bus's
+    raw hot path (no Message objects, one syscall), python-can's Messages on any other."""
+    if isinstance(bus, FastSlcanBus):
+        return bus.send_frame, bus.recv_frames
+    return functools.partial(_send_message, bus), functools.partial(_recv_messages, bus)
+
+
 class CanRig(Lifecycle):
     """VCM drive + encoder + load cell over the DBC's frames."""
 
@@ -98,14 +107,8 @@ class CanRig(Lifecycle):
     # -- lifecycle ---------------------------------------------------------------------------------
 
     def _on_configure(self) -> None:
-        self.bus = bus = open_bus(self._can_config)
-        self._send_frame: Callable[[int, bytes], None]
-        self._recv_frames: Callable[[], Sequence[Frame]]
-        if isinstance(bus, FastSlcanBus):  # its raw hot path: no Message objects, one syscall
-            self._send_frame, self._recv_frames = bus.send_frame, bus.recv_frames
-        else:
-            self._send_frame = functools.partial(_send_message, bus)
-            self._recv_frames = functools.partial(_recv_messages, bus)
+        self.bus = open_bus(self._can_config)
+        self._send_frame, self._recv_frames = frame_io(self.bus)
 
     def _on_deactivate(self) -> None:
         self.write_setpoint(self.encoder_cal.position_um(self.encoder_counts), enable=False)

@@ -33,6 +33,8 @@ NMT_START, NMT_PRE_OPERATIONAL, NMT_RESET_NODE = 0x01, 0x80, 0x81
 _NOTIFIER_CYCLE_S = 0.02
 #: Polls of the statusword while a transition is awaited, at most this often.
 _POLL_S = 0.002
+#: Waits for a heartbeat in steps this long, the in-process rig pumped between them.
+_HEARTBEAT_POLL_S = 0.01
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,6 +82,8 @@ class Master:
                  tick_s: float, pump: Callable[[], None] | None = None) -> None:
         self.plan, self.config, self.tick_s, self._pump = plan, config, tick_s, pump
         self.steps: list[Step] = []
+        #: The drive's position actual value when it was enabled: its first target.
+        self.start_position = 0
         self.network = canopen.Network(bus)
         self.network.NOTIFIER_CYCLE = _NOTIFIER_CYCLE_S
         self.remote: dict[str, canopen.RemoteNode] = {}
@@ -133,7 +137,8 @@ class Master:
             self.write(node, o.CONSUMER_HEARTBEAT, consumer)
         drive = self.plan.drive
         if find(drive.od, o.POSITION_ACTUAL) is not None:
-            self.write(drive, o.TARGET_POSITION, self.read(drive, o.POSITION_ACTUAL))
+            self.start_position = self.read(drive, o.POSITION_ACTUAL)
+            self.write(drive, o.TARGET_POSITION, self.start_position)
         self.walk(State.OPERATION_ENABLED)
         for node in self.plan.nodes:
             self._nmt(node, NMT_START, "OPERATIONAL")
@@ -261,9 +266,10 @@ class Master:
                 self._fail(node, address, action, f"heartbeat state {state} after "
                                                   f"{self.config.heartbeat_timeout_ms} ms")
             try:
-                state = nmt.wait_for_heartbeat(remaining)
+                state = nmt.wait_for_heartbeat(min(remaining, _HEARTBEAT_POLL_S))
             except canopen.nmt.NmtError:
                 state = "none"
+                self._idle()
         self._record(node, address, action, f"heartbeat state {state}")
 
     def _wait(self, event: threading.Event) -> bool:
