@@ -34,6 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "ddf": ("ddf", "import an Aurora Scientific .ddf file (work loop, twitch, tetanus)"),
     "workloop": ("workloop", "work and power per cycle of an Aurora .ddf work-loop trial"),
     "rig-sim": ("rig_sim", "simulated rig on pseudo-terminals (SLCAN + stimulator)"),
+    "canopen": ("canopen", "the CANopen nodes on a rig's bus, one node's identity and state"),
     "loop": ("loop", "the loop process: one rig, trials on command (started by hilctl serve)"),
     "bench": ("bench", "benchmarks that print figures"),
 }

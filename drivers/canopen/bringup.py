@@ -25,7 +25,7 @@ from hilctl.drivers.canopen.cia402 import RESULT, Command, State, next_command, 
 from hilctl.drivers.canopen.config import CanopenConfig
 from hilctl.drivers.canopen.eds import find
 from hilctl.drivers.canopen.plan import CanopenPlan, Node
-from hilctl.drivers.interfaces import DriverError
+from hilctl.drivers.interfaces import ConfigurationError
 
 #: NMT command specifiers (CiA 301).
 NMT_START, NMT_PRE_OPERATIONAL, NMT_RESET_NODE = 0x01, 0x80, 0x81
@@ -57,8 +57,9 @@ class Step:
                 f"{self.answer} [{mark}]")
 
 
-class BringupError(DriverError):
-    """A bring-up or shutdown step failed; ``steps`` are all steps up to it."""
+class BringupError(ConfigurationError):
+    """A bring-up or shutdown step failed; ``steps`` are all steps up to it. A configuration
+    error: the devices on the bus do not do what the rig file and their EDS say."""
 
     def __init__(self, step: Step, steps: list[Step]) -> None:
         super().__init__(f"CANopen bring-up: node {step.node_id} ({step.node}) {step.object}: "
