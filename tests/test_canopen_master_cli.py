@@ -1,5 +1,5 @@
-"""``hilctl canopen scan|info`` against the in-process devices of tests/canopen_master_helpers.py,
-and the clear error when nothing answers."""
+"""``hilctl canopen scan|info|bringup`` against the in-process devices of
+tests/canopen_master_helpers.py, and the clear error when nothing answers."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import pytest
 from canopen_master_helpers import EXAMPLE, Bench, next_channel
 
 from hilctl.cli import main
+from hilctl.drivers.canopen.cia402 import State
 
 
 @pytest.fixture
@@ -59,3 +60,30 @@ def test_nothing_answering_is_a_clear_error(tmp_path, capsys):
     assert "node 7 (not in the rig file)" in err and "no SDO answer from node 7" in err
     assert main(["canopen", "info", "pump", "--rig", str(path)]) == 2
     assert "NODE = 'pump': neither a node of the rig file (drive, io)" in capsys.readouterr().err
+
+
+def test_bringup_prints_every_step_and_leaves_the_nodes_pre_operational(tmp_path, capsys, bench):
+    path = _rig_file(tmp_path, bench.channel)
+    assert main(["canopen", "bringup", "--rig", str(path)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "node 1 (drive) NMT: reset node → boot-up [ok]"
+    assert "node 1 (drive) 0x6060:00: write 8 → read back 8 [ok]" in out
+    assert "node 1 (drive) 0x6040:00: controlword enable operation → written [ok]" in out
+    assert out[-1].startswith("node 2 (io) NMT: enter pre-operational → heartbeat state")
+    assert bench.drive.states[-1].value == "switch on disabled"
+
+
+def test_a_failed_bringup_prints_its_steps_and_exits_2(tmp_path, capsys, bench):
+    bench.drive.refuse_enable = True
+    path = _rig_file(tmp_path, bench.channel)
+    text = path.read_text().replace("tpdo_timeout_ticks = 4", "tpdo_timeout_ticks = 4\n"
+                                    "state_timeout_s = 0.2")
+    path.write_text(text)
+    assert main(["canopen", "bringup", "--rig", str(path)]) == 2
+    captured = capsys.readouterr()
+    assert "node 1 (drive) 0x6041:00: await operation enabled → 0x0233 (switched on) after " \
+           "0.2 s [FAILED]" in captured.out.splitlines()
+    assert captured.err.startswith("hilctl canopen: CANopen bring-up: node 1 (drive) 0x6041:00")
+    # walked back from where it stopped: the drive disabled, the nodes never started
+    assert bench.drive.states[-2:] == [State.SWITCHED_ON, State.SWITCH_ON_DISABLED]
+    assert bench.drive_node.nmt.state == bench.io_node.nmt.state == "PRE-OPERATIONAL"

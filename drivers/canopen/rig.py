@@ -168,7 +168,12 @@ class CanopenRig(RigIO):
         assert self.master is not None
         self.link_error = None
         self.master.attach()
-        self.master.enable()
+        try:
+            self.master.enable()
+        except BringupError:
+            with contextlib.suppress(BringupError):  # part-way up; the failed step is the news
+                self._walk_back()
+            raise
         self.master.detach()
         self._recv_frames()  # what came during bring-up was the library's
         self._reset_tick_state()
@@ -178,13 +183,17 @@ class CanopenRig(RigIO):
         """Safe outputs by PDO at once, then the state machine and NMT by SDO."""
         self._make_safe(Command.QUICK_STOP)
         self._make_safe(Command.DISABLE_VOLTAGE)
-        assert self.master is not None
         try:
-            self.master.attach()
-            self.master.disable()
+            self._walk_back()
         except BringupError as exc:
             self.link_error = self.link_error or str(exc)
             self.counters.link_errors += 1
+
+    def _walk_back(self) -> None:
+        """The drive to *switch on disabled*, the nodes to pre-operational, by SDO and NMT."""
+        assert self.master is not None
+        self.master.attach()
+        self.master.disable()
 
     def _on_close(self) -> None:
         self._release()

@@ -1,10 +1,11 @@
-"""``hilctl canopen scan|info NODE --rig FILE``: bring up one node by hand.
+"""``hilctl canopen scan|info NODE|bringup --rig FILE``: bring up a bench by hand.
 
 ``scan`` lists the nodes that answer on the rig file's bus (an SDO read of the device type 0x1000
 sent to every node id, and any heartbeat, PDO or EMCY heard meanwhile), each with its device
 type and whether the rig file names it; ``info`` shows one node's identity 0x1018, device type,
-name, NMT state (from its heartbeat) and, for the drive, its CiA 402 state. Nothing is written to
-any node.
+name, NMT state (from its heartbeat) and, for the drive, its CiA 402 state. Neither writes to
+any node. ``bringup`` runs the rig's whole bring-up (the drive enabled where it stands) and its
+shutdown, and prints every step: node, object, answer.
 """
 
 from __future__ import annotations
@@ -18,7 +19,9 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from hilctl.drivers.can.devices import open_bus
 from hilctl.drivers.canopen.cia402 import state_of
+from hilctl.drivers.canopen.rig import CanopenRig
 from hilctl.drivers.config import RigConfig, load_rig_config
+from hilctl.drivers.rig import open_rig
 from hilctl.errors import UserError
 
 #: Profiles a device type's low 16 bits name (CiA 301 0x1000).
@@ -30,13 +33,15 @@ _IDENTITY = (("vendor-ID", 1), ("product code", 2), ("revision number", 3),
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.description = ("List the CANopen nodes on a rig's bus, or show one node's identity and "
-                     "state, without writing to any node: the first steps of bringing up a "
-                     "bench by hand.")
+                     "state, without writing to any node; or run the rig's bring-up and "
+                     "shutdown once, printing every step: bringing up a bench by hand.")
     sub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
     scan = sub.add_parser("scan", help="the nodes answering on the bus")
     info = sub.add_parser("info", help="one node's identity, device type and state")
     info.add_argument("node", metavar="NODE", help="a node's name in the rig file, or its id")
-    for q in (scan, info):
+    bringup = sub.add_parser("bringup", help="bring the rig up and shut it down, printing "
+                                             "every step (enables the drive where it stands)")
+    for q in (scan, info, bringup):
         q.add_argument("--rig", required=True, type=Path, metavar="FILE",
                        help="rig file of kind canopen (its [can] bus and [canopen.nodes])")
     p.set_defaults(run=run)
@@ -47,6 +52,8 @@ def run(args: argparse.Namespace) -> int:
     if config.canopen is None:
         raise UserError(f"--rig {str(args.rig)!r}: rig.kind = {config.rig.kind!r}; allowed a "
                         "rig file of kind canopen")
+    if args.action == "bringup":
+        return _bringup(config)
     network = canopen.Network(open_bus(config.can))
     network.NOTIFIER_CYCLE = 0.02
     network.connect()
@@ -56,6 +63,19 @@ def run(args: argparse.Namespace) -> int:
     finally:
         network.disconnect()
     print("\n".join(lines))
+    return 0
+
+
+def _bringup(config: RigConfig) -> int:
+    """Configure, enable, shut down; every step printed, those before a failure too."""
+    rig = open_rig(config)
+    assert isinstance(rig, CanopenRig)
+    try:
+        rig.configure()
+        rig.activate()
+    finally:
+        rig.close()
+        print("\n".join(map(str, rig.bringup)))
     return 0
 
 
