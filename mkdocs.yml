@@ -40,11 +40,13 @@ nav:
       - Analysis and reports: guide/analysis.md
       - Sweeps: guide/sweeps.md
       - A real rig: guide/real-rig.md
+      - A CANopen bench: guide/bench-canopen.md
   - Reference:
       - CLI: reference/cli.md
       - HTTP API: reference/http-api.md
       - Rig configuration (TOML): reference/rig-toml.md
       - CAN frames: reference/can-frames.md
+      - CANopen rigs: reference/canopen.md
       - Serial stimulator frames: reference/stimulator.md
       - The simulated rig (rig-sim): reference/rig-sim.md
       - Loop command channel: reference/loop-commands.md
