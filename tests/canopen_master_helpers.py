@@ -16,7 +16,9 @@ import canopen
 
 from hilctl.drivers.canopen.bringup import Master
 from hilctl.drivers.canopen.cia402 import State
+from hilctl.drivers.canopen.rig import CanopenRig
 from hilctl.drivers.config import load_rig_config, rig_config
+from hilctl.drivers.rig import RigSample
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "docs" / "examples" / "bench-canopen.toml"
@@ -43,6 +45,7 @@ class Drive:
         self.states = [start]
         self._set(start)
         self._controlword = 0
+        self.controlwords: list[int] = []  # every controlword written, by SDO or RPDO
         node.add_write_callback(self._on_write)
 
     @property
@@ -60,6 +63,7 @@ class Drive:
         if index != 0x6040:
             return
         word = struct.unpack("<H", data)[0]
+        self.controlwords.append(word)
         rising_reset = word & 0x80 and not self._controlword & 0x80
         self._controlword = word
         state = self.state
@@ -144,7 +148,7 @@ class SyncResponder:
         self.cond = threading.Condition()
         self.tpdos_on = True
         self.heartbeat_on = True
-        self.emcy: bytes | None = None
+        self.emcy: tuple[int, bytes] | None = None  # (node id, payload) sent with an answer
         for node in nodes:
             for n in range(4):
                 network.subscribe(0x200 + 0x100 * n + node.id, self._on_rpdo)
@@ -183,7 +187,8 @@ class SyncResponder:
             if self.heartbeat_on and self.answered % self.HEARTBEAT_EVERY == 0:
                 self.network.send_message(0x700 + node.id, bytes([0x05]))
         if self.emcy is not None:
-            self.network.send_message(0x81, self.emcy)
+            node_id, payload = self.emcy
+            self.network.send_message(0x80 + node_id, payload)
             self.emcy = None
         with self.cond:
             self.answered += 1
@@ -195,3 +200,63 @@ class SyncResponder:
                 f"SYNC {count} not answered"
 
 
+
+
+def emcy_payload(code: int, error_register: int = 0x01) -> bytes:
+    """An EMCY's 8 bytes (CiA 301): error code, error register, 5 manufacturer bytes."""
+    return struct.pack("<HB5x", code, error_register)
+
+
+class AnsweredRig(CanopenRig):
+    """The master's rig on a bench whose devices answer in their own thread: each write waits
+    until its SYNC is answered (on a condition, never a sleep), so the next read has the TPDOs
+    whatever the machine's load, as on a bus whose devices answer within the tick."""
+
+    bench: Bench
+
+    def write(self, setpoint_um: float, enable: bool, pulse: bool,
+              amplitude_mv: int | None = None) -> None:
+        super().write(setpoint_um, enable, pulse, amplitude_mv)
+        self.bench.syncs.wait_answered(self.syncs)
+
+
+def answered_rig(bench: Bench) -> AnsweredRig:
+    """An AnsweredRig on ``bench``'s bus, not yet configured."""
+    config = bench.config.model_dump()
+    config["can"] = {"interface": "virtual", "channel": bench.channel}
+    rig = AnsweredRig(rig_config(config))
+    rig.bench = bench
+    return rig
+
+
+class Trial:
+    """An AnsweredRig configured and active on ``bench``; ``tick`` runs one loop tick."""
+
+    def __init__(self, bench: Bench) -> None:
+        self.bench = bench
+        self.rig = answered_rig(bench)
+        self.rig.configure()
+        self.rig.activate()
+
+    def heartbeats_in_sync_time(self) -> None:
+        """Only the responder's heartbeats from here on (every 200 SYNCs), none of the
+        library's own in real time."""
+        for node in (self.bench.drive_node, self.bench.io_node):
+            node.nmt.stop_heartbeat()
+
+    def tick(self, setpoint_um: float = 0.0, pulse: bool = False,
+             amplitude_mv: int | None = None) -> RigSample:
+        sample = self.rig.read()
+        self.rig.write(setpoint_um, True, pulse, amplitude_mv)
+        return sample
+
+    def until_fault(self, ticks: int) -> RigSample:
+        for _ in range(ticks):
+            sample = self.tick()
+            if sample.faults:
+                return sample
+        raise AssertionError(f"no fault in {ticks} ticks")
+
+    def close(self) -> None:
+        self.rig.close()
+        self.bench.close()
