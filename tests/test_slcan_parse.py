@@ -79,3 +79,14 @@ def test_a_partial_line_waits_for_its_end(adapter):
     bus, master = adapter
     assert _feed(bus, master, b"t1001AA\rt1002BB", 1) == [(0x100, b"\xaa", False)]
     assert _feed(bus, master, b"CC\r", 1) == [(0x100, b"\xbb\xcc", False)]
+
+
+def test_a_ticks_frames_go_out_in_order_in_one_write(adapter, monkeypatch):
+    bus, master = adapter
+    writes = []
+    real_write = os.write
+    monkeypatch.setattr(os, "write", lambda fd, data: writes.append(bytes(data)) or
+                        real_write(fd, data))
+    bus.send_frames([(0x201, bytes.fromhex("10270000")), (0x080, b"")])
+    assert writes == [b"t201410270000\rt0800\r"]
+    assert os.read(master, 64) == writes[0]

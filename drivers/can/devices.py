@@ -70,6 +70,19 @@ def frame_io(bus: can.BusABC) -> tuple[Callable[[int, bytes], None],
     return functools.partial(_send_message, bus), functools.partial(_recv_messages, bus)
 
 
+def _send_messages(bus: can.BusABC, frames: Sequence[tuple[int, bytes]]) -> None:
+    for frame_id, data in frames:
+        _send_message(bus, frame_id, data)
+
+
+def frames_sender(bus: can.BusABC) -> Callable[[Sequence[tuple[int, bytes]]], None]:
+    """Send several frames in order: in one write on the fast SLCAN bus, one by one on any
+    other (the CANopen rig's tick sends its RPDOs and the SYNC together)."""
+    if isinstance(bus, FastSlcanBus):
+        return bus.send_frames
+    return functools.partial(_send_messages, bus)
+
+
 class CanRig(Lifecycle):
     """VCM drive + encoder + load cell over the DBC's frames."""
 

@@ -24,6 +24,7 @@ import time
 import tty
 from binascii import unhexlify
 from collections import deque
+from collections.abc import Sequence
 from typing import Any
 
 from can import BusABC, CanInitializationError, CanOperationError, Message
@@ -213,6 +214,12 @@ class FastSlcanBus(BusABC):
     def send_frame(self, frame_id: int, data: bytes, timeout: float | None = None) -> None:
         """Send a base-format data frame without building a Message (the hot path)."""
         self._write(b"t%03X%d%s\r" % (frame_id, len(data), data.hex().upper().encode()), timeout)
+
+    def send_frames(self, frames: Sequence[tuple[int, bytes]]) -> None:
+        """Send base-format data frames in order, all in one write: a tick's frames (the
+        CANopen rig's RPDOs and SYNC) cost one syscall, not one each."""
+        self._write(b"".join(b"t%03X%d%s\r" % (frame_id, len(data), data.hex().upper().encode())
+                             for frame_id, data in frames), None)
 
     def _write(self, line: bytes, timeout: float | None) -> None:
         """Write one complete SLCAN line; never waits when ``timeout`` is 0 or None."""

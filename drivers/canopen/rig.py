@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 
 from can import CanError
 
-from hilctl.drivers.can.devices import frame_io, open_bus
+from hilctl.drivers.can.devices import frame_io, frames_sender, open_bus
 from hilctl.drivers.canopen import objects as o
 from hilctl.drivers.canopen.bringup import BringupError, Master, Step
 from hilctl.drivers.canopen.cia402 import (
@@ -48,6 +48,7 @@ _STATUSWORD, _POSITION, _FORCE = 0, 1, 2
 _SLOTS = {"statusword": _STATUSWORD, "position": _POSITION, "force": _FORCE}
 #: Heartbeat state byte of an NMT-operational node.
 _OPERATIONAL = 0x05
+_SYNC = (o.SYNC_ID, b"")
 _NMT_STATE_NAMES = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational",
                     0x7F: "pre-operational"}
 
@@ -66,7 +67,7 @@ class _Tpdo:
 
 
 class _Rpdo:
-    """One RPDO's COB-ID, codec and keys of its entries; the bytes last sent."""
+    """One RPDO's COB-ID, codec and keys of its entries; the values last sent."""
 
     __slots__ = ("cob_id", "encode", "every_tick", "keys", "last", "ranges")
 
@@ -74,7 +75,7 @@ class _Rpdo:
                  ranges: tuple[tuple[int, int], ...], every_tick: bool) -> None:
         self.cob_id, self.encode, self.keys, self.ranges = cob_id, encode, keys, ranges
         self.every_tick = every_tick
-        self.last: bytes | None = None
+        self.last: list[int] | None = None  # the values last sent
 
 
 class CanopenRig(RigIO):
@@ -138,6 +139,7 @@ class CanopenRig(RigIO):
         self.emcy: tuple[int, int] | None = None  # (node id, error code) of the first EMCY
         self.nmt_news: tuple[int, int] | None = None  # (node id, state) not operational
         self.heartbeat_ticks = dict.fromkeys(self._heartbeat_ids.values(), self.tick)
+        self._heartbeat_deadline = self._next_heartbeat_deadline()
         self.error_code = 0
         self.unknown_frames = 0
         self._force_frames = 0
@@ -145,6 +147,11 @@ class CanopenRig(RigIO):
             tpdo.frames, tpdo.checked, tpdo.last_tick = 0, 0, self.tick
         for rpdo in self._rpdos:
             rpdo.last = None
+
+    def _next_heartbeat_deadline(self) -> int:
+        """The last tick before the oldest heartbeat is missed: the tick compares against it
+        alone, and looks at each node only past it."""
+        return min(self.heartbeat_ticks.values()) + self._heartbeat_timeout_ticks
 
     # -- lifecycle --------------------------------------------------------------------------------
 
@@ -155,7 +162,7 @@ class CanopenRig(RigIO):
 
     def _on_configure(self) -> None:
         self.bus = bus = open_bus(self.config.can)
-        self._send_frame, self._recv_frames = frame_io(bus)
+        self._send_frames, self._recv_frames = frames_sender(bus), frame_io(bus)[1]
         self.master = Master(bus, self.plan, self.co, self.tick_s, self.pump)
         try:
             self.master.attach()
@@ -220,6 +227,7 @@ class CanopenRig(RigIO):
             elif frame_id in self._heartbeat_ids and data:
                 node_id = self._heartbeat_ids[frame_id]
                 self.heartbeat_ticks[node_id] = tick
+                self._heartbeat_deadline = self._next_heartbeat_deadline()
                 if data[0] != _OPERATIONAL and self.nmt_news is None:
                     self.nmt_news = (node_id, data[0])
             elif frame_id in self._emcy_ids and len(data) >= 2:
@@ -274,7 +282,8 @@ class CanopenRig(RigIO):
                 f"node {node_id} ({self._names[node_id]}) left NMT operational: its heartbeat "
                 f"reports {_NMT_STATE_NAMES.get(state, f'state 0x{state:02X}')}",
                 Fault.DRIVE_FAULT)
-        for node_id, seen in self.heartbeat_ticks.items():
+        for node_id, seen in (self.heartbeat_ticks.items()
+                              if tick > self._heartbeat_deadline else ()):
             if tick - seen > self._heartbeat_timeout_ticks:
                 return self._latch(
                     f"heartbeat of node {node_id} ({self._names[node_id]}) missed for "
@@ -350,22 +359,26 @@ class CanopenRig(RigIO):
             mv = self._default_amplitude_mv if amplitude_mv is None else amplitude_mv
             outputs["amplitude"] = round(mv * 1e-3 / self._amplitude.v_per_count)
         try:
-            if self.tick % self._heartbeat_every == 0:
-                self._send_frame(*self._master_heartbeat)
-            self._send_outputs()
+            self._send_outputs(self.tick % self._heartbeat_every == 0)
         except (CanError, OSError) as exc:
             self._down(f"{type(exc).__name__}: {exc}", Fault.LINK_DOWN)
 
-    def _send_outputs(self) -> None:
-        """Each RPDO that goes every tick or whose bytes changed, then the SYNC."""
-        outputs, send = self.outputs, self._send_frame
+    def _send_outputs(self, heartbeat: bool = False) -> None:
+        """Each RPDO that goes every tick or whose values changed, hilctl's heartbeat if due,
+        then the SYNC: the tick's frames in one send (one write on the fast SLCAN bus)."""
+        outputs = self.outputs
+        frames = []
         for rpdo in self._rpdos:
-            data = rpdo.encode(*(min(max(outputs[k], lo), hi)
-                                 for k, (lo, hi) in zip(rpdo.keys, rpdo.ranges, strict=True)))
-            if rpdo.every_tick or data != rpdo.last:
-                send(rpdo.cob_id, data)
-                rpdo.last = data
-        send(o.SYNC_ID, b"")
+            values = [outputs[k] for k in rpdo.keys]
+            if rpdo.every_tick or values != rpdo.last:
+                frames.append((rpdo.cob_id, rpdo.encode(*(
+                    lo if v < lo else hi if v > hi else v
+                    for v, (lo, hi) in zip(values, rpdo.ranges, strict=True)))))
+                rpdo.last = values
+        if heartbeat:
+            frames.append(self._master_heartbeat)
+        frames.append(_SYNC)
+        self._send_frames(frames)
         self.syncs += 1
 
     # -- units ------------------------------------------------------------------------------------
