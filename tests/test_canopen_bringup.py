@@ -140,3 +140,12 @@ def test_the_commands_on_the_way_to_each_goal():
                                                 (0.25e-3, (25, -5)), (2.0, (2, 0))])
 def test_the_interpolation_period_is_the_tick(tick_s, period):
     assert interpolation_period(tick_s) == period
+
+
+def test_every_step_is_logged_as_it_happens(bench, caplog):
+    b = bench()
+    with caplog.at_level("INFO", logger="hilctl.drivers.canopen.bringup"):
+        b.master.configure()
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines == [f"CANopen {step}" for step in b.master.steps]
+    assert "CANopen node 1 (drive) 0x6060:00: write 8 → read back 8 [ok]" in lines

@@ -10,6 +10,7 @@ a step that fails raises :class:`BringupError` naming it.
 from __future__ import annotations
 
 import functools
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -27,6 +28,8 @@ from hilctl.drivers.canopen.eds import find
 from hilctl.drivers.canopen.plan import CanopenPlan, Node
 from hilctl.drivers.interfaces import ConfigurationError
 
+#: Every step as a line of the process's log (``hilctl run: node 1 (drive) 0x6060:00: ...``).
+log = logging.getLogger(__name__)
 #: NMT command specifiers (CiA 301).
 NMT_START, NMT_PRE_OPERATIONAL, NMT_RESET_NODE = 0x01, 0x80, 0x81
 #: The notifier's read timeout: how long detaching may wait for its thread.
@@ -348,6 +351,7 @@ class Master:
                 ) -> Step:
         step = Step(node.name, node.node_id, address, action, answer, ok)
         self.steps.append(step)
+        log.info("CANopen %s", step)
         return step
 
     def _fail(self, node: Node, address: str, action: str, answer: str) -> NoReturn:

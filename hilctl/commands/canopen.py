@@ -11,6 +11,7 @@ shutdown, and prints every step: node, object, answer.
 from __future__ import annotations
 
 import argparse
+import logging
 import time
 from pathlib import Path
 
@@ -18,6 +19,7 @@ import canopen
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from hilctl.drivers.can.devices import open_bus
+from hilctl.drivers.canopen.bringup import log as step_log
 from hilctl.drivers.canopen.cia402 import state_of
 from hilctl.drivers.canopen.rig import CanopenRig
 from hilctl.drivers.config import RigConfig, load_rig_config
@@ -67,14 +69,18 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _bringup(config: RigConfig) -> int:
-    """Configure, enable, shut down; every step printed, those before a failure too."""
+    """Configure, enable, shut down; every step printed, those before a failure too (the
+    answer, on stdout: the steps' log lines are for a trial's terminal, not repeated here)."""
     rig = open_rig(config)
     assert isinstance(rig, CanopenRig)
+    level = step_log.level
+    step_log.setLevel(logging.WARNING)
     try:
         rig.configure()
         rig.activate()
     finally:
         rig.close()
+        step_log.setLevel(level)
         print("\n".join(map(str, rig.bringup)))
     return 0
 
