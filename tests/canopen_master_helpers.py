@@ -23,6 +23,9 @@ from hilctl.drivers.rig import RigSample
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "docs" / "examples" / "bench-canopen.toml"
 _channels = itertools.count()
+#: An I/O module with its channels at manufacturer-specific indices, and where they are.
+VENDOR_IO_EDS = ROOT / "tests" / "data" / "vendor-io.eds"
+VENDOR_IO_OBJECTS = {"force": "0x2100:01", "trigger": "0x2200:01", "amplitude": "0x2110:01"}
 
 
 def next_channel(prefix: str = "canopen") -> str:
@@ -101,11 +104,16 @@ class Bench:
     master on it, ``with_master``)."""
 
     def __init__(self, start: State = State.SWITCH_ON_DISABLED, refuse_enable: bool = False,
-                 state_timeout_s: float = 1.0, with_master: bool = True) -> None:
+                 state_timeout_s: float = 1.0, with_master: bool = True,
+                 vendor_io: bool = False) -> None:
         config = load_rig_config(EXAMPLE)
         assert config.canopen is not None
         canopen_section = config.canopen.model_dump()
         canopen_section["state_timeout_s"] = state_timeout_s
+        if vendor_io:  # the I/O node a vendor's, its signals moved by the rig file alone
+            canopen_section["nodes"]["io"]["eds"] = str(VENDOR_IO_EDS)
+            for key, address in VENDOR_IO_OBJECTS.items():
+                canopen_section["signals"][key]["object"] = address
         self.config = rig_config({**config.model_dump(), "canopen": canopen_section})
         self.plan = self.config.canopen_plan()
         self.channel = channel = next_channel()

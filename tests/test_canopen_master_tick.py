@@ -17,8 +17,8 @@ from hilctl.drivers.interfaces import Fault
 def trial():
     made: list[Trial] = []
 
-    def make() -> Trial:
-        made.append(Trial(Bench(with_master=False)))
+    def make(**bench) -> Trial:
+        made.append(Trial(Bench(with_master=False, **bench)))
         return made[-1]
 
     yield make
@@ -64,3 +64,19 @@ def test_sync_answers_outstanding_are_the_lag_ticks(trial):
     # SYNCs sent that the drive's TPDO has not answered; no sample is fresh meanwhile
     assert [s.lag_ticks for s in samples] == [0, 1, 2]
     assert [s.fresh for s in samples] == [True, False, False]
+
+
+def test_a_vendor_io_module_with_other_indices_works_by_its_rig_file_alone(trial):
+    t = trial(vendor_io=True)  # the force at 0x2100:01, trigger 0x2200:01, amplitude 0x2110:01
+    io = t.bench.io_node
+    # bring-up mapped the vendor's objects, as its dictionary records
+    assert [io.sdo[0x1600][k].raw for k in range(3)] == [2, 0x22000108, 0x21100110]
+    assert [io.sdo[0x1A00][k].raw for k in range(2)] == [1, 0x21000110]
+    io.set_data(0x2100, 1, struct.pack("<h", 1234))
+    t.tick()
+    t.tick(pulse=True, amplitude_mv=2500)
+    assert _io(t.bench, 0x2200, 1, "<B") == 0x01
+    assert _io(t.bench, 0x2110, 1, "<h") == round(2.5 / 3.0517578125e-4)
+    sample = t.tick()
+    assert sample.raw_counts == 1234 and sample.force_n == pytest.approx(1234 * 1.5e-4)
+    assert sample.faults == Fault.NONE and _io(t.bench, 0x2200, 1, "<B") == 0
