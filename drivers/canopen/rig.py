@@ -49,6 +49,8 @@ _SLOTS = {"statusword": _STATUSWORD, "position": _POSITION, "force": _FORCE}
 #: Heartbeat state byte of an NMT-operational node.
 _OPERATIONAL = 0x05
 _SYNC = (o.SYNC_ID, b"")
+#: The controlword of a tick, as plain ints (an IntEnum's conversion costs the tick).
+_ENABLE_OPERATION, _SWITCH_ON = int(Command.ENABLE_OPERATION), int(Command.SWITCH_ON)
 _NMT_STATE_NAMES = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational",
                     0x7F: "pre-operational"}
 
@@ -56,11 +58,15 @@ _NMT_STATE_NAMES = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational",
 class _Tpdo:
     """One TPDO's codec, the input slots of its entries and its arrival count."""
 
-    __slots__ = ("checked", "decode", "frames", "last_tick", "length", "name", "slots")
+    __slots__ = ("checked", "decode", "frames", "last_tick", "length", "name", "slots", "span")
 
     def __init__(self, name: str, decode: Callable[[bytes | bytearray], tuple[int, ...]],
                  length: int, slots: tuple[int, ...]) -> None:
         self.name, self.decode, self.length, self.slots = name, decode, length, slots
+        #: the slots as one slice when they follow each other (the drive's: statusword,
+        #: position), so that a frame is stored in one assignment
+        contiguous = list(slots) == list(range(slots[0], slots[0] + len(slots)))
+        self.span = slice(slots[0], slots[0] + len(slots)) if contiguous else None
         self.frames = 0  # arrivals so far
         self.checked = 0  # arrivals at the last check
         self.last_tick = 0  # tick of the newest arrival seen by a check
@@ -221,8 +227,11 @@ class CanopenRig(RigIO):
         for frame_id, data, extended in self._recv_frames():
             tpdo = tpdos.get(frame_id)
             if tpdo is not None and not extended and len(data) == tpdo.length:
-                for slot, value in zip(tpdo.slots, tpdo.decode(data), strict=True):
-                    inputs[slot] = value
+                if tpdo.span is not None:
+                    inputs[tpdo.span] = tpdo.decode(data)
+                else:
+                    for slot, value in zip(tpdo.slots, tpdo.decode(data), strict=True):
+                        inputs[slot] = value
                 tpdo.frames += 1
             elif frame_id in self._heartbeat_ids and data:
                 node_id = self._heartbeat_ids[frame_id]
@@ -353,7 +362,7 @@ class CanopenRig(RigIO):
             return
         outputs = self.outputs
         outputs["target"] = self._target_counts(setpoint_um)
-        outputs["controlword"] = int(Command.ENABLE_OPERATION if enable else Command.SWITCH_ON)
+        outputs["controlword"] = _ENABLE_OPERATION if enable else _SWITCH_ON
         outputs["trigger"] = self._trigger_mask if pulse else 0
         if pulse and self._amplitude is not None:
             mv = self._default_amplitude_mv if amplitude_mv is None else amplitude_mv
@@ -371,9 +380,9 @@ class CanopenRig(RigIO):
         for rpdo in self._rpdos:
             values = [outputs[k] for k in rpdo.keys]
             if rpdo.every_tick or values != rpdo.last:
-                frames.append((rpdo.cob_id, rpdo.encode(*(
+                frames.append((rpdo.cob_id, rpdo.encode(*[
                     lo if v < lo else hi if v > hi else v
-                    for v, (lo, hi) in zip(values, rpdo.ranges, strict=True)))))
+                    for v, (lo, hi) in zip(values, rpdo.ranges, strict=True)])))
                 rpdo.last = values
         if heartbeat:
             frames.append(self._master_heartbeat)
