@@ -311,21 +311,23 @@ class CanopenRig(RigIO):
         return Fault.NONE
 
     def _check_statusword(self, statusword: int) -> Fault:
+        """Three bit tests each tick; the words only for a fault."""
+        if not statusword & (FAULT_BIT | FOLLOWING_ERROR_BIT) and \
+                statusword & ENABLED_MASK == ENABLED_VALUE:
+            return Fault.NONE
         drive = f"node {self.plan.drive.node_id} ({self.plan.drive.name})"
         state = state_of(statusword)
         shown = f"0x{statusword:04X} ({state.value if state else 'undefined state'})"
         if statusword & FAULT_BIT:
             return self._latch(f"drive {drive} reports a fault: statusword {shown}",
-                                   Fault.DRIVE_FAULT)
+                               Fault.DRIVE_FAULT)
         if statusword & FOLLOWING_ERROR_BIT:
             return self._latch(
                 f"following error: drive {drive} is more than "
                 f"{self.plan.following_error_counts} counts ({self._following_error_um:g} µm) "
                 f"behind its target (statusword {shown})", Fault.DRIVE_FAULT)
-        if statusword & ENABLED_MASK != ENABLED_VALUE:
-            return self._latch(f"drive {drive} left operation enabled: statusword {shown}",
-                                   Fault.DRIVE_FAULT)
-        return Fault.NONE
+        return self._latch(f"drive {drive} left operation enabled: statusword {shown}",
+                           Fault.DRIVE_FAULT)
 
     def _latch(self, reason: str, flag: Fault) -> Fault:
         """Latch a device's fault: its reason in words, its flag (with LINK_DOWN, which ends the
