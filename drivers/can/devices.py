@@ -75,6 +75,29 @@ def _recv_messages(bus: can.BusABC) -> list[Frame]:
     return frames
 
 
+def frame_io(bus: can.BusABC) -> tuple[Callable[[int, bytes], None],
+                                       Callable[[], Sequence[Frame]]]:
+    """(send one frame, receive every frame that has arrived) on ``bus``: a raw bus's hot path
+    (no Message objects: the fast SLCAN bus, the lock-step bus), python-can's Messages on any
+    other."""
+    if isinstance(bus, RawFrameBus):
+        return bus.send_frame, bus.recv_frames
+    return functools.partial(_send_message, bus), functools.partial(_recv_messages, bus)
+
+
+def _send_messages(bus: can.BusABC, frames: Sequence[tuple[int, bytes]]) -> None:
+    for frame_id, data in frames:
+        _send_message(bus, frame_id, data)
+
+
+def frames_sender(bus: can.BusABC) -> Callable[[Sequence[tuple[int, bytes]]], None]:
+    """Send several frames in order: in one write on the fast SLCAN bus, one by one on any
+    other (the CANopen rig's tick sends its RPDOs and the SYNC together)."""
+    if isinstance(bus, FastSlcanBus):
+        return bus.send_frames
+    return functools.partial(_send_messages, bus)
+
+
 class CanRig(Lifecycle):
     """VCM drive + encoder + load cell over the DBC's frames."""
 
@@ -112,14 +135,8 @@ class CanRig(Lifecycle):
     # -- lifecycle ---------------------------------------------------------------------------------
 
     def _on_configure(self) -> None:
-        self.bus = bus = open_bus(self._can_config)
-        self._send_frame: Callable[[int, bytes], None]
-        self._recv_frames: Callable[[], Sequence[Frame]]
-        if isinstance(bus, RawFrameBus):  # its raw hot path: no Message objects
-            self._send_frame, self._recv_frames = bus.send_frame, bus.recv_frames
-        else:
-            self._send_frame = functools.partial(_send_message, bus)
-            self._recv_frames = functools.partial(_recv_messages, bus)
+        self.bus = open_bus(self._can_config)
+        self._send_frame, self._recv_frames = frame_io(self.bus)
 
     def _on_deactivate(self) -> None:
         self.write_setpoint(self.encoder_cal.position_um(self.encoder_counts), enable=False)
