@@ -71,7 +71,7 @@ def test_dropped_frames_show_as_sequence_gaps(make) -> None:
     samples = _run(rig, io, 200)
     assert _first(samples, Fault.SEQUENCE_GAP) < 50
     # every drop is seen, except those after the last frame that got through on each stream
-    assert 0 <= rig.emulator.frames_dropped - io.counters.sequence_gaps <= 4
+    assert 0 <= rig.emulator.link.dropped - io.counters.sequence_gaps <= 4
     assert isinstance(error_for(Fault.SEQUENCE_GAP), SequenceGap)
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import random
 
 from hilctl.drivers.sim.can_node import RigCanNode
-from hilctl.drivers.sim.faults import DelayLine, FaultSpec, corrupt_bytes
+from hilctl.drivers.sim.faults import CANOPEN_FAULTS, FaultSpec, FrameFaults, corrupt_bytes
 from hilctl.drivers.sim.plant import Plant, PlantConfig
 from hilctl.drivers.sim.stim_node import StimNode
 from hilctl.virtual_env.params import TICK_S
@@ -20,16 +20,15 @@ from hilctl.virtual_env.params import TICK_S
 class RigEmulator:
     def __init__(self, seed: int = 0, plant: PlantConfig | None = None,
                  faults: FaultSpec | None = None) -> None:
-        self.faults = faults or FaultSpec()
+        self.faults = faults = faults or FaultSpec()
+        faults.refuse(CANOPEN_FAULTS, "a fault of the CANopen rig's slaves (--protocol canopen)")
         self.plant = Plant(plant or PlantConfig(), seed)
         self._rng = random.Random(f"{seed}:faults")
         self.can_node = RigCanNode(self.plant)
         self.can_node.stuck_after_s = self.faults.stuck_loadcell_after_s
         self.stim_node = StimNode(self.plant, self._rng, self.faults.nack)
-        self._delay = DelayLine(self.faults.latency_ms * 1e-3)
+        self.link = FrameFaults(self.faults, self._rng)
         self.ticks = 0
-        self.frames_sent = 0
-        self.frames_dropped = 0
 
     @property
     def now_s(self) -> float:
@@ -52,14 +51,4 @@ class RigEmulator:
         stim_out = corrupt_bytes(self.stim_node.receive(stim_in), self.faults.corrupt, self._rng)
         self.plant.advance(TICK_S)
         self.ticks += 1
-        frames = self.can_node.tick(self.now_s)
-        if self.faults.drop:
-            kept = [f for f in frames if self._rng.random() >= self.faults.drop]
-            self.frames_dropped += len(frames) - len(kept)
-            frames = kept
-        if self.faults.latency_ms:
-            for frame in frames:
-                self._delay.push(self.now_s, frame)
-            frames = self._delay.pop_due(self.now_s)  # type: ignore[assignment]
-        self.frames_sent += len(frames)
-        return frames, stim_out
+        return self.link.apply(self.now_s, self.can_node.tick(self.now_s)), stim_out

@@ -104,7 +104,7 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
             awake.close()
     emu = runner.emulator
     log.info("stopped after %d ticks; frames sent %d, dropped %d; pulses %d; re-phased %d; "
-             "%s frames dropped %d; faults %s", emu.ticks, emu.frames_sent, emu.frames_dropped,
+             "%s frames dropped %d; faults %s", emu.ticks, emu.link.sent, emu.link.dropped,
              emu.plant.pulses_seen, rephased, transport,
              can_port.link.frames_dropped + stim_port.frames_dropped, faults)
     return 0
