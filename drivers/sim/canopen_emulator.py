@@ -12,12 +12,14 @@ synchronous TPDOs sampled then in answer to that tick's SYNC. There is no serial
 from __future__ import annotations
 
 import random
+import tomllib
 from pathlib import Path
+from typing import Any
 
 from hilctl.drivers.sim.canopen_drive import REGISTER_GENERIC, WINDOW_OFF, Cia402Drive, PowerState
-from hilctl.drivers.sim.canopen_io import Cia401Io
+from hilctl.drivers.sim.canopen_io import Cia401Io, loadcell_calibration
 from hilctl.drivers.sim.canopen_slave import CanopenSlave, Frame
-from hilctl.drivers.sim.faults import SERIAL_STIMULATOR_FAULTS, FaultSpec, FrameFaults
+from hilctl.drivers.sim.faults import FaultSpec, FrameFaults
 from hilctl.drivers.sim.plant import Plant, PlantConfig
 from hilctl.virtual_env.params import TICK_S
 
@@ -33,6 +35,25 @@ _GENERIC_ERROR = 0x1000
 _SLIP_COUNTS = 10_000
 
 
+def example_rig_data(can: dict[str, Any], plant: PlantConfig, **sections: dict[str, Any]
+                     ) -> dict[str, Any]:
+    """The example bench's rig file as a mapping, made the simulated bench's: its bus ``can``,
+    its EDS paths absolute, its force read with the simulated module's calibration (as a
+    bench's is from its calibration sheet), each of ``sections`` merged into the file's table
+    of that name. Validate it with ``rig_config(data, rig_file=str(EXAMPLE_RIG))``."""
+    data = tomllib.loads(EXAMPLE_RIG.read_text())
+    canopen = data["canopen"]
+    nodes = {name: {**node, "eds": str((EXAMPLE_RIG.parent / node["eds"]).resolve())}
+             for name, node in canopen["nodes"].items()}
+    offset_counts, n_per_count = loadcell_calibration(plant)
+    force = {**canopen["signals"]["force"], "offset_counts": offset_counts,
+             "n_per_count": n_per_count}
+    data = {**data, "can": can, "canopen": {
+        **canopen, "nodes": nodes, "signals": {**canopen["signals"], "force": force}}}
+    return {**data, **{name: {**data.get(name, {}), **section}
+                       for name, section in sections.items()}}
+
+
 def _error_register(code: int) -> int:
     """The error register 0x1001 for an EMCY code: generic, plus the class's bit (CiA 301
     7.5.2.2: current 0x2xxx, voltage 0x3xxx, temperature 0x4xxx, communication 0x8xxx)."""
@@ -45,8 +66,7 @@ class CanopenEmulator:
                  faults: FaultSpec | None = None, *, drive_eds: Path = DRIVE_EDS,
                  io_eds: Path = IO_EDS) -> None:
         self.faults = faults = faults or FaultSpec()
-        faults.refuse(SERIAL_STIMULATOR_FAULTS, "the CANopen rig has no serial stimulator "
-                                                "(its stimulator is on the I/O module)")
+        faults.check_protocol("canopen")
         self.plant = Plant(plant or PlantConfig(), seed)
         self.drive = Cia402Drive(self.plant)
         self.io = Cia401Io(self.plant)
@@ -58,6 +78,8 @@ class CanopenEmulator:
         self.ticks = 0
         #: The tick of the first SYNC with the drive in operation enabled: the faults' zero.
         self.stream_start_tick: int | None = None
+        #: Bring-up on an in-process rig: the slaves answer, the plant does not move.
+        self.frozen = False
         self._fired: set[str] = set()
         self._dropout_left = 0
 
@@ -82,6 +104,9 @@ class CanopenEmulator:
         for frame_id, data in can_in:
             for slave in self.slaves:
                 slave.receive(frame_id, data)
+        if self.frozen:
+            return [frame for slave in self.slaves
+                    for frame in slave.transmit(self.now_s, sample=False)], b""
         if self.stream_start_tick is None and self.driven and self.drive_slave.syncs_seen:
             self.stream_start_tick = self.ticks
         self._inject()
@@ -90,6 +115,18 @@ class CanopenEmulator:
         now = self.now_s
         frames = [frame for slave in self.slaves for frame in slave.transmit(now)]
         return self.link.apply(now, frames), b""
+
+    def freeze(self) -> None:
+        """Stop the plant's clock: the master's bring-up on an in-process rig, which is not
+        trial time (its SDO exchanges take however long the host takes)."""
+        self.frozen = True
+
+    def thaw(self) -> None:
+        """The plant's clock runs again, the heartbeats' periods counted from here, so that
+        what follows does not depend on how long bring-up took."""
+        self.frozen = False
+        for slave in self.slaves:
+            slave.restart_heartbeat()
 
     def _due(self, name: str, once: bool = True) -> bool:
         """Whether the fault ``name`` (a time after the stream's start) is due now; with

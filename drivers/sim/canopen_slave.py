@@ -285,10 +285,16 @@ class CanopenSlave:
         self.node.emcy.cob_id = cob_id & _COB_ID_MASK
         self.node.emcy.send(code, register, detail)
 
-    def transmit(self, now_s: float) -> list[Frame]:
+    def restart_heartbeat(self) -> None:
+        """The heartbeat's period counted from now (a node powered on at this instant)."""
+        self._ticks_since_heartbeat = 0
+
+    def transmit(self, now_s: float, sample: bool = True) -> list[Frame]:
         """What the slave sends at the end of the tick that ended at ``now_s``: SDO answers,
-        EMCYs, the TPDOs answering this tick's SYNCs (sampled now), a heartbeat when due."""
-        self.application.after_step(now_s)
+        EMCYs, the TPDOs answering this tick's SYNCs (sampled now, unless ``sample`` is
+        false: the plant did not move), a heartbeat when due."""
+        if sample:
+            self.application.after_step(now_s)
         if self.nmt_state is NmtState.OPERATIONAL:
             syncs, self._pending_syncs = self._pending_syncs, 0
             frames = self._tpdos_due(syncs)

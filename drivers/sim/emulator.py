@@ -9,9 +9,11 @@ test). Deterministic for a seed: the same inputs at the same ticks give the same
 from __future__ import annotations
 
 import random
+from typing import Literal
 
 from hilctl.drivers.sim.can_node import RigCanNode
-from hilctl.drivers.sim.faults import CANOPEN_FAULTS, FaultSpec, FrameFaults, corrupt_bytes
+from hilctl.drivers.sim.canopen_emulator import CanopenEmulator
+from hilctl.drivers.sim.faults import FaultSpec, FrameFaults, corrupt_bytes
 from hilctl.drivers.sim.plant import Plant, PlantConfig
 from hilctl.drivers.sim.stim_node import StimNode
 from hilctl.virtual_env.params import TICK_S
@@ -21,7 +23,7 @@ class RigEmulator:
     def __init__(self, seed: int = 0, plant: PlantConfig | None = None,
                  faults: FaultSpec | None = None) -> None:
         self.faults = faults = faults or FaultSpec()
-        faults.refuse(CANOPEN_FAULTS, "a fault of the CANopen rig's slaves (--protocol canopen)")
+        faults.check_protocol("hilrig")
         self.plant = Plant(plant or PlantConfig(), seed)
         self._rng = random.Random(f"{seed}:faults")
         self.can_node = RigCanNode(self.plant)
@@ -33,6 +35,11 @@ class RigEmulator:
     @property
     def now_s(self) -> float:
         return self.ticks * TICK_S
+
+    @property
+    def driven(self) -> bool:
+        """A master is driving the rig (a trial is running)."""
+        return self.can_node.driven
 
     @property
     def disconnected(self) -> bool:
@@ -52,3 +59,19 @@ class RigEmulator:
         self.plant.advance(TICK_S)
         self.ticks += 1
         return self.link.apply(self.now_s, self.can_node.tick(self.now_s)), stim_out
+
+
+#: ``--protocol``: what the simulated rig speaks: hilctl's own frames (the DBC and the serial
+#: stimulator) or CANopen (a CiA 402 drive and a CiA 401 I/O module).
+SimProtocol = Literal["hilrig", "canopen"]
+PROTOCOLS: tuple[SimProtocol, ...] = ("hilrig", "canopen")
+DEFAULT_PROTOCOL: SimProtocol = "hilrig"
+
+
+def emulator_for(protocol: SimProtocol, seed: int = 0, plant: PlantConfig | None = None,
+                 faults: FaultSpec | None = None) -> RigEmulator | CanopenEmulator:
+    """The emulator of ``protocol`` over the same plant and preparation; ValueError names a
+    fault the protocol's rig cannot show."""
+    if protocol == "canopen":
+        return CanopenEmulator(seed, plant, faults)
+    return RigEmulator(seed, plant, faults)

@@ -83,8 +83,15 @@ class FaultSpec:
             values[name] = value
         return cls(**values)  # type: ignore[arg-type]
 
-    def refuse(self, names: tuple[str, ...], why: str) -> None:
-        """Raise ValueError naming each of ``names`` that is set: faults this rig cannot show."""
+    def check_protocol(self, protocol: str) -> None:
+        """Raise ValueError naming each fault set here that a rig speaking ``protocol``
+        (``hilrig`` or ``canopen``) cannot show."""
+        names: tuple[str, ...]
+        if protocol == "canopen":
+            names, why = SERIAL_STIMULATOR_FAULTS, ("a fault of the serial stimulator; the "
+                                                    "CANopen rig's is on its I/O module")
+        else:
+            names, why = CANOPEN_FAULTS, "a fault of the CANopen slaves (--protocol canopen)"
         defaults = FaultSpec()
         given = [name for name in names if getattr(self, name) != getattr(defaults, name)]
         if given:

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
+import threading
+import time
+from collections.abc import Iterator
 
 from hilctl.drivers.config import RigConfig, rig_config
 from hilctl.drivers.rig import RigIO, RigSample, open_rig
-from hilctl.drivers.sim.emulator import RigEmulator
+from hilctl.drivers.sim.canopen_emulator import EXAMPLE_RIG, CanopenEmulator, example_rig_data
+from hilctl.drivers.sim.emulator import DEFAULT_PROTOCOL, RigEmulator, SimProtocol
 from hilctl.drivers.sim.faults import FaultSpec
-from hilctl.drivers.sim.memory_serial import serial_pair
+from hilctl.drivers.sim.memory_serial import MemorySerial, serial_pair
 from hilctl.drivers.sim.plant import PlantConfig
 from hilctl.drivers.sim.ports import MemoryBytePort, RigRunner, VirtualCanPort
 
@@ -16,28 +21,70 @@ _CHANNELS = itertools.count()
 
 
 class InProcessRig:
-    """``rig.open()`` gives the driver-side RigIO; ``rig.tick()`` runs one rig tick (0.5 ms)."""
+    """``rig.open()`` gives the driver-side RigIO; ``rig.tick()`` runs one rig tick (0.5 ms).
+
+    ``protocol`` ``canopen`` puts the plant behind the simulated CANopen slaves, the drivers'
+    configuration then the example CANopen bench's on this rig's virtual bus."""
 
     def __init__(self, seed: int = 0, faults: FaultSpec | None = None,
-                 plant: PlantConfig | None = None) -> None:
+                 plant: PlantConfig | None = None,
+                 protocol: SimProtocol = DEFAULT_PROTOCOL) -> None:
         self.channel = f"hilrig-inprocess-{next(_CHANNELS)}"
-        self.emulator = RigEmulator(seed, plant, faults)
-        self.host_serial, device_serial = serial_pair(self.channel)
-        self.runner = RigRunner(self.emulator, VirtualCanPort(self.channel),
-                                MemoryBytePort(device_serial))
+        self.protocol = protocol
+        self._tick_lock = threading.Lock()
+        self.host_serial: MemorySerial | None = None
+        can_port = VirtualCanPort(self.channel)
+        self.emulator: RigEmulator | CanopenEmulator
+        if protocol == "canopen":
+            self.emulator = CanopenEmulator(seed, plant, faults)
+            self.runner: RigRunner = RigRunner(self.emulator, can_port, None)
+        else:
+            self.emulator = RigEmulator(seed, plant, faults)
+            self.host_serial, device_serial = serial_pair(self.channel)
+            self.runner = RigRunner(self.emulator, can_port, MemoryBytePort(device_serial))
 
     def config(self, **sections: dict) -> RigConfig:
         """The drivers' configuration for this rig; the load cell calibrated for its plant
         unless ``load_cell`` is given."""
-        return rig_config({"can": {"interface": "virtual", "channel": self.channel},
-                           "load_cell": self.emulator.plant.config.load_cell_section(),
-                           **sections})
+        can = {"interface": "virtual", "channel": self.channel}
+        plant = self.emulator.plant.config
+        if self.protocol == "canopen":
+            return rig_config(example_rig_data(can, plant, **sections), rig_file=str(EXAMPLE_RIG))
+        return rig_config({"can": can, "load_cell": plant.load_cell_section(), **sections})
 
     def open(self, **sections: dict) -> RigIO:
         return open_rig(self.config(**sections), stimulator_port=self.host_serial, pump=self.tick)
 
     def tick(self) -> None:
-        self.runner.tick()
+        with self._tick_lock:
+            self.runner.tick()
+
+    @contextlib.contextmanager
+    def serving(self) -> Iterator[None]:
+        """The CANopen rig's slaves answering on their own while a lifecycle call runs: the
+        master's bring-up and shutdown wait on the library's SDO client and heartbeats, which
+        no pump reaches. The plant is frozen meanwhile (bring-up is not trial time), so that a
+        trial does not depend on how long the host took. Today's rig needs none of it."""
+        emulator = self.emulator
+        if not isinstance(emulator, CanopenEmulator):
+            yield
+            return
+        stop = threading.Event()
+
+        def serve() -> None:
+            while not stop.is_set():
+                self.tick()
+                time.sleep(0)  # let the master's thread run between ticks
+
+        emulator.freeze()
+        thread = threading.Thread(target=serve, name="canopen-slaves", daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join()
+            emulator.thaw()
 
     def close(self) -> None:
         self.runner.close()
@@ -56,16 +103,20 @@ class LockstepRig:
         self.io = rig.open(**sections)
 
     def configure(self) -> None:
-        self.io.configure()
+        with self.sim.serving():
+            self.io.configure()
 
     def activate(self) -> None:
-        self.io.activate()
+        with self.sim.serving():
+            self.io.activate()
 
     def deactivate(self) -> None:
-        self.io.deactivate()
+        with self.sim.serving():
+            self.io.deactivate()
 
     def close(self) -> None:
-        self.io.close()
+        with self.sim.serving():
+            self.io.close()
         self.sim.close()
 
     def read(self) -> RigSample:

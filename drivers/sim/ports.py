@@ -7,14 +7,22 @@ both, so the in-process tests exercise exactly the code ``hilctl rig-sim`` runs.
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Generic, Protocol, TypeVar
 
 import can
 
-from hilctl.drivers.sim.emulator import RigEmulator
 from hilctl.drivers.sim.frame_link import FrameLink
 from hilctl.drivers.sim.memory_serial import MemorySerial
 from hilctl.drivers.sim.slcan_adapter import SlcanAdapter
+
+
+class Emulator(Protocol):
+    """A rig emulator of either protocol (:data:`hilctl.drivers.sim.emulator.PROTOCOLS`)."""
+
+    ticks: int
+
+    def step(self, can_in: list[tuple[int, bytes]], stim_in: bytes
+             ) -> tuple[list[tuple[int, bytes]], bytes]: ...
 
 
 class CanPort(Protocol):
@@ -87,19 +95,27 @@ class MemoryBytePort:
         self.end.close()
 
 
-class RigRunner:
-    """One rig tick: inputs from the ports into the emulator, its outputs back out."""
+E = TypeVar("E", bound=Emulator)
 
-    def __init__(self, emulator: RigEmulator, can_port: CanPort, stim_port: BytePort) -> None:
+
+class RigRunner(Generic[E]):
+    """One rig tick: inputs from the ports into the emulator, its outputs back out. A CANopen
+    rig has no stimulator link (``stim_port`` None): its stimulator is on the CAN bus."""
+
+    def __init__(self, emulator: E, can_port: CanPort, stim_port: BytePort | None) -> None:
         self.emulator = emulator
         self.can_port = can_port
         self.stim_port = stim_port
 
     def tick(self) -> None:
-        frames, stim_out = self.emulator.step(self.can_port.receive(), self.stim_port.read())
+        stim = self.stim_port
+        frames, stim_out = self.emulator.step(self.can_port.receive(),
+                                              b"" if stim is None else stim.read())
         self.can_port.send(frames)
-        self.stim_port.write(stim_out)
+        if stim is not None:
+            stim.write(stim_out)
 
     def close(self) -> None:
         self.can_port.close()
-        self.stim_port.close()
+        if self.stim_port is not None:
+            self.stim_port.close()

@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable
 from typing import Literal, Protocol, TextIO
 
-from hilctl.drivers.sim.emulator import TICK_S, RigEmulator
+from hilctl.drivers.sim.emulator import DEFAULT_PROTOCOL, TICK_S, SimProtocol, emulator_for
 from hilctl.drivers.sim.faults import FaultSpec
 from hilctl.drivers.sim.frame_link import FrameLink
 from hilctl.drivers.sim.plant import PlantConfig
@@ -54,10 +54,12 @@ Handler = Callable[[int, object], None]
 def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.stdout, *,
           die_with_parent: Callable[[Handler], None],
           keep_awake: Callable[[int], KeepsAwake] | None = None,
-          transport: Transport = DEFAULT_TRANSPORT) -> int:
+          transport: Transport = DEFAULT_TRANSPORT,
+          protocol: SimProtocol = DEFAULT_PROTOCOL) -> int:
     """Run the rig until a signal or the parent's death (``die_with_parent`` asks the kernel to
-    call the handler then), its links on ``transport`` (a key of :data:`TRANSPORTS`); with
-    ``keep_awake``, its CPU is kept from idling while driven.
+    call the handler then), its links on ``transport`` (a key of :data:`TRANSPORTS`), speaking
+    ``protocol`` (a CANopen rig has its CAN link alone); with ``keep_awake``, its CPU is kept
+    from idling while driven.
     The caller hands both in: they are the host's process controls, not the rig's."""
     stim_baudrate = slowest_baudrate(plant.f_max_pps)
     stopping = []
@@ -69,10 +71,14 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
     signal.signal(signal.SIGINT, _stop)
     die_with_parent(_stop)  # whoever started us died, even by SIGKILL: stop too
     link = TRANSPORTS[transport]
-    can_port, stim_port = SlcanPort(link()), link()
-    runner = RigRunner(RigEmulator(seed, plant, faults), can_port, stim_port)
-    ready = {"can": {"interface": "slcan", "channel": can_port.link.path, "bitrate": BITRATE},
-             "stimulator": {"port": stim_port.path, "baudrate": stim_baudrate}}
+    emulator = emulator_for(protocol, seed, plant, faults)
+    can_port = SlcanPort(link())
+    stim_port = None if protocol == "canopen" else link()
+    runner = RigRunner(emulator, can_port, stim_port)
+    ready: dict = {"can": {"interface": "slcan", "channel": can_port.link.path,
+                           "bitrate": BITRATE}, "protocol": protocol}
+    if stim_port is not None:
+        ready["stimulator"] = {"port": stim_port.path, "baudrate": stim_baudrate}
     out.write(json.dumps(ready) + "\n")
     out.flush()
     awake = _like_hardware(keep_awake)
@@ -92,7 +98,7 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
             elif now - deadline > _REPHASE_TICKS * period_ns:
                 deadline, rephased = now, rephased + 1
             runner.tick()
-            if awake is not None and runner.emulator.can_node.driven != spinning:
+            if awake is not None and runner.emulator.driven != spinning:
                 spinning = not spinning
                 if spinning:
                     awake.resume()
@@ -103,10 +109,10 @@ def serve(seed: int, faults: FaultSpec, plant: PlantConfig, out: TextIO = sys.st
         if awake is not None:
             awake.close()
     emu = runner.emulator
+    link_dropped = can_port.link.frames_dropped + (stim_port.frames_dropped if stim_port else 0)
     log.info("stopped after %d ticks; frames sent %d, dropped %d; pulses %d; re-phased %d; "
              "%s frames dropped %d; faults %s", emu.ticks, emu.link.sent, emu.link.dropped,
-             emu.plant.pulses_seen, rephased, transport,
-             can_port.link.frames_dropped + stim_port.frames_dropped, faults)
+             emu.plant.pulses_seen, rephased, transport, link_dropped, faults)
     return 0
 
 

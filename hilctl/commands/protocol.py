@@ -35,6 +35,7 @@ from hilctl.protocols.schema import (
 from hilctl.registry import RecordStatus, Registry
 from hilctl.runs.calibration import CalibrationWatcher
 from hilctl.runs.registered_executor import RegisteredExecutor
+from hilctl.runtime.rigs import DEFAULT_SIM_PROTOCOL, SIM_PROTOCOLS
 from hilctl.runtime.status import record_of_run
 from hilctl.virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode
 
@@ -53,7 +54,7 @@ def _realtime(args: argparse.Namespace) -> TrialExecutor:
     from hilctl.runtime.safety import SafetyLimits
 
     return RealtimeExecutor(args.rig, coupling_from_args(args),
-                            SafetyLimits(overrun_mode="skip"), args.seed)
+                            SafetyLimits(overrun_mode="skip"), args.seed, protocol=args.protocol)
 
 
 def _executor(args: argparse.Namespace) -> TrialExecutor:
@@ -95,6 +96,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                      help="run directories go to DIR/protocol_runs, registry rows to "
                           "DIR/registry.sqlite (default %(default)s)")
     run.add_argument("--seed", type=int, default=0, help="simulation noise seed (default 0)")
+    run.add_argument("--protocol", choices=SIM_PROTOCOLS, default=DEFAULT_SIM_PROTOCOL,
+                     help="what the simulated rig (sim, lockstep) speaks: hilctl's own frames, "
+                          "or CANopen slaves (default %(default)s)")
     add_coupling_arguments(run)
     _add_limits(run)
     run.set_defaults(run=run_run)

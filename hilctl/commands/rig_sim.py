@@ -1,10 +1,12 @@
-"""``hilctl rig-sim``: run the simulated rig (SLCAN adapter + stimulator on ptys or TCP)."""
+"""``hilctl rig-sim``: run the simulated rig (SLCAN adapter + stimulator on ptys or TCP; or,
+with ``--protocol canopen``, a CiA 402 drive and a CiA 401 I/O module behind the SLCAN adapter)."""
 
 from __future__ import annotations
 
 import argparse
 
 from hilctl.children import die_with_parent
+from hilctl.drivers.sim.emulator import DEFAULT_PROTOCOL, PROTOCOLS
 from hilctl.drivers.sim.faults import FaultSpec
 from hilctl.drivers.sim.plant import PlantConfig, SeriesElastic
 from hilctl.drivers.sim.process import DEFAULT_TRANSPORT, TRANSPORTS, serve
@@ -17,11 +19,19 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.description = (
         "Open pseudo-terminals (or TCP ports) that behave like the rig's SLCAN adapter (VCM "
         "drive, encoder, load cell) and its stimulator; print one JSON line with their "
-        "addresses and run until SIGINT/SIGTERM.")
+        "addresses and run until SIGINT/SIGTERM. With --protocol canopen the same plant and "
+        "preparation sit behind CANopen slaves instead (a CiA 402 drive, node 1, and a CiA 401 "
+        "I/O module, node 2, on the SLCAN link; no serial link).")
+    p.add_argument("--protocol", choices=PROTOCOLS, default=DEFAULT_PROTOCOL,
+                   help="hilrig: hilctl's own CAN frames and serial stimulator; canopen: CiA "
+                        "301/402/401 slaves from docs/examples/eds (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seed of noise and faults (default 0)")
     p.add_argument("--faults", default="", metavar="SPEC",
                    help="e.g. drop=0.01,corrupt=0.001,latency_ms=2,stuck_loadcell_after_s=1,"
-                        "nack=0.05,disconnect_after_s=1.5")
+                        "nack=0.05,disconnect_after_s=1.5; with --protocol canopen also "
+                        "emcy_after_s=1,emcy_code=0x2310, heartbeat_stop_after_s, "
+                        "statusword_fault_after_s, tpdo_dropout_after_s with "
+                        "tpdo_dropout_ticks, following_error_after_s")
     p.add_argument("--series-elastic", choices=[m.value for m in SeriesElastic],
                    default=SeriesElastic.PHYSICAL.value,
                    help="tendon in the plant (physical) or left to the controller (virtual)")
@@ -46,6 +56,7 @@ def configure(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     try:
         faults = FaultSpec.parse(args.faults)
+        faults.check_protocol(args.protocol)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     if args.plant_json is not None:
@@ -56,4 +67,4 @@ def run(args: argparse.Namespace) -> int:
                             vcm_zero_m=zero_m, f_max_pps=args.f_max_pps)
     return serve(args.seed, faults, plant, die_with_parent=die_with_parent,
                  keep_awake=CpuAwake if args.keep_cpu_awake else None,
-                 transport=args.transport)
+                 transport=args.transport, protocol=args.protocol)

@@ -22,8 +22,10 @@ from hilctl.runtime.command_socket import CommandServer
 from hilctl.runtime.daemon import LoopSettings
 from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.rigs import (
+    DEFAULT_SIM_PROTOCOL,
     DEFAULT_SIM_TRANSPORT,
     LOCKSTEP,
+    SIM_PROTOCOLS,
     SIM_TRANSPORTS,
     LockstepRing,
     bench_file,
@@ -108,6 +110,10 @@ def add_rig_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim-transport", choices=SIM_TRANSPORTS, default=DEFAULT_SIM_TRANSPORT,
                    help="what carries the simulated rig's links: pseudo-terminals, loopback "
                         "TCP or Unix sockets (default %(default)s; docs/reference/rig-sim.md)")
+    p.add_argument("--protocol", choices=SIM_PROTOCOLS, default=DEFAULT_SIM_PROTOCOL,
+                   help="what the simulated rig (sim, lockstep) speaks: hilctl's own frames, or "
+                        "CANopen slaves (a CiA 402 drive, a CiA 401 I/O module) (default "
+                        "%(default)s)")
     add_coupling_arguments(p)
     p.add_argument("--overrun-policy", choices=[m.value for m in OverrunMode],
                    default=OverrunMode.ALLOW.value, help="what a missed deadline does")
@@ -206,7 +212,7 @@ def loop_settings_from_args(args: argparse.Namespace) -> LoopSettings:
         seed=args.seed, faults=args.faults, realtime=not args.no_realtime,
         sample_timeout_ticks=args.sample_timeout_ticks, lock_phase=not args.no_phase_lock,
         keep_cpu_awake=args.keep_cpu_awake, shield_cpu=not args.share_cpu,
-        sim_transport=args.sim_transport)
+        sim_transport=args.sim_transport, sim_protocol=args.protocol)
 
 
 def realtime_options_from_args(args: argparse.Namespace) -> RealtimeRunOptions:
@@ -228,7 +234,7 @@ def run_realtime_trial(trial: Trial, options: RealtimeRunOptions, out: Path | No
         return _run_lockstep_trial(trial, options, out)
     with rig_configuration(options.rig, coupling, options.seed, options.faults,
                            options.sample_timeout_ticks, options.keep_cpu_awake,
-                           options.sim_transport) as (config, rig_meta):
+                           options.sim_transport, options.sim_protocol) as (config, rig_meta):
         try:
             rig = open_rig(config)
         except DriverError as exc:
@@ -264,7 +270,8 @@ def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | N
         faults = FaultSpec.parse(options.faults)
     except ValueError as exc:
         raise UserError(str(exc)) from None
-    rig, rig_meta = lockstep_rig(options.coupling, options.seed, faults)
+    rig, rig_meta = lockstep_rig(options.coupling, options.seed, faults,
+                                 protocol=options.sim_protocol)
     runtime = LoopRuntime(rig, options.coupling, options.limits, trial.params.dt_s,
                           realtime=False, clock=VirtualClock())
     try:

@@ -11,7 +11,12 @@ from typing import TYPE_CHECKING
 from hilctl.children import check_data_dir_free, python_argv
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
 from hilctl.errors import UserError
-from hilctl.runtime.rigs import DEFAULT_SIM_TRANSPORT, SIM_TRANSPORTS
+from hilctl.runtime.rigs import (
+    DEFAULT_SIM_PROTOCOL,
+    DEFAULT_SIM_TRANSPORT,
+    SIM_PROTOCOLS,
+    SIM_TRANSPORTS,
+)
 from hilctl.runtime.safety import OverrunMode
 
 if TYPE_CHECKING:
@@ -51,6 +56,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim-transport", choices=SIM_TRANSPORTS, default=DEFAULT_SIM_TRANSPORT,
                    help="with --sim: pseudo-terminals, loopback TCP or Unix sockets "
                         "(default %(default)s)")
+    p.add_argument("--protocol", choices=SIM_PROTOCOLS, default=DEFAULT_SIM_PROTOCOL,
+                   help="with --sim: hilctl's own frames, or CANopen slaves (default "
+                        "%(default)s)")
     add_coupling_arguments(p)
     p.add_argument("--access-log", action="store_true",
                    help="log every request (off by default: it costs CPU the loop may need)")
@@ -74,7 +82,7 @@ def service_loop_config(args: argparse.Namespace, rig: str, data_dir: Path, sock
                       coupling=coupling_from_args(args), limits=limits, seed=args.seed,
                       sample_timeout_ticks=args.sample_timeout_ticks,
                       keep_cpu_awake=args.keep_cpu_awake, shield_cpu=not args.share_cpu,
-                      sim_transport=args.sim_transport)
+                      sim_transport=args.sim_transport, sim_protocol=args.protocol)
 
 
 def run(args: argparse.Namespace) -> int:

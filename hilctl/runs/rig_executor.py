@@ -23,9 +23,11 @@ from hilctl.recording.trial_log import read_trial_log
 from hilctl.runs.calibration import uncalibrated_bench
 from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.rigs import (
+    DEFAULT_SIM_PROTOCOL,
     LOCKSTEP,
     SIMULATED_RIGS,
     LockstepRing,
+    SimProtocol,
     lockstep_rig,
     rig_configuration,
 )
@@ -40,11 +42,13 @@ from hilctl.virtual_env.stimulation import StimulationMap
 
 class RealtimeExecutor:
     def __init__(self, rig: str, coupling: CouplingParams, limits: SafetyLimits, seed: int = 0,
-                 realtime: bool = True, sample_timeout_ticks: int | None = None) -> None:
+                 realtime: bool = True, sample_timeout_ticks: int | None = None,
+                 protocol: SimProtocol = DEFAULT_SIM_PROTOCOL) -> None:
         self.simulated = rig in SIMULATED_RIGS
         self._rig, self._coupling, self._limits = rig, coupling, limits
         self._seed, self._realtime = seed, realtime
         self._sample_timeout_ticks = sample_timeout_ticks
+        self._protocol = protocol
         self._stack = contextlib.ExitStack()
         self._runtime: LoopRuntime | None = None
         self._rig_meta: dict = {}
@@ -56,7 +60,8 @@ class RealtimeExecutor:
             else:
                 config, self._rig_meta = self._stack.enter_context(
                     rig_configuration(self._rig, self._coupling, self._seed,
-                                      sample_timeout_ticks=self._sample_timeout_ticks))
+                                      sample_timeout_ticks=self._sample_timeout_ticks,
+                                      sim_protocol=self._protocol))
                 runtime = LoopRuntime(open_rig(config), self._coupling, self._limits,
                                       realtime=self._realtime)
             runtime.configure()
@@ -65,7 +70,7 @@ class RealtimeExecutor:
         return self._runtime
 
     def _lockstep_runtime(self) -> LoopRuntime:
-        rig, self._rig_meta = lockstep_rig(self._coupling, self._seed)
+        rig, self._rig_meta = lockstep_rig(self._coupling, self._seed, protocol=self._protocol)
         return LoopRuntime(rig, self._coupling, self._limits, realtime=False,
                            clock=VirtualClock())
 

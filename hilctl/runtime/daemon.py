@@ -21,7 +21,13 @@ from hilctl.runs.calibration import uncalibrated_bench
 from hilctl.runtime.command_handlers import serve_command
 from hilctl.runtime.command_socket import CommandServer
 from hilctl.runtime.manager import LoopRuntime
-from hilctl.runtime.rigs import DEFAULT_SIM_TRANSPORT, Transport, rig_configuration
+from hilctl.runtime.rigs import (
+    DEFAULT_SIM_PROTOCOL,
+    DEFAULT_SIM_TRANSPORT,
+    SimProtocol,
+    Transport,
+    rig_configuration,
+)
 from hilctl.runtime.safety import SafetyLimits
 from hilctl.runtime.status import LoopState, TrialStatus, TrialSummary
 from hilctl.virtual_env.hil import CouplingParams
@@ -49,6 +55,8 @@ class LoopSettings(BaseModel):
     shield_cpu: bool = Field(True, description="other tasks kept off the loop's CPU in trials")
     sim_transport: Transport = Field(DEFAULT_SIM_TRANSPORT,
                                      description="what carries the simulated rig's links")
+    sim_protocol: SimProtocol = Field(DEFAULT_SIM_PROTOCOL,
+                                      description="what the simulated rig speaks")
 
 
 class LoopConfig(LoopSettings):
@@ -172,7 +180,8 @@ def run_daemon(config: LoopConfig) -> int:
         with rig_configuration(config.rig, config.coupling, config.seed, config.faults,
                                config.sample_timeout_ticks,
                                config.keep_cpu_awake,
-                               config.sim_transport) as (rig_config, rig_meta):
+                               config.sim_transport,
+                               config.sim_protocol) as (rig_config, rig_meta):
             runtime = LoopRuntime(open_rig(rig_config), config.coupling, config.limits,
                                   realtime=config.realtime, lock_phase=config.lock_phase,
                                   keep_cpu_awake=config.keep_cpu_awake,

@@ -19,6 +19,9 @@ from pathlib import Path
 
 from hilctl.children import child_env, python_argv
 from hilctl.drivers.config import RigConfig, load_rig_config, rig_config
+from hilctl.drivers.interfaces import ConfigurationError
+from hilctl.drivers.sim.canopen_emulator import EXAMPLE_RIG, example_rig_data
+from hilctl.drivers.sim.emulator import DEFAULT_PROTOCOL, PROTOCOLS, SimProtocol
 from hilctl.drivers.sim.faults import FaultSpec
 from hilctl.drivers.sim.inprocess import InProcessRig, LockstepRig
 from hilctl.drivers.sim.plant import PlantConfig
@@ -34,6 +37,9 @@ SIMULATED_RIGS = ("sim", LOCKSTEP, "offline")
 #: ``--sim-transport``: what carries the simulated rig's links (``hilctl rig-sim --transport``).
 SIM_TRANSPORTS: tuple[Transport, ...] = tuple(TRANSPORTS)
 DEFAULT_SIM_TRANSPORT = DEFAULT_TRANSPORT
+#: ``--protocol``: what the simulated rig speaks (``hilctl rig-sim --protocol``).
+SIM_PROTOCOLS: tuple[SimProtocol, ...] = PROTOCOLS
+DEFAULT_SIM_PROTOCOL = DEFAULT_PROTOCOL
 
 
 def bench_file(rig: str | None) -> Path | None:
@@ -49,16 +55,18 @@ _SIM_SAMPLE_TIMEOUT_TICKS = 100  # 50 ms: above the VM's throttling stalls (15�
 @contextlib.contextmanager
 def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults: str = "",
                       sample_timeout_ticks: int | None = None, keep_cpu_awake: bool = False,
-                      sim_transport: Transport = DEFAULT_SIM_TRANSPORT
+                      sim_transport: Transport = DEFAULT_SIM_TRANSPORT,
+                      sim_protocol: SimProtocol = DEFAULT_SIM_PROTOCOL
                       ) -> Iterator[tuple[RigConfig, dict]]:
     """Yield (rig configuration, description for the trial metadata) for ``--rig``.
 
     ``sample_timeout_ticks`` overrides the configuration's sensor-timeout budget;
     ``keep_cpu_awake`` asks the simulated rig to keep its CPU awake while driven (a bench's rig
     is hardware, with its own clock); ``sim_transport`` is what carries the simulated rig's
-    links (a bench's are its devices).
+    links (a bench's are its devices), ``sim_protocol`` what it speaks (a bench's file says).
     """
     if rig != "sim":
+        _bench_speaks_its_own(rig, sim_protocol)
         path = Path(rig)
         if not path.is_file():
             raise UserError(f"--rig {rig!r}: not 'sim' and no such configuration file")
@@ -73,23 +81,42 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
                 **config.timing.model_dump(), "sample_timeout_ticks": sample_timeout_ticks}})
         yield config, {"kind": "bench", "file": str(path), **config.model_dump(mode="json")}
         return
-    with sim_rig_process(coupling, seed, faults, keep_cpu_awake, sim_transport) as ready:
-        config = rig_config({
-            "can": {"interface": ready["can"]["interface"], "channel": ready["can"]["channel"],
-                    "bitrate": ready["can"]["bitrate"]},
-            "stimulator": {"port": ready["stimulator"]["port"],
-                           "baudrate": ready["stimulator"]["baudrate"],
-                           "max_pulse_rate_pps": coupling.f_max_pps,
-                           "amplitude_mv": round(coupling.stimulation.amplitude_v * 1e3)},
-            "load_cell": PlantConfig().load_cell_section(),
-            # a pty's tty worker runs at normal priority, with tails of ≈ 5 ms
-            # (docs/design/architecture.md); kept for tcp, so that the two compare
-            "timing": {"sample_timeout_ticks": sample_timeout_ticks or _SIM_SAMPLE_TIMEOUT_TICKS},
-        })
+    with sim_rig_process(coupling, seed, faults, keep_cpu_awake, sim_transport,
+                         sim_protocol) as ready:
+        can = {"interface": ready["can"]["interface"], "channel": ready["can"]["channel"],
+               "bitrate": ready["can"]["bitrate"]}
+        stimulator = {"max_pulse_rate_pps": coupling.f_max_pps,
+                      "amplitude_mv": round(coupling.stimulation.amplitude_v * 1e3)}
+        # a pty's tty worker runs at normal priority, with tails of ≈ 5 ms
+        # (docs/design/architecture.md); kept for tcp, so that the two compare
+        timing = {"sample_timeout_ticks": sample_timeout_ticks or _SIM_SAMPLE_TIMEOUT_TICKS}
+        if sim_protocol == "canopen":
+            config = _canopen_config(example_rig_data(can, plant_for(coupling),
+                                                      stimulator=stimulator, timing=timing))
+        else:
+            config = rig_config({
+                "can": can, "timing": timing, "load_cell": PlantConfig().load_cell_section(),
+                "stimulator": {"port": ready["stimulator"]["port"],
+                               "baudrate": ready["stimulator"]["baudrate"], **stimulator}})
         yield config, {"kind": "sim", "seed": seed, "faults": faults, "transport": sim_transport,
-                       "series_elastic": coupling.series_elastic.value,
+                       "protocol": sim_protocol, "series_elastic": coupling.series_elastic.value,
                        "vcm_zero_m": coupling.zero_m, "f_max_pps": coupling.f_max_pps,
                        **config.model_dump(mode="json")}
+
+
+def _bench_speaks_its_own(rig: str, sim_protocol: SimProtocol) -> None:
+    if sim_protocol != DEFAULT_SIM_PROTOCOL:
+        raise UserError(f"--protocol {sim_protocol}: for the simulated rigs (sim, lockstep); "
+                        f"the rig file {rig!r} says what its bench speaks ([rig] kind)")
+
+
+def _canopen_config(data: dict) -> RigConfig:
+    """The simulated CANopen bench's configuration: the example rig file's, refused as that
+    file would be."""
+    try:
+        return rig_config(data, rig_file=str(EXAMPLE_RIG))
+    except ConfigurationError as exc:
+        raise UserError(str(exc)) from None
 
 
 def plant_for(coupling: CouplingParams) -> PlantConfig:
@@ -101,10 +128,11 @@ def plant_for(coupling: CouplingParams) -> PlantConfig:
 
 @contextlib.contextmanager
 def sim_rig_process(coupling: CouplingParams, seed: int = 0, faults: str = "",
-                    keep_cpu_awake: bool = False, transport: Transport = DEFAULT_SIM_TRANSPORT
-                    ) -> Iterator[dict]:
+                    keep_cpu_awake: bool = False, transport: Transport = DEFAULT_SIM_TRANSPORT,
+                    protocol: SimProtocol = DEFAULT_SIM_PROTOCOL) -> Iterator[dict]:
     """Start ``hilctl rig-sim``, yield its ready line, stop it with SIGTERM."""
     cmd = python_argv("hilctl.cli", "rig-sim", "--seed", str(seed), "--transport", transport,
+                      "--protocol", protocol,
                       "--plant-json", plant_for(coupling).model_dump_json())
     if faults:
         cmd += ["--faults", faults]
@@ -144,16 +172,23 @@ def _ready_line(proc: subprocess.Popen[str]) -> dict:
 
 
 def lockstep_rig(coupling: CouplingParams, seed: int = 0, faults: FaultSpec | None = None,
-                 rig_cls: type[LockstepRig] = LockstepRig) -> tuple[LockstepRig, dict]:
+                 rig_cls: type[LockstepRig] = LockstepRig,
+                 protocol: SimProtocol = DEFAULT_SIM_PROTOCOL) -> tuple[LockstepRig, dict]:
     """The rig emulator in this process, one rig tick per loop tick (run the loop on a
-    :class:`~hilctl.runtime.rt.VirtualClock`), its plant matching ``coupling``; and its
-    description."""
+    :class:`~hilctl.runtime.rt.VirtualClock`), its plant matching ``coupling``, speaking
+    ``protocol``; and its description. A fault the protocol's rig cannot show is refused."""
     plant = plant_for(coupling)
-    # in-process the serial link has no real baud rate: size it for the pulse rate
-    rig = rig_cls(InProcessRig(seed, faults, plant), stimulator={
-        "max_pulse_rate_pps": coupling.f_max_pps, "baudrate": 2_000_000,
-        "amplitude_mv": round(coupling.stimulation.amplitude_v * 1e3)})
-    return rig, {"kind": "lockstep", "seed": seed, **plant.model_dump(mode="json")}
+    stimulator = {"max_pulse_rate_pps": coupling.f_max_pps,
+                  "amplitude_mv": round(coupling.stimulation.amplitude_v * 1e3)}
+    if protocol == "hilrig":  # in-process the serial link has no real baud rate: size it
+        stimulator["baudrate"] = 2_000_000  # for the pulse rate
+    try:
+        sim = InProcessRig(seed, faults, plant, protocol)
+        rig = rig_cls(sim, stimulator=stimulator)
+    except (ValueError, ConfigurationError) as exc:
+        raise UserError(str(exc)) from None
+    return rig, {"kind": "lockstep", "seed": seed, "protocol": protocol,
+                 **plant.model_dump(mode="json")}
 
 
 class LockstepRing:
