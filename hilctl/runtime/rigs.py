@@ -77,8 +77,9 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
                 f"stimulator.max_pulse_rate_pps = {config.stimulator.max_pulse_rate_pps:g} in "
                 f"{rig} (the calibration's maximal rate; raise the limit if the link carries it)")
         if sample_timeout_ticks is not None:
-            config = rig_config({**config.model_dump(), "timing": {
-                **config.timing.model_dump(), "sample_timeout_ticks": sample_timeout_ticks}})
+            data = config.model_dump()
+            config = rig_config({**data, **_sample_timeout(data, sample_timeout_ticks)},
+                                rig_file=str(path))
         yield config, {"kind": "bench", "file": str(path), **config.model_dump(mode="json")}
         return
     with sim_rig_process(coupling, seed, faults, keep_cpu_awake, sim_transport,
@@ -89,19 +90,30 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
                       "amplitude_mv": round(coupling.stimulation.amplitude_v * 1e3)}
         # a pty's tty worker runs at normal priority, with tails of ≈ 5 ms
         # (docs/design/architecture.md); kept for tcp, so that the two compare
-        timing = {"sample_timeout_ticks": sample_timeout_ticks or _SIM_SAMPLE_TIMEOUT_TICKS}
+        timeout = sample_timeout_ticks or _SIM_SAMPLE_TIMEOUT_TICKS
         if sim_protocol == "canopen":
-            config = _canopen_config(example_rig_data(can, plant_for(coupling),
-                                                      stimulator=stimulator, timing=timing))
+            data = example_rig_data(can, plant_for(coupling), stimulator=stimulator)
+            config = _canopen_config({**data, **_sample_timeout(data, timeout)})
         else:
             config = rig_config({
-                "can": can, "timing": timing, "load_cell": PlantConfig().load_cell_section(),
+                "can": can, **_sample_timeout({}, timeout),
+                "load_cell": PlantConfig().load_cell_section(),
                 "stimulator": {"port": ready["stimulator"]["port"],
                                "baudrate": ready["stimulator"]["baudrate"], **stimulator}})
         yield config, {"kind": "sim", "seed": seed, "faults": faults, "transport": sim_transport,
                        "protocol": sim_protocol, "series_elastic": coupling.series_elastic.value,
                        "vcm_zero_m": coupling.zero_m, "f_max_pps": coupling.f_max_pps,
                        **config.model_dump(mode="json")}
+
+
+def _sample_timeout(data: dict, ticks: int) -> dict:
+    """The tables of rig configuration ``data`` that set its sensor-timeout budget to ``ticks``:
+    ``timing.sample_timeout_ticks``, and on a CANopen rig ``canopen.tpdo_timeout_ticks`` too
+    (its load cell and position come in TPDOs)."""
+    tables = {"timing": {**data.get("timing", {}), "sample_timeout_ticks": ticks}}
+    if data.get("canopen") is not None:
+        tables["canopen"] = {**data["canopen"], "tpdo_timeout_ticks": ticks}
+    return tables
 
 
 def _bench_speaks_its_own(rig: str, sim_protocol: SimProtocol) -> None:
