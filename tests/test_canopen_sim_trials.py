@@ -10,8 +10,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from hilctl.analysis.replay import replay
+from hilctl.analysis.scoring import analyze_file
 from hilctl.recording.trial_log import read_trial_log
 
 
@@ -55,6 +57,23 @@ def test_rig_sim_speaks_canopen_over_a_pty_through_a_trial_to_done(tmp_path):
     assert np.ptp(log.columns["encoder_um"]) > 500.0, "the drive moved the muscle"
     assert log.columns["lag_ticks"].min() >= 0
     _replays_exactly(out, 6000)
+
+
+def test_the_main_jobs_trial_hops_on_canopen_as_on_todays_rig_and_replays_exactly(tmp_path):
+    """The main job's trial (the default parameters, 15 s) on the lock-step rig of each protocol,
+    the same preparation and seed: the steady apex within 2 % (measured 439.2 and 439.3 mm), and
+    the CANopen trial's file replays exactly."""
+    outs = {protocol: tmp_path / f"{protocol}.mcap" for protocol in ("hilrig", "canopen")}
+    procs = {protocol: _run(out, "--rig", "lockstep", "--protocol", protocol, "--seed", "0",
+                            "--duration-s", "15") for protocol, out in outs.items()}
+    apex_m = {}
+    for protocol, proc in procs.items():
+        assert _summary(proc)["ticks"] == 30_000
+        metrics = analyze_file(outs[protocol])[1].metrics
+        assert metrics["cycle"] == 1, f"{protocol}: a steady period-1 hop"
+        apex_m[protocol] = metrics["steady_apex_m"]
+    assert apex_m["canopen"] == pytest.approx(apex_m["hilrig"], rel=0.02)
+    _replays_exactly(outs["canopen"], 30_000)
 
 
 def test_the_lockstep_canopen_rig_gives_the_same_trial_for_the_same_seed(tmp_path):
