@@ -219,11 +219,11 @@ class Cia402Drive:
         self.limited = clamped_m != target_m
         plant.command(clamped_m, True)
 
-    def after_step(self, now_s: float) -> None:
+    def after_step(self, now_s: float, sampled: bool = True) -> None:
         if self.state is PowerState.FAULT_REACTION_ACTIVE:
-            self._enter(PowerState.FAULT)  # 14: the reaction (hold) took its tick
+            self._enter(PowerState.FAULT)  # 14: the reaction (hold) took its tick, frozen too
             return
-        if self.state is not PowerState.OPERATION_ENABLED or self.mode != CSP or \
+        if not sampled or self.state is not PowerState.OPERATION_ENABLED or self.mode != CSP or \
                 self.window == WINDOW_OFF:
             return
         demand = round(self.plant.target_m * 1e6 / self.plant.config.encoder_um_per_count)

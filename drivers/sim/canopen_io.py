@@ -73,7 +73,9 @@ class Cia401Io:
             self.pulses += 1
         self._trigger_was_high = high
 
-    def after_step(self, now_s: float) -> None:
+    def after_step(self, now_s: float, sampled: bool = True) -> None:
+        if not sampled:
+            return
         counts, _over = self.plant.loadcell_counts()  # drawn even when held: same noise after
         if self.held_counts is not None:
             self.loadcell_counts = self.held_counts

@@ -65,8 +65,10 @@ class SlaveApplication(Protocol):
     def write_object(self, index: int, subindex: int, value: int) -> None: ...
     def at_sync(self) -> None:
         """The RPDOs latched before this SYNC have been applied: act on them."""
-    def after_step(self, now_s: float) -> None:
-        """The plant has advanced to ``now_s``: sample, check, raise what is to be raised."""
+    def after_step(self, now_s: float, sampled: bool = True) -> None:
+        """The tick has ended at ``now_s``: sample the plant, check, raise what is to be raised;
+        with ``sampled`` false the plant's clock stood still (bring-up on an in-process rig), and
+        only what the device does in its own time goes on (a drive's fault reaction)."""
     def reset(self) -> None: ...
 
 
@@ -293,8 +295,7 @@ class CanopenSlave:
         """What the slave sends at the end of the tick that ended at ``now_s``: SDO answers,
         EMCYs, the TPDOs answering this tick's SYNCs (sampled now, unless ``sample`` is
         false: the plant did not move), a heartbeat when due."""
-        if sample:
-            self.application.after_step(now_s)
+        self.application.after_step(now_s, sample)
         if self.nmt_state is NmtState.OPERATIONAL:
             syncs, self._pending_syncs = self._pending_syncs, 0
             frames = self._tpdos_due(syncs)
