@@ -6,12 +6,13 @@ on a pseudo-terminal; ``hilctl run --rig FILE`` with ``docs/examples/bench-canop
 in its channel and EDS paths only. What the devices saw at each SYNC is held against what the
 trial logged at each tick.
 
-The trials here are short (4 s, a failure's 3 s) to keep the suite fast; one 15 s trial was run
-by hand on the same devices (done, 30 000 ticks, 30 732 SYNCs each with its target, 398 trigger
-pulses, steady apex 438 mm, 2026-12-25 on the loaded 2-vCPU machine). The sensor budget is the
-simulated rig's (``--sample-timeout-ticks 100``): a pty's bytes are moved by a kernel worker at
-normal priority, with tails of several ms on a shared machine (24 ticks measured), which a USB
-adapter does not have.
+The trials here are short (4 s, a failure's 3 s) to keep the suite fast; a 15 s trial was run
+by hand with these helpers (``run_trial(..., 15.0)``, 2026-12-25, the 2-vCPU machine at a load
+of 10): done, 30 000 ticks, 30 732 SYNCs each after its one target, mode 8 and operation enabled
+until shutdown, 383 pulses and 383 trigger edges. The sensor budget is the simulated rig's
+(``--sample-timeout-ticks 100``): a pty's bytes are moved by a kernel worker at normal priority,
+with tails of several ms on a shared machine (SYNC to TPDO p99 9 ticks, at most 45, in that
+run), which a USB adapter does not have.
 """
 
 from __future__ import annotations
