@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
-from collections.abc import Callable
+import threading
+import time
+from collections.abc import Callable, Iterator
 
 from hilctl.drivers.config import RigConfig, rig_config
 from hilctl.drivers.rig import RigIO, RigSample, open_rig
-from hilctl.drivers.sim.emulator import RigEmulator
+from hilctl.drivers.sim.canopen_emulator import EXAMPLE_RIG, CanopenEmulator, example_rig_data
+from hilctl.drivers.sim.emulator import DEFAULT_PROTOCOL, RigEmulator, SimProtocol
 from hilctl.drivers.sim.faults import FaultSpec
-from hilctl.drivers.sim.memory_serial import serial_pair
+from hilctl.drivers.sim.memory_serial import MemorySerial, serial_pair
 from hilctl.drivers.sim.plant import PlantConfig
 from hilctl.drivers.sim.ports import CanPort, MemoryBytePort, RigRunner, VirtualCanPort
 
@@ -17,7 +21,10 @@ _CHANNELS = itertools.count()
 
 
 class InProcessRig:
-    """``rig.open()`` gives the driver-side RigIO; ``rig.tick()`` runs one rig tick (0.5 ms)."""
+    """``rig.open()`` gives the driver-side RigIO; ``rig.tick()`` runs one rig tick (0.5 ms).
+
+    ``protocol`` ``canopen`` puts the plant behind the simulated CANopen slaves, the drivers'
+    configuration then the example CANopen bench's on this rig's virtual bus."""
 
     #: The CAN bus between the drivers and the emulator: python-can's interface name, and the
     #: emulator's port on it (drivers/sim/lockstep_bus.py has the copy-free one).
@@ -25,25 +32,67 @@ class InProcessRig:
     can_port: Callable[[str], CanPort] = VirtualCanPort
 
     def __init__(self, seed: int = 0, faults: FaultSpec | None = None,
-                 plant: PlantConfig | None = None) -> None:
+                 plant: PlantConfig | None = None,
+                 protocol: SimProtocol = DEFAULT_PROTOCOL) -> None:
         self.channel = f"hilrig-inprocess-{next(_CHANNELS)}"
-        self.emulator = RigEmulator(seed, plant, faults)
-        self.host_serial, device_serial = serial_pair(self.channel)
-        self.runner = RigRunner(self.emulator, self.can_port(self.channel),
-                                MemoryBytePort(device_serial))
+        self.protocol = protocol
+        self._tick_lock = threading.Lock()
+        self.host_serial: MemorySerial | None = None
+        self.emulator: RigEmulator | CanopenEmulator
+        if protocol == "canopen":
+            # the CANopen master's bring-up reads the bus from the canopen library's notifier
+            # thread: it needs python-can's thread-safe virtual bus, whatever the class says
+            self.can_interface = "virtual"
+            self.emulator = CanopenEmulator(seed, plant, faults)
+            self.runner: RigRunner = RigRunner(self.emulator, VirtualCanPort(self.channel), None)
+        else:
+            self.emulator = RigEmulator(seed, plant, faults)
+            self.host_serial, device_serial = serial_pair(self.channel)
+            self.runner = RigRunner(self.emulator, self.can_port(self.channel),
+                                    MemoryBytePort(device_serial))
 
     def config(self, **sections: dict) -> RigConfig:
         """The drivers' configuration for this rig; the load cell calibrated for its plant
         unless ``load_cell`` is given."""
-        return rig_config({"can": {"interface": self.can_interface, "channel": self.channel},
-                           "load_cell": self.emulator.plant.config.load_cell_section(),
-                           **sections})
+        can = {"interface": self.can_interface, "channel": self.channel}
+        plant = self.emulator.plant.config
+        if self.protocol == "canopen":
+            return rig_config(example_rig_data(can, plant, **sections), rig_file=str(EXAMPLE_RIG))
+        return rig_config({"can": can, "load_cell": plant.load_cell_section(), **sections})
 
     def open(self, **sections: dict) -> RigIO:
         return open_rig(self.config(**sections), stimulator_port=self.host_serial, pump=self.tick)
 
     def tick(self) -> None:
-        self.runner.tick()
+        with self._tick_lock:
+            self.runner.tick()
+
+    @contextlib.contextmanager
+    def serving(self) -> Iterator[None]:
+        """The CANopen rig's slaves answering on their own while a lifecycle call runs: the
+        master's bring-up and shutdown wait on the library's SDO client and heartbeats, which
+        no pump reaches. The plant is frozen meanwhile (bring-up is not trial time), so that a
+        trial does not depend on how long the host took. Today's rig needs none of it."""
+        emulator = self.emulator
+        if not isinstance(emulator, CanopenEmulator):
+            yield
+            return
+        stop = threading.Event()
+
+        def serve() -> None:
+            while not stop.is_set():
+                self.tick()
+                time.sleep(0)  # let the master's thread run between ticks
+
+        emulator.freeze()
+        thread = threading.Thread(target=serve, name="canopen-slaves", daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join()
+            emulator.thaw()
 
     def close(self) -> None:
         self.runner.close()
@@ -62,16 +111,20 @@ class LockstepRig:
         self.io = rig.open(**sections)
 
     def configure(self) -> None:
-        self.io.configure()
+        with self.sim.serving():
+            self.io.configure()
 
     def activate(self) -> None:
-        self.io.activate()
+        with self.sim.serving():
+            self.io.activate()
 
     def deactivate(self) -> None:
-        self.io.deactivate()
+        with self.sim.serving():
+            self.io.deactivate()
 
     def close(self) -> None:
-        self.io.close()
+        with self.sim.serving():
+            self.io.close()
         self.sim.close()
 
     def read(self) -> RigSample:

@@ -24,8 +24,10 @@ from hilctl.runs.calibration import uncalibrated_bench
 from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.recorded import run_recorded
 from hilctl.runtime.rigs import (
+    DEFAULT_SIM_PROTOCOL,
     LOCKSTEP,
     SIMULATED_RIGS,
+    SimProtocol,
     SimRigProcess,
     lockstep_rig,
     rig_configuration,
@@ -43,11 +45,13 @@ from hilctl.virtual_env.stimulation import StimulationMap
 
 class RealtimeExecutor:
     def __init__(self, rig: str, coupling: CouplingParams, limits: SafetyLimits, seed: int = 0,
-                 realtime: bool = True, sample_timeout_ticks: int | None = None) -> None:
+                 realtime: bool = True, sample_timeout_ticks: int | None = None,
+                 protocol: SimProtocol = DEFAULT_SIM_PROTOCOL) -> None:
         self.simulated = rig in SIMULATED_RIGS
         self._rig, self._coupling, self._limits = rig, coupling, limits
         self._seed, self._realtime = seed, realtime
         self._sample_timeout_ticks = sample_timeout_ticks
+        self._protocol = protocol
         self._stack = contextlib.ExitStack()
         self._runtime: LoopRuntime | None = None
         self._rig_meta: dict = {}
@@ -60,13 +64,14 @@ class RealtimeExecutor:
             else:
                 if self._rig == "sim":
                     self._sim = self._stack.enter_context(
-                        sim_rig_process(self._coupling, self._seed))
+                        sim_rig_process(self._coupling, self._seed, protocol=self._protocol))
                     config, self._rig_meta = sim_rig_configuration(
                         self._sim, self._coupling, self._sample_timeout_ticks)
                 else:
                     config, self._rig_meta = self._stack.enter_context(
                         rig_configuration(self._rig, self._coupling, self._seed,
-                                          sample_timeout_ticks=self._sample_timeout_ticks))
+                                          sample_timeout_ticks=self._sample_timeout_ticks,
+                                          sim_protocol=self._protocol))
                 runtime = LoopRuntime(open_rig(config), self._coupling, self._limits,
                                       realtime=self._realtime)
             runtime.configure()
@@ -75,7 +80,7 @@ class RealtimeExecutor:
         return self._runtime
 
     def _lockstep_runtime(self) -> LoopRuntime:
-        rig, self._rig_meta = lockstep_rig(self._coupling, self._seed)
+        rig, self._rig_meta = lockstep_rig(self._coupling, self._seed, protocol=self._protocol)
         return LoopRuntime(rig, self._coupling, self._limits, realtime=False,
                            clock=VirtualClock())
 
