@@ -82,7 +82,8 @@ def make_runtime(limits: SafetyLimits | None = None, faults: str = "", seed: int
                  preparation: PreparationParams | None = None
                  ) -> tuple[LoopRuntime, SteppedRig]:
     coupling = coupling or CouplingParams()
-    rig, _ = lockstep_rig(coupling, seed, FaultSpec.parse(faults), SteppedRig, preparation)
+    rig, _ = lockstep_rig(coupling, seed, FaultSpec.parse(faults), SteppedRig,
+                          preparation=preparation)
     runtime = LoopRuntime(rig, coupling, limits or SafetyLimits(overrun_mode="skip"),
                           realtime=False, clock=VirtualClock())
     runtime.configure()

@@ -9,9 +9,11 @@ test). Deterministic for a seed: the same inputs at the same ticks give the same
 from __future__ import annotations
 
 import random
+from typing import Literal
 
 from hilctl.drivers.sim.can_node import RigCanNode
-from hilctl.drivers.sim.faults import DelayLine, FaultSpec, corrupt_bytes
+from hilctl.drivers.sim.canopen_emulator import CanopenEmulator
+from hilctl.drivers.sim.faults import FaultSpec, FrameFaults, corrupt_bytes
 from hilctl.drivers.sim.plant import Plant, PlantConfig
 from hilctl.drivers.sim.stim_node import StimNode
 from hilctl.virtual_env.params import TICK_S
@@ -20,20 +22,24 @@ from hilctl.virtual_env.params import TICK_S
 class RigEmulator:
     def __init__(self, seed: int = 0, plant: PlantConfig | None = None,
                  faults: FaultSpec | None = None) -> None:
-        self.faults = faults or FaultSpec()
+        self.faults = faults = faults or FaultSpec()
+        faults.check_protocol("hilrig")
         self.plant = Plant(plant or PlantConfig(), seed)
         self._rng = random.Random(f"{seed}:faults")
         self.can_node = RigCanNode(self.plant)
         self.can_node.stuck_after_s = self.faults.stuck_loadcell_after_s
         self.stim_node = StimNode(self.plant, self._rng, self.faults.nack)
-        self._delay = DelayLine(self.faults.latency_ms * 1e-3)
+        self.link = FrameFaults(self.faults, self._rng)
         self.ticks = 0
-        self.frames_sent = 0
-        self.frames_dropped = 0
 
     @property
     def now_s(self) -> float:
         return self.ticks * TICK_S
+
+    @property
+    def driven(self) -> bool:
+        """A master is driving the rig (a trial is running)."""
+        return self.can_node.driven
 
     @property
     def disconnected(self) -> bool:
@@ -52,14 +58,20 @@ class RigEmulator:
         stim_out = corrupt_bytes(self.stim_node.receive(stim_in), self.faults.corrupt, self._rng)
         self.plant.advance(TICK_S)
         self.ticks += 1
-        frames = self.can_node.tick(self.now_s)
-        if self.faults.drop:
-            kept = [f for f in frames if self._rng.random() >= self.faults.drop]
-            self.frames_dropped += len(frames) - len(kept)
-            frames = kept
-        if self.faults.latency_ms:
-            for frame in frames:
-                self._delay.push(self.now_s, frame)
-            frames = self._delay.pop_due(self.now_s)  # type: ignore[assignment]
-        self.frames_sent += len(frames)
-        return frames, stim_out
+        return self.link.apply(self.now_s, self.can_node.tick(self.now_s)), stim_out
+
+
+#: ``--protocol``: what the simulated rig speaks: hilctl's own frames (the DBC and the serial
+#: stimulator) or CANopen (a CiA 402 drive and a CiA 401 I/O module).
+SimProtocol = Literal["hilrig", "canopen"]
+PROTOCOLS: tuple[SimProtocol, ...] = ("hilrig", "canopen")
+DEFAULT_PROTOCOL: SimProtocol = "hilrig"
+
+
+def emulator_for(protocol: SimProtocol, seed: int = 0, plant: PlantConfig | None = None,
+                 faults: FaultSpec | None = None) -> RigEmulator | CanopenEmulator:
+    """The emulator of ``protocol`` over the same plant and preparation; ValueError names a
+    fault the protocol's rig cannot show."""
+    if protocol == "canopen":
+        return CanopenEmulator(seed, plant, faults)
+    return RigEmulator(seed, plant, faults)

@@ -24,10 +24,15 @@ from hilctl.runs.calibration import uncalibrated_bench
 from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.recorded import run_recorded
 from hilctl.runtime.rigs import (
+    DEFAULT_SIM_PROTOCOL,
     LOCKSTEP,
     SIMULATED_RIGS,
+    SimProtocol,
+    SimRigProcess,
     lockstep_rig,
     rig_configuration,
+    sim_rig_configuration,
+    sim_rig_process,
 )
 from hilctl.runtime.rt import VirtualClock
 from hilctl.runtime.safety import SafetyLimits
@@ -40,23 +45,33 @@ from hilctl.virtual_env.stimulation import StimulationMap
 
 class RealtimeExecutor:
     def __init__(self, rig: str, coupling: CouplingParams, limits: SafetyLimits, seed: int = 0,
-                 realtime: bool = True, sample_timeout_ticks: int | None = None) -> None:
+                 realtime: bool = True, sample_timeout_ticks: int | None = None,
+                 protocol: SimProtocol = DEFAULT_SIM_PROTOCOL) -> None:
         self.simulated = rig in SIMULATED_RIGS
         self._rig, self._coupling, self._limits = rig, coupling, limits
         self._seed, self._realtime = seed, realtime
         self._sample_timeout_ticks = sample_timeout_ticks
+        self._protocol = protocol
         self._stack = contextlib.ExitStack()
         self._runtime: LoopRuntime | None = None
         self._rig_meta: dict = {}
+        self._sim: SimRigProcess | None = None
 
     def _loop(self) -> LoopRuntime:
         if self._runtime is None:
             if self._rig == LOCKSTEP:
                 runtime = self._lockstep_runtime()
             else:
-                config, self._rig_meta = self._stack.enter_context(
-                    rig_configuration(self._rig, self._coupling, self._seed,
-                                      sample_timeout_ticks=self._sample_timeout_ticks))
+                if self._rig == "sim":
+                    self._sim = self._stack.enter_context(
+                        sim_rig_process(self._coupling, self._seed, protocol=self._protocol))
+                    config, self._rig_meta = sim_rig_configuration(
+                        self._sim, self._coupling, self._sample_timeout_ticks)
+                else:
+                    config, self._rig_meta = self._stack.enter_context(
+                        rig_configuration(self._rig, self._coupling, self._seed,
+                                          sample_timeout_ticks=self._sample_timeout_ticks,
+                                          sim_protocol=self._protocol))
                 runtime = LoopRuntime(open_rig(config), self._coupling, self._limits,
                                       realtime=self._realtime)
             runtime.configure()
@@ -65,7 +80,7 @@ class RealtimeExecutor:
         return self._runtime
 
     def _lockstep_runtime(self) -> LoopRuntime:
-        rig, self._rig_meta = lockstep_rig(self._coupling, self._seed)
+        rig, self._rig_meta = lockstep_rig(self._coupling, self._seed, protocol=self._protocol)
         return LoopRuntime(rig, self._coupling, self._limits, realtime=False,
                            clock=VirtualClock())
 
@@ -111,13 +126,19 @@ class RealtimeExecutor:
             self._runtime.coupling = self._coupling
 
     def rest(self, duration_s: float, wait_s: float) -> None:
-        """The rig stays configured, outputs safe; an in-process rig's preparation rests the
-        whole ``duration_s`` in model time (rig-sim's and a bench's rest in real time)."""
-        if self._runtime is not None and self._rig == LOCKSTEP:
-            self._runtime.rig.rest(duration_s)  # type: ignore[attr-defined]
+        """The rig stays configured, outputs safe. The lock-step rig's preparation rests the
+        whole ``duration_s`` at once, in model time, with no wait (it has no wall clock).
+        rig-sim's rests ``wait_s`` on its own clock and is told the rest of ``duration_s``
+        over its rest channel; a bench's tissue rests what is waited, ``wait_s``."""
+        if self._rig == LOCKSTEP:
+            if self._runtime is not None:  # before the first step the preparation is fresh
+                self._runtime.rig.rest(duration_s)  # type: ignore[attr-defined]
+            return
+        if self._sim is not None and duration_s > wait_s:
+            self._sim.rest(duration_s - wait_s)
         time.sleep(wait_s)
 
     def close(self) -> None:
         self._stack.close()
-        self._runtime = None
+        self._runtime = self._sim = None
 

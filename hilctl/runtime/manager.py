@@ -37,7 +37,7 @@ from hilctl.runtime.safety import (
     FaultReason,
     SafetyLimits,
     SafetyMonitor,
-    reason_name,
+    fault_name,
     with_fault_words,
 )
 from hilctl.runtime.status import LoopState, TrialStatus, TrialSummary
@@ -300,7 +300,7 @@ class LoopRuntime:
         (:func:`~hilctl.runtime.safety.with_fault_words`)."""
         if detail is None and reason & FaultReason.RECORDER:
             detail = RECORDER_FAULT_DETAIL
-        fault: dict[str, Any] = {"tick": tick, "reason": reason_name(reason),
+        fault: dict[str, Any] = {"tick": tick, "reason": fault_name(reason),
                                  "driver_faults": int(sample.faults)}
         if fatigue is not None:
             fault["fatigue"] = fatigue

@@ -15,15 +15,21 @@ import signal
 import subprocess
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from hilctl.children import child_env, python_argv
 from hilctl.drivers.config import RigConfig, load_rig_config, rig_config
+from hilctl.drivers.interfaces import ConfigurationError
+from hilctl.drivers.sim.canopen_emulator import EXAMPLE_RIG, example_rig_data
+from hilctl.drivers.sim.emulator import DEFAULT_PROTOCOL, PROTOCOLS, SimProtocol
 from hilctl.drivers.sim.faults import FaultSpec
-from hilctl.drivers.sim.inprocess import InProcessRig, LockstepRig
+from hilctl.drivers.sim.inprocess import LockstepRig
+from hilctl.drivers.sim.lockstep_bus import lockstep_rig_class
 from hilctl.drivers.sim.plant import PlantConfig
 from hilctl.drivers.sim.process import DEFAULT_TRANSPORT, TRANSPORTS, Transport
+from hilctl.drivers.sim.rest_channel import RESTED_KEY, rest_request
 from hilctl.echo import echo
 from hilctl.errors import UserError
 from hilctl.virtual_env.hil import CouplingParams
@@ -39,6 +45,9 @@ SIMULATED_RIGS = ("sim", LOCKSTEP, "offline")
 #: ``--sim-transport``: what carries the simulated rig's links (``hilctl rig-sim --transport``).
 SIM_TRANSPORTS: tuple[Transport, ...] = tuple(TRANSPORTS)
 DEFAULT_SIM_TRANSPORT = DEFAULT_TRANSPORT
+#: ``--protocol``: what the simulated rig speaks (``hilctl rig-sim --protocol``).
+SIM_PROTOCOLS: tuple[SimProtocol, ...] = PROTOCOLS
+DEFAULT_SIM_PROTOCOL = DEFAULT_PROTOCOL
 
 
 def bench_file(rig: str | None) -> Path | None:
@@ -55,16 +64,18 @@ _SIM_SAMPLE_TIMEOUT_TICKS = 100  # 50 ms: above the VM's throttling stalls (15�
 @contextlib.contextmanager
 def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults: str = "",
                       sample_timeout_ticks: int | None = None, keep_cpu_awake: bool = False,
-                      sim_transport: Transport = DEFAULT_SIM_TRANSPORT
+                      sim_transport: Transport = DEFAULT_SIM_TRANSPORT,
+                      sim_protocol: SimProtocol = DEFAULT_SIM_PROTOCOL
                       ) -> Iterator[tuple[RigConfig, dict]]:
     """Yield (rig configuration, description for the trial metadata) for ``--rig``.
 
     ``sample_timeout_ticks`` overrides the configuration's sensor-timeout budget;
     ``keep_cpu_awake`` asks the simulated rig to keep its CPU awake while driven (a bench's rig
     is hardware, with its own clock); ``sim_transport`` is what carries the simulated rig's
-    links (a bench's are its devices).
+    links (a bench's are its devices), ``sim_protocol`` what it speaks (a bench's file says).
     """
     if rig != "sim":
+        _bench_speaks_its_own(rig, sim_protocol)
         path = Path(rig)
         if not path.exists():
             raise UserError(f"--rig {echo(rig)}: not 'sim' and no such configuration file")
@@ -75,27 +86,66 @@ def rig_configuration(rig: str, coupling: CouplingParams, seed: int = 0, faults:
                 f"stimulator.max_pulse_rate_pps = {config.stimulator.max_pulse_rate_pps:g} in "
                 f"{rig} (the calibration's maximal rate; raise the limit if the link carries it)")
         if sample_timeout_ticks is not None:
-            config = rig_config({**config.model_dump(), "timing": {
-                **config.timing.model_dump(), "sample_timeout_ticks": sample_timeout_ticks}})
+            data = config.model_dump()
+            config = rig_config({**data, **_sample_timeout(data, sample_timeout_ticks)},
+                                rig_file=str(path))
         yield config, {"kind": "bench", "file": str(path), **config.model_dump(mode="json")}
         return
-    with sim_rig_process(coupling, seed, faults, keep_cpu_awake, sim_transport) as ready:
+    with sim_rig_process(coupling, seed, faults, keep_cpu_awake, sim_transport,
+                         sim_protocol) as sim:
+        yield sim_rig_configuration(sim, coupling, sample_timeout_ticks)
+
+
+def sim_rig_configuration(sim: SimRigProcess, coupling: CouplingParams,
+                          sample_timeout_ticks: int | None = None) -> tuple[RigConfig, dict]:
+    """(rig configuration, description for the trial metadata) of a running rig-sim."""
+    ready = sim.ready
+    can = {"interface": ready["can"]["interface"], "channel": ready["can"]["channel"],
+           "bitrate": ready["can"]["bitrate"]}
+    stimulator = {"max_pulse_rate_pps": coupling.f_max_pps,
+                  "amplitude_mv": round(coupling.stimulation.amplitude_v * 1e3)}
+    # a pty's tty worker runs at normal priority, with tails of ≈ 5 ms
+    # (docs/design/architecture.md); kept for tcp, so that the two compare
+    timeout = sample_timeout_ticks or _SIM_SAMPLE_TIMEOUT_TICKS
+    if sim.protocol == "canopen":
+        data = example_rig_data(can, plant_for(coupling), stimulator=stimulator)
+        config = _canopen_config({**data, **_sample_timeout(data, timeout)})
+    else:
         config = rig_config({
-            "can": {"interface": ready["can"]["interface"], "channel": ready["can"]["channel"],
-                    "bitrate": ready["can"]["bitrate"]},
-            "stimulator": {"port": ready["stimulator"]["port"],
-                           "baudrate": ready["stimulator"]["baudrate"],
-                           "max_pulse_rate_pps": coupling.f_max_pps,
-                           "amplitude_mv": round(coupling.stimulation.amplitude_v * 1e3)},
+            "can": can, **_sample_timeout({}, timeout),
             "load_cell": PlantConfig().load_cell_section(),
-            # a pty's tty worker runs at normal priority, with tails of ≈ 5 ms
-            # (docs/design/architecture.md); kept for tcp, so that the two compare
-            "timing": {"sample_timeout_ticks": sample_timeout_ticks or _SIM_SAMPLE_TIMEOUT_TICKS},
-        })
-        yield config, {"kind": "sim", "seed": seed, "faults": faults, "transport": sim_transport,
-                       "series_elastic": coupling.series_elastic.value,
-                       "vcm_zero_m": coupling.zero_m, "f_max_pps": coupling.f_max_pps,
-                       **config.model_dump(mode="json")}
+            "stimulator": {"port": ready["stimulator"]["port"],
+                           "baudrate": ready["stimulator"]["baudrate"], **stimulator}})
+    return config, {"kind": "sim", "seed": sim.seed, "faults": sim.faults,
+                    "transport": sim.transport, "protocol": sim.protocol,
+                    "series_elastic": coupling.series_elastic.value,
+                    "vcm_zero_m": coupling.zero_m, "f_max_pps": coupling.f_max_pps,
+                    **config.model_dump(mode="json")}
+
+
+def _sample_timeout(data: dict, ticks: int) -> dict:
+    """The tables of rig configuration ``data`` that set its sensor-timeout budget to ``ticks``:
+    ``timing.sample_timeout_ticks``, and on a CANopen rig ``canopen.tpdo_timeout_ticks`` too
+    (its load cell and position come in TPDOs)."""
+    tables = {"timing": {**data.get("timing", {}), "sample_timeout_ticks": ticks}}
+    if data.get("canopen") is not None:
+        tables["canopen"] = {**data["canopen"], "tpdo_timeout_ticks": ticks}
+    return tables
+
+
+def _bench_speaks_its_own(rig: str, sim_protocol: SimProtocol) -> None:
+    if sim_protocol != DEFAULT_SIM_PROTOCOL:
+        raise UserError(f"--protocol {sim_protocol}: for the simulated rigs (sim, lockstep); "
+                        f"the rig file {rig!r} says what its bench speaks ([rig] kind)")
+
+
+def _canopen_config(data: dict) -> RigConfig:
+    """The simulated CANopen bench's configuration: the example rig file's, refused as that
+    file would be."""
+    try:
+        return rig_config(data, rig_file=str(EXAMPLE_RIG))
+    except ConfigurationError as exc:
+        raise UserError(str(exc)) from None
 
 
 def plant_for(coupling: CouplingParams) -> PlantConfig:
@@ -105,23 +155,55 @@ def plant_for(coupling: CouplingParams) -> PlantConfig:
                        f_max_pps=coupling.f_max_pps)
 
 
+@dataclass(frozen=True)
+class SimRigProcess:
+    """A running ``hilctl rig-sim``: what it serves (its ready line) and its rest channel."""
+
+    proc: subprocess.Popen[str]
+    ready: dict
+    seed: int
+    faults: str
+    transport: Transport
+    protocol: SimProtocol
+
+    def rest(self, duration_s: float) -> None:
+        """Let the simulated preparation rest ``duration_s`` more than its clock has run, and
+        wait until it has (:mod:`hilctl.drivers.sim.rest_channel`)."""
+        assert self.proc.stdin is not None and self.proc.stdout is not None  # both piped
+        try:
+            self.proc.stdin.write(rest_request(duration_s).decode())
+            self.proc.stdin.flush()
+        except OSError as exc:
+            raise UserError(f"rig-sim: cannot send it the rest ({exc})") from None
+        with selectors.DefaultSelector() as sel:
+            sel.register(self.proc.stdout, selectors.EVENT_READ)
+            if not sel.select(_READY_TIMEOUT_S):
+                raise UserError(f"rig-sim: no answer to a rest within {_READY_TIMEOUT_S:g} s")
+        line = self.proc.stdout.readline()
+        if RESTED_KEY not in line:
+            raise UserError(f"rig-sim: exited during a rest (status {self.proc.poll()})")
+
+
 @contextlib.contextmanager
 def sim_rig_process(coupling: CouplingParams, seed: int = 0, faults: str = "",
-                    keep_cpu_awake: bool = False, transport: Transport = DEFAULT_SIM_TRANSPORT
-                    ) -> Iterator[dict]:
-    """Start ``hilctl rig-sim``, yield its ready line, stop it with SIGTERM."""
+                    keep_cpu_awake: bool = False, transport: Transport = DEFAULT_SIM_TRANSPORT,
+                    protocol: SimProtocol = DEFAULT_SIM_PROTOCOL) -> Iterator[SimRigProcess]:
+    """Start ``hilctl rig-sim`` speaking ``protocol`` (its rests on its stdin), yield it ready,
+    stop it with SIGTERM."""
     cmd = python_argv("hilctl.cli", "rig-sim", "--seed", str(seed), "--transport", transport,
-                      "--plant-json", plant_for(coupling).model_dump_json())
+                      "--protocol", protocol,
+                      "--plant-json", plant_for(coupling).model_dump_json(), "--rests-on-stdin")
     if faults:
         cmd += ["--faults", faults]
     if keep_cpu_awake:
         cmd.append("--keep-cpu-awake")
     # a session of its own: a terminal's Ctrl-C is for the loop, which ends the trial; rig-sim
     # ends with it (die_with_parent), its port never closed under the loop's last ticks
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=child_env(), start_new_session=True)
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=child_env(),
+                            start_new_session=True)
     try:
-        yield _ready_line(proc)
+        yield SimRigProcess(proc, _ready_line(proc), seed, faults, transport, protocol)
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
@@ -130,9 +212,10 @@ def sim_rig_process(coupling: CouplingParams, seed: int = 0, faults: str = "",
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-        for stream in (proc.stdout, proc.stderr):
+        for stream in (proc.stdin, proc.stdout, proc.stderr):
             if stream is not None:
-                stream.close()
+                with contextlib.suppress(OSError):  # stdin's flush: rig-sim may be gone
+                    stream.close()
 
 
 def _ready_line(proc: subprocess.Popen[str]) -> dict:
@@ -151,16 +234,25 @@ def _ready_line(proc: subprocess.Popen[str]) -> dict:
 
 def lockstep_rig(coupling: CouplingParams, seed: int = 0, faults: FaultSpec | None = None,
                  rig_cls: type[LockstepRig] = LockstepRig,
+                 protocol: SimProtocol = DEFAULT_SIM_PROTOCOL,
                  preparation: PreparationParams | None = None) -> tuple[LockstepRig, dict]:
     """The rig emulator in this process, one rig tick per loop tick (run the loop on a
-    :class:`~hilctl.runtime.rt.VirtualClock`), its plant matching ``coupling``, its preparation
-    ``preparation`` (default: drawn from ``seed``); and its description."""
+    :class:`~hilctl.runtime.rt.VirtualClock`), its plant matching ``coupling``, speaking
+    ``protocol``, its CAN frames on the copy-free in-process bus (``HILCTL_LOCKSTEP_BUS``), its
+    preparation ``preparation`` (default: drawn from ``seed``); and its description. A fault
+    the protocol's rig cannot show is refused."""
     plant = plant_for(coupling).model_copy(update={"preparation": preparation})
-    # in-process the serial link has no real baud rate: size it for the pulse rate
-    rig = rig_cls(InProcessRig(seed, faults, plant), stimulator={
-        "max_pulse_rate_pps": coupling.f_max_pps, "baudrate": 2_000_000,
-        "amplitude_mv": round(coupling.stimulation.amplitude_v * 1e3)})
-    return rig, {"kind": "lockstep", "seed": seed, **plant.model_dump(mode="json")}
+    stimulator = {"max_pulse_rate_pps": coupling.f_max_pps,
+                  "amplitude_mv": round(coupling.stimulation.amplitude_v * 1e3)}
+    if protocol == "hilrig":  # in-process the serial link has no real baud rate: size it
+        stimulator["baudrate"] = 2_000_000  # for the pulse rate
+    try:
+        sim = lockstep_rig_class()(seed, faults, plant, protocol)
+        rig = rig_cls(sim, stimulator=stimulator)
+    except (ValueError, ConfigurationError) as exc:
+        raise UserError(str(exc)) from None
+    return rig, {"kind": "lockstep", "seed": seed, "protocol": protocol,
+                 **plant.model_dump(mode="json")}
 
 
 class LockstepRing:

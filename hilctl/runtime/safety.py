@@ -35,6 +35,13 @@ class FaultReason(IntFlag):
     STIMULATOR = 1 << 24  # it refused every pulse (bits 16–23 are the drivers' too)
 
 
+def fault_name(reason: FaultReason) -> str:
+    """The name a fault goes by in summaries, events and ``--json``: its first bit's, lower
+    case (``vcm_range``)."""
+    names = [name.lower() for name, r in FaultReason.__members__.items() if r and r & reason]
+    return names[0] if names else "unknown"
+
+
 #: What a ``recorder`` fault says, for the operator who reads it in the trial's events.
 RECORDER_FAULT_DETAIL = "the recorder fell behind (tick ring full): stopped rather than lose a tick"
 
@@ -54,12 +61,6 @@ REASON_WORDS: dict[str, str] = {
 #: Reasons a preparation's failing force can cause: the leg sinks until a limit trips.
 LIMIT_REASONS = (FaultReason.OVER_RANGE | FaultReason.VCM_RANGE | FaultReason.VCM_SLEW
                  | FaultReason.NON_FINITE)
-
-
-def reason_name(reason: FaultReason) -> str:
-    """The name a fault's ``reason`` gives: the first reason bit set, lower case."""
-    return next((name.lower() for name, r in FaultReason.__members__.items()
-                 if r and r & reason), "unknown")
 
 
 def fault_text(fault: Mapping[str, Any]) -> str:
