@@ -137,6 +137,24 @@ class Trial(BaseModel):
         return round(self.duration_s / self.params.dt_s)
 
 
+#: The fields no trial, override or live change may set, each with why. The tick period is the
+#: rig's clock (its CAN schedule, the loop's deadlines, the ring and the file's rate), fixed per
+#: rig: a trial at another ``dt_s`` would run the controller at one rate on a bus at another.
+FIXED_PER_RIG: dict[str, str] = {
+    "dt_s": f"the tick period is fixed per rig ({TICK_S * 1e3:g} ms), not a parameter",
+}
+
+
+def fixed_field_problem(name: str, value: Any) -> str | None:
+    """The refusal of ``name = value`` as an override or a change, or None if it may be set."""
+    why = FIXED_PER_RIG.get(name)
+    if why is None:
+        return None
+    shown = repr(value)
+    shown = shown if len(shown) <= 200 else f"{shown[:200]}… ({len(shown)} chars)"
+    return f"{name} = {shown}: {why}; it cannot be overridden"
+
+
 def with_overrides(params: ModelParams, **changes: Any) -> ModelParams:
     """A validated copy of ``params`` with ``changes`` applied (unknown names are refused)."""
     return ModelParams.model_validate({**params.model_dump(), **changes})
