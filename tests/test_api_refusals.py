@@ -88,7 +88,8 @@ def test_a_body_over_the_limit_is_413_with_a_message(tmp_path):
 
 
 @pytest.mark.parametrize("origin", ["http://evil.example", "http://testserver.evil.example",
-                                    "null", "http://testserver:9999"])
+                                    "null", "http://testserver:9999",
+                                    "http://testserver"])  # the Host sent, not the service's
 def test_the_telemetry_socket_refuses_a_foreign_origin(c, origin):
     with pytest.raises(WebSocketDisconnect) as info, \
             c.websocket_connect("/api/v1/telemetry", headers={"origin": origin}) as ws:
@@ -96,7 +97,9 @@ def test_the_telemetry_socket_refuses_a_foreign_origin(c, origin):
     assert info.value.code == 1008
 
 
-@pytest.mark.parametrize("headers", [{}, {"origin": "http://testserver"}], ids=["none", "same"])
+@pytest.mark.parametrize("headers", [{}, {"origin": "http://127.0.0.1:8000"},
+                                     {"origin": "http://localhost:8000"}],
+                         ids=["none", "same", "localhost"])  # the service binds 127.0.0.1:8000
 def test_the_telemetry_socket_accepts_its_own_page_and_scripts(c, headers):
     with c.websocket_connect("/api/v1/telemetry", headers=headers) as ws:
         assert ws.receive_json()["type"] == "hello"

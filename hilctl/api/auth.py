@@ -48,16 +48,25 @@ def _read_token(path: Path) -> str:
     return token
 
 
+def token_refusal(authorization: str | None, expected: str) -> str | None:
+    """Why a request with this ``Authorization`` header is refused (None: it carries the
+    token). The one check, made by :class:`hilctl.api.guard.Guard` before a body is read and
+    again by each mutating route's dependency."""
+    scheme, _, given = (authorization or "").strip().partition(" ")
+    if scheme.lower() != "bearer" or not given.strip():
+        return "missing bearer token"
+    if not (expected and secrets.compare_digest(given.strip().encode(), expected.encode())):
+        return "wrong bearer token"
+    return None
+
+
 async def require_token(request: Request,
                         credentials: Annotated[HTTPAuthorizationCredentials | None,
                                                Depends(_bearer)]
                         ) -> None:
-    """Refuse with 401 unless the request carries the service's bearer token."""
-    expected: str = request.app.state.token
-    given = credentials.credentials if credentials is not None else ""
-    if not (given and expected and secrets.compare_digest(given.encode(), expected.encode())):
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED,
-            "missing bearer token" if credentials is None else "wrong bearer token",
-            headers={"WWW-Authenticate": "Bearer"},
-        )
+    """Refuse with 401 unless the request carries the service's bearer token (``credentials``
+    names the scheme in the OpenAPI)."""
+    why = token_refusal(request.headers.get("authorization"), request.app.state.token)
+    if why is not None:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, why,
+                            headers={"WWW-Authenticate": "Bearer"})

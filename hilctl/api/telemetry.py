@@ -6,13 +6,16 @@ how many the ring reader lost to the loop (``ring_lost``).
 
 A browser sends its page's ``Origin`` with the handshake and lets any page open a socket to any
 host, so a foreign page could read the rig's telemetry through the operator's browser. Only the
-service's own origin (the one the client dialled, as in ``Host``), the configured CORS origins and
-clients that send no ``Origin`` (scripts, not browsers) are accepted; others are refused (403).
+service's own origin (its bound address and port, see :func:`own_host`), the configured CORS
+origins and clients that send no ``Origin`` (scripts, not browsers) are accepted; others are
+refused (403).
 """
 
 from __future__ import annotations
 
 import contextlib
+import ipaddress
+import socket
 from urllib.parse import urlsplit
 
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect, status
@@ -49,8 +52,43 @@ def origin_allowed(websocket: WebSocket) -> bool:
     origin = websocket.headers.get("origin")
     if origin is None:
         return True
-    if origin in websocket.app.state.settings.cors_origins:
+    settings = websocket.app.state.settings
+    if origin in settings.cors_origins:
         return True
-    host = websocket.headers.get("host", "").lower()
     parts = urlsplit(origin.lower())
-    return parts.scheme in ("http", "https") and bool(host) and parts.netloc == host
+    if parts.scheme not in ("http", "https") or parts.hostname is None:
+        return False
+    try:
+        port = parts.port or (443 if parts.scheme == "https" else 80)
+    except ValueError:  # a port that is no number
+        return False
+    return port == settings.port and own_host(parts.hostname, settings.host,
+                                              websocket.headers.get("host", ""))
+
+
+_LOOPBACK = frozenset({"127.0.0.1", "localhost", "::1"})
+_ANY = frozenset({"0.0.0.0", "::", ""})
+
+
+def own_host(name: str, bound: str, host_header: str) -> bool:
+    """Is ``name`` (an Origin's host) a name of this service, bound to ``bound``?
+
+    Not the request's ``Host`` alone: a page of evil.example that re-points its name at this
+    machine (DNS rebinding) sends ``Host`` and ``Origin`` both of evil.example. On loopback the
+    service's names are the loopback ones; on a given address, that address; bound to every
+    address, those, the machine's own names, and an address the client dialled (the ``Host``
+    is then an address, which no rebinding name can be).
+    """
+    bound = bound.strip("[]").lower()
+    if bound in _LOOPBACK:
+        return name in _LOOPBACK
+    if bound not in _ANY:
+        return name == bound
+    if name in _LOOPBACK or name in {socket.gethostname().lower(), socket.getfqdn().lower()}:
+        return True
+    dialled = urlsplit(f"//{host_header.lower()}").hostname
+    try:
+        ipaddress.ip_address(name)
+    except ValueError:
+        return False
+    return name == dialled

@@ -83,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
     from hilctl.api.app import create_app
     from hilctl.api.auth import ensure_token
     from hilctl.api.settings import Settings
+    from hilctl.api.transport import JsonRefusalsProtocol
 
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port),
                                    ("data_dir", args.data_dir),
@@ -108,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
           flush=True)
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
                 log_level="info", access_log=args.access_log, ws="websockets-sansio",
-                timeout_graceful_shutdown=5)
+                http=JsonRefusalsProtocol, timeout_graceful_shutdown=5)
     return 0
 
 
