@@ -7,8 +7,10 @@ Three rules, each learnt from a process left behind or a wrong module imported:
   shadow the installed package;
 - a child calls :func:`die_with_parent` first thing: the kernel then signals it when the process
   that started it dies, even by SIGKILL, which no handler of the parent can do;
-- one loop per data directory: :func:`lock_data_dir`, held for the loop's whole life, and
-  :func:`check_data_dir_free` for a service before it starts one.
+- one loop per data directory, and one service: :func:`lock_data_dir`, held for the loop's
+  whole life. A service takes it before it starts anything and hands it to the loop it starts
+  (an inherited descriptor of the same lock): two services started together on one directory
+  cannot both pass a check and both start a loop; the second is refused at once.
 """
 
 from __future__ import annotations
@@ -67,13 +69,18 @@ def _interrupt_once(_signum: int, _frame: object) -> None:
     raise KeyboardInterrupt
 
 
-def lock_data_dir(data_dir: Path) -> int:
-    """Take the data directory's loop lock (an exclusive ``flock``); the fd to keep open.
+def lock_data_dir(data_dir: Path, held_fd: int | None = None) -> int:
+    """Take the data directory's lock (an exclusive ``flock``); the fd to keep open.
 
-    The kernel drops the lock when the process ends, however it ends: a stale lock file never
-    blocks the next loop. UserError (naming the holder) if another loop holds it.
+    The kernel drops the lock when the last process holding it ends, however it ends: a stale
+    lock file never blocks the next loop. UserError (naming the holder) if another process
+    holds it. ``held_fd``: the lock as the service that started this loop took it (inherited,
+    the same open file), checked to be that lock and kept, not taken anew.
     """
-    fd = os.open(data_dir / LOCK_NAME, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    path = data_dir / LOCK_NAME
+    if held_fd is not None:
+        return _inherited_lock(path, held_fd)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError as exc:
@@ -87,18 +94,19 @@ def lock_data_dir(data_dir: Path) -> int:
     return fd
 
 
-def check_data_dir_free(data_dir: Path) -> None:
-    """UserError if a loop holds ``data_dir`` (a service must not start a second one there)."""
-    path = data_dir / LOCK_NAME
-    if not path.exists():
-        return
-    fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+def _inherited_lock(path: Path, fd: int) -> int:
+    """``fd`` if it is the lock file at ``path`` and holds its lock (a second ``flock`` on the
+    open file that holds it succeeds; on any other it would block)."""
     try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-    except BlockingIOError:
-        raise UserError(_held_message(data_dir, _lock_holder(fd))) from None
-    finally:
-        os.close(fd)
+        mine, theirs = os.fstat(fd), os.stat(path)
+        same = (mine.st_dev, mine.st_ino) == (theirs.st_dev, theirs.st_ino)
+        if same:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        raise UserError(f"lock fd {fd}: not the held lock of {path} ({exc})") from None
+    if not same:
+        raise UserError(f"lock fd {fd}: not the lock file {path}")
+    return fd
 
 
 def _lock_holder(fd: int) -> str:
@@ -108,5 +116,5 @@ def _lock_holder(fd: int) -> str:
 
 
 def _held_message(data_dir: Path, holder: str) -> str:
-    return (f"--data-dir {data_dir}: a loop ({holder}) is already running on it; stop that "
-            f"service first, or use another data directory")
+    return (f"--data-dir {data_dir}: a service or loop ({holder}) is already running on it; "
+            f"stop it first, or use another data directory")

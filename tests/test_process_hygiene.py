@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -76,10 +77,46 @@ def test_one_loop_per_data_directory(tmp_path):
     finally:
         first.terminate()
         first.communicate(timeout=60)
-    needle = f"a loop (pid {first.pid}) is already running on it"
+    needle = f"a service or loop (pid {first.pid}) is already running on it"
     assert second.returncode == 2 and needle in second.stderr, second.stderr
     assert serve.returncode == 2 and needle in serve.stderr, serve.stderr
     assert "Traceback" not in second.stderr + serve.stderr
+
+
+def test_two_services_started_together_on_one_data_directory_one_is_refused(tmp_path):
+    """The lock is taken before anything starts: the loser exits 2 with one message, starts no
+    loop (nor restarts one for ever) and cannot report the winner's loop as its own."""
+    data = tmp_path / "data"
+    servers = [Server(data, sim=True), Server(data, sim=True)]
+    outcomes: dict[int, BaseException | None] = {}
+
+    def start(i: int) -> None:
+        try:
+            servers[i].start()
+            outcomes[i] = None
+        except RuntimeError as exc:  # it did not start
+            outcomes[i] = exc
+
+    threads = [threading.Thread(target=start, args=(i,)) for i in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    try:
+        assert sorted(outcomes[i] is None for i in range(2)) == [False, True], outcomes
+        winner, loser = sorted(servers, key=lambda s: outcomes[servers.index(s)] is not None)
+        stderr = "".join(loser.stderr)
+        assert loser.process.returncode == 2, stderr
+        assert f"--data-dir {data}: a service or loop (pid {winner.process.pid}) is already " \
+               f"running on it" in stderr
+        assert "Traceback" not in stderr and "loop_restarting" not in stderr
+        with winner.client() as c:
+            status = c.get("/status").json()
+        assert status["loop"]["state"] == "up"
+        assert status["loop"]["pid"] in descendants(winner.process.pid)
+    finally:
+        for server in servers:
+            server.stop()
 
 
 def test_sigkill_of_the_service_leaves_no_process_and_a_complete_trial_file(tmp_path):

@@ -66,7 +66,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         registry = Registry(settings.registry_path)
         client = LoopClient(settings.socket_path, settings.loop_timeout_s)
-        child = LoopProcess(settings.loop_command) if settings.loop_command else None
+        held = () if settings.loop_lock_fd is None else (settings.loop_lock_fd,)
+        child = LoopProcess(settings.loop_command, held) if settings.loop_command else None
         supervisor = Supervisor(settings, registry, client)
         app.state.registry = registry
         app.state.supervisor = supervisor

@@ -41,8 +41,9 @@ _POLL_S = 0.05  # how often another process's exit is looked for (there is no ev
 
 
 class LoopProcess:
-    def __init__(self, command: list[str]) -> None:
+    def __init__(self, command: list[str], pass_fds: tuple[int, ...] = ()) -> None:
         self.command = command
+        self.pass_fds = pass_fds  # the data directory's lock, held by the service
         self.process: subprocess.Popen[bytes] | None = None
 
     @property
@@ -77,7 +78,8 @@ class LoopProcess:
         a slow one, and starts it again.
         """
         self.process = subprocess.Popen(self.command, stdin=subprocess.DEVNULL, process_group=0,
-                                        env=child_env())  # it ends with us: die_with_parent
+                                        env=child_env(),  # it ends with us: die_with_parent
+                                        pass_fds=self.pass_fds)
         client.process = self
         deadline = time.monotonic() + _READY_TIMEOUT_S
         delay = 0.02

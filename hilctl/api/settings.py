@@ -24,6 +24,9 @@ class Settings(BaseSettings):
     loop_socket: Path | None = Field(None, description="default: <data_dir>/loop.sock")
     loop_command: list[str] | None = Field(
         None, description="start this loop process under the service (else attach or none)")
+    loop_lock_fd: int | None = Field(
+        None, ge=0, description="set by hilctl serve: the data directory's lock it holds, "
+                                "handed to the loop it starts")
     start_trial_s: float | None = Field(None, gt=0.0, le=3600.0,
                                         description="run one default trial of this length once "
                                                     "the loop is up (the demo / smoke run)")

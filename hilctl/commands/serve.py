@@ -8,7 +8,7 @@ import socket
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from hilctl.children import check_data_dir_free, python_argv
+from hilctl.children import lock_data_dir, python_argv
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
 from hilctl.errors import UserError
 from hilctl.runtime.rigs import DEFAULT_SIM_TRANSPORT, SIM_TRANSPORTS
@@ -93,14 +93,16 @@ def run(args: argparse.Namespace) -> int:
     if args.rig is not None and not Path(args.rig).is_file():
         raise UserError(f"--rig {args.rig}: no such file")
     rig = "sim" if args.sim else str(Path(args.rig).resolve()) if args.rig else None
-    if rig is not None:
-        settings = settings.model_copy(update={
-            "loop_command": loop_command(service_loop_config(
-                args, rig, settings.data_dir, settings.socket_path))})
-    _check_can_listen(settings.host, settings.port)  # before the loop and the rig are started
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    if rig is not None:  # one loop per data directory (the loop holds the lock)
-        check_data_dir_free(settings.data_dir)
+    if rig is not None:
+        # one service and loop per data directory: the lock is taken before anything starts
+        # and kept for the service's life; the loop it starts inherits it
+        lock_fd = lock_data_dir(settings.data_dir)
+        config = service_loop_config(args, rig, settings.data_dir, settings.socket_path)
+        settings = settings.model_copy(update={
+            "loop_command": loop_command(config.model_copy(update={"lock_fd": lock_fd})),
+            "loop_lock_fd": lock_fd})
+    _check_can_listen(settings.host, settings.port)  # before the loop and the rig are started
     token, generated = ensure_token(settings)
     if generated:
         print(f"hilctl serve: API token (shown once; stored in {settings.token_path}, mode "

@@ -57,6 +57,9 @@ class LoopConfig(LoopSettings):
 
     socket_path: Path = Field(description="the command socket to create")
     data_dir: Path = Field(description="trial files must lie inside it")
+    lock_fd: int | None = Field(None, ge=0, description=(
+        "the data directory's lock, inherited from the service that took it before starting "
+        "anything (else the loop takes it itself)"))
 
 
 class LoopDaemon:
@@ -167,7 +170,7 @@ class LoopDaemon:
 def run_daemon(config: LoopConfig) -> int:
     die_with_parent()  # the service died, even by SIGKILL: the rig made safe, the trial finished
     config.data_dir.mkdir(parents=True, exist_ok=True)
-    lock_fd = lock_data_dir(config.data_dir)  # one loop per data directory, rig-sim's too
+    lock_fd = lock_data_dir(config.data_dir, config.lock_fd)  # one per data dir, rig-sim's too
     try:
         with rig_configuration(config.rig, config.coupling, config.seed, config.faults,
                                config.sample_timeout_ticks,
