@@ -160,6 +160,13 @@ class Registry:
 
     # -- trials ------------------------------------------------------------------------------------
 
+    def protocol_run_trials(self, run_id: str) -> builtins.list[str]:
+        """The ids of a run's trials and contractions, in step order."""
+        with self._lock:
+            rows = self._db.execute("SELECT id FROM trials WHERE protocol_run_id = ? "
+                                    "ORDER BY protocol_step, rowid", (run_id,)).fetchall()
+        return [row["id"] for row in rows]
+
     def put_calibration(self, run_id: str, created_at: str, calibration: dict[str, Any]) -> None:
         """Store (or replace) the calibration a protocol run made."""
         with self._tx() as db:

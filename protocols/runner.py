@@ -178,9 +178,10 @@ class ProtocolRunner:
 
     # -- entry points ------------------------------------------------------------------------------
 
-    def run(self, resume: str | None = None) -> RunResult:
-        """Start a new run, or continue run ``resume`` from where its journal stops."""
-        run_id = self._open(resume)
+    def run(self, resume: str | None = None, run_id: str | None = None) -> RunResult:
+        """Start a new run (in ``run_id``, a directory :meth:`new_run` made, if given), or
+        continue run ``resume`` from where its journal stops."""
+        run_id = self._open(resume, run_id)
         journal = Journal(self.runs_dir / run_id / JOURNAL)
         done = self._completed(journal.records())
         first_reference = self._first_reference(journal.records())
@@ -279,7 +280,23 @@ class ProtocolRunner:
 
     # -- run directory -----------------------------------------------------------------------------
 
-    def _open(self, resume: str | None) -> str:
+    def new_run(self) -> str:
+        """A new run's id, its directory made (with the protocol's copy): the one id of the run,
+        known before it starts (the service answers with it, then runs it)."""
+        loaded = self.schedule.loaded
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+        run_id = f"{stamp}-{loaded.protocol.metadata.name}-{loaded.sha256[:8]}"
+        n = 1
+        while (self.runs_dir / run_id).exists():
+            n += 1
+            run_id = f"{stamp}-{loaded.protocol.metadata.name}-{loaded.sha256[:8]}-{n}"
+        run_dir = self.runs_dir / run_id
+        run_dir.mkdir(parents=True)
+        if loaded.path is not None:
+            (run_dir / PROTOCOL_COPY).write_bytes(loaded.path.read_bytes())
+        return run_id
+
+    def _open(self, resume: str | None, run_id: str | None) -> str:
         loaded = self.schedule.loaded
         meta = loaded.protocol.metadata
         if resume is not None:
@@ -293,16 +310,8 @@ class ProtocolRunner:
                                          f"{runs[0]['protocol_name']!r}, not {meta.name!r}")
             run_id = resume
         else:
-            stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-            run_id = f"{stamp}-{meta.name}-{loaded.sha256[:8]}"
-            n = 1
-            while (self.runs_dir / run_id).exists():
-                n += 1
-                run_id = f"{stamp}-{meta.name}-{loaded.sha256[:8]}-{n}"
+            run_id = run_id or self.new_run()
             run_dir = self.runs_dir / run_id
-            run_dir.mkdir(parents=True)
-            if loaded.path is not None:
-                (run_dir / PROTOCOL_COPY).write_bytes(loaded.path.read_bytes())
         Journal(run_dir / JOURNAL).append(
             "run", run_id=run_id, resumed=resume is not None, protocol_name=meta.name,
             protocol_version=meta.version, protocol_sha256=loaded.sha256,

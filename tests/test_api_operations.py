@@ -3,6 +3,9 @@ only the refusals it can give (a client need not handle a 409 from ``GET /status
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
+
 import pytest
 from api_inprocess import api_client
 
@@ -28,7 +31,13 @@ OPERATIONS = {
     ("delete", "/protocols/{name}"): ("delete_protocol", {"401", "404", "409", "422", "429"}),
     ("get", "/calibrations"): ("list_calibrations", set()),
     ("get", "/calibrations/{calibration_id}"): ("get_calibration", {"404", "409", "422"}),
+    ("get", "/protocol-runs/{run_id}"): ("get_protocol_run", {"404", "422"}),
+    ("post", "/protocol-runs/{run_id}/stop"): ("stop_protocol_run",
+                                               {"401", "404", "409", "422", "429", "503"}),
 }
+HTTP_API_DOC = Path(__file__).resolve().parent.parent / "docs" / "reference" / "http-api.md"
+#: A row of the reference's route table: | GET/PUT | `/protocols/{name}` | ...
+_ROUTE_ROW = re.compile(r"^\| ([A-Z/]+) \| `([^`?]+)[^`]*` \|", re.MULTILINE)
 
 
 @pytest.fixture(scope="module")
@@ -63,3 +72,12 @@ def test_a_refusal_is_described_with_the_problem_shape(operations):
     refusal = operations[("post", "/trials")]["responses"]["422"]
     assert refusal["content"]["application/json"]["schema"] == {
         "$ref": "#/components/schemas/Problem"}
+
+
+def test_the_reference_names_every_route_as_the_openapi_does(operations):
+    """The reference's route table and the OpenAPI list the same methods and paths, with the
+    same path parameters (the docs once wrote /calibrations/{run_id} for {calibration_id})."""
+    documented = {(method.lower(), path)
+                  for methods, path in _ROUTE_ROW.findall(HTTP_API_DOC.read_text())
+                  for method in methods.split("/") if method != "WS"}
+    assert documented == set(operations)

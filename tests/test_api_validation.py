@@ -50,6 +50,17 @@ def _refused(r, *parts):
     ({"protocol": "../etc/passwd"}, "body.protocol = '../etc/passwd': String should match "
                                     "pattern"),
     ({"gain": 1.0, "overrides": {"gain": 2.0}}, "gain is a field of its own"),
+    ({"overrides": {"offset": 0.2}}, "body.overrides.offset = 0.2: offset is a field of its own: "
+                                     "give it as body.offset, not as an override"),
+    ({"overrides": {"dt_s": 0.01}}, "body.overrides.dt_s = 0.01: the tick period is fixed per "
+                                    "rig (0.5 ms), not a parameter; it cannot be overridden"),
+    ({"gain": True}, "body.gain = True: Input should be a valid number; allowed [0, 100]"),
+    ({"duration_s": "2"}, "body.duration_s = '2': Input should be a valid number; "
+                          "allowed (0, 3600]"),
+    ({"overrides": {"f_max_n": "2"}}, "body.overrides.f_max_n = '2': Input should be a valid "
+                                      "number; allowed (0, 100000]"),
+    ({"overrides": {"f_max_n": False}}, "body.overrides.f_max_n = False: Input should be a "
+                                        "valid number"),
     ({"colour": "red"}, "body.colour = 'red': Extra inputs are not permitted"),
 ])
 def test_trial_request_errors(c, body, expected):
@@ -87,9 +98,21 @@ def test_valid_trial_reaches_the_loop_client(c):
                          "allowed (0, 1000]"),
     ({"bogus": 1}, "body.bogus = 1: Extra inputs are not permitted"),
     ({}, "give at least one parameter to change"),
+    ({"gain": True}, "body.gain = True: Input should be a valid number; allowed [0, 100]"),
+    ({"gain": "2"}, "body.gain = '2': Input should be a valid number; allowed [0, 100]"),
+    ({"allowed_overruns": "5"}, "body.allowed_overruns = '5': Input should be a valid integer"),
+    ({"dt_s": 0.0005}, "body.dt_s = 0.0005: the tick period is fixed per rig (0.5 ms), not a "
+                       "parameter; it cannot be overridden"),
 ])
 def test_params_patch_errors(c, body, expected):
     _refused(c.patch("/params", json=body), expected)
+
+
+@pytest.mark.parametrize(("method", "path", "body"), [
+    ("patch", "/params", {"dt_s": 0.0005}), ("post", "/trials", {"overrides": {"dt_s": 0.01}})])
+def test_the_tick_period_is_refused_once_and_only_for_why(c, method, path, body):
+    detail = _refused(c.request(method, path, json=body), "fixed per rig")["detail"]
+    assert [d["type"] for d in detail] == ["fixed_per_rig"]
 
 
 def test_malformed_json(c):

@@ -60,6 +60,7 @@ def test_out_writes_an_mcap_with_every_tick_and_the_parameters(tmp_path, capsys)
     (["--delay-ms", "0.3"], "delay_ms = 0.3"),
     (["--set", "mass_kg=-1"], "mass_kg = -1"),
     (["--set", "bogus=1"], "unknown parameter"),
+    (["--set", "dt_s=0.01"], "--set dt_s=0.01: the tick period is fixed per rig"),
     (["--initial-height-m", "0.5"], "initial_height_m = 0.5"),
     (["--n-sub", "0"], "--n-sub = 0"),
 ])

@@ -224,8 +224,10 @@ def test_fuzz_ddf_files_and_the_ddf_command(scratch, edits):
 # -- API -------------------------------------------------------------------------------------------
 
 DOCUMENTED = {200, 201, 204, 400, 401, 404, 405, 409, 413, 422, 429, 503}
+RUN_ID = "20261221T205839Z-gain_set-2a89a194"  # a protocol run's id, well formed
 FIELDS = ["gain", "offset", "delay_ms", "t_ext_s", "initial_height_m", "duration_s",
-          "overrides", "protocol", "yaml", "f_max_n", "max_force_n", "colour"]
+          "overrides", "protocol", "yaml", "f_max_n", "max_force_n", "colour",
+          "dt_s", "allowed_overruns", "flight_muscle", "force_max_n"]  # fixed, int, enum, limit
 JSON_VALUES = st.recursive(SCALARS, lambda inner: st.one_of(
     st.lists(inner, max_size=3), st.dictionaries(st.sampled_from(FIELDS), inner, max_size=3)),
     max_leaves=8)
@@ -236,8 +238,10 @@ REQUESTS = st.one_of(
                                "PUT /protocols/p"]),
               st.one_of(BODIES.map(lambda b: json.dumps(b).encode()), st.binary(max_size=40))),
     st.tuples(st.sampled_from(["GET /trials/", "GET /protocols/", "GET /trials?limit=",
-                               "GET /trials?since=", "GET /trials/" + "0" * 32 + "?wait_s="]),
-              st.text(max_size=20).map(lambda t: t.encode())),
+                               "GET /trials?since=", "GET /trials/" + "0" * 32 + "?wait_s=",
+                               "GET /protocol-runs/", "GET /trials?protocol_run_id=",
+                               "POST /protocol-runs/", "POST /trials/"]),
+              st.one_of(st.text(max_size=20), st.just(RUN_ID)).map(lambda t: t.encode())),
 )
 
 
@@ -253,8 +257,10 @@ def api(tmp_path_factory):
 def test_fuzz_api_requests(api, request_and_payload):
     route, payload = request_and_payload
     method, path = route.split(" ")
-    if method == "GET":
-        response = api.get("/api/v1" + path + quote(payload.decode(), safe=""), headers=AUTH)
+    if method == "GET" or path.endswith("/"):  # the payload is in the path (a stop)
+        tail = "/stop" if method == "POST" else ""
+        response = api.request(method, "/api/v1" + path + quote(payload.decode(), safe="")
+                               + tail, headers=AUTH)
     else:
         response = api.request(method, "/api/v1" + path, content=payload,
                                headers={**AUTH, "content-type": "application/json"})

@@ -281,6 +281,8 @@ def test_an_adapter_that_vanishes_mid_trial_is_a_fault_and_loses_no_tick(tmp_pat
     (["--allowed-overruns", "-1"],
      "allowed_overruns = -1: Input should be greater than or equal to 0; allowed [0, 1e+06]"),
     (["--rig", "{bench}"], "a bench trial needs the calibration of its preparation"),
+    (["--set", "dt_s=0.01"], "--set dt_s=0.01: the tick period is fixed per rig (0.5 ms), not a "
+                             "parameter; it cannot be overridden"),
 ])
 def test_bad_run_arguments_are_refused_clearly(args, needle, tmp_path):
     bench = tmp_path / "bench.toml"

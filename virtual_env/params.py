@@ -145,16 +145,6 @@ FIXED_PER_RIG: dict[str, str] = {
 }
 
 
-def fixed_field_problem(name: str, value: Any) -> str | None:
-    """The refusal of ``name = value`` as an override or a change, or None if it may be set."""
-    why = FIXED_PER_RIG.get(name)
-    if why is None:
-        return None
-    shown = repr(value)
-    shown = shown if len(shown) <= 200 else f"{shown[:200]}… ({len(shown)} chars)"
-    return f"{name} = {shown}: {why}; it cannot be overridden"
-
-
 def with_overrides(params: ModelParams, **changes: Any) -> ModelParams:
     """A validated copy of ``params`` with ``changes`` applied (unknown names are refused)."""
     return ModelParams.model_validate({**params.model_dump(), **changes})

@@ -21,7 +21,16 @@ from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 
 from hilctl import __version__
-from hilctl.api import calibrations, control, errors, params, protocols, telemetry, trials
+from hilctl.api import (
+    calibrations,
+    control,
+    errors,
+    params,
+    protocol_runs,
+    protocols,
+    telemetry,
+    trials,
+)
 from hilctl.api.auth import ensure_token
 from hilctl.api.guard import DOCS_PATH, Guard
 from hilctl.api.loop_client import LoopClient
@@ -43,6 +52,11 @@ def _lower_priority(nice: int) -> None:
     """
     with contextlib.suppress(OSError):
         os.setpriority(os.PRIO_PROCESS, 0, max(nice, os.getpriority(os.PRIO_PROCESS, 0)))
+
+
+def _say_start_trial(outcome: str) -> None:
+    """The terminal that started ``hilctl serve --start-trial`` learns how that trial ended."""
+    print(f"hilctl serve: start {outcome}", flush=True)
 
 
 def operation_id(route: APIRoute) -> str:
@@ -79,10 +93,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             _lower_priority(settings.api_nice)
             await supervisor.start()
             if settings.start_trial_s is not None and child is not None:
-                await supervisor.start_trial(Trial(
+                trial_id, _ = await supervisor.start_trial(Trial(
                     params=ModelParams(gain=settings.start_trial_gain,
                                        offset=settings.start_trial_offset),
                     duration_s=settings.start_trial_s))
+                supervisor.report_end(trial_id, _say_start_trial)
             yield
         finally:
             await app.state.telemetry.close()
@@ -105,7 +120,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     errors.install(app)
 
     api = APIRouter(prefix=API_PREFIX)
-    for module in (control, params, trials, protocols, calibrations, telemetry):
+    for module in (control, params, trials, protocol_runs, protocols, calibrations,
+                   telemetry):
         api.include_router(module.router)
     app.include_router(api)
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends
 
@@ -18,6 +18,7 @@ from hilctl.api.models import (
     Status,
     refusals,
 )
+from hilctl.api.protocol_runs import run_out
 from hilctl.api.supervisor import Supervisor
 from hilctl.api.trials import trial_out
 from hilctl.registry import Registry
@@ -43,16 +44,32 @@ async def get_status(sup: Sup, reg: Annotated[Registry, Depends(registry)]) -> S
     running = reg.running()
     active = trial_out(running) if running else None
     loop = LoopInfo.model_validate(sup.loop_info())
+    run_id = sup.running_protocol_run
+    run = None if run_id is None else run_out(reg, sup, run_id)
     s = sup.status
     if s is None:
         return Status(state="unavailable", loop=loop, loop_error=sup.status_error,
-                      active_trial=active)
+                      active_trial=active, protocol_run=run)
     return Status(state=s.get("state", "unavailable"), loop=loop, tick=s.get("tick"),
                   phase=s.get("phase"),
-                  faults=s.get("faults") or [], timing=s.get("timing"),
+                  faults=s.get("faults") or [], timing=_timing(s),
                   guarantees=s.get("guarantees"), stimulation=s.get("stimulation"),
                   loop_trial=s.get("trial"), last_trial=s.get("last_trial"),
-                  active_trial=active, status_age_s=time.monotonic() - sup.status_at)
+                  active_trial=active, protocol_run=run,
+                  status_age_s=time.monotonic() - sup.status_at)
+
+
+def _timing(status: dict[str, Any]) -> dict[str, Any] | None:
+    """The loop's timing with the trial counters it does not keep between trials (overruns,
+    ring drops) taken from its last trial, so the two never disagree; unknown (null) while a
+    trial runs."""
+    timing = status.get("timing")
+    if timing is None:
+        return None
+    last = status.get("last_trial") or {}
+    counted = {} if status.get("trial") else {
+        name: last[name] for name in ("overruns", "ring_drops") if name in last}
+    return {**timing, **counted}
 
 
 @router.post("/estop", response_model=EStopResult, dependencies=ESTOP,

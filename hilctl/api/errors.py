@@ -13,7 +13,7 @@ from starlette.exceptions import HTTPException
 
 from hilctl.api.loop_client import LoopRefused, LoopUnavailable
 from hilctl.api.models import ParamsPatch, TrialRequest
-from hilctl.api.problems import all_problems
+from hilctl.api.problems import FIXED_PER_RIG_TYPE, all_problems
 from hilctl.api.supervisor import TrialConflict
 from hilctl.protocols.errors import ProtocolError
 from hilctl.runtime.safety import SafetyLimits
@@ -35,7 +35,8 @@ def describe(err: dict[str, Any]) -> str:
         return f"{where}: {msg}"
     name = loc[-1] if loc else ""
     ranges = [r for m in _RANGE_MODELS if (r := _range(m, name))]
-    allowed = f"; allowed {ranges[0]}" if ranges and err.get("type") != "extra_forbidden" else ""
+    offered = err.get("type") not in ("extra_forbidden", FIXED_PER_RIG_TYPE)
+    allowed = f"; allowed {ranges[0]}" if ranges and offered else ""
     return f"{where} = {_shown(err.get('input'))}: {msg}{allowed}"
 
 

@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, create_model
+from pydantic import BaseModel, ConfigDict, Field, Strict, create_model
 
 from hilctl.api.loop_process import LoopProcessState
+from hilctl.api.run_progress import ProgressState
 from hilctl.registry import RecordStatus
 from hilctl.runtime.manager import LIVE_LIMIT_FIELDS, LIVE_MODEL_FIELDS
 from hilctl.runtime.safety import SafetyLimits
 from hilctl.runtime.status import LoopState
-from hilctl.virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.params import FIXED_PER_RIG, ModelParams, Trial
 from hilctl.virtual_env.stimulation import Calibration, StimCode
 
 #: What GET /status says of the loop: its own lifecycle state, or unavailable when it does not
@@ -19,23 +20,37 @@ from hilctl.virtual_env.stimulation import Calibration, StimCode
 ReportedLoopState = LoopState | Literal["unavailable"]
 #: Trial ids are generated hex; the pattern keeps any path built from one inside the data dir.
 TRIAL_ID_PATTERN = r"^[0-9a-f]{32}$"
+#: A protocol run's id: its directory's name, ``<UTC stamp>-<protocol>-<8 hex>[-n]``
+#: (hilctl.protocols.runner.ProtocolRunner.new_run).
+RUN_ID_PATTERN = r"^[0-9]{8}T[0-9]{6}Z-[a-z0-9][a-z0-9_\-]*-[0-9a-f]{8}(-[0-9]+)?$"
+RUN_ID_MAX_CHARS = 128
 PROTOCOL_NAME_PATTERN = r"^[a-z0-9][a-z0-9_\-]*$"
 ProtocolName = Annotated[str, Field(pattern=PROTOCOL_NAME_PATTERN, max_length=80)]
 
-_TRIAL_FIELDS = ("gain", "offset", "delay_ms", "t_ext_s")  # the CLI's model knobs
 START_FIELDS = ("initial_height_m", "duration_s")
+#: The model fields an operator gives in an override: every one but the live knobs (fields of
+#: their own) and those fixed per rig (refused, saying why).
+OVERRIDE_FIELDS = tuple(name for name in ModelParams.model_fields
+                        if name not in LIVE_MODEL_FIELDS and name not in FIXED_PER_RIG)
+_NUMBERS = (float, int)
 
 
 def _optional(model: type[BaseModel], names: tuple[str, ...]) -> dict[str, Any]:
     """``create_model``'s definitions of ``model``'s fields ``names``, each optional with the same
     type, range and description (typed Any: ``create_model`` takes them as ``**kwargs`` beside its
-    own ``__config__`` and ``__base__``)."""
+    own ``__config__`` and ``__base__``).
+
+    A number is strict: an operator's ``true`` is no gain of 1 and ``"2"`` no gain of 2 (the
+    model's own lax mode would take both); a whole number still counts as a float.
+    """
     fields: dict[str, Any] = {}
     for name in names:
         info = model.model_fields[name]
         annotation: Any = info.annotation  # None only for a field without one: ours have one
         kind = annotation | None
-        fields[name] = (Annotated[kind, *info.metadata] if info.metadata else kind,
+        strict = [Strict()] if set(get_args(kind)) & set(_NUMBERS) else []
+        metadata = [*strict, *info.metadata]
+        fields[name] = (Annotated[kind, *metadata] if metadata else kind,
                         Field(None, description=info.description))
     return fields
 
@@ -52,8 +67,10 @@ ParamsPatch = create_model(
 
 _TrialFields = create_model(
     "_TrialFields", __base__=_Closed,
-    **_optional(ModelParams, _TRIAL_FIELDS), **_optional(Trial, START_FIELDS),
+    **_optional(ModelParams, LIVE_MODEL_FIELDS), **_optional(Trial, START_FIELDS),
 )
+#: A trial's overrides, each checked as strictly as a field of its own.
+Overrides = create_model("Overrides", __base__=_Closed, **_optional(ModelParams, OVERRIDE_FIELDS))
 
 
 class TrialRequest(_TrialFields):
@@ -61,7 +78,8 @@ class TrialRequest(_TrialFields):
 
     overrides: dict[str, Any] = Field(
         default_factory=dict, max_length=64,
-        description="any other ModelParams field by name (e.g. f_max_n)")
+        description="any other ModelParams field by name (e.g. f_max_n), for this trial only; "
+                    "not dt_s (the tick period is fixed per rig)")
     protocol: ProtocolName | None = Field(
         None, description="run this protocol's trials in order instead of one ad-hoc trial")
 
@@ -83,8 +101,9 @@ class Timing(BaseModel):
 
     lateness_us: dict[str, float | None] = {}
     tet_us: dict[str, float | None] = {}
-    overruns: int = 0
-    ring_drops: int = 0
+    overruns: int | None = Field(None, description="the last trial's (last_trial.overruns); "
+                                                   "null while a trial runs or before the first")
+    ring_drops: int | None = Field(None, description="the last trial's (last_trial.ring_drops)")
 
 
 class TrialOut(BaseModel):
@@ -149,6 +168,8 @@ class Status(BaseModel):
     loop_trial: dict[str, Any] | None = Field(None, description="the loop's own view")
     last_trial: dict[str, Any] | None = None
     active_trial: TrialOut | None = None
+    protocol_run: ProtocolRunOut | None = Field(
+        None, description="the protocol run going now, with its progress")
     status_age_s: float | None = Field(None, description="age of the loop status shown")
 
 
@@ -176,6 +197,47 @@ class ParamsOut(BaseModel):
 class CommandResult(BaseModel):
     ok: bool = True
     tick: int | None = None
+
+
+class StopResult(CommandResult):
+    """What a stop did (``tick``: the loop tick the running trial stopped at)."""
+
+    stopped_trial_id: str | None = Field(description="the trial that was running, or null")
+    protocol_run_id: str | None = Field(description="the protocol run stopped with it, or null")
+    dropped_trial_ids: list[str] = Field(description="queued trials that will not run")
+    message: str
+
+
+class RunProgress(BaseModel):
+    """Where a protocol run is (docs/reference/http-api.md#protocol-runs)."""
+
+    state: ProgressState
+    step: int = Field(description="the step now, 1-based (n_steps once finished)")
+    n_steps: int
+    step_index: int = Field(description="0-based: the trials' protocol_step")
+    kind: str = Field(description="trial, twitch, tetanus or rest")
+    label: str
+    steps_done: int
+    trial_id: str | None = Field(description="the step's trial while one runs")
+    rest_remaining_s: float | None = Field(description="while a rest")
+    elapsed_s: float = Field(description="since the run started (wall clock)")
+    remaining_s: float = Field(description="planned time left, 0 once the run has ended")
+    eta: str | None = Field(description="ISO 8601: now + remaining_s; null once ended")
+    planned_total_s: float
+    message: str = Field(description="why it was aborted or failed, else empty")
+
+
+class ProtocolRunOut(BaseModel):
+    id: str = Field(description="the run's one id: its directory under protocol_runs/")
+    protocol: str
+    protocol_hash: str
+    status: RecordStatus
+    created_at: str
+    finished_at: str | None
+    error: str | None
+    trial_ids: list[str] = Field(description="its trials and contractions, in step order")
+    progress: RunProgress | None = Field(
+        description="null before its first step, and for a run this service did not start")
 
 
 class EStopResult(CommandResult):

@@ -10,7 +10,14 @@ from fastapi.exceptions import RequestValidationError
 from hilctl.api.deps import MUTATING, supervisor
 from hilctl.api.loop_client import LoopRefused, LoopUnavailable
 from hilctl.api.models import MUTATING_REFUSALS, ParamsOut, ParamsPatch, refusals
-from hilctl.api.problems import Problem, check_params_patch, judged_by, refuse, value_problem
+from hilctl.api.problems import (
+    Problem,
+    check_params_patch,
+    judged_by,
+    plain_params,
+    refuse,
+    value_problem,
+)
 from hilctl.api.supervisor import Supervisor
 from hilctl.runtime.safety import SafetyLimits
 from hilctl.virtual_env.params import ModelParams
@@ -20,10 +27,12 @@ Sup = Annotated[Supervisor, Depends(supervisor)]
 
 
 def current_params(sup: Supervisor) -> ModelParams:
-    """The parameters the loop runs now; 503 when the loop cannot be asked."""
+    """The parameters the loop runs now, or between trials those a plain trial will run (the
+    last trial's overrides are not carried over); 503 when the loop cannot be asked."""
     if sup.status is None or "params" not in sup.status:
         raise LoopUnavailable(sup.status_error or "loop status has no parameters")
-    return ModelParams.model_validate(sup.status["params"])
+    params = ModelParams.model_validate(sup.status["params"])
+    return params if sup.status.get("trial") else plain_params(params)
 
 
 def known_params(sup: Supervisor) -> ModelParams:

@@ -21,12 +21,15 @@ from fastapi import Request
 from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ValidationError
 
-from hilctl.api.models import START_FIELDS, ParamsPatch, TrialRequest
+from hilctl.api.models import START_FIELDS, Overrides, ParamsPatch, TrialRequest
 from hilctl.errors import validate_all
+from hilctl.runtime.manager import LIVE_MODEL_FIELDS
 from hilctl.runtime.safety import SafetyLimits
-from hilctl.virtual_env.params import ModelParams, Trial
+from hilctl.virtual_env.params import FIXED_PER_RIG, ModelParams, Trial
 
 Problem = dict[str, Any]
+#: A problem's type for a field no request may set; no range is offered for it.
+FIXED_PER_RIG_TYPE = "fixed_per_rig"
 #: A route's judge: every problem of ``body`` (a JSON object), empty when it is valid.
 Judge = Callable[[Request, dict[str, Any]], list[Problem]]
 _JUDGES: dict[Callable[..., Any], Judge] = {}
@@ -84,11 +87,19 @@ def check_trial_request(body: Mapping[str, Any], base: ModelParams) -> CheckedTr
         return CheckedTrialRequest(req, None, _once(problems))
     fields = req.trial_fields()
     model = {k: v for k, v in fields.items() if k not in START_FIELDS}
-    for name in sorted(set(model) & set(req.overrides)):
-        problems.append(value_problem(("body", "overrides", name), req.overrides[name],
-                                      f"{name} is a field of its own: give it once"))
-    overrides = {k: v for k, v in req.overrides.items() if k not in model}
-    params, errors = validate_all(ModelParams, {**base.model_dump(), **overrides, **model})
+    for name in sorted(set(LIVE_MODEL_FIELDS) & set(req.overrides)):
+        problems.append(value_problem(
+            ("body", "overrides", name), req.overrides[name],
+            f"{name} is a field of its own: give it once" if name in model else
+            f"{name} is a field of its own: give it as body.{name}, not as an override"))
+    problems += _fixed(req.overrides, ("body", "overrides"))
+    checked, override_problems = _valid_part(Overrides, {
+        k: v for k, v in req.overrides.items()
+        if k not in LIVE_MODEL_FIELDS and k not in FIXED_PER_RIG}, ("body", "overrides"))
+    problems += override_problems
+    overrides = checked.model_dump(exclude_unset=True)
+    params, errors = validate_all(ModelParams, {**plain_params(base).model_dump(), **overrides,
+                                                **model})
     start = {k: v for k, v in fields.items() if k in START_FIELDS}
     trial, trial_errors = validate_all(Trial, {"params": params, **start})
     problems += _located(errors + trial_errors, set(overrides))
@@ -109,6 +120,8 @@ def check_params_patch(body: Mapping[str, Any], params: ModelParams, limits: Saf
     """``PATCH /params``: the changes validated as a whole set with the loop's parameters and
     limits."""
     patch, problems = _valid_part(ParamsPatch, body)
+    fixed = _fixed(body, ("body",))
+    problems = [p for p in problems if tuple(p["loc"]) not in {f["loc"] for f in fixed}] + fixed
     changes = patch.model_dump(exclude_unset=True, mode="json")
     if not body:
         problems.append({"type": "missing", "loc": ("body",), "input": {},
@@ -121,12 +134,28 @@ def check_params_patch(body: Mapping[str, Any], params: ModelParams, limits: Saf
     return CheckedPatch(changes, new_params, new_limits, problems)  # type: ignore[arg-type]
 
 
-def _valid_part(model: type[BaseModel], body: Mapping[str, Any]) -> tuple[Any, list[Problem]]:
+def _valid_part(model: type[BaseModel], body: Mapping[str, Any],
+                where: tuple[str, ...] = ("body",)) -> tuple[Any, list[Problem]]:
     """``model`` of the fields of ``body`` that pass, and the errors of the others (FastAPI's,
-    at ``body.<field>``)."""
+    at ``body.<field>``, or under ``where``)."""
     valid, errors = validate_all(model, body)
-    return valid, [{**e, "loc": ("body", *e["loc"])} for exc in errors
+    return valid, [{**e, "loc": (*where, *e["loc"])} for exc in errors
                    for e in exc.errors(include_url=False)]
+
+
+def _fixed(fields: Mapping[str, Any], where: tuple[str, ...]) -> list[Problem]:
+    """The refusal of each field given that is fixed per rig (``dt_s``), saying why."""
+    return [{"type": FIXED_PER_RIG_TYPE, "loc": (*where, name), "input": fields[name],
+             "msg": f"{FIXED_PER_RIG[name]}; it cannot be overridden"}
+            for name in sorted(fields) if name in FIXED_PER_RIG]
+
+
+def plain_params(params: ModelParams) -> ModelParams:
+    """What a trial given no overrides runs on: the live fields the loop holds (the operator's
+    knobs, changed by ``PATCH /params`` and a trial's own fields) over the defaults. The loop
+    keeps the whole parameter set of the trial it ran last, overrides included; reading them
+    back from it would carry one trial's overrides into every later trial."""
+    return ModelParams(**{name: getattr(params, name) for name in LIVE_MODEL_FIELDS})
 
 
 def _located(errors: list[ValidationError], overrides: set[str]) -> list[Problem]:

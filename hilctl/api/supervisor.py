@@ -17,11 +17,14 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import os
 import threading
 import time
 import uuid
 from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -30,12 +33,14 @@ import numpy as np
 
 from hilctl.api.loop_client import LoopClient, LoopRefused, LoopUnavailable
 from hilctl.api.loop_process import LoopProcess, LoopProcessState, RestartPolicy, reap_orphans
+from hilctl.api.run_progress import RunTracker
 from hilctl.api.settings import Settings
 from hilctl.errors import UserError
 from hilctl.json_values import json_safe
 from hilctl.protocols.isometric import isometric_recording, isometric_results, pulse_amplitude_mv
 from hilctl.protocols.plan import PlannedIsometric, PlannedTrial, Schedule
 from hilctl.protocols.runner import (
+    Progress,
     ProtocolRunner,
     Provenance,
     RunState,
@@ -86,6 +91,23 @@ class RunCancelled(Exception):
     """A protocol run was stopped by the operator."""
 
 
+#: How many ended protocol runs keep their progress for GET /protocol-runs/{run_id}.
+_ENDED_RUNS_KEPT = 16
+STOPPED_BEFORE_START = "stopped before it started"
+
+
+@dataclass(frozen=True)
+class Stopped:
+    """What one stop did: the trial it stopped on the loop, and for a protocol run the run
+    and the queued trials it dropped."""
+
+    tick: int | None
+    stopped_trial_id: str | None
+    protocol_run_id: str | None
+    dropped_trial_ids: list[str]
+    message: str
+
+
 def new_id() -> str:
     return uuid.uuid4().hex
 
@@ -107,6 +129,8 @@ class Supervisor:
         self._runs: dict[str, threading.Event] = {}  # protocol run id -> cancel flag
         self._run_trials: dict[str, list[str]] = {}  # protocol run id -> its trials
         self._run_tasks: dict[str, asyncio.Task[Any]] = {}
+        self._trackers: dict[str, RunTracker] = {}  # protocol run id -> its progress
+        self._starting = asyncio.Lock()
         self._tasks: set[asyncio.Task[Any]] = set()
         self._poller: asyncio.Task[None] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -463,14 +487,25 @@ class Supervisor:
     async def start_trial(self, trial: Trial, trial_id: str | None = None,
                           out: Path | None = None, pulse_ticks: list[int] | None = None,
                           pulse_amplitude_mv: int | None = None,
+                          provenance: Provenance | None = None,
                           **protocol: Any) -> tuple[str, int | None]:
         """Start the trial on the loop and record it (unless a protocol run pre-created it).
 
         A new trial's row is written once the loop has accepted it, so a start the loop refuses
         (409) leaves none; one whose answer never came (503) is recorded failed, as the loop may
         have started it. The row is written before anything else runs on the event loop, so the
-        poller cannot see the trial's end first.
+        poller cannot see the trial's end first. A stop waits for a start in flight
+        (``_starting``): it then finds the trial either still queued or on the loop, never
+        between. ``provenance`` links a protocol trial's file to its run.
         """
+        async with self._starting:
+            return await self._start_trial(trial, trial_id, out, pulse_ticks,
+                                           pulse_amplitude_mv, provenance, protocol)
+
+    async def _start_trial(self, trial: Trial, trial_id: str | None, out: Path | None,
+                           pulse_ticks: list[int] | None, pulse_amplitude_mv: int | None,
+                           provenance: Provenance | None, protocol: dict[str, Any]
+                           ) -> tuple[str, int | None]:
         client = self._require_client()
         self._require_loop_up("start_trial")
         if self.status is None:  # known down: refuse before anything is recorded
@@ -478,6 +513,9 @@ class Supervisor:
         if self._active is not None:
             raise TrialConflict(f"trial {self._active} is running; stop it first")
         fresh = trial_id is None
+        if trial_id is not None and \
+                (self.registry.get(trial_id) or {}).get("status") != RecordStatus.QUEUED:
+            raise RunCancelled  # its run was stopped between the runner's check and this start
         trial_id = trial_id or new_id()
         out = (out or self.settings.trials_dir / f"{trial_id}.mcap").resolve()
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -486,6 +524,8 @@ class Supervisor:
         extra: dict[str, Any] = {} if pulse_ticks is None else {"pulse_ticks": pulse_ticks}
         if pulse_amplitude_mv is not None:
             extra["pulse_amplitude_mv"] = pulse_amplitude_mv
+        if provenance is not None:
+            extra["protocol"] = provenance.model_dump(mode="json")
         try:
             answer = await client.request("start_trial", trial_id=trial_id,
                                           trial=trial.model_dump(mode="json"), out=str(out),
@@ -510,23 +550,91 @@ class Supervisor:
     async def wait_trial(self, trial_id: str) -> None:
         await self._ended.setdefault(trial_id, asyncio.Event()).wait()
 
-    async def stop_trial(self, trial_id: str) -> int | None:
-        """Stop a running trial, or drop a queued one (and the rest of its protocol run)."""
+    def report_end(self, trial_id: str, say: Callable[[str], None]) -> None:
+        """Once the trial has ended (with its metrics), ``say`` its :meth:`outcome_text`."""
+        async def report() -> None:
+            await self.wait_trial(trial_id)
+            say(self.outcome_text(trial_id))
+        self._spawn(report())
+
+    def outcome_text(self, trial_id: str) -> str:
+        """How a trial ended, in words for a terminal: its status, what it did, and the fault
+        (or why it was stopped)."""
+        row = self.registry.get(trial_id) or {}
+        metrics = row.get("metrics") or {}
+        facts = [f"{metrics['ticks']} ticks"] if "ticks" in metrics else []
+        if apexes := metrics.get("apex_heights_m"):
+            facts.append(f"{len(apexes)} hops")
+        steady = metrics.get("steady_apex_m")
+        if isinstance(steady, float) and math.isfinite(steady):
+            facts.append(f"steady apex {steady * 1e3:.0f} mm")
+        if metrics.get("collapsed"):
+            facts.append("the hopper collapsed")
+        text = f"trial {trial_id} {row.get('status', 'unknown')}"
+        text += f": {', '.join(facts)}" if facts else ""
+        if row.get("error"):
+            fault = row.get("status") == RecordStatus.FAILED
+            text += f"; {'fault' if fault else 'why'}: {row['error']}"
+        return text
+
+    async def stop_trial(self, trial_id: str) -> Stopped:
+        """Stop a running trial, or drop a queued one; a trial of a protocol run that is going
+        stops the whole run (:meth:`stop_protocol_run`)."""
         row = self.registry.get(trial_id)
         if row is None:
             raise KeyError(trial_id)
         if row["protocol_run_id"] in self._runs:
-            self._runs[row["protocol_run_id"]].set()
+            return await self.stop_protocol_run(row["protocol_run_id"])
         if row["status"] == RecordStatus.QUEUED:
-            self.registry.finish(trial_id, RecordStatus.ABORTED, error="stopped before it started")
+            self.registry.finish(trial_id, RecordStatus.ABORTED, error=STOPPED_BEFORE_START)
             self._signal_end(trial_id)
-            return None
+            return Stopped(None, None, None, [trial_id], f"dropped queued trial {trial_id}")
         if row["status"] != RecordStatus.RUNNING or trial_id != self._active:
             raise TrialConflict(f"trial {trial_id} is {row['status']}, not running")
+        tick = await self._stop_on_loop(trial_id)
+        return Stopped(tick, trial_id, None, [], f"stopped trial {trial_id} at tick {tick}")
+
+    async def stop_protocol_run(self, run_id: str) -> Stopped:
+        """Stop a protocol run in one call: its running trial on the loop at once, its queued
+        trials dropped, a rest cut short; the run then ends ``aborted``."""
+        cancel = self._runs.get(run_id)
+        if cancel is None:
+            row = self.registry.get_protocol_run(run_id)
+            if row is None:
+                raise KeyError(run_id)
+            raise TrialConflict(f"protocol run {run_id} is {row['status']}, not running")
+        cancel.set()
+        async with self._starting:  # a trial being started is then queued or running
+            return await self._stop_run(run_id)
+
+    async def _stop_run(self, run_id: str) -> Stopped:
+        tracker = self._trackers.get(run_id)
+        where = ""
+        if tracker is not None and (progress := tracker.snapshot()) is not None:
+            where = f" at step {progress['step']} of {progress['n_steps']}"
+        if tracker is not None:
+            tracker.end("aborted", "stopped by the operator")
+        dropped, running = [], None
+        for trial_id in self._run_trials.get(run_id, ()):
+            status = (self.registry.get(trial_id) or {}).get("status")
+            if status == RecordStatus.QUEUED:
+                self.registry.finish(trial_id, RecordStatus.ABORTED, error=STOPPED_BEFORE_START)
+                self._signal_end(trial_id)
+                dropped.append(trial_id)
+            elif status == RecordStatus.RUNNING and trial_id == self._active:
+                running = trial_id
+        tick = None if running is None else await self._stop_on_loop(running)
+        what = [f"trial {running} at tick {tick}"] if running is not None else []
+        what.append(f"{len(dropped)} queued trial{'' if len(dropped) == 1 else 's'} dropped")
+        return Stopped(tick, running, run_id, dropped,
+                       f"stopped protocol run {run_id}{where}: {', '.join(what)}")
+
+    async def _stop_on_loop(self, trial_id: str) -> int | None:
         answer = await self._require_client().request("stop_trial")
         self._stopping = trial_id
         await self.refresh()
-        return answer.get("tick")
+        tick = answer.get("tick")
+        return tick if isinstance(tick, int) else None
 
     async def command(self, op: str, **fields: Any) -> dict[str, Any]:
         answer = await self._require_client().request(op, **fields)
@@ -543,9 +651,22 @@ class Supervisor:
             raise TrialConflict("a trial or protocol run is going; stop it first")
         loaded = schedule.loaded
         name = loaded.protocol.metadata.name
-        run_id = new_id()
-        self.registry.create_protocol_run(run_id, name, loaded.sha256)
         trial_ids: dict[int, str] = {}
+        cancel = threading.Event()
+        executor = LoopExecutor(self, trial_ids, cancel)
+        runs_dir = self.settings.data_dir / "protocol_runs"
+        in_use = ((self.status or {}).get("stimulation") or {}).get("code")
+        watcher = CalibrationWatcher(schedule, runs_dir, executor, self.registry, "service",
+                                     StimCode(in_use or DEFAULT_STIM_CODE), log.info)
+        tracker = RunTracker(schedule, trial_ids)
+
+        def on_progress(progress: Progress) -> None:
+            tracker.update(progress)
+            watcher.update(progress)
+
+        runner = ProtocolRunner(schedule, executor, runs_dir, on_progress=on_progress)
+        run_id = runner.new_run()  # the run's one id: its directory, registry row and files
+        self.registry.create_protocol_run(run_id, name, loaded.sha256)
         for step in schedule.steps:
             if isinstance(step, PlannedTrial | PlannedIsometric):
                 trial_ids[step.index] = new_id()
@@ -553,14 +674,10 @@ class Supervisor:
                     trial_ids[step.index], step_params(step),
                     protocol_run_id=run_id, protocol_step=step.index, protocol_name=name,
                     protocol_hash=loaded.sha256)
-        cancel = threading.Event()
         self._runs[run_id] = cancel
-        executor = LoopExecutor(self, trial_ids, cancel)
-        runs_dir = self.settings.data_dir / "protocol_runs"
-        in_use = ((self.status or {}).get("stimulation") or {}).get("code")
-        watcher = CalibrationWatcher(schedule, runs_dir, executor, self.registry, "service",
-                                     StimCode(in_use or DEFAULT_STIM_CODE), log.info)
-        runner = ProtocolRunner(schedule, executor, runs_dir, on_progress=watcher.update)
+        self._trackers[run_id] = tracker
+        for ended in [r for r in self._trackers if r not in self._runs][:-_ENDED_RUNS_KEPT]:
+            del self._trackers[ended]
         self._run_trials[run_id] = list(trial_ids.values())
         self._run_tasks[run_id] = self._spawn(self._run_protocol(run_id, runner, watcher,
                                                                  trial_ids))
@@ -570,16 +687,19 @@ class Supervisor:
                             watcher: CalibrationWatcher, trial_ids: dict[int, str]) -> None:
         self.registry.set_protocol_run(run_id, RecordStatus.RUNNING)
         error: str | None
+        tracker = self._trackers[run_id]
         try:
-            result = await asyncio.to_thread(runner.run)
+            result = await asyncio.to_thread(runner.run, None, run_id)
             status, error = record_of_run(result.status), result.reason or None
             if result.status == RunState.FINISHED and not watcher.saved:
                 # a calibration run leaves its calibration, as on the CLI
                 await asyncio.to_thread(watcher.save, result.run_dir, result.run_id)
         except RunCancelled:
             status, error = RecordStatus.ABORTED, "stopped by the operator"
+            tracker.end("aborted", error)
         except Exception as exc:
             status, error = RecordStatus.FAILED, f"{type(exc).__name__}: {exc}"
+            tracker.end("failed", error)
         finally:
             self._runs.pop(run_id, None)
         for trial_id in trial_ids.values():
@@ -590,6 +710,16 @@ class Supervisor:
         self.registry.set_protocol_run(run_id, status, error)
         self._run_trials.pop(run_id, None)
         self._run_tasks.pop(run_id, None)
+
+    def run_progress(self, run_id: str) -> dict[str, Any] | None:
+        """A run's progress (run_progress.RunTracker.snapshot), if this service runs or ran it."""
+        tracker = self._trackers.get(run_id)
+        return None if tracker is None else tracker.snapshot()
+
+    @property
+    def running_protocol_run(self) -> str | None:
+        """The protocol run going now (one at a time), if any."""
+        return next(iter(self._runs), None)
 
     def call(self, coro: Any) -> Any:
         """Run ``coro`` on the service's event loop from a worker thread and wait for it."""
@@ -618,7 +748,8 @@ class LoopExecutor:
             raise RunCancelled
         trial_id = self.trial_ids[step.index]
         sup = self.supervisor
-        sup.call(sup.start_trial(step.trial, trial_id=trial_id, out=out_path))
+        sup.call(sup.start_trial(step.trial, trial_id=trial_id, out=out_path,
+                                 provenance=provenance))
         sup.call(sup.wait_trial(trial_id))
         row = sup.registry.get(trial_id) or {}
         if row.get("status") == RecordStatus.ABORTED and self.cancel.is_set():
@@ -639,7 +770,8 @@ class LoopExecutor:
         sup = self.supervisor
         sup.call(sup.start_trial(Trial(duration_s=record_s), trial_id=trial_id, out=out_path,
                                  pulse_ticks=sorted(pulses),
-                                 pulse_amplitude_mv=pulse_amplitude_mv(step.amplitude_v)))
+                                 pulse_amplitude_mv=pulse_amplitude_mv(step.amplitude_v),
+                                 provenance=provenance))
         sup.call(sup.wait_trial(trial_id))
         row = sup.registry.get(trial_id) or {}
         if row.get("status") == RecordStatus.ABORTED and self.cancel.is_set():

@@ -15,8 +15,10 @@ from fastapi.responses import FileResponse
 from hilctl.api.deps import MUTATING, protocol_store, registry, supervisor
 from hilctl.api.models import (
     MUTATING_REFUSALS,
+    RUN_ID_MAX_CHARS,
+    RUN_ID_PATTERN,
     TRIAL_ID_PATTERN,
-    CommandResult,
+    StopResult,
     TrialCreated,
     TrialList,
     TrialOut,
@@ -25,6 +27,7 @@ from hilctl.api.models import (
 )
 from hilctl.api.params import known_params
 from hilctl.api.problems import Problem, check_trial_request, judged_by, refuse, value_problem
+from hilctl.api.protocol_runs import stop_result
 from hilctl.api.protocol_store import ProtocolNotFound, ProtocolStore, StoredProtocol
 from hilctl.api.supervisor import Supervisor
 from hilctl.protocols.errors import ProtocolError
@@ -97,12 +100,14 @@ async def start_trial(req: TrialRequest, sup: Sup,
                         trial_ids=[trial_id])
 
 
-@router.post("/trials/{trial_id}/stop", response_model=CommandResult, dependencies=MUTATING,
+@router.post("/trials/{trial_id}/stop", response_model=StopResult, dependencies=MUTATING,
              responses=refusals(*MUTATING_REFUSALS, 404, 409, 422, 503))
-async def stop_trial(trial_id: TrialId, sup: Sup, reg: Reg) -> CommandResult:
-    """Stop a running trial (it ends ``aborted``) or drop a queued one; stops its protocol run."""
+async def stop_trial(trial_id: TrialId, sup: Sup, reg: Reg) -> StopResult:
+    """Stop a running trial (it ends ``aborted``) or drop a queued one; a trial of a protocol
+    run going stops the whole run at once (its running trial, its queued ones); the answer says
+    what it stopped."""
     _row(reg, trial_id)
-    return CommandResult(tick=await sup.stop_trial(trial_id))
+    return stop_result(await sup.stop_trial(trial_id))
 
 
 @router.get("/trials", response_model=TrialList, responses=refusals(422))
@@ -110,7 +115,8 @@ async def list_trials(
     reg: Reg,
     status_: Annotated[RecordStatus | None, Query(alias="status")] = None,
     protocol: Annotated[str | None, Query(max_length=80)] = None,
-    protocol_run_id: Annotated[str | None, Query(pattern=TRIAL_ID_PATTERN)] = None,
+    protocol_run_id: Annotated[str | None, Query(pattern=RUN_ID_PATTERN,
+                                                 max_length=RUN_ID_MAX_CHARS)] = None,
     since: Annotated[datetime | None, Query(description="created at or after (ISO 8601)")] = None,
     until: Annotated[datetime | None, Query(description="created before (ISO 8601)")] = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,

@@ -68,9 +68,10 @@ def trial_from_args(args: argparse.Namespace) -> Trial:
 
 
 def parse_overrides(items: list[str]) -> dict[str, object]:
-    """``NAME=VALUE`` pairs; values are read as JSON numbers or taken as text."""
+    """``NAME=VALUE`` pairs; values are read as JSON numbers or taken as text. A field fixed per
+    rig (``dt_s``) is refused here, saying why, before anything runs."""
     from hilctl.errors import UserError
-    from hilctl.virtual_env.params import ModelParams
+    from hilctl.virtual_env.params import FIXED_PER_RIG, ModelParams
 
     known = ModelParams.model_fields
     changes: dict[str, object] = {}
@@ -81,6 +82,9 @@ def parse_overrides(items: list[str]) -> dict[str, object]:
             raise UserError(f"--set {item!r}: expected NAME=VALUE")
         if name not in known:
             raise UserError(f"--set {name}: unknown parameter; known: {', '.join(known)}")
+        if name in FIXED_PER_RIG:
+            raise UserError(f"--set {name}={text[:200]}: {FIXED_PER_RIG[name]}; it cannot be "
+                            f"overridden")
         try:
             changes[name] = json.loads(text)
         except json.JSONDecodeError:

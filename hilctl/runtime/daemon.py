@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from hilctl.children import die_with_parent, lock_data_dir
 from hilctl.drivers.rig import open_rig
+from hilctl.protocols.runner import Provenance
 from hilctl.recording.recorder import RecorderStartError, recording
 from hilctl.runs.calibration import uncalibrated_bench
 from hilctl.runtime.command_handlers import serve_command
@@ -120,6 +121,12 @@ class LoopDaemon:
             answer({"ok": False, "error": f"pulse_amplitude_mv = {amplitude_mv!r}: must be a "
                                           f"whole number of mV in [0, 10000]"})
             return
+        try:  # a protocol trial's link to its run, for the file's metadata
+            provenance = (None if request.get("protocol") is None
+                          else Provenance.model_validate(request["protocol"]))
+        except ValidationError as exc:
+            answer({"ok": False, "error": describe_validation_error(exc)})
+            return
         problem = None if pulses is not None else uncalibrated_bench(
             self.rig_meta.get("file", "sim") if self.rig_meta.get("kind") == "bench" else "sim",
             self.runtime.coupling.stimulation)
@@ -128,7 +135,7 @@ class LoopDaemon:
             return
         self.pending = {"id": str(request.get("trial_id") or out.stem), "trial": trial,
                         "out": out, "pulses": None if pulses is None else frozenset(pulses),
-                        "amplitude_mv": amplitude_mv}
+                        "amplitude_mv": amplitude_mv, "provenance": provenance}
         answer({"ok": True, "tick": 0})
 
     def serve(self, server: CommandServer) -> None:
@@ -146,6 +153,8 @@ class LoopDaemon:
         self.pending = None
         metadata = self.runtime.trial_metadata(trial, self.rig_meta, "realtime")
         metadata["hilctl.trial"]["trial_id"] = pending["id"]
+        if pending["provenance"] is not None:
+            metadata["hilctl.protocol"] = pending["provenance"].model_dump(mode="json")
         try:
             with recording(out, metadata, trial.params.dt_s) as ring:
                 self.ring_name = ring.name
