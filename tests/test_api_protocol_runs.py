@@ -92,7 +92,8 @@ def test_a_protocol_run_has_one_id_everywhere(c, server, tmp_path):
     created = c.post("/trials", json={"protocol": "two_short"}).json()
     run_id, ids = created["protocol_run_id"], created["trial_ids"]
     assert re.match(RUN_ID_PATTERN, run_id) and "-two_short-" in run_id
-    assert [_ended(c, t)["status"] for t in ids] == ["done", "done"]
+    ended = [_ended(c, t) for t in ids]
+    assert [t["status"] for t in ended] == ["done", "done"], [t["error"] for t in ended]
     journal = server.data_dir / "protocol_runs" / run_id / "journal.jsonl"
     assert json.loads(journal.read_text().splitlines()[0])["run_id"] == run_id
     listed = c.get("/trials", params={"protocol_run_id": run_id}).json()
