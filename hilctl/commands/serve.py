@@ -10,7 +10,9 @@ from typing import TYPE_CHECKING
 
 from hilctl.children import lock_data_dir, python_argv
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
+from hilctl.echo import echo
 from hilctl.errors import UserError
+from hilctl.output_paths import output_dir
 from hilctl.runtime.rigs import DEFAULT_SIM_TRANSPORT, SIM_TRANSPORTS
 from hilctl.runtime.safety import OverrunMode
 
@@ -30,7 +32,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     rig.add_argument("--rig", metavar="CONFIG.toml", help="bench rig configuration")
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="port (default 8000)")
-    p.add_argument("--data-dir", default=None, metavar="DIR",
+    p.add_argument("--data-dir", type=output_dir, default=None, metavar="DIR",
                    help="registry, trial files, protocols and the token (default ./data)")
     p.add_argument("--overrun-policy", choices=[m.value for m in OverrunMode],
                    help="the loop's policy for missed deadlines (default: the loop's)")
@@ -90,8 +92,9 @@ def run(args: argparse.Namespace) -> int:
                                    ("start_trial_s", args.start_trial)) if v is not None}
     settings = Settings(**overrides)
     settings = settings.model_copy(update={"data_dir": settings.data_dir.resolve()})
-    if args.rig is not None and not Path(args.rig).is_file():
-        raise UserError(f"--rig {args.rig}: no such file")
+    # anything standing there is the rig file loader's to read or refuse by its type
+    if args.rig is not None and not Path(args.rig).exists():
+        raise UserError(f"--rig {echo(args.rig)}: no such file")
     rig = "sim" if args.sim else str(Path(args.rig).resolve()) if args.rig else None
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     if rig is not None:

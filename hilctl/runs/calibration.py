@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from hilctl.errors import UserError
+from hilctl.input_files import MAX_CALIBRATION_BYTES, InputFileError, read_input
 from hilctl.protocols.plan import PlannedIsometric, PlannedTrial, Schedule, expand
 from hilctl.protocols.runner import Progress, RunState, StepOutcome
 from hilctl.registry import Registry, now_iso
@@ -146,17 +148,20 @@ def parse_calibration(data: Any, source: str) -> Calibration:
 
 def load_calibration_file(path: Path) -> Calibration:
     try:
-        data = json.loads(path.read_bytes())
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read ({exc.strerror})") from None
+        data = json.loads(read_input(path, "calibration", MAX_CALIBRATION_BYTES))
+    except InputFileError as exc:
+        raise UserError(str(exc)) from None
     except (ValueError, UnicodeDecodeError) as exc:
         raise UserError(f"{path}: not a calibration file (not JSON: {exc})") from None
     return parse_calibration(data, str(path))
 
 
 def resolve_calibration(ref: str | None, data_dir: Path) -> Calibration:
-    """``ref`` as a file, else a run id in ``data_dir``'s registry; None: the latest there."""
-    if ref is not None and (Path(ref).is_file() or ref.endswith(".json")):
+    """``ref`` as a file, else a run id in ``data_dir``'s registry; None: the latest there.
+
+    Anything but a directory standing at ``ref`` is taken as the file meant (and a FIFO or a
+    device refused as such, not looked up as a run id); a directory may be a run's own."""
+    if ref is not None and (_names_a_file(ref) or ref.endswith(".json")):
         return load_calibration_file(Path(ref))
     registry_path = data_dir / "registry.sqlite"
     found = None
@@ -172,6 +177,10 @@ def resolve_calibration(ref: str | None, data_dir: Path) -> Calibration:
         raise UserError(f"--calibration: {what} in {registry_path} (make one with 'hilctl "
                         f"protocol run {CALIBRATION_PROTOCOL} --data-dir {data_dir}')")
     return parse_calibration(found, f"calibration {found.get('run_id', ref)!r}")
+
+
+def _names_a_file(ref: str) -> bool:
+    return os.path.lexists(ref) and not os.path.isdir(ref)
 
 
 def list_calibrations(data_dir: Path) -> list[Calibration]:
