@@ -51,7 +51,7 @@ def test_a_non_finite_query_number_is_refused(c):
 def test_a_huge_echoed_value_is_cut_short(c):
     r = c.post("/api/v1/trials", json={"overrides": {"f_max_n": "x" * 100_000}}, headers=AUTH)
     assert r.status_code == 422
-    assert len(r.json()["message"]) < 1000 and "(100002 chars)" in r.json()["message"]
+    assert len(r.json()["message"]) < 1000 and "(100000 characters)" in r.json()["message"]
 
 
 @pytest.mark.parametrize(("method", "path", "headers", "status", "message"), [

@@ -274,7 +274,7 @@ def test_an_adapter_that_vanishes_mid_trial_is_a_fault_and_loses_no_tick(tmp_pat
 @pytest.mark.parametrize(("args", "needle"), [
     (["--rig", "/no/such/rig.toml"], "no such configuration file"),
     (["--offset", "3"], "offset = 3.0"),
-    (["--out", "/no/such/dir/x.mcap"], "no such directory"),
+    (["--out", "/no/such/dir/x.mcap"], "its directory '/no/such/dir' does not exist"),
     (["--faults", "explode=1"], "unknown fault"),
     (["--stim-code", "fast"], "invalid choice: 'fast'"),
     (["--calibration", "no-such-run"], "no calibration 'no-such-run'"),
