@@ -24,6 +24,7 @@ import random
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from hilctl.drivers.sim.plant_step import substep_function
 from hilctl.virtual_env.hil import DEFAULT_VCM_ZERO_M, SeriesElastic
 from hilctl.virtual_env.params import ModelParams
 from hilctl.virtual_env.preparation import Preparation, PreparationParams, draw_preparation
@@ -80,6 +81,10 @@ class Plant:
                                        config.substep_s, l_ce_m, base=params)
         self.muscle = self.preparation.muscle
         self.force_n = 0.0
+        self._step = substep_function()
+        self._servo_constants = self.servo.constants
+        self._contract_constants = self.muscle.contract_constants
+        self._substep_s = self.muscle.dt_s
         self.pulses_seen = 0
 
     # -- inputs ------------------------------------------------------------------------------------
@@ -102,20 +107,30 @@ class Plant:
     # -- physics -----------------------------------------------------------------------------------
 
     def advance(self, dt_s: float) -> None:
-        for _ in range(max(1, round(dt_s / self.config.substep_s))):
-            self._substep()
+        """Advance ``dt_s`` in whole sub-steps: as many in one call as no pulse arrives in."""
+        prep = self.preparation
+        left = max(1, round(dt_s / self.config.substep_s))
+        while left:
+            prep.deliver_pulses()
+            run = prep.pulse_free_substeps(left)
+            self._substeps(run)
+            left -= run
 
-    def _substep(self) -> None:
-        servo = self.servo
-        if self.enabled:
-            servo.advance(self.target_m, self.config.substep_s)
-        else:
-            servo.hold()
-        length_m = self._zero_m + servo.position_m
-        if self._physical:
-            self.force_n = self.preparation.advance(length_m)
-        else:
-            self.force_n = self.preparation.advance_fibre(length_m, servo.velocity_m_per_s)
+    def _substeps(self, n: int) -> None:
+        """:func:`~hilctl.drivers.sim.plant_step.plant_substeps` on this plant's state (compiled
+        unless ``HILCTL_RIG_STEP=interpreted``), the pulses of the first already delivered."""
+        servo, prep = self.servo, self.preparation
+        (servo.position_m, servo.velocity_m_per_s, servo.slew_limited, prep.l_ce_m, force,
+         prep.e, prep.c, prep.a, prep.recruited, prep.fatigue_fast, prep.fatigue_slow,
+         prep.activation) = self._step(
+            n, self.enabled, self._physical, self.target_m, self.config.substep_s, self._zero_m,
+            servo.position_m, servo.velocity_m_per_s, servo.slew_limited, self._servo_constants,
+            prep.l_ce_m, *prep.excite_state(), prep.excite_constants,
+            self._contract_constants)
+        prep.force_n = self.force_n = force
+        h = self._substep_s
+        for _ in range(n):  # the clock the pulses are timed on, summed as one sub-step at a time
+            prep.time_s += h
 
     @property
     def position_m(self) -> float:
