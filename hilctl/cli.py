@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibration": ("calibration", "list and show stimulation calibrations"),
     "analyze": ("analyze", "metrics, hop table, return map and timing of a trial log"),
     "report": ("report", "write an HTML report (figures and tables) of a trial or a run"),
+    "export": ("export", "write a trial or a run as NWB, Parquet, MATLAB .mat or CSV"),
     "sweep": ("sweep", "run a grid of offline trials (thesis Figs 4-4, 4-5, D-1 – D-4)"),
     "replay": ("replay", "re-run a real-time trial from its log and compare every output"),
     "recover": ("recover", "rebuild the index of a trial file cut short by a crash"),

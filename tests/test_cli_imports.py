@@ -14,7 +14,7 @@ from hilctl.virtual_env.params import ModelParams, Trial
 
 #: Libraries that take 0.05-2 s each to import here.
 HEAVY = ("pydantic", "numpy", "numba", "scipy", "matplotlib", "fastapi", "uvicorn", "mcap",
-         "hilctl.api", "importlib.metadata")
+         "hilctl.api", "importlib.metadata", "pandas", "pyarrow", "pynwb", "h5py")
 
 _PROBE = """
 import contextlib, io, json, sys
@@ -39,7 +39,7 @@ def _heavy(loaded: set[str]) -> set[str]:
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["simulate", "--help"], ["sweep", "--help"],
-                                  ["bogus"]])
+                                  ["export", "--help"], ["bogus"]])
 def test_help_loads_no_heavy_library(argv):
     loaded = _loaded_after(argv)
     assert "argparse" in loaded  # the probe saw the command's modules
@@ -92,3 +92,14 @@ def test_every_command_has_a_parser():
         with pytest.raises(SystemExit) as exit_:
             build_parser(name).parse_args([name, "--help"])
         assert exit_.value.code == 0
+
+
+def test_import_hilctl_loads_no_heavy_library():
+    out = subprocess.run([sys.executable, "-c", "import hilctl, json, sys; "
+                          "hilctl.open_trial; print(json.dumps(sorted(sys.modules)))"],
+                         capture_output=True, text=True, check=True).stdout
+    assert {"pydantic", "numpy"} <= _heavy(set(json.loads(out)))  # the probe sees the import
+    out = subprocess.run([sys.executable, "-c", "import hilctl, json, sys; "
+                          "print(json.dumps(sorted(sys.modules)))"],
+                         capture_output=True, text=True, check=True).stdout
+    assert _heavy(set(json.loads(out))) == set()

@@ -16,9 +16,10 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import mmap
 import struct
 import zlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
@@ -305,35 +306,132 @@ def read_trial_log(path: str | Path) -> TrialLog:
     TrialFileError if it is not an MCAP file at all. Event details are objects, also in files
     written before they were (:func:`event_detail`).
     """
-    payloads: dict[int, list[bytes]] = {}
-    topics: dict[int, str] = {}
-    metadata: dict[str, dict[str, Any]] = {}
-    data = Path(path).read_bytes()
-    if data[:len(MCAP0_MAGIC)] != MCAP0_MAGIC:
-        raise TrialFileError(f"{path}: not an MCAP file (bad magic)")
-    closed, damage = False, None
-    for opcode, body, pos in _records(data, len(MCAP0_MAGIC)):
-        if opcode == Opcode.DATA_END and _data_crc_fails(data, body, pos):
-            damage = (f"the data section fails its CRC (checked at byte {pos}): a record "
-                      f"outside the chunks, such as the metadata, is damaged")
-            break
-        try:
-            closed = _read_record(opcode, body, payloads, topics, metadata) or closed
-        except Exception as exc:  # damaged bytes fail in any decoder: zstd, struct, JSON, ...
-            damage = f"{_record_name(opcode)} at byte {pos} cannot be read ({_why(exc)})"
-            break
-    by_topic: dict[str, list[bytes]] = {}
-    for channel_id, messages in payloads.items():
-        by_topic.setdefault(topics.get(channel_id, ""), []).extend(messages)
+    walk = _Walk(path)
+    for _ in walk.chunks(Path(path).read_bytes()):
+        pass
+    return walk.log(walk.decoded(walk.take(TICK_TOPIC), _tick_columns))
+
+
+def stream_trial_log(path: str | Path, batch_ticks: int = 16384
+                     ) -> tuple[Iterator[dict[str, np.ndarray]], Callable[[], TrialLog]]:
+    """A trial's tick columns in batches of about ``batch_ticks``, for files too large to hold
+    decoded at once, and the function that gives the rest of the :class:`TrialLog` once the
+    batches are spent (its ``columns`` hold the ``tick`` column only).
+
+    The same walk and decoders as :func:`read_trial_log`, over the file mapped rather than
+    read, with the ticks decoded as each batch fills: memory holds one batch, the events and
+    parameter changes, and the tick numbers. A batch's ticks are in order; across batches
+    they are in file order (hilctl's writers write them in order; :meth:`TrialLog.problem`
+    finds them out of order).
+    """
+    walk = _Walk(path)
+    ticks: list[np.ndarray] = []
+
+    def batches() -> Iterator[dict[str, np.ndarray]]:
+        with open(path, "rb") as f, _mapped(f, path) as data:
+            for _ in walk.chunks(data):
+                if walk.count(TICK_TOPIC) >= batch_ticks:
+                    yield _kept(walk.decoded(walk.take(TICK_TOPIC), _tick_columns), ticks)
+        if walk.count(TICK_TOPIC) or not ticks:
+            yield _kept(walk.decoded(walk.take(TICK_TOPIC), _tick_columns), ticks)
+
+    def rest() -> TrialLog:
+        return walk.log({"tick": np.concatenate(ticks) if ticks else np.empty(0, np.int64)})
+
+    return batches(), rest
+
+
+def _mapped(f: Any, path: str | Path) -> mmap.mmap:
     try:
-        ticks = _tick_columns(by_topic.get(TICK_TOPIC, []))
-        changes = _by_tick(_decode_all(by_topic.get(PARAMS_TOPIC, [])))
-        events = _by_tick([with_detail_object(e)
-                           for e in _decode_all(by_topic.get(EVENTS_TOPIC, []))])
-    except Exception as exc:  # intact framing around damaged content (no CRC caught it)
-        raise TrialFileError(f"{path}: damaged: its messages cannot be decoded "
-                             f"({_why(exc)})") from None
-    return TrialLog(metadata, ticks, changes, events, closed=closed, damage=damage)
+        return mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    except ValueError:  # an empty file cannot be mapped
+        raise TrialFileError(f"{path}: not an MCAP file (empty)") from None
+
+
+def read_trial_metadata(path: str | Path) -> dict[str, dict[str, Any]]:
+    """A trial file's metadata records alone, its chunks skipped unread: what a file is (a
+    hopping trial, an isometric step, another program's MCAP) in a fraction of a read. Nothing
+    is checked here that :func:`read_trial_log` would check; TrialFileError if it is not MCAP.
+    """
+    metadata: dict[str, dict[str, Any]] = {}
+    with open(path, "rb") as f, _mapped(f, path) as data:
+        if data[:len(MCAP0_MAGIC)] != MCAP0_MAGIC:
+            raise TrialFileError(f"{path}: not an MCAP file (bad magic)")
+        for opcode, body, _ in _records(data, len(MCAP0_MAGIC)):
+            if opcode == Opcode.METADATA:
+                try:
+                    _read_record(opcode, body, {}, {}, metadata)
+                except Exception as exc:  # damaged bytes fail in any decoder
+                    raise TrialFileError(f"{path}: damaged: its metadata cannot be read "
+                                         f"({_why(exc)})") from None
+            elif opcode == Opcode.DATA_END:
+                break
+    return metadata
+
+
+def _kept(columns: dict[str, np.ndarray], ticks: list[np.ndarray]) -> dict[str, np.ndarray]:
+    ticks.append(columns["tick"])
+    return columns
+
+
+class _Walk:
+    """One pass over a trial file's records, in write order: what :func:`read_trial_log` and
+    :func:`stream_trial_log` share. A file whose writer was killed, or that is damaged, is
+    taken up to its last intact record (chunks are checked against their CRC, and a finished
+    file's data section against its own, which covers the metadata) and says so (``closed``,
+    ``damage``)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = path
+        self.payloads: dict[int, list[bytes]] = {}
+        self.topics: dict[int, str] = {}
+        self.metadata: dict[str, dict[str, Any]] = {}
+        self.closed = False
+        self.damage: str | None = None
+
+    def chunks(self, data: bytes | mmap.mmap) -> Iterator[None]:
+        """Take every record of ``data``, yielding after each chunk; TrialFileError if it is not
+        an MCAP file at all."""
+        if data[:len(MCAP0_MAGIC)] != MCAP0_MAGIC:
+            raise TrialFileError(f"{self.path}: not an MCAP file (bad magic)")
+        for opcode, body, pos in _records(data, len(MCAP0_MAGIC)):
+            if opcode == Opcode.DATA_END and _data_crc_fails(data, body, pos):
+                self.damage = (f"the data section fails its CRC (checked at byte {pos}): a "
+                               f"record outside the chunks, such as the metadata, is damaged")
+                return
+            try:
+                self.closed = _read_record(opcode, body, self.payloads, self.topics,
+                                           self.metadata) or self.closed
+            except Exception as exc:  # damaged bytes fail in any decoder: zstd, struct, JSON
+                self.damage = (f"{_record_name(opcode)} at byte {pos} cannot be read "
+                               f"({_why(exc)})")
+                return
+            if opcode == Opcode.CHUNK:
+                yield
+
+    def count(self, topic: str) -> int:
+        return sum(len(m) for c, m in self.payloads.items() if self.topics.get(c) == topic)
+
+    def take(self, topic: str) -> list[bytes]:
+        """The payloads of ``topic`` taken so far, in write order, and forgotten here."""
+        taken: list[bytes] = []
+        for channel_id in [c for c in self.payloads if self.topics.get(c, "") == topic]:
+            taken.extend(self.payloads.pop(channel_id))
+        return taken
+
+    def decoded(self, messages: list[bytes], decode: Callable[[list[bytes]], Any]) -> Any:
+        try:
+            return decode(messages)
+        except Exception as exc:  # intact framing around damaged content (no CRC caught it)
+            raise TrialFileError(f"{self.path}: damaged: its messages cannot be decoded "
+                                 f"({_why(exc)})") from None
+
+    def log(self, ticks: dict[str, np.ndarray]) -> TrialLog:
+        changes = self.decoded(self.take(PARAMS_TOPIC), lambda m: _by_tick(_decode_all(m)))
+        events = self.decoded(self.take(EVENTS_TOPIC), lambda m: _by_tick(
+            [with_detail_object(e) for e in _decode_all(m)]))
+        return TrialLog(self.metadata, ticks, changes, events, closed=self.closed,
+                        damage=self.damage)
 
 
 def _read_record(opcode: int, body: bytes, payloads: dict[int, list[bytes]],
@@ -353,7 +451,7 @@ def _read_record(opcode: int, body: bytes, payloads: dict[int, list[bytes]],
     return opcode == Opcode.FOOTER
 
 
-def _data_crc_fails(data: bytes, body: bytes, pos: int) -> bool:
+def _data_crc_fails(data: bytes | mmap.mmap, body: bytes, pos: int) -> bool:
     """The Data End record (at ``pos``) holds the CRC of everything before it; 0 means its
     writer computed none (hilctl before it did), which cannot fail."""
     expected = int.from_bytes(body[:4], "little")
@@ -381,7 +479,7 @@ _MESSAGE_CHANNEL = struct.Struct("<H")
 _MESSAGE_HEADER_BYTES = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
 
 
-def _records(data: bytes, pos: int):
+def _records(data: bytes | mmap.mmap, pos: int):
     """(opcode, content, offset) of each complete record from ``pos`` on (a truncated tail is
     dropped)."""
     header = _RECORD_HEADER.size
