@@ -38,6 +38,7 @@ nav:
       - Experiment protocols: guide/protocols.md
       - The simulated preparation and calibration: guide/calibration.md
       - Analysis and reports: guide/analysis.md
+      - Export and notebooks: guide/export.md
       - Sweeps: guide/sweeps.md
       - A real rig: guide/real-rig.md
   - Reference:
