@@ -14,6 +14,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import httpx
@@ -43,13 +44,14 @@ def loop_available() -> bool:
 
 class Server:
     def __init__(self, data_dir: Path, *, sim: bool = False, token: str | None = TOKEN,
-                 env: dict[str, str] | None = None) -> None:
+                 env: dict[str, str] | None = None, args: Sequence[str] = ()) -> None:
         self.data_dir = data_dir
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.api = self.url + "/api/v1"
         self.token = token
         self.sim = sim
+        self.args = list(args)  # more ``hilctl serve`` flags
         self.env = {**os.environ, **(env or {})}
         self.env.pop("HILCTL_API_TOKEN", None)
         if token is not None:
@@ -67,7 +69,7 @@ class Server:
                "--data-dir", str(self.data_dir),
                # tests check behaviour, not timing: a noisy shared machine must not fault trials
                *(["--sim", "--overrun-policy", "skip", "--sample-timeout-ticks", "4000"]
-                 if self.sim else [])]
+                 if self.sim else []), *self.args]
         self.process = subprocess.Popen(cmd, env=self.env, stdout=subprocess.PIPE,
                                         stderr=subprocess.PIPE, text=True)
         ready: queue.Queue[bool] = queue.Queue()

@@ -14,7 +14,7 @@ from hilctl.virtual_env.params import ModelParams, Trial
 
 #: Libraries that take 0.05-2 s each to import here.
 HEAVY = ("pydantic", "numpy", "numba", "scipy", "matplotlib", "fastapi", "uvicorn", "mcap",
-         "hilctl.api", "importlib.metadata", "pandas", "pyarrow", "pynwb", "h5py")
+         "hilctl.api", "importlib.metadata", "pandas", "pyarrow", "pynwb", "h5py", "foxglove")
 
 _PROBE = """
 import contextlib, io, json, sys

@@ -28,7 +28,7 @@ from hilctl.api.loop_client import LoopClient
 from hilctl.api.loop_process import LoopProcess
 from hilctl.api.protocol_store import ProtocolStore
 from hilctl.api.ratelimit import RateLimiter
-from hilctl.api.settings import Settings
+from hilctl.api.settings import Settings, host_port
 from hilctl.api.supervisor import Supervisor
 from hilctl.api.telemetry_hub import TelemetryHub
 from hilctl.registry import Registry
@@ -72,7 +72,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.supervisor = supervisor
         app.state.telemetry = TelemetryHub(
             lambda: (supervisor.status or {}).get("ring"))
+        foxglove = None
         try:
+            if settings.foxglove is not None:  # foxglove-sdk loads only when asked for
+                from hilctl.api.foxglove_bridge import FoxgloveBridge
+
+                foxglove = FoxgloveBridge(app.state.telemetry, *host_port(settings.foxglove))
             if child is not None:
                 await child.start(client)  # spawned before nice(): it keeps normal priority
             _lower_priority(settings.api_nice)
@@ -84,6 +89,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     duration_s=settings.start_trial_s))
             yield
         finally:
+            if foxglove is not None:
+                await foxglove.close()
             await app.state.telemetry.close()
             await supervisor.close()
             if child is not None:

@@ -5,8 +5,22 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Self
 
-from pydantic import Field, SecretStr, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+#: Where ``hilctl serve --foxglove`` serves Foxglove's WebSocket protocol when given no address.
+FOXGLOVE_DEFAULT = "127.0.0.1:8765"
+
+
+def host_port(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (IPv6 hosts in brackets) as its parts; ValueError naming the text and
+    what is allowed."""
+    host, sep, port_text = text.rpartition(":")
+    port = int(port_text) if port_text.isdigit() else -1
+    if not sep or not host or not 0 <= port <= 65535:
+        raise ValueError(f"{text!r}: must be HOST:PORT with a port in [0, 65535] "
+                         f"(such as {FOXGLOVE_DEFAULT})")
+    return host.removeprefix("[").removesuffix("]"), port
 
 
 class Settings(BaseSettings):
@@ -30,6 +44,9 @@ class Settings(BaseSettings):
     start_trial_gain: float = Field(4.0, ge=0.0, le=100.0, description="that trial's G_n: "
                                     "where the default simulated preparation hops (≈ 440 mm)")
     start_trial_offset: float = Field(0.1, ge=0.0, le=1.0, description="that trial's offset")
+    foxglove: str | None = Field(
+        None, description="HOST:PORT of a Foxglove WebSocket server fed from the telemetry "
+                          "(hilctl serve --foxglove); unset: none")
     loop_timeout_s: float = Field(2.0, gt=0.0, le=60.0)
     status_period_s: float = Field(0.1, gt=0.0, le=10.0,
                                    description="how often the service polls the loop's status")
@@ -49,6 +66,13 @@ class Settings(BaseSettings):
                                            "further restart within the window")
     loop_restart_backoff_max_s: float = Field(30.0, gt=0.0, le=600.0,
                                               description="the longest wait before a restart")
+
+    @field_validator("foxglove")
+    @classmethod
+    def _foxglove_address(cls, value: str | None) -> str | None:
+        if value is not None:
+            host_port(value)
+        return value
 
     @model_validator(mode="after")
     def _backoff_bounded(self) -> Self:

@@ -31,7 +31,6 @@ MAX_HZ = 500
 #: The fields sent to the page: traces and enough to place them in time.
 STREAM_FIELDS = ("tick", "time_s", "phase", "y_m", "force_n", "stim", "l_ce_m", "lateness_us",
                  "tet_us")
-_INDEX = [TICK_RECORD_FIELDS.index(n) for n in STREAM_FIELDS]
 _QUEUE_BATCHES = 8
 _READ_PERIOD_S = 0.02  # batches at ≈ 50 per second
 _MAX_READ = 4096
@@ -41,12 +40,16 @@ _HEARTBEAT_READS = 25  # an empty batch after ≈ 0.5 s without data
 @dataclass(eq=False)
 class Subscriber:
     every: int  # send one tick in ``every``
+    fields: tuple[str, ...] = STREAM_FIELDS  # the tick fields sent, in this order
     queue: asyncio.Queue[dict[str, Any]] = field(
         default_factory=lambda: asyncio.Queue(_QUEUE_BATCHES))
     dropped: int = 0  # samples this client lost because it was slow
     ring_lost: int = 0  # samples the ring reader lost (lapped by the loop)
     countdown: int = 0
     idle_reads: int = 0  # reads since this subscriber was last sent a batch
+
+    def __post_init__(self) -> None:
+        self.index = [TICK_RECORD_FIELDS.index(n) for n in self.fields]
 
     def offer(self, batch: dict[str, Any]) -> None:
         """Queue ``batch``; a full queue loses its oldest batch, counted in ``dropped``."""
@@ -72,8 +75,10 @@ class TelemetryHub:
         self._reader: RingReader | None = None
         self._attached: str | None = None
 
-    def subscribe(self, rate_hz: int) -> Subscriber:
-        sub = Subscriber(every=decimation(rate_hz))
+    def subscribe(self, rate_hz: int, fields: tuple[str, ...] = STREAM_FIELDS) -> Subscriber:
+        """A new subscriber to ``fields`` of one tick in ``TICK_HZ / rate_hz`` (the page's
+        traces by default; the Foxglove bridge takes every field)."""
+        sub = Subscriber(every=decimation(rate_hz), fields=fields)
         self._subscribers.add(sub)
         if self._task is None or self._task.done():
             self._task = asyncio.create_task(self._run())
@@ -121,7 +126,8 @@ class TelemetryHub:
         reader = self._reader if self._attach() else None
         records, lost = reader.read_new(_MAX_READ) if reader is not None else ([], 0)
         ticks = [values for kind, values in records if kind == RecordKind.TICK]
-        others = [{"kind": kind.name.lower(), **values} for kind, values in records
+        # an event's own "kind" stays its own: the record's is "record"
+        others = [{**values, "record": kind.name.lower()} for kind, values in records
                   if kind != RecordKind.TICK]
         for sub in list(self._subscribers):
             self._deliver(sub, ticks, others, lost)
@@ -132,13 +138,13 @@ class TelemetryHub:
         rows = []
         for values in ticks:
             if sub.countdown == 0:
-                rows.append([_finite(values[i]) for i in _INDEX])
+                rows.append([_finite(values[i]) for i in sub.index])
                 sub.countdown = sub.every
             sub.countdown -= 1
         sub.idle_reads += 1
         if rows or others or sub.idle_reads >= _HEARTBEAT_READS:
             sub.idle_reads = 0
-            sub.offer({"type": "batch", "fields": STREAM_FIELDS, "ticks": rows,
+            sub.offer({"type": "batch", "fields": sub.fields, "ticks": rows,
                        "records": others, "ring_lost": sub.ring_lost})
 
 

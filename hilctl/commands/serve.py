@@ -52,6 +52,11 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="with --sim: pseudo-terminals, loopback TCP or Unix sockets "
                         "(default %(default)s)")
     add_coupling_arguments(p)
+    p.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", default=None,
+                   metavar="HOST:PORT",
+                   help="also serve the telemetry on Foxglove's WebSocket protocol, on the "
+                        "trial file's topics and schemas (default address %(const)s; off "
+                        "unless given)")
     p.add_argument("--access-log", action="store_true",
                    help="log every request (off by default: it costs CPU the loop may need)")
     p.set_defaults(run=run)
@@ -82,10 +87,15 @@ def run(args: argparse.Namespace) -> int:
 
     from hilctl.api.app import create_app
     from hilctl.api.auth import ensure_token
-    from hilctl.api.settings import Settings
+    from hilctl.api.settings import Settings, host_port
 
+    if args.foxglove is not None:
+        try:
+            foxglove = host_port(args.foxglove)
+        except ValueError as exc:
+            raise UserError(f"--foxglove {exc}") from None
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port),
-                                   ("data_dir", args.data_dir),
+                                   ("data_dir", args.data_dir), ("foxglove", args.foxglove),
                                    ("start_trial_s", args.start_trial)) if v is not None}
     settings = Settings(**overrides)
     settings = settings.model_copy(update={"data_dir": settings.data_dir.resolve()})
@@ -97,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
             "loop_command": loop_command(service_loop_config(
                 args, rig, settings.data_dir, settings.socket_path))})
     _check_can_listen(settings.host, settings.port)  # before the loop and the rig are started
+    if args.foxglove is not None:
+        _check_can_listen(*foxglove, flag="--foxglove")
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     if rig is not None:  # one loop per data directory (the loop holds the lock)
         check_data_dir_free(settings.data_dir)
@@ -112,11 +124,12 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_can_listen(host: str, port: int) -> None:
+def _check_can_listen(host: str, port: int, flag: str = "") -> None:
     """A port in use is one clear error, not a loop and a rig started and stopped again."""
     try:
         family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
         socket.create_server((host, port), family=family).close()
     except OSError as exc:
         reason = os.strerror(exc.errno) if exc.errno else str(exc)
-        raise UserError(f"--host {host} --port {port}: cannot listen there ({reason})") from None
+        where = f"{flag} {host}:{port}" if flag else f"--host {host} --port {port}"
+        raise UserError(f"{where}: cannot listen there ({reason})") from None
