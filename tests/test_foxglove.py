@@ -2,7 +2,8 @@
 subprotocol, ``foxglove.sdk.v1``, over the ``websockets`` library: the SDK has no Python
 client) subscribes during a simulated real-time trial and receives the trial file's channels:
 the same topics and schemas, ticks at the telemetry rate equal to the file's own rows, valid
-against the schema; a second client that never reads costs the trial nothing."""
+against the schema, every path the shipped layout plots; a second client that never reads
+costs the trial nothing."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import time
 import jsonschema
 import pytest
 from api_harness import GUARD_S, Server, free_port
+from test_mcap_conventions import LAYOUT, _layout_paths
 from websockets.sync.client import ClientConnection, connect
 
 from hilctl.api.foxglove_bridge import RATE_HZ
@@ -134,3 +136,13 @@ def test_a_bad_address_is_one_message(address, says, tmp_path, capsys):
     assert main(["serve", "--foxglove", address, "--data-dir", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("hilctl serve: --foxglove") and says in err and "\n" not in err
+
+
+def test_the_shipped_layout_finds_every_path_it_plots_live(streamed):
+    received, _, _ = streamed
+    first = {topic: messages[0][1] for topic, messages in received.items() if messages}
+    for path in _layout_paths(json.loads(LAYOUT.read_text())):
+        topic, _, field = path.partition(".")
+        assert topic in first, f"{path}: no {topic} messages live"
+        if field:
+            assert isinstance(first[topic][field], int | float), path
