@@ -21,7 +21,8 @@ from test_fuzz_mcap import write_realtime_trial
 
 import hilctl
 from hilctl.cli import main
-from hilctl.export.nwb import SERIES
+from hilctl.drivers.sensor_calibration import LoadCellCalibration
+from hilctl.export.nwb import SERIES, _sensor_scaling
 from hilctl.export.trial_stream import record_dtype
 from hilctl.json_values import json_safe
 from hilctl.recording.trial_log import read_trial_log
@@ -134,7 +135,8 @@ def test_nwb_round_trip_and_inspector(trial, tmp_path):
         assert encoder.conversion == 1e-6
         assert encoder.offset == CouplingParams.model_validate(
             log.metadata["hilctl.loop"]["coupling"]).zero_m  # the µm are from the VCM zero
-        assert f.acquisition["load_cell_counts"].unit == "counts"  # no load cell in lock-step
+        # this file's rig description names no load cell: its counts stay counts
+        assert f.acquisition["load_cell_counts"].unit == "counts"
         for s in SERIES:
             where = f.acquisition if s.place == "acquisition" else f.processing[s.place]
             data = where[s.name].data[:]
@@ -167,6 +169,10 @@ def test_a_protocol_run_is_one_nwb_file_with_a_row_per_trial(run_dir, tmp_path):
         assert np.array_equal(_bits(force.data[:]),
                               _bits(np.concatenate([g.columns["force_n"] for g in logs])))
         assert len(force.timestamps[:]) == len(force.data[:])
+        counts = f.acquisition["load_cell_counts"]  # scaled by the emulator's load cell
+        assert counts.unit == "N"
+        assert np.allclose(counts.data[:] * counts.conversion + counts.offset, force.data[:],
+                           rtol=0, atol=1e-12)
         second = force.timestamps[len(logs[0].columns["tick"])]
         assert second == table["start_time"].iloc[1] > table["stop_time"].iloc[0]
 
@@ -257,3 +263,15 @@ def test_a_run_export_replaces_an_older_one_whole(run_dir, tmp_path):
         assert main(["export", str(run), "--to", "parquet", "--out", str(out)]) == 0
     assert sorted(p.name for p in out.iterdir()) == sorted(
         p.with_suffix(".parquet").name for p in run.glob("*trial*.mcap"))
+
+
+def test_nwb_scales_the_load_cells_counts_by_the_rigs_calibration():
+    """On a rig with a load cell, NWB's data · conversion + offset is the calibrated force."""
+    calibration = LoadCellCalibration(offset_counts=12_345, n_per_count=5.0 / (1 << 23),
+                                      tare_n=0.01)
+    units, conversions, offsets = _sensor_scaling(
+        {"hilctl.rig": {"load_cell": calibration.model_dump(mode="json")}})
+    assert "force_raw_counts" not in units  # the series' own unit, N
+    for counts in (0, 12_345, 400_000):
+        assert counts * conversions["force_raw_counts"] + offsets["force_raw_counts"] == (
+            pytest.approx(calibration.force_n(counts), abs=1e-12))

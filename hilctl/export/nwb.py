@@ -212,15 +212,19 @@ def _sensor_scaling(metadata: dict[str, dict[str, Any]]
                     ) -> tuple[dict[str, str], dict[str, float], dict[str, float]]:
     """Units, conversions and offsets that make the raw sensor fields physical lengths and
     forces (NWB: value = data * conversion + offset): the encoder's µm are measured from the
-    VCM zero (the loop's coupling), the load cell's counts by its calibration (the rig's
-    ``load_cell`` section; a lock-step rig has none, so they stay counts)."""
+    VCM zero (the loop's coupling), the load cell's counts by its calibration (a rig file's
+    ``load_cell`` section, the lock-step emulator's plant; a rig that says none leaves them
+    counts)."""
     units: dict[str, str] = {}
     conversions: dict[str, float] = {}
     offsets: dict[str, float] = {}
     coupling = metadata.get("hilctl.loop", {}).get("coupling")
     if coupling is not None:
         offsets["encoder_um"] = CouplingParams.model_validate(coupling).zero_m
-    load_cell = metadata.get("hilctl.rig", {}).get("load_cell")
+    rig = metadata.get("hilctl.rig", {})
+    load_cell = rig.get("load_cell") or (  # a bench's or rig-sim's section, or the emulator's
+        {"offset_counts": rig["loadcell_offset_counts"], "n_per_count": rig["loadcell_n_per_count"]}
+        if "loadcell_n_per_count" in rig else None)
     if load_cell and "n_per_count" in load_cell:
         n_per_count = float(load_cell["n_per_count"])
         conversions["force_raw_counts"] = n_per_count
