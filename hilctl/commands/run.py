@@ -15,10 +15,12 @@ from hilctl.drivers.config import StimulationConfig, load_rig_config
 from hilctl.drivers.interfaces import DriverError
 from hilctl.drivers.rig import open_rig
 from hilctl.drivers.sim.faults import FaultSpec
-from hilctl.errors import UserError
+from hilctl.errors import RigStartError, UserError
+from hilctl.output_paths import socket_path, trial_file
 from hilctl.runtime.command_handlers import serve_command
 from hilctl.runtime.command_socket import CommandServer
 from hilctl.runtime.daemon import LoopSettings
+from hilctl.runtime.interfaces import RecordSink
 from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.recorded import run_recorded
 from hilctl.runtime.rigs import (
@@ -32,6 +34,7 @@ from hilctl.runtime.rigs import (
 from hilctl.runtime.rt import VirtualClock
 from hilctl.runtime.safety import OverrunMode, SafetyLimits
 from hilctl.runtime.status import TrialStatus, TrialSummary
+from hilctl.runtime.timing import TickTimes
 from hilctl.virtual_env.calibration_data import default_calibration
 from hilctl.virtual_env.hil import (
     CouplingParams,
@@ -49,9 +52,9 @@ def configure(p: argparse.ArgumentParser) -> None:
         "rig-sim) or a bench (--rig CONFIG.toml), recorded to one MCAP file.")
     add_trial_arguments(p)
     add_rig_arguments(p)
-    p.add_argument("--out", metavar="TRIAL.mcap",
+    p.add_argument("--out", type=trial_file, metavar="TRIAL.mcap",
                    help="the trial's file (default hilctl-trial-<time>.mcap here)")
-    p.add_argument("--control-socket", metavar="PATH",
+    p.add_argument("--control-socket", type=socket_path, metavar="PATH",
                    help="accept live commands (set_params, estop, stop_trial, status) here")
     p.add_argument("--json", action="store_true", help="print the timing summary as JSON")
     p.set_defaults(run=run)
@@ -238,7 +241,12 @@ def run_realtime_trial(trial: Trial, options: RealtimeRunOptions, out: Path | No
                               shield_cpu=options.shield_cpu)
         server = None
         try:
-            runtime.configure()
+            try:
+                configure_rig(runtime)
+            except RigStartError as exc:
+                if out is None:
+                    raise
+                return record_start_failure(runtime, trial, rig_meta, "realtime", out, exc)
             if options.control_socket is not None:
                 server = CommandServer(options.control_socket, partial(serve_command, runtime))
                 runtime.idle_hook = server.poll
@@ -254,6 +262,34 @@ def run_realtime_trial(trial: Trial, options: RealtimeRunOptions, out: Path | No
     return summary
 
 
+def configure_rig(runtime: LoopRuntime) -> None:
+    """Configure the rig, a device that does not answer being a :class:`RigStartError`: a
+    stimulator whose link corrupts its replies ended ``hilctl run`` in a traceback."""
+    try:
+        runtime.configure()
+    except DriverError as exc:
+        raise RigStartError(f"the rig did not start: {exc}; no tick ran") from None
+
+
+def record_start_failure(runtime: LoopRuntime, trial: Trial, rig_meta: dict, mode: str,
+                         out: Path, error: RigStartError) -> TrialSummary:
+    """The trial file of a trial whose rig did not start: its metadata, a ``fault`` event at
+    tick 0 (``rig_start``, naming the device that did not answer) and the END of a failed trial
+    of no ticks. The attempt is kept like any trial: the file says what was tried and why it
+    did not run."""
+    fault = {"tick": 0, "reason": "rig_start", "driver_faults": 0, "detail": str(error)}
+
+    def record(sink: RecordSink) -> TrialSummary:
+        sink.push_event({"tick": 0, "kind": "fault", "detail": fault})
+        sink.push_end({"tick": 0, "status": TrialStatus.FAILED.value, "overruns": 0,
+                       "faults": 1, "ring_drops": 0})
+        return TrialSummary(faults=[fault], status=TrialStatus.FAILED,
+                            timing=TickTimes(0).summary())
+
+    return run_recorded(out, runtime.trial_metadata(trial, rig_meta, mode), trial.params.dt_s,
+                        record)
+
+
 def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | None
                         ) -> TrialSummary:
     """The rig emulator in this process, one rig tick per loop tick on a virtual clock: the
@@ -267,7 +303,12 @@ def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | N
     runtime = LoopRuntime(rig, options.coupling, options.limits, trial.params.dt_s,
                           realtime=False, clock=VirtualClock())
     try:
-        runtime.configure()
+        try:
+            configure_rig(runtime)
+        except RigStartError as exc:
+            if out is None:
+                raise
+            return record_start_failure(runtime, trial, rig_meta, "lockstep", out, exc)
         if out is None:
             return runtime.run_trial(trial, None)
         metadata = runtime.trial_metadata(trial, rig_meta, "lockstep")
@@ -279,9 +320,7 @@ def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | N
 
 def run(args: argparse.Namespace) -> int:
     trial = trial_from_args(args)
-    out = Path(args.out or time.strftime("hilctl-trial-%Y%m%d-%H%M%S.mcap"))
-    if not out.parent.is_dir():
-        raise UserError(f"--out {str(out)!r}: no such directory {str(out.parent)!r}")
+    out = args.out or trial_file(time.strftime("hilctl-trial-%Y%m%d-%H%M%S.mcap"))
     summary = run_realtime_trial(trial, realtime_options_from_args(args), out)
     result = summary.as_json(str(out))
     if args.json:

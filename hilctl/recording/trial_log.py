@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
 from time import time_ns
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
@@ -34,6 +34,7 @@ from mcap.stream_reader import get_chunk_data_stream
 from mcap.writer import MCAP0_MAGIC
 
 from hilctl import __version__
+from hilctl.input_files import MAX_TRIAL_FILE_BYTES, open_input, read_input
 from hilctl.recording.mcap_writer import ChunkedWriter
 from hilctl.virtual_env.tick_record import FIELDS, LOOP_FIELDS, MODEL_FIELDS
 
@@ -307,7 +308,7 @@ def read_trial_log(path: str | Path) -> TrialLog:
     written before they were (:func:`event_detail`).
     """
     walk = _Walk(path)
-    for _ in walk.chunks(Path(path).read_bytes()):
+    for _ in walk.chunks(read_input(path, "trial file", MAX_TRIAL_FILE_BYTES)):
         pass
     return walk.log(walk.decoded(walk.take(TICK_TOPIC), _tick_columns))
 
@@ -328,7 +329,7 @@ def stream_trial_log(path: str | Path, batch_ticks: int = 16384
     ticks: list[np.ndarray] = []
 
     def batches() -> Iterator[dict[str, np.ndarray]]:
-        with open(path, "rb") as f, _mapped(f, path) as data:
+        with _opened(path) as f, _mapped(f, path) as data:
             for _ in walk.chunks(data):
                 if walk.count(TICK_TOPIC) >= batch_ticks:
                     yield _kept(walk.decoded(walk.take(TICK_TOPIC), _tick_columns), ticks)
@@ -339,6 +340,12 @@ def stream_trial_log(path: str | Path, batch_ticks: int = 16384
         return walk.log({"tick": np.concatenate(ticks) if ticks else np.empty(0, np.int64)})
 
     return batches(), rest
+
+
+def _opened(path: str | Path) -> BinaryIO:
+    """``path`` opened as a trial file: a regular file within the size limit
+    (:mod:`hilctl.input_files` refuses a FIFO, a device or a directory by name)."""
+    return open_input(path, "trial file", MAX_TRIAL_FILE_BYTES)
 
 
 def _mapped(f: Any, path: str | Path) -> mmap.mmap:
@@ -354,7 +361,7 @@ def read_trial_metadata(path: str | Path) -> dict[str, dict[str, Any]]:
     is checked here that :func:`read_trial_log` would check; TrialFileError if it is not MCAP.
     """
     metadata: dict[str, dict[str, Any]] = {}
-    with open(path, "rb") as f, _mapped(f, path) as data:
+    with _opened(path) as f, _mapped(f, path) as data:
         if data[:len(MCAP0_MAGIC)] != MCAP0_MAGIC:
             raise TrialFileError(f"{path}: not an MCAP file (bad magic)")
         for opcode, body, _ in _records(data, len(MCAP0_MAGIC)):
