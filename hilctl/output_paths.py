@@ -83,6 +83,47 @@ trial_file = OutputFile(b"\x89MCAP0\r\n", "an MCAP")
 report_file = OutputFile(b"<!DOCTYPE html>", "an HTML")
 
 
+class ExportOutput(OutputFile):
+    """``hilctl export --out``: a file (NWB, MAT, one trial's Parquet) or a directory (CSV, a
+    run's Parquet). Either is replaced only when an export made it: a file that begins with one
+    of ``magics``, a directory holding nothing but files whose names end in ``member_suffixes``
+    (an export's members). Anything else the user named is refused, never overwritten."""
+
+    def __init__(self, magics: tuple[bytes, ...], member_suffixes: tuple[str, ...]) -> None:
+        super().__init__(magics[0], "an export's")
+        self.magics = magics
+        self.member_suffixes = member_suffixes
+
+    def __call__(self, text: str) -> Path:
+        path = _named(text)
+        st = _stat(path)
+        if st is None or not stat.S_ISDIR(st.st_mode):
+            return super().__call__(text)
+        foreign = next((p.name for p in path.iterdir()
+                        if not (p.is_file() and p.name.endswith(self.member_suffixes))), None)
+        if foreign is not None:
+            raise OutputPathError(f"{echo(text)} is a directory that is not an export's (it "
+                                  f"holds {echo(foreign)}); refusing to replace it: name a new "
+                                  "path")
+        _writable_directory(text, path.parent, "its directory")
+        return path
+
+    def _made_by_us(self, path: Path) -> bool:
+        try:
+            with path.open("rb") as f:
+                head = f.read(max(map(len, self.magics)))
+        except OSError as exc:
+            raise OutputPathError(f"{echo(str(path))}: cannot be read to check what it is "
+                                  f"({os.strerror(exc.errno or 0)})") from None
+        return head.startswith(self.magics)
+
+
+#: ``hilctl export --out``: NWB (HDF5), Parquet and MATLAB level-5 files, CSV and Parquet
+#: directories.
+export_output = ExportOutput((b"\x89HDF\r\n\x1a\n", b"PAR1", b"MATLAB 5.0"),
+                             (".parquet", ".csv", ".json"))
+
+
 def output_dir(text: str) -> Path:
     """A directory the command writes into, made (with its parents) if missing: a directory or
     nothing, under a writable directory. The argparse ``type`` of ``--out DIR``, ``--plots``,

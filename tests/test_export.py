@@ -20,6 +20,8 @@ from pynwb import NWBHDF5IO
 from test_fuzz_mcap import write_realtime_trial
 
 import hilctl
+import hilctl.errors
+import hilctl.export
 from hilctl.cli import main
 from hilctl.drivers.sensor_calibration import LoadCellCalibration
 from hilctl.export.nwb import SERIES, _sensor_scaling
@@ -249,10 +251,29 @@ def test_a_missing_run_or_an_unwritable_path_is_one_message(trial, tmp_path, cap
     before = sorted(tmp_path.rglob("*"))
     args = [a.format(tmp=tmp_path, trial=trial) for a in argv]
     capsys.readouterr()
-    assert main(["export", *args, "--to", "nwb"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert names in err and "\n" not in err
+    try:
+        status = main(["export", *args, "--to", "nwb"])
+    except SystemExit as exit_:  # a flag refused as it is read (argparse's one line)
+        status = exit_.code
+    assert status == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert names in err and "Traceback" not in err
     assert sorted(tmp_path.rglob("*")) == before
+
+
+def test_what_an_export_did_not_make_is_never_replaced(trial, tmp_path, capsys):
+    precious = tmp_path / "notes"
+    precious.mkdir()
+    (precious / "notes.txt").write_text("data\n")
+    (tmp_path / "notes.nwb").write_text("data\n")
+    for out in (precious, tmp_path / "notes.nwb"):
+        with pytest.raises(SystemExit) as exit_:
+            main(["export", str(trial), "--to", "csv", "--out", str(out)])
+        assert exit_.value.code == 2
+        assert "refusing to" in capsys.readouterr().err
+        with pytest.raises(hilctl.errors.UserError, match="refusing to"):
+            hilctl.export.export(trial, "csv", out)
+    assert (precious / "notes.txt").read_text() == (tmp_path / "notes.nwb").read_text()
 
 
 def test_a_run_export_replaces_an_older_one_whole(run_dir, tmp_path):

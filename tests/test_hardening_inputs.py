@@ -38,6 +38,7 @@ INPUTS: dict[str, list[str]] = {
     "calibration show ref": ["calibration", "show", "{}"],
     "analyze trial": ["analyze", "{}"],
     "report target": ["report", "{}", "--out", "r.html"],
+    "export target": ["export", "{}", "--to", "parquet", "--out", "x.parquet"],
     "replay trial": ["replay", "{}", "--verify"],
     "recover path": ["recover", "{}"],
     "ddf file": ["ddf", "{}"],
@@ -62,7 +63,8 @@ SPECIALS: dict[str, tuple[str, str]] = {
     "5 GiB file": ("huge.bin", "larger than"),
 }
 #: A directory is what these name anyway (a run's directory, a run id looked up in the registry).
-DIRECTORY_ACCEPTED = {"report target", "calibration show ref", "simulate --calibration",
+DIRECTORY_ACCEPTED = {"report target", "export target", "calibration show ref",
+                      "simulate --calibration",
                       "run --calibration", "serve --calibration", "protocol run --calibration",
                       "loop --calibration", "bench loop --calibration"}
 #: No sub-command's refusal is longer (a protocol's lists its file and the problem).

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 from hilctl.export import DEFAULT_DATA_DIR, FORMATS
+from hilctl.input_files import input_dir
+from hilctl.output_paths import export_output
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -15,13 +16,14 @@ def configure(p: argparse.ArgumentParser) -> None:
         "row of its trials table per trial; nwbinspector-clean), parquet (the tick table, "
         "the metadata and events as file metadata; a directory of one file per trial for a "
         "run), mat (a .mat with a struct per trial) or csv (a directory: ticks, events and "
-        "metadata per trial). Nothing is left behind when the input is bad.")
+        "metadata per trial). Nothing is left behind when the input is bad, and nothing an "
+        "export did not make is overwritten.")
     p.add_argument("target", metavar="TRIAL.mcap|RUN_DIR|RUN_ID")
     p.add_argument("--to", required=True, choices=FORMATS, help="the format")
-    p.add_argument("--out", metavar="PATH",
+    p.add_argument("--out", metavar="PATH", type=export_output,
                    help="where to write (default: beside the trial, or in the run directory, "
                         "named after it)")
-    p.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, metavar="DIR",
+    p.add_argument("--data-dir", type=input_dir, default=str(DEFAULT_DATA_DIR), metavar="DIR",
                    help="where protocol runs and calibrations live (default %(default)s)")
     nwb = p.add_argument_group("NWB session and subject")
     nwb.add_argument("--experimenter", help="who ran the experiment ('Last, First')")

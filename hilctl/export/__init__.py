@@ -84,6 +84,13 @@ def export(target: str | Path, to: str, out: str | Path | None = None, *,
     # a run, and CSV always, is a directory
     destination = Path(out) if out is not None else Path(f"{stem}{module.SUFFIX}"
                                                           if single_file else f"{stem}-{to}")
+    if out is not None:  # the Python API gets the check ``--out`` gets from argparse
+        from hilctl.output_paths import OutputPathError, export_output
+
+        try:
+            export_output(str(destination))
+        except OutputPathError as exc:
+            raise UserError(f"--out {exc}") from None
     session = session or Session()
     try:
         with _atomic(destination, single_file) as tmp:
