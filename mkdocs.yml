@@ -36,16 +36,19 @@ nav:
       - The operator service: guide/service.md
       - Trials and the real-time loop: guide/trials.md
       - Experiment protocols: guide/protocols.md
+      - A study, the thesis's campaign: guide/study.md
       - The simulated preparation and calibration: guide/calibration.md
       - Analysis and reports: guide/analysis.md
       - Export and notebooks: guide/export.md
       - Sweeps: guide/sweeps.md
       - A real rig: guide/real-rig.md
+      - A CANopen bench: guide/bench-canopen.md
   - Reference:
       - CLI: reference/cli.md
       - HTTP API: reference/http-api.md
       - Rig configuration (TOML): reference/rig-toml.md
       - CAN frames: reference/can-frames.md
+      - CANopen rigs: reference/canopen.md
       - Serial stimulator frames: reference/stimulator.md
       - The simulated rig (rig-sim): reference/rig-sim.md
       - Loop command channel: reference/loop-commands.md

@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("run", "run one real-time trial on a rig"),
     "serve": ("serve", "run the operator service (API, web page) with the loop under it"),
     "protocol": ("protocol", "list, validate, plan and run experiment protocols"),
+    "study": ("study", "run a study (the thesis's campaign), each trial predicted first"),
     "calibration": ("calibration", "list and show stimulation calibrations"),
     "analyze": ("analyze", "metrics, hop table, return map and timing of a trial log"),
     "report": ("report", "write an HTML report (figures and tables) of a trial or a run"),
@@ -35,6 +36,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "ddf": ("ddf", "import an Aurora Scientific .ddf file (work loop, twitch, tetanus)"),
     "workloop": ("workloop", "work and power per cycle of an Aurora .ddf work-loop trial"),
     "rig-sim": ("rig_sim", "simulated rig on pseudo-terminals (SLCAN + stimulator)"),
+    "canopen": ("canopen", "the CANopen nodes on a rig's bus, one node's identity and state"),
     "loop": ("loop", "the loop process: one rig, trials on command (started by hilctl serve)"),
     "bench": ("bench", "benchmarks that print figures"),
 }

@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Protocol, runtime_checkable
 
 import can
 
@@ -23,6 +24,15 @@ from hilctl.drivers.interfaces import ConfigurationError, LifecycleError, Lifecy
 from hilctl.drivers.lifecycle import Lifecycle
 from hilctl.drivers.sensor_calibration import EncoderCalibration, LoadCellCalibration
 from hilctl.drivers.socket_url import is_socket_url
+
+
+@runtime_checkable
+class RawFrameBus(Protocol):
+    """A bus with a hot path of plain frames beside python-can's Messages: FastSlcanBus (one
+    syscall for everything the adapter sent), the lock-step rig's LockstepBus (no copies)."""
+
+    def send_frame(self, frame_id: int, data: bytes) -> None: ...
+    def recv_frames(self) -> Sequence[Frame]: ...
 
 
 def open_bus(config: CanConfig) -> can.BusABC:
@@ -39,6 +49,10 @@ def open_bus(config: CanConfig) -> can.BusABC:
                            sleep_after_open=0.0)
         if config.interface == "socketcan":
             return can.Bus(interface="socketcan", channel=config.channel)
+        if config.interface == "lockstep":  # the lock-step rig's in-process channel
+            from hilctl.drivers.sim.lockstep_bus import LockstepBus
+
+            return LockstepBus(channel=config.channel)
         return can.Bus(interface="virtual", channel=config.channel)
     except (can.CanError, OSError, ValueError) as exc:
         raise ConfigurationError(f"can.channel = {config.channel!r} "
@@ -59,6 +73,29 @@ def _recv_messages(bus: can.BusABC) -> list[Frame]:
     while (msg := recv(0.0)) is not None:
         frames.append((msg.arbitration_id, msg.data, msg.is_extended_id))
     return frames
+
+
+def frame_io(bus: can.BusABC) -> tuple[Callable[[int, bytes], None],
+                                       Callable[[], Sequence[Frame]]]:
+    """(send one frame, receive every frame that has arrived) on ``bus``: a raw bus's hot path
+    (no Message objects: the fast SLCAN bus, the lock-step bus), python-can's Messages on any
+    other."""
+    if isinstance(bus, RawFrameBus):
+        return bus.send_frame, bus.recv_frames
+    return functools.partial(_send_message, bus), functools.partial(_recv_messages, bus)
+
+
+def _send_messages(bus: can.BusABC, frames: Sequence[tuple[int, bytes]]) -> None:
+    for frame_id, data in frames:
+        _send_message(bus, frame_id, data)
+
+
+def frames_sender(bus: can.BusABC) -> Callable[[Sequence[tuple[int, bytes]]], None]:
+    """Send several frames in order: in one write on the fast SLCAN bus, one by one on any
+    other (the CANopen rig's tick sends its RPDOs and the SYNC together)."""
+    if isinstance(bus, FastSlcanBus):
+        return bus.send_frames
+    return functools.partial(_send_messages, bus)
 
 
 class CanRig(Lifecycle):
@@ -98,14 +135,8 @@ class CanRig(Lifecycle):
     # -- lifecycle ---------------------------------------------------------------------------------
 
     def _on_configure(self) -> None:
-        self.bus = bus = open_bus(self._can_config)
-        self._send_frame: Callable[[int, bytes], None]
-        self._recv_frames: Callable[[], Sequence[Frame]]
-        if isinstance(bus, FastSlcanBus):  # its raw hot path: no Message objects, one syscall
-            self._send_frame, self._recv_frames = bus.send_frame, bus.recv_frames
-        else:
-            self._send_frame = functools.partial(_send_message, bus)
-            self._recv_frames = functools.partial(_recv_messages, bus)
+        self.bus = open_bus(self._can_config)
+        self._send_frame, self._recv_frames = frame_io(self.bus)
 
     def _on_deactivate(self) -> None:
         self.write_setpoint(self.encoder_cal.position_um(self.encoder_counts), enable=False)
