@@ -39,6 +39,7 @@ nav:
       - A study, the thesis's campaign: guide/study.md
       - The simulated preparation and calibration: guide/calibration.md
       - Analysis and reports: guide/analysis.md
+      - Export and notebooks: guide/export.md
       - Sweeps: guide/sweeps.md
       - A real rig: guide/real-rig.md
       - A CANopen bench: guide/bench-canopen.md
