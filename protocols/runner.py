@@ -52,6 +52,12 @@ class Provenance(BaseModel):
     step_source: str  # path of the step in the protocol file
     attempt: int
 
+    @property
+    def trial_id(self) -> str:
+        """The step's trial id in the registry and its file, when ``hilctl protocol run`` runs
+        it (the service names its trials itself)."""
+        return f"{self.run_id}-{self.step_index:03d}-a{self.attempt}"
+
 
 class StepOutcome(StrEnum):
     COMPLETED = "completed"  # data valid

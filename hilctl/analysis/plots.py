@@ -55,6 +55,13 @@ def _time(columns: Mapping[str, np.ndarray], dt_s: float) -> np.ndarray:
     return columns["time_s"] if "time_s" in columns else np.arange(len(columns["phase"])) * dt_s
 
 
+def _legend_below(ax, ncol: int = 3) -> None:
+    """The legend under the axes, where it cannot hide a peak or a point (the saved figure
+    grows to hold it: ``bbox_inches="tight"``)."""
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=ncol, fontsize="small",
+              frameon=False)
+
+
 def _shade_stance(ax, t: np.ndarray, phase: np.ndarray) -> None:
     ax.fill_between(t, 0, 1, where=phase == Phase.STANCE, transform=ax.get_xaxis_transform(),
                     color="tab:orange", alpha=0.2, linewidth=0, label="stance")
@@ -83,7 +90,7 @@ def length_figure(columns: Mapping[str, np.ndarray], params: ModelParams,
         ax.plot(t, columns["l_ce_m"][w] * _MM, label="fibre length l_ce")
     _shade_stance(ax, t, columns["phase"][w])
     ax.set(xlabel="time (s)", ylabel="length (mm)", title="Length command and measured length")
-    ax.legend(loc="best", fontsize="small")
+    _legend_below(ax)
     return fig
 
 
@@ -98,7 +105,7 @@ def com_figure(columns: Mapping[str, np.ndarray], params: ModelParams,
                label="landing height")
     _shade_stance(ax, t, columns["phase"][w])
     ax.set(xlabel="time (s)", ylabel="height (m)", title="Centre-of-mass trajectory")
-    ax.legend(loc="upper right", fontsize="small")
+    _legend_below(ax)
     return fig
 
 
@@ -131,7 +138,7 @@ def work_loop_figure(columns: Mapping[str, np.ndarray], params: ModelParams) -> 
         turn = int(np.argmax(x))
         ax.plot(x[:turn + 1], f[:turn + 1] * _MM, color="tab:red", label="loading")
         ax.plot(x[turn:], f[turn:] * _MM, color="tab:blue", label="unloading")
-        ax.legend(fontsize="small")
+        _legend_below(ax, ncol=2)
     else:
         ax.text(0.5, 0.5, "no complete stance", ha="center", transform=ax.transAxes)
     ax.set(xlabel="leg compression (mm)", ylabel="leg force (mN)", title="Leg work loop")
@@ -156,31 +163,38 @@ def return_map_figure(apexes_m: Sequence[float], fit: Mapping) -> Figure:
             fp = fit["fixed_point_m"] * _MM
             ax.plot(fp, fp, "*", markersize=12, color="tab:red",
                     label=f"fixed point {fp:.1f} mm")
-        ax.legend(fontsize="small")
+        _legend_below(ax, ncol=2)
     ax.set(xlabel="apex n (mm)", ylabel="apex n+1 (mm)", title="Return map")
     return fig
 
 
 def convergence_figure(runs: Sequence[tuple[str, Sequence[float]]]) -> Figure:
-    """Apex above landing over hops, one line per run; hop 0 is the drop height."""
+    """Apex above landing over hops, one line per run; hop 0 is the drop height. The title
+    says "several initial heights" only when there are several."""
     fig = Figure(figsize=_SIZE)
     ax = fig.add_subplot()
     for label, apexes in runs:
         ax.plot(np.arange(len(apexes)), np.asarray(apexes, dtype=float) * _MM, "o-",
                 markersize=3, label=label)
-    ax.set(xlabel="hop", ylabel="apex above landing (mm)",
-           title="Convergence from several initial heights")
+    title = ("Convergence from several initial heights" if len(runs) > 1
+             else f"Apex over hops ({runs[0][0]})" if runs else "Apex over hops")
+    ax.set(xlabel="hop", ylabel="apex above landing (mm)", title=title)
     if runs:
-        ax.legend(fontsize="small")
+        _legend_below(ax)
     return fig
 
 
 def apex_contour_figure(gains: Sequence[float], offsets: Sequence[float], apex_m: np.ndarray,
-                        title: str) -> Figure:
-    """Steady apex (mm) over the gain × offset grid; collapsed cells (NaN) are left blank."""
+                        title: str, collapsed: np.ndarray | None = None) -> Figure:
+    """Steady apex (mm) over the gain × offset grid. Every cell whose trial collapsed is
+    marked, and left out of the contours even when it had an apex before it fell; a cell with
+    no steady apex (NaN) is left blank."""
     fig = Figure(figsize=(5.6, 4.4))
     ax = fig.add_subplot()
-    z = np.ma.masked_invalid(np.asarray(apex_m, dtype=float) * _MM)
+    apex = np.asarray(apex_m, dtype=float)
+    fell = (np.zeros(apex.shape, dtype=bool) if collapsed is None
+            else np.asarray(collapsed, dtype=float) > 0)
+    z = np.ma.masked_where(fell | ~np.isfinite(apex), apex * _MM)
     if z.count() >= 2 and len(gains) >= 2 and len(offsets) >= 2:
         filled = ax.contourf(gains, offsets, z, levels=12, cmap="viridis")
         lines = ax.contour(gains, offsets, z, levels=filled.levels, colors="k",
@@ -190,9 +204,13 @@ def apex_contour_figure(gains: Sequence[float], offsets: Sequence[float], apex_m
     gx, gy = np.meshgrid(gains, offsets)
     blank = np.ma.getmaskarray(z)
     ax.plot(gx[~blank], gy[~blank], ".", color="k", markersize=3, label="cells")
-    if blank.any():
-        ax.plot(gx[blank], gy[blank], "x", color="tab:red", label="collapsed", clip_on=False)
-    ax.legend(fontsize="small", loc="upper right", framealpha=0.8)
+    if fell.any():
+        ax.plot(gx[fell], gy[fell], "x", color="tab:red", label="collapsed", clip_on=False)
+    unsteady = blank & ~fell
+    if unsteady.any():
+        ax.plot(gx[unsteady], gy[unsteady], "o", mfc="none", color="tab:grey",
+                label="no steady apex", clip_on=False)
+    _legend_below(ax)
     ax.set(xlabel="normalised gain G_n", ylabel="offset", title=title)
     return fig
 
@@ -206,5 +224,5 @@ def delay_curves_figure(delays_ms: Sequence[float], curves: Mapping[str, Sequenc
                 label=label)
     ax.set(xlabel="reflex delay (ms)", ylabel="steady apex (mm)", title=title)
     if curves:
-        ax.legend(fontsize="small", ncol=2)
+        _legend_below(ax, ncol=4)
     return fig

@@ -12,6 +12,7 @@ ran (rebuilt by ``hilctl recover``, or its end never recorded) is replayed with 
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,7 +41,11 @@ class ReplayReport:
                 "note": self.note}
 
 
-def replay(path: str | Path) -> ReplayReport:
+#: Wraps the ticks as the replay walks them (``hilctl replay`` passes a progress bar).
+TickProgress = Callable[[list[int]], Iterable[int]]
+
+
+def replay(path: str | Path, progress: TickProgress = iter) -> ReplayReport:
     """Replay a real-time trial file; raises UserError if it is not one, or is damaged or cut
     short."""
     try:
@@ -49,10 +54,11 @@ def replay(path: str | Path) -> ReplayReport:
         raise UserError(f"{path}: cannot read the trial file ({exc})") from None
     if (problem := log.problem()) is not None:
         raise UserError(f"{path}: {problem}")
-    return replay_log(log, str(path))
+    return replay_log(log, str(path), progress)
 
 
-def replay_log(log: TrialLog, name: str = "trial") -> ReplayReport:
+def replay_log(log: TrialLog, name: str = "trial", progress: TickProgress = iter
+               ) -> ReplayReport:
     meta = log.metadata
     if "hilctl.loop" not in meta or "l_cmd_m" not in log.columns:
         raise UserError(f"{name}: no real-time tick data (hilctl.loop metadata, l_cmd_m); "
@@ -78,7 +84,7 @@ def replay_log(log: TrialLog, name: str = "trial") -> ReplayReport:
     changes = _changes_by_tick(log.param_changes)
     mismatched, first = 0, None
     first_fields: tuple[str, ...] = ()
-    for i, k in enumerate(ticks):
+    for i, k in enumerate(progress(ticks)):
         if k != i:
             raise UserError(f"{name}: ticks are not contiguous (tick {i} missing); "
                             f"run 'hilctl recover' first if the trial was interrupted")

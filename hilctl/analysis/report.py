@@ -25,7 +25,8 @@ body { font-family: sans-serif; margin: 2em; max-width: 75em; color: #222; }
 table { border-collapse: collapse; margin: 0.5em 0 1.5em; font-size: 0.9em; }
 th, td { border: 1px solid #ccc; padding: 0.2em 0.6em; text-align: right; }
 th { background: #eee; } td.l, th.l { text-align: left; }
-img { max-width: 100%; margin: 0.3em; } .figs { display: flex; flex-wrap: wrap; }
+img { max-width: 100%; height: auto; margin: 0.3em; }
+.figs { display: flex; flex-wrap: wrap; align-items: flex-start; }
 .note { color: #a33; }
 """
 _METRIC_ROWS = (

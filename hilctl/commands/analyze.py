@@ -61,9 +61,12 @@ def run(args: argparse.Namespace) -> int:
 
 def human_summary(a: TrialAnalysis, path: str, wall_s: float) -> str:
     m, p, rm = a.metrics, a.params, a.return_map
+    complete = sum(1 for h in a.hops if h["complete"])
+    incomplete = len(a.hops) - complete
     lines = [
         f"{path}: gain {p.gain:g}, offset {p.offset:g}, delay {p.delay_ms:g} ms, from "
-        f"{a.initial_height_m:g} m; {m['ticks']} ticks, {len(m['apex_heights_m'])} hops"
+        f"{a.initial_height_m:g} m; {m['ticks']} ticks, {complete} hops"
+        + (f" and {incomplete} incomplete" if incomplete else "")
         + (" — COLLAPSED" if m["collapsed"] else ""),
         f"  steady apex     {m['steady_apex_m'] * 1e3:8.1f} mm above landing "
         f"(spread {m['apex_spread_m'] * 1e3:.1f} mm, cycle {m['cycle'] or 'irregular'})",

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import sys
+import threading
+import time
 from pathlib import Path
 
 from pydantic import ValidationError
@@ -146,7 +148,7 @@ def run_run(args: argparse.Namespace) -> int:
     watcher = CalibrationWatcher(schedule, args.data_dir / "protocol_runs", inner, registry,
                                  args.rig, StimCode(args.stim_code or DEFAULT_STIM_CODE))
     try:
-        with _ProgressBar(schedule) as bar:
+        with _ProgressBar(schedule, args.time_scale) as bar:
             def progress(p: Progress) -> None:
                 bar.update(p)
                 watcher.update(p)
@@ -210,22 +212,69 @@ def load_limits(path: Path | None) -> RigLimits:
 
 
 class _ProgressBar:
-    """A tqdm bar over the planned seconds (it hides itself when stderr is not a terminal)."""
+    """The run's bar over its planned seconds: step i of n and its kind, the trial or the rest's
+    countdown, and the time left (tqdm's estimate). A ticker thread redraws it every second, so
+    a rest counts down and a long trial moves between the runner's reports; on a pipe it is
+    not shown at all."""
 
-    def __init__(self, schedule: Schedule) -> None:
-        from tqdm import tqdm
+    def __init__(self, schedule: Schedule, time_scale: float) -> None:
+        from hilctl.commands.progress import terminal_bar
 
-        self._bar = tqdm(total=round(schedule.total_duration_s, 1), unit="s", disable=None,
-                         bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} planned s [{elapsed}]")
+        self._schedule, self._time_scale = schedule, time_scale
+        self._bar = terminal_bar(
+            total=round(schedule.total_duration_s, 1), unit="s",
+            bar_format="{desc} {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} planned s "
+                       "[{elapsed}<{remaining}]{postfix}")
+        self._lock = threading.Lock()
+        self._now: Progress | None = None
+        self._since = time.monotonic()
+        self._stop = threading.Event()
+        self._ticker = threading.Thread(target=self._tick, name="progress", daemon=True)
+        if not self._bar.disable:
+            self._ticker.start()
 
     def update(self, p: Progress) -> None:
-        self._bar.n = round(p.planned_done_s, 1)
-        where = "" if p.state == RunState.FINISHED else f" {p.step_index + 1}/{p.n_steps} {p.kind}"
-        self._bar.set_description(p.state + where)
+        with self._lock:
+            self._now, self._since = p, time.monotonic()
+            self._draw()
+
+    def _draw(self) -> None:
+        p = self._now
+        if p is None:
+            return
+        if p.state in (RunState.FINISHED, RunState.ABORTED):
+            self._bar.set_description_str(p.state, refresh=False)
+            self._bar.set_postfix_str(p.message, refresh=False)
+            self._bar.n = round(p.planned_done_s, 1)
+            self._bar.refresh()
+            return
+        step = self._schedule.steps[p.step_index]
+        self._bar.set_description_str(f"step {p.step_index + 1}/{p.n_steps} {p.kind}",
+                                      refresh=False)
+        done_s = p.planned_done_s
+        if p.state == RunState.RUNNING:
+            elapsed_s = time.monotonic() - self._since
+            if p.kind == "rest":
+                wait_s = step.duration_s / self._time_scale
+                self._bar.set_postfix_str(f"rest {max(0.0, wait_s - elapsed_s):.0f} s left",
+                                          refresh=False)
+                done_s += min(step.duration_s, elapsed_s * self._time_scale)
+            else:
+                what = getattr(step, "label", None) or step.source
+                self._bar.set_postfix_str(f"{what}, {elapsed_s:.0f} s in", refresh=False)
+        self._bar.n = round(done_s, 1)
         self._bar.refresh()
+
+    def _tick(self) -> None:
+        while not self._stop.wait(1.0):
+            with self._lock:
+                self._draw()
 
     def __enter__(self) -> _ProgressBar:
         return self
 
     def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        if self._ticker.is_alive():
+            self._ticker.join()
         self._bar.close()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Iterable
 
 from hilctl.analysis.replay import replay
 
@@ -22,7 +23,7 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    report = replay(args.trial)
+    report = replay(args.trial, _progress)
     if args.json:
         print(json.dumps(report.as_json()))
     elif report.mismatched_ticks:
@@ -33,3 +34,10 @@ def run(args: argparse.Namespace) -> int:
     if report.note is not None and not args.json:
         print(f"note: {report.note}")
     return 1 if args.verify and report.mismatched_ticks else 0
+
+
+def _progress(ticks: list[int]) -> Iterable[int]:
+    from hilctl.commands.progress import terminal_bar
+
+    return terminal_bar(iterable=ticks, unit="tick", unit_scale=True, desc="replay",
+                        mininterval=0.5)

@@ -358,9 +358,11 @@ def sweep_figures(rows: Sequence[dict], spec: SweepSpec) -> Iterator[tuple[str, 
         for d, h in itertools.product(delays, heights):
             xs, ys, z = grid_table(rows, "gain", "offset", "steady_apex_m",
                                    delay_ms=d, initial_height_m=h)
+            *_, fell = grid_table(rows, "gain", "offset", "collapsed",
+                                  delay_ms=d, initial_height_m=h)
             yield (f"apex_contour_delay{d:g}ms_h{h:g}m.png",
                    plots.apex_contour_figure(xs, ys, z, f"Steady apex, delay {d:g} ms, "
-                                             f"from {h:g} m"))
+                                             f"from {h:g} m", collapsed=fell))
     if len(delays) > 1:
         for o, h in itertools.product(offsets, heights):
             curves = {f"G_n {g:g}": [_pick(rows, g, o, d, h)["steady_apex_m"] for d in delays]

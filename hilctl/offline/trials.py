@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,21 +48,27 @@ def run_offline(trial: Trial, n_sub: int | None = None,
                          wall_s)
 
 
-def trial_metadata(trial: Trial, mode: str, **extra: object) -> dict[str, dict]:
-    """The metadata records every trial file carries, offline or real-time."""
+def trial_metadata(trial: Trial, mode: str, trial_id: str | None = None, **extra: object
+                   ) -> dict[str, dict]:
+    """The metadata records every trial file carries, offline or real-time. ``trial_id``: the
+    id the trial is known by (its registry row's); a file of a trial with none gets a fresh one,
+    so every file can be told apart from every other."""
     return {
         "hilctl.params": trial.params.model_dump(mode="json"),
-        "hilctl.trial": {"initial_height_m": trial.initial_height_m,
+        "hilctl.trial": {"trial_id": trial_id or uuid.uuid4().hex,
+                         "initial_height_m": trial.initial_height_m,
                          "duration_s": trial.duration_s, "mode": mode, **extra},
         "hilctl.software": {"version": __version__},
     }
 
 
 def write_offline_log(path: str | Path, trial: Trial, series: TrialSeries, mode: str,
+                      trial_id: str | None = None, start_time_ns: int | None = None,
                       **extra: object) -> None:
-    """Write ``series`` as a trial MCAP: one ``/hil/tick`` message per tick, events, metadata."""
-    with TrialLogWriter(path, trial.params.dt_s) as log:
-        for name, values in trial_metadata(trial, mode, **extra).items():
+    """Write ``series`` as a trial MCAP: one ``/hil/tick`` message per tick, events, metadata
+    (``start_time_ns``: where tick 0 sits on the time axis, by default now)."""
+    with TrialLogWriter(path, trial.params.dt_s, start_time_ns) as log:
+        for name, values in trial_metadata(trial, mode, trial_id, **extra).items():
             log.write_metadata(name, values)
         log.write_ticks({name: series.columns[name] for name in TICK_FIELDS})
         for tick, kind in series.events:

@@ -227,15 +227,17 @@ def _wait_ready(proc: subprocess.Popen[bytes], stdout: IO[bytes],
 
 @contextlib.contextmanager
 def recording(out_path: str | Path, metadata: Mapping[str, Mapping[str, Any]],
-              dt_s: float = TICK_S) -> Iterator[TickRing]:
-    """A fresh ring with a recorder process draining it into ``out_path``, for one trial.
+              dt_s: float = TICK_S, start_time_ns: int | None = None) -> Iterator[TickRing]:
+    """A fresh ring with a recorder process draining it into ``out_path``, for one trial
+    (stamped from ``start_time_ns``, by default the wall clock now).
 
     On exit the recorder is given the time to drain the ring and finish the file (it stops at
     the END record the loop pushes); if END never came it is stopped with SIGTERM, which also
     finishes the file: at once when the body raised, else after a timeout.
     """
     with TickRing.create() as ring:
-        proc = start_recorder_process(ring.name, out_path, metadata, dt_s, time.time_ns())
+        proc = start_recorder_process(ring.name, out_path, metadata, dt_s,
+                                      time.time_ns() if start_time_ns is None else start_time_ns)
         try:
             yield ring
         except BaseException:

@@ -28,6 +28,7 @@ from hilctl.offline.trials import write_offline_log
 from hilctl.protocols.isometric import PRE_STIMULUS_S, isometric_results, pulse_times
 from hilctl.protocols.plan import PlannedIsometric, PlannedTrial
 from hilctl.protocols.runner import Provenance, StepOutcome, TrialOutcome
+from hilctl.runs.timeline import RunTimeline
 from hilctl.virtual_env.calibration_data import default_calibration
 from hilctl.virtual_env.leg import Leg
 from hilctl.virtual_env.metrics import trial_metrics
@@ -58,6 +59,7 @@ class OfflineExecutor:
         self.seed = seed
         self.plant_config = plant or PlantConfig()
         self.sleep = sleep
+        self.timeline = RunTimeline()
         self.plant = Plant(self.plant_config, seed=seed)
         # the VCM holds the muscle at the leg's landing length, as the loop's contractions do
         params = ModelParams()
@@ -75,7 +77,8 @@ class OfflineExecutor:
             series = first_hops(series, step.n_hops)
         metrics = trial_metrics(series.columns, trial.params, series.collapsed)
         metrics["peak_force_n"] = float(series["force_n"].max()) if len(series) else 0.0
-        write_offline_log(out_path, trial, series, "protocol-offline", n_hops=step.n_hops,
+        write_offline_log(out_path, trial, series, "protocol-offline", provenance.trial_id,
+                          self.timeline.start(trial.duration_s), n_hops=step.n_hops,
                           **{"protocol": provenance.model_dump(mode="json")})
         return TrialOutcome(status=StepOutcome.COLLAPSED if series.collapsed
                             else StepOutcome.COMPLETED,
@@ -106,15 +109,18 @@ class OfflineExecutor:
         metrics = isometric_results(np.arange(n_ticks) * dt, force, PRE_STIMULUS_S + times[-1],
                                     step.rate_pps)
         metadata = {
+            "hilctl.trial": {"trial_id": provenance.trial_id, "mode": "protocol-offline"},
             "hilctl.isometric": {**step.model_dump(mode="json", exclude={"field_sources"}),
                                  "mode": "protocol-offline", "pre_stimulus_s": PRE_STIMULUS_S},
             "hilctl.protocol": provenance.model_dump(mode="json"),
         }
-        write_isometric_log(out_path, dt, force, pulses, metadata)
+        write_isometric_log(out_path, dt, force, pulses, metadata,
+                            self.timeline.start(n_ticks * dt))
         return TrialOutcome(status=StepOutcome.COMPLETED, metrics=metrics, mcap_path=out_path)
 
     def rest(self, duration_s: float, wait_s: float) -> None:
         self.plant.rest(duration_s)
+        self.timeline.rest(duration_s)
         self.sleep(wait_s)
 
 
@@ -129,8 +135,10 @@ def first_hops(series: TrialSeries, n_hops: int) -> TrialSeries:
 
 
 def write_isometric_log(path: str | Path, dt_s: float, force_n: np.ndarray, pulses: np.ndarray,
-                        metadata: Mapping[str, Mapping[str, Any]]) -> None:
-    """One message per tick on ``/hil/isometric``, and metadata records stored as JSON text."""
+                        metadata: Mapping[str, Mapping[str, Any]], start_time_ns: int = 0
+                        ) -> None:
+    """One message per tick on ``/hil/isometric`` (tick k at ``start_time_ns + k·dt``), and
+    metadata records stored as JSON text."""
     with Path(path).open("wb") as f:
         writer = Writer(f, chunk_size=64 * 1024, compression=CompressionType.ZSTD,
                         enable_data_crcs=True)
@@ -144,6 +152,7 @@ def write_isometric_log(path: str | Path, dt_s: float, force_n: np.ndarray, puls
         dt_ns = round(dt_s * 1e9)
         for k, (force, count) in enumerate(zip(force_n.tolist(), pulses.tolist(), strict=True)):
             record = {"tick": k, "time_s": k * dt_s, "force_n": force, "pulses": int(count)}
-            writer.add_message(channel, log_time=k * dt_ns, publish_time=k * dt_ns, sequence=k,
+            t = start_time_ns + k * dt_ns
+            writer.add_message(channel, log_time=t, publish_time=t, sequence=k,
                                data=json.dumps(record, allow_nan=False).encode())
         writer.finish()

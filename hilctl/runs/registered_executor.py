@@ -46,7 +46,7 @@ class RegisteredExecutor:
             reg.create_protocol_run(provenance.run_id, provenance.protocol_name,
                                     provenance.protocol_sha256)
         reg.set_protocol_run(provenance.run_id, RecordStatus.RUNNING)
-        trial_id = f"{provenance.run_id}-{provenance.step_index:03d}-a{provenance.attempt}"
+        trial_id = provenance.trial_id
         reg.create_trial(trial_id, params, protocol_run_id=provenance.run_id,
                          protocol_step=provenance.step_index,
                          protocol_name=provenance.protocol_name,

@@ -21,6 +21,7 @@ from hilctl.protocols.runner import Provenance, TrialOutcome
 from hilctl.recording.recorder import recording
 from hilctl.recording.trial_log import read_trial_log
 from hilctl.runs.calibration import uncalibrated_bench
+from hilctl.runs.timeline import RunTimeline
 from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.rigs import (
     LOCKSTEP,
@@ -48,6 +49,7 @@ class RealtimeExecutor:
         self._stack = contextlib.ExitStack()
         self._runtime: LoopRuntime | None = None
         self._rig_meta: dict = {}
+        self._timeline = RunTimeline()
 
     def _loop(self) -> LoopRuntime:
         if self._runtime is None:
@@ -71,10 +73,14 @@ class RealtimeExecutor:
 
     def _recorded(self, trial: Trial, out: Path, provenance: Provenance, run) -> TrialSummary:
         runtime = self._loop()
-        metadata = runtime.trial_metadata(trial, self._rig_meta, "protocol-realtime")
+        lockstep = self._rig == LOCKSTEP
+        metadata = runtime.trial_metadata(
+            trial, self._rig_meta, "protocol-lockstep" if lockstep else "protocol-realtime")
+        metadata["hilctl.trial"]["trial_id"] = provenance.trial_id
         metadata["hilctl.protocol"] = provenance.model_dump(mode="json")
-        with recording(out, metadata, trial.params.dt_s) as ring:
-            return run(runtime, LockstepRing(ring) if self._rig == LOCKSTEP else ring)
+        with recording(out, metadata, trial.params.dt_s,
+                       self._timeline.start(trial.duration_s)) as ring:
+            return run(runtime, LockstepRing(ring) if lockstep else ring)
 
     def run_trial(self, step: PlannedTrial, out_path: Path, provenance: Provenance
                   ) -> TrialOutcome:
@@ -115,6 +121,7 @@ class RealtimeExecutor:
         whole ``duration_s`` in model time (rig-sim's and a bench's rest in real time)."""
         if self._runtime is not None and self._rig == LOCKSTEP:
             self._runtime.rig.rest(duration_s)  # type: ignore[attr-defined]
+        self._timeline.rest(duration_s)
         time.sleep(wait_s)
 
     def close(self) -> None:

@@ -39,28 +39,133 @@ async function act(label, fn) {
 }
 
 // -- status ----------------------------------------------------------------------------------
+// The banner says what the loop is doing now, in words: idle (with the last trial's outcome and
+// apex), running (tick and time), or a fault (what, at which tick, that the rig is safe, and the
+// Recover button); beside it, the protocol run going now, if any.
 
 function fmt(v, digits = 1) { return v === null || v === undefined ? "–" : Number(v).toFixed(digits); }
+
+const TICK_HZ = 2000;
+const FAULT_WORDS = {
+  sensor: "a sensor or drive stopped answering",
+  over_range: "the load cell went over range",
+  vcm_range: "the VCM command left its travel",
+  vcm_slew: "the VCM command moved faster than its slew limit",
+  non_finite: "the model produced a non-finite value",
+  estop: "emergency stop",
+  overruns: "too many overruns (ticks that missed their deadline)",
+  recorder: "the recorder fell behind",
+  safe_state_write_failed: "the safe-state command could not be written",
+};
+let lastStatus = null;
+let trialsById = new Map();   // id -> the trial as GET /trials gives it (its metrics)
+
+function faultWords(f) {
+  if (typeof f !== "object" || f === null) return String(f);
+  const what = FAULT_WORDS[f.reason] || (f.reason || "unknown fault").replaceAll("_", " ");
+  const detail = f.detail && f.detail !== what ? ` (${f.detail})` : "";
+  return `${what}${detail} at tick ${f.tick ?? "?"}`;
+}
+
+function recoverHint(faults, last) {
+  // a recorder fault leaves a file whose index may be incomplete: recover rebuilds it
+  if (!faults.some((f) => f && f.reason === "recorder")) return "";
+  const file = last && last.out ? last.out : "TRIAL.mcap";
+  return ` Run \`hilctl recover ${file}\` to rebuild the trial's file.`;
+}
+
+function apexText(trial) {
+  const m = trial && trial.metrics;
+  if (!m) return "";
+  const apex = m.steady_apex_m ?? m.max_apex_m;
+  return apex === null || apex === undefined ? "" : `, steady apex ${(apex * 1000).toFixed(1)} mm`;
+}
+
+function bannerOf(s) {
+  const faults = s.faults || [];
+  const last = s.last_trial;
+  if (s.state === "unavailable") {
+    return ["unavailable", "Loop unavailable" + (s.loop_error ? `: ${s.loop_error}` : "")];
+  }
+  if (s.state === "fault") {
+    const words = faults.length ? faults.map(faultWords).join("; ") : "fault latched";
+    return ["fault", `FAULT: ${words}. Rig safe: stimulation off, VCM held.` +
+      recoverHint(faults, last) + " Press Recover to clear it."];
+  }
+  const running = s.loop_trial || (s.active_trial && s.active_trial.status === "running" ? s.active_trial : null);
+  if (s.state === "active" || running) {
+    const id = (running && running.id) || "";
+    const tick = s.tick ?? 0;
+    return ["running", `Running trial ${id.slice(0, 8)}: tick ${tick}, ${(tick / TICK_HZ).toFixed(1)} s`];
+  }
+  if (!last) return ["idle", "Idle: no trial run yet"];
+  const known = trialsById.get(last.id);
+  const outcome = known ? known.status : last.status;
+  return ["idle", `Idle: last trial ${String(last.id).slice(0, 8)} ${outcome}` +
+    ` after ${fmt(last.ticks / TICK_HZ, 1)} s${apexText(known)}`];
+}
+
+function showBanner(s) {
+  const [state, text] = bannerOf(s);
+  const banner = $("banner");
+  banner.dataset.state = state;
+  $("banner-text").textContent = text;
+  $("recover").hidden = state !== "fault";
+}
 
 async function refreshStatus() {
   let s;
   try { s = await call("GET", "/status"); } catch (err) { return; }
+  lastStatus = s;
   const badge = $("state");
   badge.textContent = s.state;
   badge.dataset.state = s.state;
-  $("tick").textContent = s.tick ?? "–";
-  $("phase").textContent = s.phase ?? "–";
   const t = s.timing || {};
   $("late").textContent = fmt((t.lateness_us || {}).p999);
   $("tet").textContent = fmt((t.tet_us || {}).p99);
-  const faults = s.faults || [];
-  $("faults").hidden = faults.length === 0 && !s.loop_error;
-  $("faults").textContent = faults.length ? "faults: " + faults.map((f) => typeof f === "string" ? f : JSON.stringify(f)).join("; ")
-    : (s.loop_error ? "loop: " + s.loop_error : "");
+  showBanner(s);
+  showRun(s.protocol_run || null);
   const active = s.active_trial;
   $("active-trial").textContent = active ? `${active.id.slice(0, 8)} (${active.status})` : "none";
   $("active-trial").dataset.id = active ? active.id : "";
   showStimulationInUse(s.stimulation);
+}
+
+// -- the protocol run ------------------------------------------------------------------------
+
+let runShown = null;  // the id of the run in the panel
+
+function duration(s) {
+  if (s === null || s === undefined) return "–";
+  const t = Math.max(0, Math.round(s));
+  const m = Math.floor(t / 60), sec = t % 60;
+  return m ? `${m} min ${String(sec).padStart(2, "0")} s` : `${sec} s`;
+}
+
+function showRun(run) {
+  const panel = $("run-panel");
+  panel.hidden = !run;
+  runShown = run ? run.id : null;
+  if (!run) { panel.dataset.state = "none"; return; }
+  const p = run.progress;
+  panel.dataset.state = run.status;
+  $("run-id").textContent = `${run.id} (${run.status})`;
+  $("run-stop").disabled = !["running", "queued"].includes(run.status);
+  if (!p) {
+    $("run-step").textContent = `${run.protocol}: waiting for its first step`;
+    $("run-detail").textContent = "–";
+    $("run-bar").value = 0;
+    return;
+  }
+  const label = p.label ? ` "${p.label}"` : "";
+  $("run-step").textContent = `${run.protocol}: step ${p.step} of ${p.n_steps}, ${p.kind}${label}`;
+  const now = p.state === "rest" ? `rest: ${duration(p.rest_remaining_s)} left`
+    : (p.trial_id ? `trial ${p.trial_id.slice(0, 8)}` : p.state);
+  const eta = p.eta ? `, done at ${p.eta.slice(11, 19)} UTC` : "";
+  $("run-detail").textContent = `${now}; ${duration(p.remaining_s)} to go${eta}` +
+    (p.message ? `; ${p.message}` : "");
+  $("run-bar").max = p.planned_total_s || 1;
+  $("run-bar").value = Math.max(0, (p.planned_total_s || 0) - (p.remaining_s || 0));
 }
 
 // -- parameters ------------------------------------------------------------------------------
@@ -77,6 +182,22 @@ async function patchableFields() {
   return livePatchable;
 }
 
+// Units from the name's suffix (the project's convention: units in names), longest first.
+const UNITS = [["_m_per_s2", "m/s²"], ["_m_per_s", "m/s"], ["_ms", "ms"], ["_us", "µs"],
+  ["_um", "µm"], ["_mm", "mm"], ["_kg", "kg"], ["_hz", "Hz"], ["_pps", "pps"], ["_deg", "°"],
+  ["_ticks", "ticks"], ["_s", "s"], ["_n", "N"], ["_v", "V"], ["_m", "m"]];
+
+function unitOf(name) {
+  const hit = UNITS.find(([suffix]) => name.endsWith(suffix));
+  return hit ? hit[1] : "";
+}
+
+function shown(value) {
+  // four significant digits: 0.0002727, -2.996, 1.2; integers and words as they are
+  if (typeof value !== "number" || Number.isInteger(value)) return value === null ? "" : String(value);
+  return String(Number(value.toPrecision(4)));
+}
+
 async function loadParams() {
   let p;
   try { p = await call("GET", "/params"); } catch (err) { return; }
@@ -90,16 +211,20 @@ async function loadParams() {
     const tr = document.createElement("tr");
     const input = document.createElement("input");
     input.name = name;
-    input.value = value === null ? "" : value;
+    input.value = shown(value);
     input.dataset.original = input.value;
+    input.title = `${name} = ${value}`;
     input.disabled = !live.has(name);
-    input.title = input.disabled ? "fixed for a trial: give it when starting one" : "live: applied at a tick boundary";
+    input.title += input.disabled ? " (fixed for a trial: give it when starting one)" : " (live: applied at a tick boundary)";
     input.addEventListener("input", () => input.classList.toggle("changed", input.value !== input.dataset.original));
     const th = document.createElement("td");
     th.textContent = name;
     const td = document.createElement("td");
     td.append(input);
-    tr.append(th, td);
+    const unit = document.createElement("td");
+    unit.className = "unit";
+    unit.textContent = unitOf(name);
+    tr.append(th, td, unit);
     body.append(tr);
   }
 }
@@ -135,6 +260,8 @@ function metric(m, key, scale = 1, digits = 1) {
 async function refreshTrials() {
   let page;
   try { page = await call("GET", "/trials?limit=50"); } catch (err) { return; }
+  trialsById = new Map(page.trials.map((t) => [t.id, t]));
+  if (lastStatus) showBanner(lastStatus);
   const body = $("trials").querySelector("tbody");
   body.replaceChildren();
   for (const t of page.trials) {
@@ -277,21 +404,82 @@ function showStimulationInUse(stim) {
 }
 
 // -- live traces -----------------------------------------------------------------------------
+// One buffer of the last WINDOW_S seconds for every trace; the phase is drawn as coloured bands
+// behind the height and force traces (with a legend), not as a line of bare numbers.
 
+const PHASE_BANDS = [  // index = the loop's Phase value
+  { name: "flight", color: "rgba(47, 93, 138, 0.10)" },
+  { name: "stance", color: "rgba(31, 140, 60, 0.22)" },
+  { name: "extended flight", color: "rgba(192, 122, 20, 0.22)" },
+  { name: "collapsed", color: "rgba(192, 20, 26, 0.25)" },
+];
+const trace = { xs: [], cols: { y_m: [], force_n: [], stim: [], phase: [] }, samples: 0 };
 const plots = [];
+
+function decimalsFor(splits) {
+  // enough decimals that neighbouring ticks read differently (0.95, 1.00, 1.05 — not 1, 1, 1)
+  const step = splits.length > 1 ? Math.abs(splits[1] - splits[0]) : 0;
+  return step > 0 ? Math.min(6, Math.max(0, Math.ceil(-Math.log10(step) + 1e-9))) : 2;
+}
+
+const tickValues = (u, splits) => { const d = decimalsFor(splits); return splits.map((v) => v.toFixed(d)); };
+
+function paddedRange(u, lo, hi) {
+  // a span of at least 1 % of the level (or 0.01) so a flat trace keeps several readable ticks
+  if (lo === null || hi === null || !Number.isFinite(lo) || !Number.isFinite(hi)) return [0, 1];
+  const span = Math.max(hi - lo, Math.abs(hi) * 0.01, 0.01);
+  const mid = (hi + lo) / 2;
+  return [mid - span * 0.6, mid + span * 0.6];
+}
+
+function drawPhaseBands(u) {
+  const xs = trace.xs, ph = trace.cols.phase;
+  if (!xs.length) return;
+  const { ctx } = u;
+  const { top, height } = u.bbox;
+  ctx.save();
+  let start = 0;
+  for (let i = 1; i <= xs.length; i++) {
+    if (i < xs.length && ph[i] === ph[start]) continue;
+    const band = PHASE_BANDS[ph[start]];
+    if (band) {
+      const x0 = u.valToPos(xs[start], "x", true);
+      const x1 = u.valToPos(xs[Math.min(i, xs.length - 1)], "x", true);
+      ctx.fillStyle = band.color;
+      ctx.fillRect(x0, top, Math.max(1, x1 - x0), height);
+    }
+    start = i;
+  }
+  ctx.restore();
+}
+
+function makePhaseLegend() {
+  const el = $("phase-legend");
+  el.append("phase: ");
+  for (const band of PHASE_BANDS) {
+    const item = document.createElement("span");
+    item.className = "legend-item";
+    const swatch = document.createElement("span");
+    swatch.className = "swatch";
+    swatch.style.background = band.color;
+    item.append(swatch, band.name);
+    el.append(item);
+  }
+}
 
 function makePlots() {
   for (const el of document.querySelectorAll(".plot")) {
+    const field = el.dataset.field;
     const opts = {
-      width: Math.max(300, el.clientWidth - 2), height: 120,
+      width: Math.max(300, el.clientWidth - 2), height: 150,
       legend: { show: false },
-      scales: { x: { time: false } },
-      axes: [{ }, { label: el.dataset.label, size: 60 }],
+      scales: { x: { time: false }, y: { range: field === "stim" ? [0, 1] : paddedRange } },
+      axes: [{ label: "time in trial (s)", values: tickValues },
+        { label: el.dataset.label, size: 70, values: tickValues }],
       series: [{}, { label: el.dataset.label, stroke: "#2f5d8a", width: 1.5 }],
+      hooks: field === "stim" ? {} : { drawClear: [drawPhaseBands] },
     };
-    if (el.dataset.field === "phase") opts.scales.y = { range: [-0.2, 3.2] };
-    plots.push({ el, field: el.dataset.field, xs: [], ys: [], samples: 0,
-      plot: new uPlot(opts, [[], []], el) });
+    plots.push({ el, field, plot: new uPlot(opts, [[], []], el) });
   }
 }
 
@@ -300,28 +488,32 @@ let redraw = false;
 function onBatch(msg) {
   const fields = msg.fields;
   const it = fields.indexOf("time_s");
-  for (const p of plots) {
-    const iy = fields.indexOf(p.field);
-    for (const row of msg.ticks) {
-      const t = row[it];
-      if (p.xs.length && t < p.xs[p.xs.length - 1]) { p.xs = []; p.ys = []; } // a new trial
-      p.xs.push(t);
-      p.ys.push(row[iy]);
-      p.samples += 1;
+  const index = Object.fromEntries(Object.keys(trace.cols).map((f) => [f, fields.indexOf(f)]));
+  for (const row of msg.ticks) {
+    const t = row[it];
+    if (trace.xs.length && t < trace.xs[trace.xs.length - 1]) {  // a new trial
+      trace.xs = [];
+      for (const f in trace.cols) trace.cols[f] = [];
     }
-    const cut = p.xs.length ? p.xs[p.xs.length - 1] - WINDOW_S : 0;
-    let drop = 0;
-    while (drop < p.xs.length && p.xs[drop] < cut) drop++;
-    if (drop) { p.xs.splice(0, drop); p.ys.splice(0, drop); }
-    p.el.dataset.samples = p.samples;
+    trace.xs.push(t);
+    for (const f in trace.cols) trace.cols[f].push(row[index[f]]);
+    trace.samples += 1;
   }
+  const cut = trace.xs.length ? trace.xs[trace.xs.length - 1] - WINDOW_S : 0;
+  let drop = 0;
+  while (drop < trace.xs.length && trace.xs[drop] < cut) drop++;
+  if (drop) {
+    trace.xs.splice(0, drop);
+    for (const f in trace.cols) trace.cols[f].splice(0, drop);
+  }
+  for (const p of plots) p.el.dataset.samples = trace.samples;
   $("telemetry").textContent = `${msg.dropped + msg.ring_lost} lost`;
   redraw = true;
 }
 
 function draw() {
   if (redraw) {
-    for (const p of plots) p.plot.setData([p.xs, p.ys]);
+    for (const p of plots) p.plot.setData([trace.xs.slice(), trace.cols[p.field].slice()]);
     redraw = false;
   }
   requestAnimationFrame(draw);
@@ -360,6 +552,13 @@ function wire() {
     await act("trial stopped", () => call("POST", `/trials/${id}/stop`));
     refreshStatus(); refreshTrials();
   });
+  $("run-stop").addEventListener("click", async () => {
+    if (!runShown) { say("no protocol run is going"); return; }
+    const out = await act("protocol run stopped",
+      () => call("POST", `/protocol-runs/${encodeURIComponent(runShown)}/stop`));
+    if (out && out.message) say(out.message, true);
+    refreshStatus(); refreshTrials();
+  });
   $("calibration-select").addEventListener("change", () => {
     calibrationPicked = true;
     refreshCalibrations();
@@ -374,6 +573,7 @@ function wire() {
 }
 
 wire();
+makePhaseLegend();
 makePlots();
 makeCalibrationPlots();
 requestAnimationFrame(draw);
