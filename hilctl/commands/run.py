@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+import uuid
 from functools import partial
 from pathlib import Path
 
@@ -246,6 +247,7 @@ def run_realtime_trial(trial: Trial, options: RealtimeRunOptions, out: Path | No
             if out is None:
                 return runtime.run_trial(trial, None)
             metadata = runtime.trial_metadata(trial, rig_meta, "realtime")
+            metadata["hilctl.trial"]["trial_id"] = uuid.uuid4().hex  # no registry names it
             with recording(out, metadata, trial.params.dt_s) as ring:
                 summary = runtime.run_trial(trial, ring)
         finally:
@@ -272,6 +274,7 @@ def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | N
         if out is None:
             return runtime.run_trial(trial, None)
         metadata = runtime.trial_metadata(trial, rig_meta, "lockstep")
+        metadata["hilctl.trial"]["trial_id"] = uuid.uuid4().hex
         with recording(out, metadata, trial.params.dt_s) as ring:
             return runtime.run_trial(trial, LockstepRing(ring))
     finally:
@@ -295,5 +298,5 @@ def run(args: argparse.Namespace) -> int:
               f"p99.9 {late['p999']:.1f} max {late['max']:.1f}\n"
               f"  TET µs      p50 {tet['p50']:.1f} p99 {tet['p99']:.1f} "
               f"p99.9 {tet['p999']:.1f} max {tet['max']:.1f}\n"
-              f"  wrote {out}")
+              f"  wrote {out.resolve()}")
     return 0 if summary.status in (TrialStatus.DONE, TrialStatus.COLLAPSED) else 1

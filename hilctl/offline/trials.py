@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
 import time
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,11 +51,10 @@ def run_offline(trial: Trial, n_sub: int | None = None,
 def trial_metadata(trial: Trial, mode: str, trial_id: str | None = None, **extra: object
                    ) -> dict[str, dict]:
     """The metadata records every trial file carries, offline or real-time. ``trial_id``: the
-    id the trial is known by (its registry row's); a file of a trial with none gets a fresh one,
-    so every file can be told apart from every other."""
+    id the trial is known by (its registry row's, or one its writer makes up)."""
     return {
         "hilctl.params": trial.params.model_dump(mode="json"),
-        "hilctl.trial": {"trial_id": trial_id or uuid.uuid4().hex,
+        "hilctl.trial": {"trial_id": trial_id,
                          "initial_height_m": trial.initial_height_m,
                          "duration_s": trial.duration_s, "mode": mode, **extra},
         "hilctl.software": {"version": __version__},
@@ -66,8 +65,13 @@ def write_offline_log(path: str | Path, trial: Trial, series: TrialSeries, mode:
                       trial_id: str | None = None, start_time_ns: int | None = None,
                       **extra: object) -> None:
     """Write ``series`` as a trial MCAP: one ``/hil/tick`` message per tick, events, metadata
-    (``start_time_ns``: where tick 0 sits on the time axis, by default now)."""
+    (``start_time_ns``: where tick 0 sits on the time axis, by default now). A trial with no
+    id of its own is named by its start and its inputs, so a file written with a given start
+    is the same bytes every time."""
     with TrialLogWriter(path, trial.params.dt_s, start_time_ns) as log:
+        if trial_id is None:
+            key = f"{log.start_time_ns}:{mode}:{trial.model_dump_json()}".encode()
+            trial_id = hashlib.sha256(key).hexdigest()[:32]
         for name, values in trial_metadata(trial, mode, trial_id, **extra).items():
             log.write_metadata(name, values)
         log.write_ticks({name: series.columns[name] for name in TICK_FIELDS})

@@ -67,11 +67,13 @@ function faultWords(f) {
   return `${what}${detail} at tick ${f.tick ?? "?"}`;
 }
 
-function recoverHint(faults, last) {
-  // a recorder fault leaves a file whose index may be incomplete: recover rebuilds it
-  if (!faults.some((f) => f && f.reason === "recorder")) return "";
-  const file = last && last.out ? last.out : "TRIAL.mcap";
-  return ` Run \`hilctl recover ${file}\` to rebuild the trial's file.`;
+function recoverHint(s) {
+  // a recorder fault leaves the trial's file unfinished: `hilctl recover` rebuilds what it holds
+  const last = s.last_trial || {};
+  const fault = [...(s.faults || []), ...(last.faults || [])].find((f) => f && f.reason === "recorder");
+  if (!fault) return "";
+  const command = fault.recover || `hilctl recover ${last.out || "TRIAL.mcap"}`;
+  return ` Its file is unfinished: run \`${command}\` to rebuild it.`;
 }
 
 function apexText(trial) {
@@ -84,31 +86,36 @@ function apexText(trial) {
 function bannerOf(s) {
   const faults = s.faults || [];
   const last = s.last_trial;
-  if (s.state === "unavailable") {
+  const running = s.loop_trial || (s.active_trial && s.active_trial.status === "running" ? s.active_trial : null);
+  if (s.state === "unavailable" && !running) {
     return ["unavailable", "Loop unavailable" + (s.loop_error ? `: ${s.loop_error}` : "")];
   }
   if (s.state === "fault") {
     const words = faults.length ? faults.map(faultWords).join("; ") : "fault latched";
     return ["fault", `FAULT: ${words}. Rig safe: stimulation off, VCM held.` +
-      recoverHint(faults, last) + " Press Recover to clear it."];
+      recoverHint(s) + " Press Recover to clear it."];
   }
-  const running = s.loop_trial || (s.active_trial && s.active_trial.status === "running" ? s.active_trial : null);
   if (s.state === "active" || running) {
     const id = (running && running.id) || "";
-    const tick = s.tick ?? 0;
-    return ["running", `Running trial ${id.slice(0, 8)}: tick ${tick}, ${(tick / TICK_HZ).toFixed(1)} s`];
+    // the telemetry's latest tick when it is ahead: a busy loop answers status late
+    const tick = Math.max(s.tick ?? 0, trace.lastTick ?? 0);
+    const busy = s.state === "unavailable" ? " (the loop is busy and answers status late)" : "";
+    return ["running", `Running trial ${id.slice(0, 8)}: tick ${tick}, ${(tick / TICK_HZ).toFixed(1)} s${busy}`];
   }
   if (!last) return ["idle", "Idle: no trial run yet"];
   const known = trialsById.get(last.id);
-  const outcome = known ? known.status : last.status;
+  // the registry's word once it has one, the loop's until then (it finishes the row last)
+  const outcome = known && !["queued", "running"].includes(known.status) ? known.status : last.status;
   return ["idle", `Idle: last trial ${String(last.id).slice(0, 8)} ${outcome}` +
-    ` after ${fmt(last.ticks / TICK_HZ, 1)} s${apexText(known)}`];
+    ` after ${fmt(last.ticks / TICK_HZ, 1)} s${apexText(known)}.` + recoverHint(s)];
 }
 
 function showBanner(s) {
   const [state, text] = bannerOf(s);
   const banner = $("banner");
+  if (banner.dataset.state !== state && $("message").classList.contains("ok")) say("", true);  // "trial started" was news then, not now
   banner.dataset.state = state;
+  if (state !== "running") trace.lastTick = null;  // the next trial counts from its own tick 0
   $("banner-text").textContent = text;
   $("recover").hidden = state !== "fault";
 }
@@ -301,14 +308,24 @@ let stimulationInUse = null;   // {code, calibration_id} from the loop's status
 const calPlots = {};
 const fromZero = (u, lo, hi) => [0, (hi > 0 ? hi : 1) * 1.05];  // forces and ripple start at 0
 
+// Away from the plot, the legend reads the last point's values (uPlot would show "--"); over
+// it, the values of the point under the cursor.
+function legendAtRest(u) {
+  const n = u.data[0].length;
+  if (u.cursor.idx == null && n) u.setLegend({ idx: n - 1 });
+}
+
+const legendValue = (digits) => (u, v) => (v === null || v === undefined ? "–" : Number(v).toFixed(digits));
+
 function calPlot(id, xLabel, series, axes) {
   const el = $(id);
   const opts = {
     width: Math.max(280, el.clientWidth - 2), height: 200,
     legend: { show: true },
+    hooks: { setData: [legendAtRest], setCursor: [legendAtRest] },
     scales: { x: { time: false }, y: { range: fromZero }, ...(axes.scales || {}) },
     axes: [{ label: xLabel }, ...axes.y],
-    series: [{ label: xLabel }, ...series],
+    series: [{ label: xLabel, value: legendValue(1) }, ...series],
   };
   calPlots[id] = new uPlot(opts, [[], ...series.map(() => [])], el);
 }
@@ -316,12 +333,12 @@ function calPlot(id, xLabel, series, axes) {
 function makeCalibrationPlots() {
   const dots = (stroke) => ({ stroke, width: 1.5, points: { show: true, size: 7, fill: stroke } });
   calPlot("plot-ff", "rate (pps)",
-    [{ label: "plateau force (N)", ...dots("#2f5d8a") },
-     { label: "ripple (%)", scale: "ripple", dash: [4, 4], ...dots("#c07a14") }],
+    [{ label: "plateau force (N)", value: legendValue(3), ...dots("#2f5d8a") },
+     { label: "ripple (%)", value: legendValue(1), scale: "ripple", dash: [4, 4], ...dots("#c07a14") }],
     { scales: { ripple: { range: fromZero } },
       y: [{ label: "plateau force (N)", size: 60 },
           { label: "ripple (%)", scale: "ripple", side: 1, size: 50, grid: { show: false } }] });
-  calPlot("plot-rec", "amplitude (V)", [{ label: "force (N)", ...dots("#2f5d8a") }],
+  calPlot("plot-rec", "amplitude (V)", [{ label: "force (N)", value: legendValue(3), ...dots("#2f5d8a") }],
     { y: [{ label: "force (N)", size: 60 }] });
 }
 
@@ -413,7 +430,7 @@ const PHASE_BANDS = [  // index = the loop's Phase value
   { name: "extended flight", color: "rgba(192, 122, 20, 0.22)" },
   { name: "collapsed", color: "rgba(192, 20, 26, 0.25)" },
 ];
-const trace = { xs: [], cols: { y_m: [], force_n: [], stim: [], phase: [] }, samples: 0 };
+const trace = { xs: [], cols: { y_m: [], force_n: [], stim: [], phase: [] }, samples: 0, lastTick: null };
 const plots = [];
 
 function decimalsFor(splits) {
@@ -422,7 +439,16 @@ function decimalsFor(splits) {
   return step > 0 ? Math.min(6, Math.max(0, Math.ceil(-Math.log10(step) + 1e-9))) : 2;
 }
 
-const tickValues = (u, splits) => { const d = decimalsFor(splits); return splits.map((v) => v.toFixed(d)); };
+// The tick labels drawn, also kept on the plot's element (data-x-ticks, data-y-ticks): the
+// canvas holds only pixels, and the browser test reads what the operator reads.
+const tickValues = (axis) => (u, splits) => {
+  const d = decimalsFor(splits);
+  const labels = splits.map((v) => v.toFixed(d));
+  const el = u.root.parentElement;
+  el.dataset[axis + "Ticks"] = labels.join(" ");
+  el.dataset[axis + "Label"] = u.axes[axis === "x" ? 0 : 1].label;
+  return labels;
+};
 
 function paddedRange(u, lo, hi) {
   // a span of at least 1 % of the level (or 0.01) so a flat trace keeps several readable ticks
@@ -471,11 +497,11 @@ function makePlots() {
   for (const el of document.querySelectorAll(".plot")) {
     const field = el.dataset.field;
     const opts = {
-      width: Math.max(300, el.clientWidth - 2), height: 150,
+      width: Math.max(300, el.clientWidth - 2), height: 190,
       legend: { show: false },
       scales: { x: { time: false }, y: { range: field === "stim" ? [0, 1] : paddedRange } },
-      axes: [{ label: "time in trial (s)", values: tickValues },
-        { label: el.dataset.label, size: 70, values: tickValues }],
+      axes: [{ label: "time in trial (s)", values: tickValues("x"), labelSize: 20, size: 30 },
+        { label: el.dataset.label, size: 70, space: 24, values: tickValues("y") }],
       series: [{}, { label: el.dataset.label, stroke: "#2f5d8a", width: 1.5 }],
       hooks: field === "stim" ? {} : { drawClear: [drawPhaseBands] },
     };
@@ -487,7 +513,7 @@ let redraw = false;
 
 function onBatch(msg) {
   const fields = msg.fields;
-  const it = fields.indexOf("time_s");
+  const it = fields.indexOf("time_s"), itick = fields.indexOf("tick");
   const index = Object.fromEntries(Object.keys(trace.cols).map((f) => [f, fields.indexOf(f)]));
   for (const row of msg.ticks) {
     const t = row[it];
@@ -498,6 +524,7 @@ function onBatch(msg) {
     trace.xs.push(t);
     for (const f in trace.cols) trace.cols[f].push(row[index[f]]);
     trace.samples += 1;
+    trace.lastTick = row[itick];
   }
   const cut = trace.xs.length ? trace.xs[trace.xs.length - 1] - WINDOW_S : 0;
   let drop = 0;
@@ -543,7 +570,7 @@ function wire() {
       initial_height_m: Number($("initial_height_m").value), duration_s: Number($("duration_s").value),
     };
     const out = await act("trial started", () => call("POST", "/trials", body));
-    if (out) say(`trial ${out.id.slice(0, 8)} ${out.status}` + (out.tick !== null && out.tick !== undefined ? ` at tick ${out.tick}` : ""), true);
+    if (out) say(`started trial ${out.id.slice(0, 8)}` + (out.protocol_run_id ? ` of protocol run ${out.protocol_run_id}` : ""), true);
     refreshStatus(); refreshTrials();
   });
   $("stop").addEventListener("click", async () => {
