@@ -6,6 +6,7 @@ Playwright's waits are event-based (a selector appears); the timeouts are failur
 
 from __future__ import annotations
 
+import re
 import shutil
 from pathlib import Path
 
@@ -132,3 +133,133 @@ def test_start_a_trial_see_it_move_and_finish(page, tmp_path):
         assert outcome == "done", (outcome, page.get_attribute(ended + " td", "title"))
         row = page.text_content(ended)
         assert "done" in row and "MCAP" in row
+
+
+def _not_found(page) -> list[str]:
+    """The URLs the page asks for and the service does not have (a 404 in the console)."""
+    urls: list[str] = []
+    page.on("response", lambda r: urls.append(r.url) if r.status == 404 else None)
+    return urls
+
+
+def _ticks(page, plot: str, axis: str) -> list[str]:
+    """The tick labels drawn on a live plot's axis (the page keeps them on the element)."""
+    return (page.get_attribute(plot, f"data-{axis}-ticks") or "").split()
+
+
+@pytest.mark.skipif(not loop_available(),
+                    reason="needs the real loop: `hilctl loop` is not available yet")
+def test_the_page_reads_at_a_glance_through_idle_running_fault_and_idle_again(page, tmp_path):
+    missing = _not_found(page)
+    with Server(tmp_path / "data", sim=True) as server:
+        page.goto(server.url + "/")
+        page.wait_for_selector("#banner[data-state='idle']", timeout=GUARD_MS)
+        assert page.text_content("#banner-text") == "Idle: no trial run yet"
+        assert page.is_hidden("#recover") and page.is_hidden("#run-panel")
+        # the phase is named bands, not a trace of 0/1/2
+        legend = page.text_content("#phase-legend")
+        assert all(name in legend for name in ("flight", "stance", "extended flight"))
+        # parameters: a unit from the name, four significant digits at most
+        page.wait_for_selector("#params input[name='mass_kg']", state="attached")
+        row = page.locator("#params tr", has=page.locator("input[name='mass_kg']"))
+        assert row.locator("td.unit").text_content() == "kg"
+        mass = row.locator("input").input_value()
+        assert len(mass.lstrip("0.").replace(".", "")) <= 4, mass
+
+        page.fill("#token", server.token)
+        page.fill("#duration_s", "60")  # still running when the E-STOP comes, under any load
+        page.click("#start")
+        page.wait_for_selector("#banner[data-state='running']", timeout=GUARD_MS)
+        page.wait_for_selector("#plot-height:not([data-samples='0'])[data-samples]",
+                               timeout=GUARD_MS)
+        page.wait_for_selector("#plot-stim[data-x-ticks]", timeout=GUARD_MS)  # drawn with data
+        running = page.text_content("#banner-text")
+        trial = re.match(r"Running trial ([0-9a-f]{8}): tick \d+, \d+\.\d s", running)
+        assert trial, running
+        for plot, label in (("#plot-height", "height (m)"), ("#plot-force", "force (N)"),
+                            ("#plot-stim", "stimulation u")):
+            assert page.get_attribute(plot, "data-y-label") == label
+            assert page.get_attribute(plot, "data-x-label") == "time in trial (s)"
+        for plot in ("#plot-height", "#plot-force"):  # every tick reads differently
+            ticks = _ticks(page, plot, "y")
+            assert len(ticks) >= 3 and len(set(ticks)) == len(ticks), (plot, ticks)
+
+        page.click("#estop")
+        page.wait_for_selector("#banner[data-state='fault']", timeout=GUARD_MS)
+        fault = page.text_content("#banner-text")
+        # on a loaded machine the recorder may fall behind first: a fault of its own, named too
+        assert fault.startswith("FAULT: ") and fault.endswith(" Press Recover to clear it."), fault
+        assert re.search(r"emergency stop at tick \d+[.;]", fault), fault
+        assert ". Rig safe: stimulation off, VCM held." in fault, fault
+        assert page.is_visible("#recover")
+
+        page.click("#recover")
+        page.wait_for_selector("#banner[data-state='idle']", timeout=GUARD_MS)
+        idle = page.text_content("#banner-text")
+        assert re.match(rf"Idle: last trial {trial.group(1)} (aborted|failed) after \d+\.\d s",
+                        idle), idle
+        assert page.is_hidden("#recover")
+        assert page.request.get(server.url + "/favicon.svg").ok
+    assert missing == []  # the favicon included
+
+
+#: ``GET /status``'s ``protocol_run`` as docs/reference/http-api.md#protocol-runs gives it: a run
+#: resting between its trials.
+RESTING_RUN = {
+    "id": "20261221T205839Z-gain_set-2a89a194", "protocol": "gain_set",
+    "protocol_hash": "2a89a194" + "0" * 56, "status": "running",
+    "created_at": "2026-12-21T20:58:39.412+00:00", "finished_at": None, "error": None,
+    "trial_ids": ["653f89a1" + "0" * 24],
+    "progress": {"state": "rest", "step": 4, "n_steps": 9, "step_index": 3, "kind": "rest",
+                 "label": "recover", "steps_done": 3, "trial_id": None,
+                 "rest_remaining_s": 8.5, "elapsed_s": 41.2, "remaining_s": 95.3,
+                 "eta": "2026-12-21T21:00:56.000+00:00", "planned_total_s": 136.5,
+                 "message": ""},
+}
+
+
+def test_the_protocol_run_panel_shows_the_step_the_rest_and_stops_the_run(page, tmp_path):
+    """The panel against the documented payloads: the service's ``/status`` with the run that
+    docs/reference/http-api.md describes added, and the documented answer of the stop."""
+    import json
+
+    stops: list[tuple[str, str | None]] = []
+
+    def status(route):
+        body = route.fetch().json()
+        body["protocol_run"] = RESTING_RUN if not stops else {
+            **RESTING_RUN, "status": "aborted", "error": "stopped by the operator",
+            "progress": {**RESTING_RUN["progress"], "state": "aborted", "remaining_s": 0,
+                         "rest_remaining_s": None, "eta": None,
+                         "message": "stopped by the operator"}}
+        route.fulfill(json=body)
+
+    def stop(route):
+        stops.append((route.request.url, route.request.headers.get("authorization")))
+        route.fulfill(status=200, content_type="application/json", body=json.dumps({
+            "ok": True, "tick": None, "stopped_trial_id": None,
+            "protocol_run_id": RESTING_RUN["id"], "dropped_trial_ids": ["a" * 32] * 5,
+            "message": f"stopped protocol run {RESTING_RUN['id']} at step 4 of 9: "
+                       "5 queued trials dropped"}))
+
+    with Server(tmp_path / "data") as server:
+        page.route("**/api/v1/status", status)
+        page.route("**/api/v1/protocol-runs/*/stop", stop)
+        page.goto(server.url + "/")
+        page.wait_for_selector("#run-panel[data-state='running']", timeout=GUARD_MS)
+        assert page.text_content("#run-id") == f"{RESTING_RUN['id']} (running)"
+        assert page.text_content("#run-step") == 'gain_set: step 4 of 9, rest "recover"'
+        assert page.text_content("#run-detail") == (
+            "rest: 9 s left; 1 min 35 s to go, done at 21:00:56 UTC")
+        assert page.get_attribute("#run-bar", "max") == "136.5"
+        assert page.is_enabled("#run-stop")
+
+        page.fill("#token", server.token)
+        page.click("#run-stop")
+        page.wait_for_selector("#run-panel[data-state='aborted']", timeout=GUARD_MS)
+        assert stops == [(f"{server.api}/protocol-runs/{RESTING_RUN['id']}/stop",
+                          f"Bearer {server.token}")]  # one call, the run's one id
+        assert page.text_content("#message").startswith(
+            f"stopped protocol run {RESTING_RUN['id']} at step 4 of 9")
+        assert page.text_content("#run-detail").startswith("aborted; 0 s to go")
+        assert page.is_disabled("#run-stop")

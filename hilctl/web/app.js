@@ -63,7 +63,9 @@ let trialsById = new Map();   // id -> the trial as GET /trials gives it (its me
 function faultWords(f) {
   if (typeof f !== "object" || f === null) return String(f);
   const what = FAULT_WORDS[f.reason] || (f.reason || "unknown fault").replaceAll("_", " ");
-  const detail = f.detail && f.detail !== what ? ` (${f.detail})` : "";
+  // the detail without the words it repeats: "the recorder fell behind (tick ring full): ..."
+  const rest = f.detail && f.detail.startsWith(what) ? f.detail.slice(what.length).trim() : f.detail;
+  const detail = rest ? ` (${rest})` : "";
   return `${what}${detail} at tick ${f.tick ?? "?"}`;
 }
 
