@@ -263,3 +263,4 @@ def test_the_protocol_run_panel_shows_the_step_the_rest_and_stops_the_run(page, 
             f"stopped protocol run {RESTING_RUN['id']} at step 4 of 9")
         assert page.text_content("#run-detail").startswith("aborted; 0 s to go")
         assert page.is_disabled("#run-stop")
+        page.unroute_all(behavior="ignoreErrors")  # the page polls on after the service stops
