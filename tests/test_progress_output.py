@@ -109,3 +109,21 @@ def test_replay_json_on_a_pipe_is_only_the_json(trial_file):
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout)["ticks"] == 2000
     assert "replay:" not in done.stderr and "\r" not in done.stderr
+
+
+SWEEP = ("sweep", "--gain", "1,2", "--duration-s", "1", "--jobs", "1", "--no-plots",
+         "--out", "cells")
+
+
+def test_a_sweep_shows_its_cells_on_a_terminal(tmp_path):
+    status, out, shown = _on_a_terminal(_hilctl(*SWEEP), tmp_path)
+    assert status == 0, shown
+    assert "sweep: 100%" in shown and "2/2" in shown
+    assert out.startswith("2 cells (2 run, 0 skipped)")
+
+
+def test_a_sweeps_json_on_a_pipe_is_only_the_json(tmp_path):
+    done = _piped(_hilctl(*SWEEP, "--json"), tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert len(json.loads(done.stdout)["cells"]) == 2
+    assert "sweep:" not in done.stderr and "\r" not in done.stderr

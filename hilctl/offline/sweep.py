@@ -186,7 +186,7 @@ def _progress_bar(total: int, shown: bool) -> contextlib.AbstractContextManager:
         return contextlib.nullcontext(_NoBar())
     from tqdm import tqdm
 
-    return tqdm(total=total, unit="cell", file=sys.stderr)
+    return tqdm(total=total, desc="sweep", unit="cell", file=sys.stderr, dynamic_ncols=True)
 
 
 def _chunks(cells: list[Cell], n: int) -> list[list[Cell]]:
