@@ -26,6 +26,7 @@ from hilctl.recording.trial_log import read_trial_log
 _FRAME = re.compile(rb"t[0-9A-F]{3}([0-8])([0-9A-F]*)")
 CR = b"\r"
 _FLOOD_FRAMES = 20_000
+PTY_BUFFER_BYTES = 4096  # N_TTY_BUF_SIZE
 _MAX_FLOODS = 50  # ≈ 22 MB: a bounded link is full long before (it holds ≈ 100 KB)
 
 
@@ -98,6 +99,29 @@ def test_a_full_link_drops_whole_frames_and_counts_them(slcan_tcp: SlcanPort) ->
         assert _assert_whole_lines(data) == sent - slcan_tcp.link.frames_dropped
     finally:
         host.close()
+
+
+def test_a_plain_unix_client_that_stops_reading_finds_no_more_than_rig_sims_buffer() -> None:
+    """A client that bounds nothing (no SO_RCVBUF): on a Unix socket the queue is charged to
+    rig-sim's send buffer, so what waits for the client is at most that
+    (docs/reference/rig-sim.md)."""
+    port = SlcanPort(UnixLink())
+    port.adapter.bitrate, port.adapter.is_open = 1_000_000, True
+    host = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        host.connect(socket_address(port.link.path)[1])
+        port.receive()  # rig-sim's next tick accepts the connection
+        _flood_until_full(port)
+        host.setblocking(False)
+        queued = bytearray()
+        while select.select([host], [], [], 0)[0] and (chunk := host.recv(65536)):
+            queued += chunk
+        # no more than a pty holds (its line discipline's 4 KiB); without rig-sim's SO_SNDBUF
+        # the kernel's default buffer queues more (4158 bytes measured on Linux 6)
+        assert 0 < len(queued) < PTY_BUFFER_BYTES, len(queued)
+    finally:
+        host.close()
+        port.close()
 
 
 def test_a_host_that_hangs_up_mid_frame_does_not_tear_the_next_hosts_first_line(
