@@ -2,10 +2,12 @@
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
 
+from hilctl.analysis.plots import apex_contour_figure
 from hilctl.analysis.scoring import analyze_file, hop_table, return_map, timing_summary
 from hilctl.cli import main
 from hilctl.json_values import json_safe
@@ -181,3 +183,29 @@ def test_report_of_a_run_directory_covers_every_trial(tmp_path, capsys):
 def test_report_of_an_unknown_target_is_refused(tmp_path, capsys):
     assert main(["report", "nope", "--data-dir", str(tmp_path)]) == 2
     assert "TARGET 'nope'" in capsys.readouterr().err
+
+
+def test_the_summarys_hop_count_is_the_tables(tmp_path, capsys):
+    path, _ = _trial_file(tmp_path, duration_s=6.0, gain=2.0, offset=0.1)
+    assert main(["analyze", str(path)]) == 0
+    out = capsys.readouterr().out
+    said = re.search(r"ticks, (\d+) hops(?: and (\d+) incomplete)?", out)
+    assert said is not None, out
+    rows = [line for line in out.splitlines() if re.match(r"\s+\d+\s+(-?\d+\.\d|nan)", line)]
+    incomplete = [r for r in rows if r.endswith("(incomplete)")]
+    assert int(said[1]) == len(rows) - len(incomplete) and int(said[1]) > 0
+    assert int(said[2] or 0) == len(incomplete)
+
+
+def test_the_contour_marks_every_collapsed_cell_even_one_with_an_apex():
+    """cells.csv's collapsed=True is what is marked, not only the cells with no apex: a trial
+    can hop steadily before it falls."""
+    gains, offsets = [1.0, 2.0, 3.0], [0.01, 0.1]
+    apex = np.array([[np.nan, 0.3, 0.4], [0.2, 0.3, 0.4]])
+    collapsed = np.array([[1, 1, 0], [0, 0, 0]])  # (2.0, 0.01) collapsed after a steady apex
+    fig = apex_contour_figure(gains, offsets, apex, "t", collapsed=collapsed)
+    (marked,) = [line for line in fig.axes[0].lines if line.get_label() == "collapsed"]
+    assert sorted(zip(marked.get_xdata(), marked.get_ydata(), strict=True)) == [
+        (1.0, 0.01), (2.0, 0.01)]
+    legend = fig.axes[0].get_legend()
+    assert legend.get_bbox_to_anchor().y0 < fig.axes[0].bbox.y0  # under the axes, off the data
