@@ -264,3 +264,22 @@ def test_the_protocol_run_panel_shows_the_step_the_rest_and_stops_the_run(page, 
         assert page.text_content("#run-detail").startswith("aborted; 0 s to go")
         assert page.is_disabled("#run-stop")
         page.unroute_all(behavior="ignoreErrors")  # the page polls on after the service stops
+
+
+def test_a_reports_figures_keep_their_aspect_in_the_browser(page, tmp_path):
+    """Every figure of ``hilctl report`` drawn at its own width-to-height ratio, also beside a
+    taller one in the same row (where a flex row stretched it)."""
+    from hilctl.cli import main
+    from hilctl.offline.trials import run_offline, write_offline_log
+    from hilctl.virtual_env.params import ModelParams, Trial
+
+    trial = Trial(params=ModelParams(gain=2.0, offset=0.1), initial_height_m=1.2, duration_s=4.0)
+    path = tmp_path / "trial.mcap"
+    write_offline_log(path, trial, run_offline(trial).series, "simulate")
+    assert main(["report", str(path)]) == 0
+    page.goto(path.with_suffix(".html").as_uri())
+    shapes = page.eval_on_selector_all(
+        "img", "imgs => imgs.map(i => [i.naturalWidth, i.naturalHeight, i.width, i.height])")
+    assert len(shapes) >= 5
+    for natural_w, natural_h, shown_w, shown_h in shapes:
+        assert shown_w > 0 and abs(shown_h / shown_w - natural_h / natural_w) < 0.02, shapes
