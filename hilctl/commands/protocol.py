@@ -16,7 +16,10 @@ from pydantic import ValidationError
 
 import hilctl.protocols
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
+from hilctl.echo import echo
 from hilctl.errors import UserError
+from hilctl.input_files import read_input
+from hilctl.output_paths import output_dir
 from hilctl.protocols.errors import ProtocolInputError
 from hilctl.protocols.plan import (
     RigLimits,
@@ -26,8 +29,15 @@ from hilctl.protocols.plan import (
     format_schedule,
     plan_protocol,
 )
-from hilctl.protocols.runner import Progress, ProtocolRunner, RunState, TrialExecutor
+from hilctl.protocols.runner import (
+    Progress,
+    ProtocolRunner,
+    RunState,
+    TrialExecutor,
+    check_time_scale,
+)
 from hilctl.protocols.schema import (
+    MAX_PROTOCOL_BYTES,
     LoadedProtocol,
     ProtocolError,
     describe_errors,
@@ -63,7 +73,8 @@ def _executor(args: argparse.Namespace) -> TrialExecutor:
     in-process, deterministic) or a bench's CONFIG.toml."""
     if args.rig == "offline":
         return _offline(args)
-    if args.rig in ("sim", "lockstep") or Path(args.rig).is_file():
+    # anything standing at RIG is the rig file loader's to read or refuse by its type
+    if args.rig in ("sim", "lockstep") or Path(args.rig).exists():
         return _realtime(args)
     raise UserError(f"--rig {args.rig}: unknown rig; choose offline, sim, lockstep or a "
                     f"CONFIG.toml file")
@@ -90,16 +101,26 @@ def configure(p: argparse.ArgumentParser) -> None:
     run.add_argument("--rig", default="offline", metavar="RIG",
                      help="offline (the pure model), sim (hilctl rig-sim), lockstep (the rig "
                           "emulator in-process) or a bench CONFIG.toml (default %(default)s)")
-    run.add_argument("--time-scale", type=float, default=1.0, metavar="K",
+    run.add_argument("--time-scale", type=_time_scale, default=1.0, metavar="K",
                      help="divide rests by K (simulated rigs only; default %(default)s)")
     run.add_argument("--resume", metavar="RUN_ID", help="continue a run; completed steps skip")
-    run.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, metavar="DIR",
+    run.add_argument("--data-dir", type=output_dir, default=str(DEFAULT_DATA_DIR), metavar="DIR",
                      help="run directories go to DIR/protocol_runs, registry rows to "
                           "DIR/registry.sqlite (default %(default)s)")
     run.add_argument("--seed", type=int, default=0, help="simulation noise seed (default 0)")
     add_coupling_arguments(run)
     _add_limits(run)
     run.set_defaults(run=run_run)
+
+
+def _time_scale(text: str) -> float:
+    """``--time-scale``'s type: a number within the runner's range, checked before the run's
+    directory and registry are made."""
+    try:
+        return check_time_scale(float(text))
+    except ValueError as exc:  # a ProtocolInputError, or not a number at all
+        message = str(exc) if isinstance(exc, ProtocolInputError) else f"{echo(text)}: not a number"
+        raise argparse.ArgumentTypeError(message) from None
 
 
 def _add_limits(p: argparse.ArgumentParser) -> None:
@@ -203,10 +224,8 @@ def load_limits(path: Path | None) -> RigLimits:
     if path is None:
         return RigLimits()
     try:
-        data = load_yaml(path.read_bytes(), f"--limits {path}") or {}
-        return RigLimits.model_validate(data)
-    except OSError as exc:
-        raise UserError(f"--limits {path}: cannot read: {exc.strerror}") from exc
+        data = load_yaml(read_input(path, "--limits", MAX_PROTOCOL_BYTES), f"--limits {path}")
+        return RigLimits.model_validate(data or {})
     except ValidationError as exc:
         raise ProtocolError(str(path), describe_errors(exc)) from exc
 
