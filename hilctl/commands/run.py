@@ -253,8 +253,7 @@ def run_realtime_trial(trial: Trial, options: RealtimeRunOptions, out: Path | No
                 runtime.idle_hook = server.poll
             if out is None:
                 return runtime.run_trial(trial, None)
-            metadata = runtime.trial_metadata(trial, rig_meta, "realtime")
-            metadata["hilctl.trial"]["trial_id"] = uuid.uuid4().hex  # no registry names it
+            metadata = _named_metadata(runtime, trial, rig_meta, "realtime")
             summary = run_recorded(out, metadata, trial.params.dt_s,
                                    partial(runtime.run_trial, trial))
         finally:
@@ -288,8 +287,17 @@ def record_start_failure(runtime: LoopRuntime, trial: Trial, rig_meta: dict, mod
         return TrialSummary(faults=[fault], status=TrialStatus.FAILED,
                             timing=TickTimes(0).summary())
 
-    return run_recorded(out, runtime.trial_metadata(trial, rig_meta, mode), trial.params.dt_s,
+    return run_recorded(out, _named_metadata(runtime, trial, rig_meta, mode), trial.params.dt_s,
                         record)
+
+
+def _named_metadata(runtime: LoopRuntime, trial: Trial, rig_meta: dict, mode: str
+                    ) -> dict[str, dict]:
+    """The trial file's metadata, with a fresh trial id: no registry names a CLI trial, and
+    every file must be told apart from every other (docs/reference/mcap.md)."""
+    metadata = runtime.trial_metadata(trial, rig_meta, mode)
+    metadata["hilctl.trial"]["trial_id"] = uuid.uuid4().hex
+    return metadata
 
 
 def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | None
@@ -313,8 +321,7 @@ def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | N
             return record_start_failure(runtime, trial, rig_meta, "lockstep", out, exc)
         if out is None:
             return runtime.run_trial(trial, None)
-        metadata = runtime.trial_metadata(trial, rig_meta, "lockstep")
-        metadata["hilctl.trial"]["trial_id"] = uuid.uuid4().hex
+        metadata = _named_metadata(runtime, trial, rig_meta, "lockstep")
         return run_recorded(out, metadata, trial.params.dt_s, partial(runtime.run_trial, trial),
                             lockstep=True)
     finally:
