@@ -133,6 +133,13 @@ def test_start_a_trial_see_it_move_and_finish(page, tmp_path):
         assert outcome == "done", (outcome, page.get_attribute(ended + " td", "title"))
         row = page.text_content(ended)
         assert "done" in row and "MCAP" in row
+        # the banner says the trial is over, with its outcome and apex (not "running at tick 0")
+        page.wait_for_selector("#banner[data-state='idle'] #banner-text:has-text('steady apex')",
+                               timeout=GUARD_MS)
+        idle = page.text_content("#banner-text")
+        trial_id = page.get_attribute(ended, "data-id")
+        assert re.fullmatch(rf"Idle: last trial {trial_id[:8]} done after 12\.0 s, steady apex "
+                            r"\d+\.\d mm\.", idle), idle
 
 
 def _not_found(page) -> list[str]:
