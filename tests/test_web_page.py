@@ -87,6 +87,16 @@ def test_calibration_panel_plots_the_latest_and_the_one_picked(page, tmp_path):
             assert page.locator(f"{plot} canvas").count() == 1  # uPlot drew it
         legend = page.text_content("#plot-ff")
         assert "plateau force (N)" in legend and "ripple (%)" in legend
+        # the legend's values: the last point's at rest, the one under the cursor on hover
+        ff = default.force_frequency
+        values = page.locator("#plot-ff .u-value").all_text_contents()
+        assert values == [f"{ff[-1].rate_pps:.1f}", f"{ff[-1].plateau_force_n:.3f}",
+                          f"{ff[-1].ripple * 100:.1f}"], values
+        box = page.locator("#plot-ff .u-over").bounding_box()
+        page.mouse.move(box["x"] + 1, box["y"] + box["height"] / 2)
+        page.wait_for_selector(f"#plot-ff .u-value:text-is('{ff[0].rate_pps:.1f}')")
+        values = page.locator("#plot-ff .u-value").all_text_contents()
+        assert values[1] == f"{ff[0].plateau_force_n:.3f}", values
         figures = page.text_content("#calibration-figures")
         assert f"{default.twitch.time_to_peak_s * 1e3:.1f} ms" in figures
         assert f"model fit RMS error{default.model_fit.rms_error_n:.4f} N" in figures
