@@ -7,9 +7,11 @@ list every problem with its path in the file and run nothing.
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from pydantic import ValidationError
@@ -48,7 +50,7 @@ from hilctl.registry import RecordStatus, Registry
 from hilctl.runs.calibration import CalibrationWatcher
 from hilctl.runs.registered_executor import RegisteredExecutor
 from hilctl.runtime.status import record_of_run
-from hilctl.virtual_env.stimulation import DEFAULT_STIM_CODE, StimCode
+from hilctl.virtual_env.stimulation import DEFAULT_STIM_CODE, Calibration, StimCode
 
 LIBRARY = Path(hilctl.protocols.__file__).resolve().parent / "library"
 DEFAULT_DATA_DIR = Path("data")  # as the service's data_dir: protocol_runs/, registry.sqlite
@@ -93,16 +95,35 @@ def configure(p: argparse.ArgumentParser) -> None:
 
     plan = sub.add_parser("plan", help="print the schedule and its total duration; runs nothing")
     plan.add_argument("file", metavar="FILE")
+    plan.add_argument("--rig", choices=["offline"], default=None,
+                      help="offline: also predict each trial on the calibration's fitted "
+                           "preparation and flag those the rig's safety check would stop (VCM "
+                           "travel, slew, load-cell range)")
+    plan.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, metavar="DIR",
+                      help="where --calibration RUN_ID is looked up (default %(default)s)")
+    add_coupling_arguments(plan)
     _add_limits(plan)
     plan.set_defaults(run=run_plan)
 
     run = sub.add_parser("run", help="run a protocol, one MCAP per trial, resumable")
     run.add_argument("file", metavar="FILE")
+    add_run_arguments(run)
+    run.set_defaults(run=run_run, parser=run)
+
+
+def add_run_arguments(run: argparse.ArgumentParser) -> None:
+    """The rig, rests, resume, data and coupling options of a run (``protocol run``, ``study
+    run``)."""
     run.add_argument("--rig", default="offline", metavar="RIG",
                      help="offline (the pure model), sim (hilctl rig-sim), lockstep (the rig "
                           "emulator in-process) or a bench CONFIG.toml (default %(default)s)")
     run.add_argument("--time-scale", type=_time_scale, default=1.0, metavar="K",
-                     help="divide rests by K (simulated rigs only; default %(default)s)")
+                     help="wait each rest out in 1/K of its time: a simulated preparation still "
+                          "recovers for the whole rest (lockstep waits not at all); on a bench, "
+                          "K > 1 needs --allow-short-rests (default %(default)s)")
+    run.add_argument("--allow-short-rests", action="store_true",
+                     help="on a bench, let --time-scale cut the tissue's rests short (recorded "
+                          "in the run's journal)")
     run.add_argument("--resume", metavar="RUN_ID", help="continue a run; completed steps skip")
     run.add_argument("--data-dir", type=output_dir, default=str(DEFAULT_DATA_DIR), metavar="DIR",
                      help="run directories go to DIR/protocol_runs, registry rows to "
@@ -110,7 +131,6 @@ def configure(p: argparse.ArgumentParser) -> None:
     run.add_argument("--seed", type=int, default=0, help="simulation noise seed (default 0)")
     add_coupling_arguments(run)
     _add_limits(run)
-    run.set_defaults(run=run_run)
 
 
 def _time_scale(text: str) -> float:
@@ -157,17 +177,51 @@ def run_validate(args: argparse.Namespace) -> int:
 
 
 def run_plan(args: argparse.Namespace) -> int:
-    print(format_schedule(plan_protocol(resolve(args.file), load_limits(args.limits))))
+    schedule = plan_protocol(resolve(args.file), load_limits(args.limits))
+    print(format_schedule(schedule))
+    if args.rig == "offline":
+        print(_predicted_plan(schedule, args))
     return 0
 
 
+def _predicted_plan(schedule: Schedule, args: argparse.Namespace) -> str:
+    """``plan --rig offline``'s prediction section: the trials the rig would stop."""
+    from hilctl.offline.plan_check import format_predictions, predict_schedule
+    from hilctl.runs.calibration import resolve_calibration
+    from hilctl.virtual_env.calibration_data import default_calibration
+    from hilctl.virtual_env.preparation import PreparationParams
+
+    calibration = (default_calibration() if args.calibration is None
+                   else resolve_calibration(args.calibration, args.data_dir))
+    if calibration.model_fit is None:
+        raise UserError(f"--calibration {args.calibration}: it has no model fit to predict with")
+    coupling = coupling_from_args(args)
+    preparation = PreparationParams.model_validate(calibration.model_fit.params)
+    cells = predict_schedule(schedule, (preparation, coupling.stimulation), coupling)
+    what = (f"calibration {args.calibration or 'the default preparation'}, "
+            f"{coupling.series_elastic.value} tendon, VCM zero {coupling.zero_m * 1e3:.2f} mm")
+    return format_predictions(cells, what)
+
+
 def run_run(args: argparse.Namespace) -> int:
-    schedule = plan_protocol(resolve(args.file), load_limits(args.limits))
+    return run_schedule(args, plan_protocol(resolve(args.file), load_limits(args.limits)))
+
+
+def run_schedule(args: argparse.Namespace, schedule: Schedule,
+                 wrap: Callable[[TrialExecutor], TrialExecutor] | None = None,
+                 on_calibration: Callable[[Calibration], None] | None = None,
+                 command: tuple[str, ...] = ("protocol", "run")) -> int:
+    """Run ``schedule`` on ``args.rig`` as ``hilctl protocol run`` does; ``wrap`` puts an
+    executor around the rig's (a study's predictions), ``on_calibration`` is given the run's
+    calibration once made, and ``command`` is what the resume hint repeats."""
     inner = _executor(args)
     registry = Registry(args.data_dir / "registry.sqlite")
-    executor = RegisteredExecutor(inner, registry)
+    executor: TrialExecutor = RegisteredExecutor(inner, registry)
+    if wrap is not None:
+        executor = wrap(executor)
     watcher = CalibrationWatcher(schedule, args.data_dir / "protocol_runs", inner, registry,
-                                 args.rig, StimCode(args.stim_code or DEFAULT_STIM_CODE))
+                                 args.rig, StimCode(args.stim_code or DEFAULT_STIM_CODE),
+                                 on_calibration=on_calibration)
     try:
         with _ProgressBar(schedule, args.time_scale) as bar:
             def progress(p: Progress) -> None:
@@ -175,7 +229,9 @@ def run_run(args: argparse.Namespace) -> int:
                 watcher.update(p)
 
             runner = ProtocolRunner(schedule, executor, args.data_dir / "protocol_runs",
-                                    time_scale=args.time_scale, on_progress=progress)
+                                    time_scale=args.time_scale,
+                                    allow_short_rests=args.allow_short_rests,
+                                    on_progress=progress)
             try:
                 result = runner.run(resume=args.resume)
             except BaseException as exc:
@@ -195,13 +251,29 @@ def run_run(args: argparse.Namespace) -> int:
     print(f"run {result.run_id}: {result.status}; {len(result.ran)} steps run, "
           f"{len(result.skipped)} skipped; {result.run_dir}")
     if result.status == RunState.ABORTED:
-        print(f"aborted: {result.reason}\nresume with: hilctl protocol run {args.file} "
-              f"--resume {result.run_id}", file=sys.stderr)
+        print(f"aborted: {result.reason}\nresume with: "
+              f"{shlex.join(resume_argv(args, result.run_id, command))}", file=sys.stderr)
         return 1
     return 0
 
 
 # -- helpers ---------------------------------------------------------------------------------------
+
+
+def resume_argv(args: argparse.Namespace, run_id: str,
+                command: tuple[str, ...] = ("protocol", "run")) -> list[str]:
+    """The command that continues run ``run_id``: every flag the run was started with that is
+    not its default (the rig, the time scale, the preparation, the coupling), then
+    ``--resume``."""
+    argv = ["hilctl", *command, args.file]
+    for action in args.parser._actions:
+        value = getattr(args, action.dest, None)
+        if not action.option_strings or action.dest in ("help", "resume") \
+                or value == action.default:
+            continue
+        flag = action.option_strings[-1]
+        argv += [flag] if isinstance(action, argparse._StoreTrueAction) else [flag, str(value)]
+    return [*argv, "--resume", run_id]
 
 
 def _close_run(registry: Registry, schedule: Schedule, run_id: str, status: RecordStatus,
