@@ -21,6 +21,7 @@ from hilctl.protocols.plan import PlannedIsometric, PlannedTrial
 from hilctl.protocols.runner import Provenance, TrialOutcome
 from hilctl.recording.trial_log import read_trial_log
 from hilctl.runs.calibration import uncalibrated_bench
+from hilctl.runs.timeline import RunTimeline
 from hilctl.runtime.manager import LoopRuntime
 from hilctl.runtime.recorded import run_recorded
 from hilctl.runtime.rigs import (
@@ -55,6 +56,7 @@ class RealtimeExecutor:
         self._stack = contextlib.ExitStack()
         self._runtime: LoopRuntime | None = None
         self._rig_meta: dict = {}
+        self._timeline = RunTimeline()
         self._sim: SimRigProcess | None = None
 
     def _loop(self) -> LoopRuntime:
@@ -86,10 +88,13 @@ class RealtimeExecutor:
 
     def _recorded(self, trial: Trial, out: Path, provenance: Provenance, run) -> TrialSummary:
         runtime = self._loop()
-        metadata = runtime.trial_metadata(trial, self._rig_meta, "protocol-realtime")
+        lockstep = self._rig == LOCKSTEP
+        metadata = runtime.trial_metadata(
+            trial, self._rig_meta, "protocol-lockstep" if lockstep else "protocol-realtime")
+        metadata["hilctl.trial"]["trial_id"] = provenance.trial_id
         metadata["hilctl.protocol"] = provenance.model_dump(mode="json")
         return run_recorded(out, metadata, trial.params.dt_s, partial(run, runtime),
-                            lockstep=self._rig == LOCKSTEP)
+                            lockstep=lockstep, start_time_ns=self._timeline.start(trial.duration_s))
 
     def run_trial(self, step: PlannedTrial, out_path: Path, provenance: Provenance
                   ) -> TrialOutcome:
@@ -129,7 +134,9 @@ class RealtimeExecutor:
         """The rig stays configured, outputs safe. The lock-step rig's preparation rests the
         whole ``duration_s`` at once, in model time, with no wait (it has no wall clock).
         rig-sim's rests ``wait_s`` on its own clock and is told the rest of ``duration_s``
-        over its rest channel; a bench's tissue rests what is waited, ``wait_s``."""
+        over its rest channel; a bench's tissue rests what is waited, ``wait_s``. The run's
+        files leave the whole ``duration_s`` between them on its timeline."""
+        self._timeline.rest(duration_s)
         if self._rig == LOCKSTEP:
             if self._runtime is not None:  # before the first step the preparation is fresh
                 self._runtime.rig.rest(duration_s)  # type: ignore[attr-defined]
