@@ -35,6 +35,19 @@ INPUTS: dict[str, list[str]] = {
                                    "--data-dir", "data", "--calibration", "{}"],
     "protocol run --limits": ["protocol", "run", "fatigue_monitor", "--data-dir", "data",
                               "--limits", "{}"],
+    "protocol plan --calibration": ["protocol", "plan", "fatigue_monitor", "--rig", "offline",
+                                    "--calibration", "{}"],
+    "study plan file": ["study", "plan", "{}"],
+    "study plan --calibration": ["study", "plan", "fatigue_monitor", "--calibration", "{}"],
+    "study plan --limits": ["study", "plan", "fatigue_monitor", "--limits", "{}"],
+    "study run file": ["study", "run", "{}", "--data-dir", "data"],
+    "study run --calibration": ["study", "run", "fatigue_monitor", "--data-dir", "data",
+                                "--calibration", "{}"],
+    "study run --limits": ["study", "run", "fatigue_monitor", "--data-dir", "data",
+                           "--limits", "{}"],
+    "canopen scan --rig": ["canopen", "scan", "--rig", "{}"],
+    "canopen info --rig": ["canopen", "info", "1", "--rig", "{}"],
+    "canopen bringup --rig": ["canopen", "bringup", "--rig", "{}"],
     "calibration show ref": ["calibration", "show", "{}"],
     "analyze trial": ["analyze", "{}"],
     "report target": ["report", "{}", "--out", "r.html"],
@@ -65,6 +78,8 @@ SPECIALS: dict[str, tuple[str, str]] = {
 #: A directory is what these name anyway (a run's directory, a run id looked up in the registry).
 DIRECTORY_ACCEPTED = {"report target", "export target", "calibration show ref",
                       "simulate --calibration",
+                      "protocol plan --calibration", "study plan --calibration",
+                      "study run --calibration",
                       "run --calibration", "serve --calibration", "protocol run --calibration",
                       "loop --calibration", "bench loop --calibration"}
 #: No sub-command's refusal is longer (a protocol's lists its file and the problem).

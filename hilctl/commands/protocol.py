@@ -20,7 +20,7 @@ import hilctl.protocols
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
 from hilctl.echo import echo
 from hilctl.errors import UserError
-from hilctl.input_files import read_input
+from hilctl.input_files import input_dir, read_input
 from hilctl.output_paths import output_dir
 from hilctl.protocols.errors import ProtocolInputError
 from hilctl.protocols.plan import (
@@ -100,7 +100,7 @@ def configure(p: argparse.ArgumentParser) -> None:
                       help="offline: also predict each trial on the calibration's fitted "
                            "preparation and flag those the rig's safety check would stop (VCM "
                            "travel, slew, load-cell range)")
-    plan.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, metavar="DIR",
+    plan.add_argument("--data-dir", type=input_dir, default=str(DEFAULT_DATA_DIR), metavar="DIR",
                       help="where --calibration RUN_ID is looked up (default %(default)s)")
     add_coupling_arguments(plan)
     _add_limits(plan)

@@ -114,12 +114,14 @@ def run(args: argparse.Namespace) -> int:
     if args.rig is not None and not Path(args.rig).exists():
         raise UserError(f"--rig {echo(args.rig)}: no such file")
     rig = "sim" if args.sim else str(Path(args.rig).resolve()) if args.rig else None
+    # the loop's configuration first: a rig file refused leaves nothing behind
+    config = (service_loop_config(args, rig, settings.data_dir, settings.socket_path)
+              if rig is not None else None)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    if rig is not None:
+    if config is not None:
         # one service and loop per data directory: the lock is taken before anything starts
         # and kept for the service's life; the loop it starts inherits it
         lock_fd = lock_data_dir(settings.data_dir)
-        config = service_loop_config(args, rig, settings.data_dir, settings.socket_path)
         settings = settings.model_copy(update={
             "loop_command": loop_command(config.model_copy(update={"lock_fd": lock_fd})),
             "loop_lock_fd": lock_fd})

@@ -21,6 +21,10 @@ from hilctl.commands.protocol import (
     run_schedule,
 )
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
+from hilctl.echo import echo
+from hilctl.errors import UserError
+from hilctl.input_files import input_dir
+from hilctl.output_paths import report_file
 from hilctl.protocols.plan import PlannedTrial, Schedule, plan_protocol
 from hilctl.protocols.runner import TrialExecutor
 from hilctl.runs.study import PredictingExecutor, Predictor, StudyPlan, plan_study
@@ -37,7 +41,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     plan = sub.add_parser("plan", help="predict every trial and the fatigue budget; runs nothing")
     plan.add_argument("file", nargs="?", default=DEFAULT_STUDY, metavar="FILE",
                       help="a study protocol (default %(default)s)")
-    plan.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, metavar="DIR",
+    plan.add_argument("--data-dir", type=input_dir, default=str(DEFAULT_DATA_DIR), metavar="DIR",
                       help="where --calibration RUN_ID is looked up (default %(default)s)")
     plan.add_argument("--limits", type=Path, metavar="YAML",
                       help="rig limits (RigLimits fields) to check the plan against")
@@ -56,10 +60,11 @@ def configure(p: argparse.ArgumentParser) -> None:
     run.set_defaults(run=run_run, parser=run)
 
     report = sub.add_parser("report", help="the study's HTML report: figures and hypotheses")
-    report.add_argument("study_run", metavar="RUN_ID|RUN_DIR", help="a study run")
-    report.add_argument("--out", type=Path, metavar="REPORT.html",
+    report.add_argument("study_run", type=input_dir, metavar="RUN_ID|RUN_DIR",
+                        help="a study run: its directory, or its id under the data directory")
+    report.add_argument("--out", type=report_file, metavar="REPORT.html",
                         help="where to write it (default RUN_DIR/study-report.html)")
-    report.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, metavar="DIR",
+    report.add_argument("--data-dir", type=input_dir, default=str(DEFAULT_DATA_DIR), metavar="DIR",
                         help="where RUN_ID is looked up (default %(default)s)")
     report.set_defaults(run=run_report)
 
@@ -140,20 +145,19 @@ def run_run(args: argparse.Namespace) -> int:
 
 def run_report(args: argparse.Namespace) -> int:
     from hilctl.analysis.study_report import build_study_report
-    from hilctl.errors import UserError
     from hilctl.protocols.runner import JOURNAL
     from hilctl.runs.calibration import CALIBRATION_FILE, load_calibration_file
     from hilctl.virtual_env.calibration_data import default_calibration
 
-    run_dir = Path(args.study_run)
+    run_dir = args.study_run
+    if not (run_dir / JOURNAL).is_file() and len(run_dir.parts) == 1:
+        run_dir = args.data_dir / "protocol_runs" / run_dir
     if not (run_dir / JOURNAL).is_file():
-        run_dir = args.data_dir / "protocol_runs" / args.study_run
-    if not (run_dir / JOURNAL).is_file():
-        raise UserError(f"{args.study_run}: not a study run (no {JOURNAL} there, nor under "
-                        f"{args.data_dir / 'protocol_runs'})")
+        raise UserError(f"RUN_ID|RUN_DIR {echo(str(args.study_run))}: not a study run (no "
+                        f"{JOURNAL} there, nor under {args.data_dir / 'protocol_runs'})")
     own = run_dir / CALIBRATION_FILE
     calibration = load_calibration_file(own) if own.is_file() else default_calibration()
-    out = args.out or run_dir / "study-report.html"
+    out = args.out or report_file(str(run_dir / "study-report.html"))
     out.write_text(build_study_report(run_dir, calibration))
     print(f"wrote {out}")
     return 0
