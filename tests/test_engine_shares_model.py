@@ -15,13 +15,12 @@ import sys
 import pytest
 
 from hilctl.offline import sweep_engine
-from hilctl.virtual_env import controller, leg, muscle
+from hilctl.virtual_env import controller, jit, leg, muscle
 
 #: What the engine may define: the kernel's loop, compiling it, and its callers.
 ENGINE_FUNCTIONS = {
-    "_run_cell", "_code_objects", "_called_functions", "_fingerprint", "_compile", "compile_one",
-    "cell_constants", "simulate_fast", "load_kernel", "simulate_batch", "batch_metrics",
-    "_numba_disabled", "_numba_installed", "jit_compiled", "_build_ahead_of_time",
+    "_run_cell", "cell_constants", "simulate_fast", "load_kernel", "simulate_batch",
+    "batch_metrics", "jit_compiled", "_build_ahead_of_time",
     "kernel_holds_gil", "_buffers",
 }
 #: The model's functions a trial needs; the kernel reaches them all.
@@ -60,7 +59,7 @@ def test_the_kernel_calls_the_models_functions():
         f = todo.pop()
         if f not in reached:
             reached.add(f)
-            todo.extend(sweep_engine._called_functions(f).values())
+            todo.extend(jit.called_functions(f).values())
     assert reached - {sweep_engine._run_cell} >= MODEL_FUNCTIONS
     assert all(f.__module__.startswith("hilctl.virtual_env.") for f in reached
                if f is not sweep_engine._run_cell)
@@ -75,7 +74,7 @@ def test_each_compiled_function_wraps_the_models_own_code_object():
     for f, dispatcher in compiled.items():
         assert dispatcher.py_func.__code__ is f.__code__, f.__qualname__
         # the copy calls compiled functions, never the interpreted ones
-        for name, callee in sweep_engine._called_functions(f).items():
+        for name, callee in jit.called_functions(f).items():
             assert dispatcher.py_func.__globals__[name] is compiled[callee]
     assert kernel is compiled[sweep_engine._run_cell]
 
@@ -84,18 +83,18 @@ def test_a_model_edit_renames_the_cached_kernel(monkeypatch):
     """numba's cache sees only the kernel's own file; the fingerprint sees the model's code and
     the constants numba freezes, deep in the call tree."""
     kernel = sweep_engine._run_cell
-    base = sweep_engine._fingerprint(kernel)
-    assert sweep_engine._fingerprint(kernel) == base
+    base = jit.fingerprint(kernel)
+    assert jit.fingerprint(kernel) == base
     monkeypatch.setattr(leg, "_A21", leg._A21 * (1 + 2**-52))  # the ode5 tableau, one ulp
-    assert sweep_engine._fingerprint(kernel) != base
+    assert jit.fingerprint(kernel) != base
     monkeypatch.undo()
     edited: dict = {}  # f_l with a square for the cube: an edit of muscle.py
     exec(inspect.getsource(muscle.force_length).replace("x * x * x", "x * x"),
          dict(vars(muscle)), edited)
     monkeypatch.setattr(muscle.force_length, "__code__", edited["force_length"].__code__)
-    assert sweep_engine._fingerprint(kernel) != base
+    assert jit.fingerprint(kernel) != base
     monkeypatch.undo()
-    assert sweep_engine._fingerprint(kernel) == base
+    assert jit.fingerprint(kernel) == base
 
 
 _LOAD = """
@@ -117,5 +116,5 @@ def test_the_kernel_made_of_copies_is_cached_on_disk(tmp_path):
 
     assert run() == ["0", "1"]
     assert run() == ["1", "0"]
-    name = f"sweep_engine._run_cell_{sweep_engine._fingerprint(sweep_engine._run_cell)}-"
+    name = f"sweep_engine._run_cell_{jit.fingerprint(sweep_engine._run_cell)}-"
     assert [p.name.startswith(name) for p in tmp_path.rglob("*.nbi")] == [True]

@@ -11,11 +11,11 @@ from loop_helpers import run_lockstep_trial
 
 from hilctl.analysis.replay import replay
 from hilctl.cli import main
+from hilctl.drivers.interfaces import ConfigurationError
 from hilctl.drivers.sim.inprocess import InProcessRig
 from hilctl.drivers.sim.lockstep_bus import LockstepBus, LockstepInProcessRig, lockstep_rig_class
 from hilctl.drivers.sim.plant import Plant, PlantConfig
 from hilctl.drivers.sim.plant_step import plant_substeps, substep_function
-from hilctl.errors import UserError
 from hilctl.virtual_env.hil import CouplingParams, SeriesElastic
 from hilctl.virtual_env.params import Trial
 
@@ -104,11 +104,11 @@ def test_a_trial_on_the_fast_path_logs_what_the_old_path_logs(monkeypatch):
 def test_the_switches_refuse_unknown_values(monkeypatch):
     assert lockstep_rig_class() is LockstepInProcessRig
     monkeypatch.setenv("HILCTL_LOCKSTEP_BUS", "fast")
-    with pytest.raises(UserError, match="HILCTL_LOCKSTEP_BUS = 'fast'"):
+    with pytest.raises(ConfigurationError, match="HILCTL_LOCKSTEP_BUS = 'fast'"):
         lockstep_rig_class()
     monkeypatch.setenv("HILCTL_RIG_STEP", "jit")
     monkeypatch.setattr("hilctl.drivers.sim.plant_step._SUBSTEP", None)
-    with pytest.raises(UserError, match="HILCTL_RIG_STEP = 'jit'"):
+    with pytest.raises(ConfigurationError, match="HILCTL_RIG_STEP = 'jit'"):
         substep_function()
 
 

@@ -24,8 +24,8 @@ from typing import Any
 
 from can import BusABC, CanOperationError, Message
 
+from hilctl.drivers.interfaces import ConfigurationError
 from hilctl.drivers.sim.inprocess import InProcessRig
-from hilctl.errors import UserError
 
 #: One frame on the channel: (id, data, extended).
 Frame = tuple[int, bytes, bool]
@@ -120,10 +120,10 @@ BUSES: dict[str, type[InProcessRig]] = {"lockstep": LockstepInProcessRig,
 
 
 def lockstep_rig_class() -> type[InProcessRig]:
-    """The in-process rig of ``HILCTL_LOCKSTEP_BUS`` (default ``lockstep``); a UserError,
+    """The in-process rig of ``HILCTL_LOCKSTEP_BUS`` (default ``lockstep``); a ConfigurationError,
     naming it, on another value."""
     choice = os.environ.get("HILCTL_LOCKSTEP_BUS", "") or "lockstep"
     if choice not in BUSES:
-        raise UserError(f"HILCTL_LOCKSTEP_BUS = {choice!r}: allowed "
+        raise ConfigurationError(f"HILCTL_LOCKSTEP_BUS = {choice!r}: allowed "
                         f"{', '.join(map(repr, BUSES))}")
     return BUSES[choice]

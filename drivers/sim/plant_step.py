@@ -7,12 +7,12 @@ not written here: :func:`plant_substep` is the sequence of :class:`~hilctl.drive
 's sub-step over the model's own functions (:func:`~hilctl.virtual_env.servo.servo_advance`,
 :func:`~hilctl.virtual_env.preparation.mtc_step` and
 :func:`~hilctl.virtual_env.preparation.fibre_step`), and numba compiles those functions from
-their code objects as it does the engine's kernel (:func:`hilctl.offline.sweep_engine._compile`:
-the same float operations in the same order, libm's ``exp``), so the compiled sub-step is the
-interpreted one bit for bit (tested). Only the pulses' delivery, a list of rare events, stays in
-Python (:meth:`~hilctl.virtual_env.preparation.Preparation.deliver_pulses`): a rig tick's
-sub-steps run in one compiled call (:func:`plant_substeps`) up to the sub-step a pulse arrives
-in.
+their code objects as it does the engine's kernel
+(:func:`hilctl.virtual_env.jit.compile_with_callees`: the same float operations in the same
+order, libm's ``exp``), so the compiled sub-step is the interpreted one bit for bit (tested).
+Only the pulses' delivery, a list of rare events, stays in Python
+(:meth:`~hilctl.virtual_env.preparation.Preparation.deliver_pulses`): a rig tick's sub-steps run
+in one compiled call (:func:`plant_substeps`) up to the sub-step a pulse arrives in.
 
 ``HILCTL_RIG_STEP=interpreted`` runs the same functions interpreted (the benchmark's baseline),
 as does a machine without numba or with ``NUMBA_DISABLE_JIT=1``. The compiled sub-step is cached
@@ -28,7 +28,8 @@ import types
 from collections.abc import Callable
 from typing import cast
 
-from hilctl.errors import UserError
+from hilctl.drivers.interfaces import ConfigurationError
+from hilctl.virtual_env.jit import compile_with_callees, numba_disabled, numba_installed
 from hilctl.virtual_env.preparation import fibre_step, mtc_step
 from hilctl.virtual_env.servo import servo_advance
 
@@ -80,11 +81,12 @@ _SUBSTEP: Callable | None = None
 
 
 def step_choice() -> str:
-    """``HILCTL_RIG_STEP`` (default ``compiled``); a UserError, naming it, on another value."""
+    """``HILCTL_RIG_STEP`` (default ``compiled``); a ConfigurationError, naming it, on another
+    value."""
     choice = os.environ.get("HILCTL_RIG_STEP", "") or COMPILED
     if choice not in (COMPILED, INTERPRETED):
-        raise UserError(f"HILCTL_RIG_STEP = {choice!r}: allowed {COMPILED!r} (the default) or "
-                        f"{INTERPRETED!r}")
+        raise ConfigurationError(f"HILCTL_RIG_STEP = {choice!r}: allowed {COMPILED!r} (the "
+                                 f"default) or {INTERPRETED!r}")
     return choice
 
 
@@ -94,12 +96,9 @@ def substep_function() -> Callable:
     global _SUBSTEP
     if _SUBSTEP is None:
         _SUBSTEP = plant_substeps
-        if step_choice() == COMPILED:
-            from hilctl.offline import sweep_engine
-
-            if sweep_engine._numba_installed() and not sweep_engine._numba_disabled():
-                try:
-                    _SUBSTEP, _ = sweep_engine._compile(cast(types.FunctionType, plant_substeps))
-                except ImportError as exc:  # numba is not importable after all
-                    log.warning("the rig emulator's sub-step runs interpreted (%s)", exc)
+        if step_choice() == COMPILED and numba_installed() and not numba_disabled():
+            try:
+                _SUBSTEP, _ = compile_with_callees(cast(types.FunctionType, plant_substeps))
+            except ImportError as exc:  # numba is not importable after all
+                log.warning("the rig emulator's sub-step runs interpreted (%s)", exc)
     return _SUBSTEP

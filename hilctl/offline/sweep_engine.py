@@ -8,11 +8,11 @@ controller's tick, record the row, write the muscle (or freeze or rest it, per
 step, clock) and :func:`~hilctl.virtual_env.muscle.se_force` and
 :func:`~hilctl.virtual_env.muscle.step` (activation, backward-Euler CE by Illinois regula falsi),
 the functions ``HopperController.update`` and ``HillMuscle`` run in the tick. numba compiles
-those functions from their own code objects (:func:`_compile`), so a model change is one edit
-and reaches both. numba performs the same float operations in the same order, and its
-``math.exp``/``math.asin``/``math.sqrt`` are the C library's, exactly as CPython's, so a trial's
-columns and events are bit for bit the ones ``simulate`` returns (tested). It runs
-``hilctl simulate``, offline protocol trials and sweeps.
+those functions from their own code objects (:func:`~hilctl.virtual_env.jit.compile_with_callees`),
+so a model change is one edit and reaches both. numba performs the same float operations in
+the same order, and its ``math.exp``/``math.asin``/``math.sqrt`` are the C library's, exactly
+as CPython's, so a trial's columns and events are bit for bit the ones ``simulate`` returns
+(tested). It runs ``hilctl simulate``, offline protocol trials and sweeps.
 
 Why not numpy vectorised across cells: numpy's SIMD ``exp`` and ``arcsin`` differ from libm in
 the last bit for 4.6 % and 8.4 % of arguments on this machine (measured on 10⁶ samples), which
@@ -27,20 +27,17 @@ functions run interpreted: the same numbers, at about the speed of ``simulate``.
 real-time loop calls the kernel, so no trial on the rig ever waits for a compile. numba's JIT
 cache checks only the kernel's own file, not the model files its code came from, so both the
 cached JIT kernel and the built module are named by a fingerprint of everything compiled into
-it (:func:`_fingerprint`): a model edit compiles afresh. ``HILCTL_KERNEL=jit`` skips the
+it (:func:`fingerprint`): a model edit compiles afresh. ``HILCTL_KERNEL=jit`` skips the
 ahead-of-time module (to compare the two, or where building it misbehaves).
 """
 
 from __future__ import annotations
 
 import enum
-import hashlib
 import logging
-import os
 import sys
 import types
 from collections.abc import Callable, Sequence
-from importlib.util import find_spec
 from typing import cast
 
 import numpy as np
@@ -55,6 +52,12 @@ from hilctl.virtual_env.controller import (
     Event,
     HopperController,
     hopper_tick,
+)
+from hilctl.virtual_env.jit import (
+    compile_with_callees,
+    fingerprint,
+    numba_disabled,
+    numba_installed,
 )
 from hilctl.virtual_env.metrics import trial_metrics
 from hilctl.virtual_env.muscle import HillMuscle, se_force, step
@@ -114,78 +117,6 @@ def _run_cell(ticks, flight_mode, y0, l_mtc0, tau_decay, tick_constants, contrac
     return ticks
 
 
-def _code_objects(f: types.FunctionType) -> list[types.CodeType]:
-    """``f``'s code and the code nested in it (comprehensions, inner functions)."""
-    found, todo = [], [f.__code__]
-    while todo:
-        code = todo.pop()
-        found.append(code)
-        todo.extend(c for c in code.co_consts if isinstance(c, types.CodeType))
-    return found
-
-
-def _called_functions(f: types.FunctionType) -> dict[str, types.FunctionType]:
-    """The functions of ours that ``f``'s code names as globals, by the names it uses."""
-    names = sorted({name for code in _code_objects(f) for name in code.co_names})
-    return {name: v for name in names
-            if isinstance(v := f.__globals__.get(name), types.FunctionType)
-            and v.__module__.startswith("hilctl.")}
-
-
-def _fingerprint(f: types.FunctionType) -> str:
-    """A hash of everything numba compiles into ``f``: its code (bytecode, constants, names),
-    the values of the other globals it reads (numba freezes them: the tableau, the codes), and
-    the same of every function it calls, directly or not."""
-    digest = hashlib.sha256()
-    seen: set[types.FunctionType] = set()
-    todo = [f]
-    while todo:
-        g = todo.pop()
-        if g in seen:
-            continue
-        seen.add(g)
-        digest.update(f"{g.__module__}.{g.__qualname__}".encode())
-        for code in _code_objects(g):
-            consts = [c for c in code.co_consts if not isinstance(c, types.CodeType)]
-            digest.update(code.co_code + repr((consts, code.co_names, code.co_varnames)).encode())
-            for name in code.co_names:  # functions are followed; None: a builtin or attribute
-                value = g.__globals__.get(name)
-                if not isinstance(value, types.FunctionType | types.ModuleType | None):
-                    digest.update(f"{name}={value!r}".encode())
-        todo.extend(_called_functions(g).values())
-    return digest.hexdigest()[:16]
-
-
-def _compile(kernel: types.FunctionType) -> tuple[Callable, dict[types.FunctionType, Callable]]:
-    """numba-compile ``kernel`` and every function of ours it calls, directly or not.
-
-    Each is compiled from a copy of the function made with its own code object and a copy of its
-    module's globals in which the functions it calls are their compiled versions, so numba sees
-    calls between compiled functions and the model's modules are left as they are. Only the
-    kernel is cached, under a name carrying :func:`_fingerprint`: a callee cached by numba would
-    be checked against its own file alone, and one calling into another file (the controller
-    into the leg) could load stale. The callees compile only when the kernel does.
-    """
-    import numba
-
-    compiled: dict[types.FunctionType, Callable] = {}
-
-    def compile_one(f: types.FunctionType, cache: bool, qualname: str) -> Callable:
-        namespace = dict(f.__globals__)
-        copy = types.FunctionType(f.__code__, namespace, f.__name__, f.__defaults__,
-                                  f.__closure__)
-        copy.__qualname__ = qualname
-        compiled[f] = dispatcher = numba.njit(cache=cache, nogil=True)(copy)
-        for name, callee in _called_functions(f).items():
-            if callee not in compiled:
-                compile_one(callee, False, callee.__qualname__)
-            namespace[name] = compiled[callee]
-        return dispatcher
-
-    name = f"{kernel.__qualname__}_{_fingerprint(kernel)}"
-    return compile_one(kernel, True, name), compiled
-
-
 class KernelKind(enum.StrEnum):
     """What runs a cell: how the one kernel, :func:`_run_cell`, is executed."""
 
@@ -194,27 +125,12 @@ class KernelKind(enum.StrEnum):
     INTERPRETED = "interpreted"  # the Python functions themselves
 
 
-def _numba_disabled() -> bool:
-    """numba's own switch, read as numba reads it, without importing numba."""
-    try:
-        return int(os.environ.get("NUMBA_DISABLE_JIT") or 0) != 0
-    except ValueError:
-        return False
-
-
-def _numba_installed() -> bool:
-    try:
-        return find_spec("numba") is not None
-    except ValueError:  # sys.modules["numba"] is None: imports of it are refused
-        return False
-
-
 #: The built module's name: the code compiled into it, the numpy it is built against.
-KERNEL_NAME = kernel_cache.module_name(_fingerprint(cast(types.FunctionType, _run_cell)))
+KERNEL_NAME = kernel_cache.module_name(fingerprint(cast(types.FunctionType, _run_cell)))
 _AHEAD_OF_TIME = kernel_cache.load(KERNEL_NAME) \
-    if kernel_cache.wanted() and not _numba_disabled() else None
+    if kernel_cache.wanted() and not numba_disabled() else None
 #: True when cells run compiled: the module is built and loaded, or numba can compile it.
-COMPILED = _AHEAD_OF_TIME is not None or (_numba_installed() and not _numba_disabled())
+COMPILED = _AHEAD_OF_TIME is not None or (numba_installed() and not numba_disabled())
 #: The kernel :func:`simulate_fast` runs, and how; :func:`load_kernel` settles both.
 _KERNEL: Callable = _AHEAD_OF_TIME or _run_cell
 _KERNEL_KIND: KernelKind | None = KernelKind.AHEAD_OF_TIME if _AHEAD_OF_TIME is not None \
@@ -227,7 +143,7 @@ def jit_compiled() -> tuple[Callable, dict[types.FunctionType, Callable]]:
     function (numba imported, nothing compiled until the first call)."""
     global _JIT
     if _JIT is None:
-        _JIT = _compile(cast(types.FunctionType, _run_cell))
+        _JIT = compile_with_callees(cast(types.FunctionType, _run_cell))
     return _JIT
 
 
