@@ -51,7 +51,7 @@ def test_a_non_finite_query_number_is_refused(c):
 def test_a_huge_echoed_value_is_cut_short(c):
     r = c.post("/api/v1/trials", json={"overrides": {"f_max_n": "x" * 100_000}}, headers=AUTH)
     assert r.status_code == 422
-    assert len(r.json()["message"]) < 1000 and "(100002 chars)" in r.json()["message"]
+    assert len(r.json()["message"]) < 1000 and "(100000 characters)" in r.json()["message"]
 
 
 @pytest.mark.parametrize(("method", "path", "headers", "status", "message"), [
@@ -88,7 +88,8 @@ def test_a_body_over_the_limit_is_413_with_a_message(tmp_path):
 
 
 @pytest.mark.parametrize("origin", ["http://evil.example", "http://testserver.evil.example",
-                                    "null", "http://testserver:9999"])
+                                    "null", "http://testserver:9999",
+                                    "http://testserver"])  # the Host sent, not the service's
 def test_the_telemetry_socket_refuses_a_foreign_origin(c, origin):
     with pytest.raises(WebSocketDisconnect) as info, \
             c.websocket_connect("/api/v1/telemetry", headers={"origin": origin}) as ws:
@@ -96,7 +97,9 @@ def test_the_telemetry_socket_refuses_a_foreign_origin(c, origin):
     assert info.value.code == 1008
 
 
-@pytest.mark.parametrize("headers", [{}, {"origin": "http://testserver"}], ids=["none", "same"])
+@pytest.mark.parametrize("headers", [{}, {"origin": "http://127.0.0.1:8000"},
+                                     {"origin": "http://localhost:8000"}],
+                         ids=["none", "same", "localhost"])  # the service binds 127.0.0.1:8000
 def test_the_telemetry_socket_accepts_its_own_page_and_scripts(c, headers):
     with c.websocket_connect("/api/v1/telemetry", headers=headers) as ws:
         assert ws.receive_json()["type"] == "hello"

@@ -12,8 +12,11 @@ ran (rebuilt by ``hilctl recover``, or its end never recorded) is replayed with 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 from hilctl.errors import UserError
 from hilctl.recording.trial_log import TrialLog, read_trial_log
@@ -45,7 +48,33 @@ class ReplayReport:
                 "note": self.note}
 
 
-def replay(path: str | Path) -> ReplayReport:
+class TickBar(Protocol):
+    """Told the ticks as they are replayed, a block at a time (tqdm's bar is one)."""
+
+    def update(self, n: int) -> object: ...
+
+    def close(self) -> object: ...
+
+
+#: Given the number of ticks to replay, the bar that shows them (``hilctl replay`` passes a
+#: progress bar on a terminal).
+TickProgress = Callable[[int], TickBar]
+
+
+class _NoBar:
+    """The bar of a replay nobody watches."""
+
+    def __init__(self, total_ticks: int) -> None:
+        pass
+
+    def update(self, n: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def replay(path: str | Path, progress: TickProgress = _NoBar) -> ReplayReport:
     """Replay a real-time trial file; raises UserError if it is not one, or is damaged or cut
     short."""
     try:
@@ -54,10 +83,11 @@ def replay(path: str | Path) -> ReplayReport:
         raise UserError(f"{path}: cannot read the trial file ({exc})") from None
     if (problem := log.problem()) is not None:
         raise UserError(f"{path}: {problem}")
-    return replay_log(log, str(path))
+    return replay_log(log, str(path), progress)
 
 
-def replay_log(log: TrialLog, name: str = "trial") -> ReplayReport:
+def replay_log(log: TrialLog, name: str = "trial", progress: TickProgress = _NoBar
+               ) -> ReplayReport:
     meta = log.metadata
     if "hilctl.loop" not in meta or "l_cmd_m" not in log.columns:
         raise UserError(f"{name}: no real-time tick data (hilctl.loop metadata, l_cmd_m); "
@@ -80,44 +110,47 @@ def replay_log(log: TrialLog, name: str = "trial") -> ReplayReport:
     first_fields: tuple[str, ...] = ()
     n_ticks = len(cols["tick"])
     held_before: float | None = None  # the previous tick's command: what a fault holds
-    for start in range(0, n_ticks, _REPLAY_BLOCK):
-        block = slice(start, start + _REPLAY_BLOCK)
-        force = cols["force_n"][block].tolist()
-        position_um = cols["encoder_um"][block].tolist()
-        ticks = cols["tick"][block].tolist()
-        faults = cols["fault_bits"][block].tolist()
-        logged = {name: cols[name][block].tolist() for name in COMPARED}
-        for j, k in enumerate(ticks):
-            i = start + j
-            if k != i:
-                raise UserError(f"{name}: ticks are not contiguous (tick {i} missing); "
-                                f"run 'hilctl recover' first if the trial was interrupted")
-            for change in changes.get(k, ()):
-                new = with_overrides(hil.params, **{f: v for f, v in change.items()
-                                                    if f in ModelParams.model_fields})
-                if new.delay_ticks != hil.controller.delay_ticks:
-                    state.controller.resize_delay(new.delay_ticks)
-                hil = hil.with_params(new)
-            l_cmd = logged["l_cmd_m"][j]
-            if faults[j] & _LOOP_FAULTS:  # the fault tick: safe outputs, and the trial's end
-                held = l_cmd if held_before is None else held_before
-                bad = [n for n, ok in (("stim", logged["stim"][j] == 0.0),
-                                       ("pulse", logged["pulse"][j] == 0),
-                                       ("pulse_amplitude_v", logged["pulse_amplitude_v"][j] == 0.0),
-                                       ("l_cmd_m", l_cmd == held)) if not ok]
-            else:
-                state, out = hil.update(state, force[j], position_um[j])
-                actual = {"phase": int(out.tick.phase), "y_m": out.tick.y_m,
-                          "ydot_m_per_s": out.tick.ydot_m_per_s, "stim": out.tick.stim,
-                          "pulse": int(out.pulse),
-                          "pulse_amplitude_v": out.amplitude_mv * 1e-3 if out.pulse else 0.0,
-                          "l_cmd_m": hil.zero_m + out.setpoint_um * 1e-6}
-                bad = [n for n in COMPARED if actual[n] != logged[n][j]]
-            held_before = l_cmd
-            if bad:
-                mismatched += 1
-                if first is None:
-                    first, first_fields = k, tuple(bad)
+    with closing(progress(n_ticks)) as bar:
+        for start in range(0, n_ticks, _REPLAY_BLOCK):
+            block = slice(start, start + _REPLAY_BLOCK)
+            force = cols["force_n"][block].tolist()
+            position_um = cols["encoder_um"][block].tolist()
+            ticks = cols["tick"][block].tolist()
+            faults = cols["fault_bits"][block].tolist()
+            logged = {name: cols[name][block].tolist() for name in COMPARED}
+            for j, k in enumerate(ticks):
+                i = start + j
+                if k != i:
+                    raise UserError(f"{name}: ticks are not contiguous (tick {i} missing); "
+                                    f"run 'hilctl recover' first if the trial was interrupted")
+                for change in changes.get(k, ()):
+                    new = with_overrides(hil.params, **{f: v for f, v in change.items()
+                                                        if f in ModelParams.model_fields})
+                    if new.delay_ticks != hil.controller.delay_ticks:
+                        state.controller.resize_delay(new.delay_ticks)
+                    hil = hil.with_params(new)
+                l_cmd = logged["l_cmd_m"][j]
+                if faults[j] & _LOOP_FAULTS:  # the fault tick: safe outputs, and the trial's end
+                    held = l_cmd if held_before is None else held_before
+                    bad = [n for n, ok in (("stim", logged["stim"][j] == 0.0),
+                                           ("pulse", logged["pulse"][j] == 0),
+                                           ("pulse_amplitude_v",
+                                            logged["pulse_amplitude_v"][j] == 0.0),
+                                           ("l_cmd_m", l_cmd == held)) if not ok]
+                else:
+                    state, out = hil.update(state, force[j], position_um[j])
+                    actual = {"phase": int(out.tick.phase), "y_m": out.tick.y_m,
+                              "ydot_m_per_s": out.tick.ydot_m_per_s, "stim": out.tick.stim,
+                              "pulse": int(out.pulse),
+                              "pulse_amplitude_v": out.amplitude_mv * 1e-3 if out.pulse else 0.0,
+                              "l_cmd_m": hil.zero_m + out.setpoint_um * 1e-6}
+                    bad = [n for n in COMPARED if actual[n] != logged[n][j]]
+                held_before = l_cmd
+                if bad:
+                    mismatched += 1
+                    if first is None:
+                        first, first_fields = k, tuple(bad)
+            bar.update(len(ticks))
     return ReplayReport(n_ticks, mismatched, first, first_fields, log.partial())
 
 

@@ -21,14 +21,23 @@ from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 
 from hilctl import __version__
-from hilctl.api import calibrations, control, errors, params, protocols, telemetry, trials
+from hilctl.api import (
+    calibrations,
+    control,
+    errors,
+    params,
+    protocol_runs,
+    protocols,
+    telemetry,
+    trials,
+)
 from hilctl.api.auth import ensure_token
 from hilctl.api.guard import DOCS_PATH, Guard
 from hilctl.api.loop_client import LoopClient
 from hilctl.api.loop_process import LoopProcess
 from hilctl.api.protocol_store import ProtocolStore
 from hilctl.api.ratelimit import RateLimiter
-from hilctl.api.settings import Settings
+from hilctl.api.settings import Settings, host_port
 from hilctl.api.supervisor import Supervisor
 from hilctl.api.telemetry_hub import TelemetryHub
 from hilctl.registry import Registry
@@ -43,6 +52,11 @@ def _lower_priority(nice: int) -> None:
     """
     with contextlib.suppress(OSError):
         os.setpriority(os.PRIO_PROCESS, 0, max(nice, os.getpriority(os.PRIO_PROCESS, 0)))
+
+
+def _say_start_trial(outcome: str) -> None:
+    """The terminal that started ``hilctl serve --start-trial`` learns how that trial ended."""
+    print(f"hilctl serve: start {outcome}", flush=True)
 
 
 def operation_id(route: APIRoute) -> str:
@@ -66,24 +80,33 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         registry = Registry(settings.registry_path)
         client = LoopClient(settings.socket_path, settings.loop_timeout_s)
-        child = LoopProcess(settings.loop_command) if settings.loop_command else None
+        held = () if settings.loop_lock_fd is None else (settings.loop_lock_fd,)
+        child = LoopProcess(settings.loop_command, held) if settings.loop_command else None
         supervisor = Supervisor(settings, registry, client)
         app.state.registry = registry
         app.state.supervisor = supervisor
         app.state.telemetry = TelemetryHub(
             lambda: (supervisor.status or {}).get("ring"))
+        foxglove = None
         try:
+            if settings.foxglove is not None:  # foxglove-sdk loads only when asked for
+                from hilctl.api.foxglove_bridge import FoxgloveBridge
+
+                foxglove = FoxgloveBridge(app.state.telemetry, *host_port(settings.foxglove))
             if child is not None:
                 await child.start(client)  # spawned before nice(): it keeps normal priority
             _lower_priority(settings.api_nice)
             await supervisor.start()
             if settings.start_trial_s is not None and child is not None:
-                await supervisor.start_trial(Trial(
+                trial_id, _ = await supervisor.start_trial(Trial(
                     params=ModelParams(gain=settings.start_trial_gain,
                                        offset=settings.start_trial_offset),
                     duration_s=settings.start_trial_s))
+                supervisor.report_end(trial_id, _say_start_trial)
             yield
         finally:
+            if foxglove is not None:
+                await foxglove.close()
             await app.state.telemetry.close()
             await supervisor.close()
             if child is not None:
@@ -104,7 +127,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     errors.install(app)
 
     api = APIRouter(prefix=API_PREFIX)
-    for module in (control, params, trials, protocols, calibrations, telemetry):
+    for module in (control, params, trials, protocol_runs, protocols, calibrations,
+                   telemetry):
         api.include_router(module.router)
     app.include_router(api)
 
@@ -122,5 +146,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
                            allow_methods=["GET", "POST", "PUT", "PATCH", "DELETE"],
                            allow_headers=["Authorization", "Content-Type"])
-    app.add_middleware(Guard, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(Guard, max_body_bytes=settings.max_body_bytes, token=token,
+                       api_prefix=API_PREFIX)
     return app

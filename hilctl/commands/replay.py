@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from hilctl.analysis.replay import replay
+from hilctl.analysis.replay import TickBar, replay
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -22,7 +22,7 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    report = replay(args.trial)
+    report = replay(args.trial, _progress)
     if args.json:
         print(json.dumps(report.as_json()))
     elif report.mismatched_ticks:
@@ -33,3 +33,10 @@ def run(args: argparse.Namespace) -> int:
     if report.note is not None and not args.json:
         print(f"note: {report.note}")
     return 1 if args.verify and report.mismatched_ticks else 0
+
+
+def _progress(total_ticks: int) -> TickBar:
+    from hilctl.commands.progress import terminal_bar
+
+    return terminal_bar(total=total_ticks, unit="tick", unit_scale=True, desc="replay",
+                        mininterval=0.5)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+import uuid
 from functools import partial
 from pathlib import Path
 
@@ -265,7 +266,7 @@ def run_realtime_trial(trial: Trial, options: RealtimeRunOptions, out: Path | No
                 runtime.idle_hook = server.poll
             if out is None:
                 return runtime.run_trial(trial, None)
-            metadata = runtime.trial_metadata(trial, rig_meta, "realtime")
+            metadata = _named_metadata(runtime, trial, rig_meta, "realtime")
             summary = run_recorded(out, metadata, trial.params.dt_s,
                                    partial(runtime.run_trial, trial))
         finally:
@@ -301,8 +302,17 @@ def record_start_failure(runtime: LoopRuntime, trial: Trial, rig_meta: dict, mod
         return TrialSummary(faults=[fault], status=TrialStatus.FAILED,
                             timing=TickTimes(0).summary())
 
-    return run_recorded(out, runtime.trial_metadata(trial, rig_meta, mode), trial.params.dt_s,
+    return run_recorded(out, _named_metadata(runtime, trial, rig_meta, mode), trial.params.dt_s,
                         record)
+
+
+def _named_metadata(runtime: LoopRuntime, trial: Trial, rig_meta: dict, mode: str
+                    ) -> dict[str, dict]:
+    """The trial file's metadata, with a fresh trial id: no registry names a CLI trial, and
+    every file must be told apart from every other (docs/reference/mcap.md)."""
+    metadata = runtime.trial_metadata(trial, rig_meta, mode)
+    metadata["hilctl.trial"]["trial_id"] = uuid.uuid4().hex
+    return metadata
 
 
 def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | None
@@ -327,7 +337,7 @@ def _run_lockstep_trial(trial: Trial, options: RealtimeRunOptions, out: Path | N
             return record_start_failure(runtime, trial, rig_meta, "lockstep", out, exc)
         if out is None:
             return runtime.run_trial(trial, None)
-        metadata = runtime.trial_metadata(trial, rig_meta, "lockstep")
+        metadata = _named_metadata(runtime, trial, rig_meta, "lockstep")
         return run_recorded(out, metadata, trial.params.dt_s, partial(runtime.run_trial, trial),
                             lockstep=True)
     finally:
@@ -351,7 +361,7 @@ def run(args: argparse.Namespace) -> int:
               f"p99.9 {late['p999']:.1f} max {late['max']:.1f}\n"
               f"  TET µs      p50 {tet['p50']:.1f} p99 {tet['p99']:.1f} "
               f"p99.9 {tet['p999']:.1f} max {tet['max']:.1f}\n"
-              f"  wrote {out}")
+              f"  wrote {out.resolve()}")
         for fault in summary.faults:
             print(f"  fault at tick {fault['tick']}: {fault['reason']}"
                   + (f": {fault['detail']}" if "detail" in fault else ""))

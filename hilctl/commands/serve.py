@@ -8,7 +8,7 @@ import socket
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from hilctl.children import check_data_dir_free, python_argv
+from hilctl.children import lock_data_dir, python_argv
 from hilctl.commands.run import add_coupling_arguments, coupling_from_args
 from hilctl.echo import echo
 from hilctl.errors import UserError
@@ -62,6 +62,11 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="with --sim: hilctl's own frames, or CANopen slaves (default "
                         "%(default)s)")
     add_coupling_arguments(p)
+    p.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", default=None,
+                   metavar="HOST:PORT",
+                   help="also serve the telemetry on Foxglove's WebSocket protocol, on the "
+                        "trial file's topics and schemas (default address %(const)s; off "
+                        "unless given)")
     p.add_argument("--access-log", action="store_true",
                    help="log every request (off by default: it costs CPU the loop may need)")
     p.set_defaults(run=run)
@@ -92,10 +97,16 @@ def run(args: argparse.Namespace) -> int:
 
     from hilctl.api.app import create_app
     from hilctl.api.auth import ensure_token
-    from hilctl.api.settings import Settings
+    from hilctl.api.settings import Settings, host_port
+    from hilctl.api.transport import JsonRefusalsProtocol
 
+    if args.foxglove is not None:
+        try:
+            foxglove = host_port(args.foxglove)
+        except ValueError as exc:
+            raise UserError(f"--foxglove {exc}") from None
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port),
-                                   ("data_dir", args.data_dir),
+                                   ("data_dir", args.data_dir), ("foxglove", args.foxglove),
                                    ("start_trial_s", args.start_trial)) if v is not None}
     settings = Settings(**overrides)
     settings = settings.model_copy(update={"data_dir": settings.data_dir.resolve()})
@@ -103,14 +114,20 @@ def run(args: argparse.Namespace) -> int:
     if args.rig is not None and not Path(args.rig).exists():
         raise UserError(f"--rig {echo(args.rig)}: no such file")
     rig = "sim" if args.sim else str(Path(args.rig).resolve()) if args.rig else None
-    if rig is not None:
-        settings = settings.model_copy(update={
-            "loop_command": loop_command(service_loop_config(
-                args, rig, settings.data_dir, settings.socket_path))})
-    _check_can_listen(settings.host, settings.port)  # before the loop and the rig are started
+    # the loop's configuration first: a rig file refused leaves nothing behind
+    config = (service_loop_config(args, rig, settings.data_dir, settings.socket_path)
+              if rig is not None else None)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    if rig is not None:  # one loop per data directory (the loop holds the lock)
-        check_data_dir_free(settings.data_dir)
+    if config is not None:
+        # one service and loop per data directory: the lock is taken before anything starts
+        # and kept for the service's life; the loop it starts inherits it
+        lock_fd = lock_data_dir(settings.data_dir)
+        settings = settings.model_copy(update={
+            "loop_command": loop_command(config.model_copy(update={"lock_fd": lock_fd})),
+            "loop_lock_fd": lock_fd})
+    _check_can_listen(settings.host, settings.port)  # before the loop and the rig are started
+    if args.foxglove is not None:
+        _check_can_listen(*foxglove, flag="--foxglove")
     token, generated = ensure_token(settings)
     if generated:
         print(f"hilctl serve: API token (shown once; stored in {settings.token_path}, mode "
@@ -119,15 +136,16 @@ def run(args: argparse.Namespace) -> int:
           flush=True)
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
                 log_level="info", access_log=args.access_log, ws="websockets-sansio",
-                timeout_graceful_shutdown=5)
+                http=JsonRefusalsProtocol, timeout_graceful_shutdown=5)
     return 0
 
 
-def _check_can_listen(host: str, port: int) -> None:
+def _check_can_listen(host: str, port: int, flag: str = "") -> None:
     """A port in use is one clear error, not a loop and a rig started and stopped again."""
     try:
         family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
         socket.create_server((host, port), family=family).close()
     except OSError as exc:
         reason = os.strerror(exc.errno) if exc.errno else str(exc)
-        raise UserError(f"--host {host} --port {port}: cannot listen there ({reason})") from None
+        where = f"{flag} {host}:{port}" if flag else f"--host {host} --port {port}"
+        raise UserError(f"{where}: cannot listen there ({reason})") from None

@@ -19,7 +19,7 @@ import json
 import os
 import struct
 import zlib
-from collections.abc import Collection, Iterator, Mapping
+from collections.abc import Callable, Collection, Iterator, Mapping
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
@@ -317,86 +317,159 @@ def read_trial_log(path: str | Path, columns: Collection[str] | None = None) -> 
     ``damage``); TrialFileError if it is not an MCAP file at all. Event details are objects,
     also in files written before they were (:func:`event_detail`).
     """
-    payloads: dict[int, list[bytes]] = {}
-    topics: dict[int, str] = {}
+    walk = _Walk(path, None if columns is None else {"tick", "phase", *columns}, TICK_BLOCK)
+    return walk.log(_joined(list(walk.tick_blocks())))
+
+
+def stream_trial_log(path: str | Path, batch_ticks: int = 16384
+                     ) -> tuple[Iterator[dict[str, np.ndarray]], Callable[[], TrialLog]]:
+    """A trial's tick columns in batches of about ``batch_ticks``, for a consumer that writes
+    them on as they come (an export), and the function that gives the rest of the
+    :class:`TrialLog` once the batches are spent (its ``columns`` hold the ``tick`` column
+    only).
+
+    The same walk as :func:`read_trial_log`, handing each block on instead of joining them:
+    memory holds one batch, the events and parameter changes, and the tick numbers. A batch's
+    ticks are in order; across batches they are in file order (hilctl's writers write them in
+    order; :meth:`TrialLog.problem` finds them out of order).
+    """
+    walk = _Walk(path, None, batch_ticks)
+    ticks: list[np.ndarray] = []
+
+    def batches() -> Iterator[dict[str, np.ndarray]]:
+        for block in walk.tick_blocks():
+            ticks.append(block["tick"])
+            yield block
+
+    def rest() -> TrialLog:
+        return walk.log({"tick": np.concatenate(ticks) if ticks else np.empty(0, np.int64)})
+
+    return batches(), rest
+
+
+def _opened(path: str | Path) -> IO[bytes]:
+    """``path`` opened as a trial file: a regular file within the size limit
+    (:mod:`hilctl.input_files` refuses a FIFO, a device or a directory by name)."""
+    return open_input(path, "trial file", MAX_TRIAL_FILE_BYTES)
+
+
+def _past_magic(f: IO[bytes], path: str | Path) -> None:
+    if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+        raise TrialFileError(f"{path}: not an MCAP file (bad magic)")
+
+
+def read_trial_metadata(path: str | Path) -> dict[str, dict[str, Any]]:
+    """A trial file's metadata records alone, its chunks skipped unread: what a file is (a
+    hopping trial, an isometric step, another program's MCAP) in a fraction of a read. Nothing
+    is checked here that :func:`read_trial_log` would check; TrialFileError if it is not MCAP.
+    """
     metadata: dict[str, dict[str, Any]] = {}
-    blocks = _TickBlocks(None if columns is None else {"tick", "phase", *columns})
-    closed, damage = False, None
-    with open_input(path, "trial file", MAX_TRIAL_FILE_BYTES) as f:
-        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-            raise TrialFileError(f"{path}: not an MCAP file (bad magic)")
-        for opcode, body, pos, crc in _file_records(f):
-            if opcode == Opcode.DATA_END and _data_crc_fails(body, crc):
-                damage = (f"the data section fails its CRC (checked at byte {pos}): a record "
-                          f"outside the chunks, such as the metadata, is damaged")
+    with _opened(path) as f:
+        _past_magic(f, path)
+        for opcode, body, _, _ in _file_records(f, skip_chunks=True):
+            if opcode == Opcode.METADATA:
+                try:
+                    _read_record(opcode, body, {}, {}, metadata)
+                except Exception as exc:  # damaged bytes fail in any decoder
+                    raise TrialFileError(f"{path}: damaged: its metadata cannot be read "
+                                         f"({_why(exc)})") from None
+            elif opcode == Opcode.DATA_END:
                 break
-            try:
-                closed = _read_record(opcode, body, payloads, topics, metadata) or closed
-                if opcode == Opcode.CHUNK:
-                    blocks.take(payloads, topics)
-            except Exception as exc:  # damaged bytes fail in any decoder: zstd, struct, JSON
-                damage = f"{_record_name(opcode)} at byte {pos} cannot be read ({_why(exc)})"
-                break
-    by_topic: dict[str, list[bytes]] = {}
-    for channel_id, messages in payloads.items():
-        by_topic.setdefault(topics.get(channel_id, ""), []).extend(messages)
-    try:
-        ticks = blocks.columns(by_topic.get(TICK_TOPIC, []))
-        changes = _by_tick(_decode_all(by_topic.get(PARAMS_TOPIC, [])))
-        events = _by_tick([with_detail_object(e)
-                           for e in _decode_all(by_topic.get(EVENTS_TOPIC, []))])
-    except Exception as exc:  # intact framing around damaged content (no CRC caught it)
-        raise TrialFileError(f"{path}: damaged: its messages cannot be decoded "
-                             f"({_why(exc)})") from None
-    return TrialLog(metadata, ticks, changes, events, closed=closed, damage=damage)
+    return metadata
 
 
-#: Tick messages parsed into columns at a time: ≈ 6 MB of text, which the parse copies a few
-#: times; larger blocks are no faster.
+#: Tick messages parsed into columns at a time by :func:`read_trial_log`: ≈ 6 MB of text,
+#: which the parse copies a few times; larger blocks are no faster.
 TICK_BLOCK = 1 << 13
 
 
-class _TickBlocks:
-    """The tick columns of a file, parsed :data:`TICK_BLOCK` messages at a time, keeping only
-    the columns asked for."""
+class _Walk:
+    """One pass over a trial file, record by record, in write order: what
+    :func:`read_trial_log` and :func:`stream_trial_log` share. The file is read, not mapped or
+    held: a mapped file's pages count in the reader's resident memory as it is walked.
 
-    def __init__(self, keep: set[str] | None) -> None:
+    Tick messages are parsed into columns ``block_ticks`` at a time, keeping only the columns
+    in ``keep`` (all when None), and dropped. A file whose writer was killed, or that is
+    damaged, is taken up to its last intact record (chunks are checked against their CRC, and
+    a finished file's data section against its own, which covers the metadata) and says so
+    (``closed``, ``damage``)."""
+
+    def __init__(self, path: str | Path, keep: set[str] | None, block_ticks: int) -> None:
+        self.path = path
         self._keep = keep
-        self._blocks: list[dict[str, np.ndarray]] = []
+        self._block_ticks = block_ticks
+        self.payloads: dict[int, list[bytes]] = {}
+        self.topics: dict[int, str] = {}
+        self.metadata: dict[str, dict[str, Any]] = {}
+        self.closed = False
+        self.damage: str | None = None
 
-    def take(self, payloads: dict[int, list[bytes]], topics: dict[int, str]) -> None:
-        """Parse the tick messages held so far once a block's worth has come, and drop them."""
-        for channel_id, messages in payloads.items():
-            if len(messages) >= TICK_BLOCK and topics.get(channel_id) == TICK_TOPIC:
-                self._parse(messages)
-                messages.clear()
+    def tick_blocks(self) -> Iterator[dict[str, np.ndarray]]:
+        """Take every record of the file, yielding the tick columns each time a block's worth
+        of messages has come, then those left over (an empty block if the file has no tick);
+        TrialFileError if it is not an MCAP file at all."""
+        yielded = False
+        with _opened(self.path) as f:
+            _past_magic(f, self.path)
+            for opcode, body, pos, crc in _file_records(f):
+                if opcode == Opcode.DATA_END and _data_crc_fails(body, crc):
+                    self.damage = (f"the data section fails its CRC (checked at byte {pos}): "
+                                   f"a record outside the chunks, such as the metadata, is "
+                                   f"damaged")
+                    break
+                try:
+                    self.closed = _read_record(opcode, body, self.payloads, self.topics,
+                                               self.metadata) or self.closed
+                except Exception as exc:  # damaged bytes fail in any decoder: zstd, struct
+                    self.damage = (f"{_record_name(opcode)} at byte {pos} cannot be read "
+                                   f"({_why(exc)})")
+                    break
+                if opcode == Opcode.CHUNK and self._count(TICK_TOPIC) >= self._block_ticks:
+                    yielded = True
+                    yield self._parsed(self.take(TICK_TOPIC))
+        rest = self.take(TICK_TOPIC)
+        if rest or not yielded:
+            yield self._parsed(rest)
 
-    def _parse(self, messages: list[bytes]) -> None:
-        values = _tick_values(messages)
-        if values is None:
-            records = _decode_all(messages)
-            names = [n for n in _TICK_NAMES if n in records[0]]
-            values = {n: np.array([r[n] for r in records]) for n in names
-                      if self._keep is None or n in self._keep}
-        elif self._keep is not None:
-            values = {n: v for n, v in values.items() if n in self._keep}
-        self._blocks.append({n: np.asarray(v, dtype=_DTYPES.get(n)) for n, v in values.items()
-                             if n in _TICK_SET})
+    def _count(self, topic: str) -> int:
+        return sum(len(m) for c, m in self.payloads.items() if self.topics.get(c) == topic)
 
-    def columns(self, rest: list[bytes]) -> dict[str, np.ndarray]:
-        """Every block's columns, with the messages left over parsed too, joined."""
-        if rest:
-            self._parse(rest)
-        blocks, self._blocks = self._blocks, []
-        if not blocks:
-            return {name: np.empty(0) for name in TICK_FIELDS}
-        names = list(blocks[0])
-        if any(list(b) != names for b in blocks):
-            raise ValueError("tick messages do not all carry the same fields")
-        joined = {}
-        for name in names:  # one column at a time: the blocks' copies go as it is joined
-            joined[name] = np.concatenate([b.pop(name) for b in blocks])
-        return _in_tick_order(joined)
+    def take(self, topic: str) -> list[bytes]:
+        """The payloads of ``topic`` taken so far, in write order, and forgotten here."""
+        taken: list[bytes] = []
+        for channel_id in [c for c in self.payloads if self.topics.get(c, "") == topic]:
+            taken.extend(self.payloads.pop(channel_id))
+        return taken
+
+    def _parsed(self, messages: list[bytes]) -> dict[str, np.ndarray]:
+        return self.decoded(messages, lambda m: _tick_columns(m, self._keep))
+
+    def decoded(self, messages: list[bytes], decode: Callable[[list[bytes]], Any]) -> Any:
+        try:
+            return decode(messages)
+        except Exception as exc:  # intact framing around damaged content (no CRC caught it)
+            raise TrialFileError(f"{self.path}: damaged: its messages cannot be decoded "
+                                 f"({_why(exc)})") from None
+
+    def log(self, ticks: dict[str, np.ndarray]) -> TrialLog:
+        changes = self.decoded(self.take(PARAMS_TOPIC), lambda m: _by_tick(_decode_all(m)))
+        events = self.decoded(self.take(EVENTS_TOPIC), lambda m: _by_tick(
+            [with_detail_object(e) for e in _decode_all(m)]))
+        return TrialLog(self.metadata, ticks, changes, events, closed=self.closed,
+                        damage=self.damage)
+
+
+def _joined(blocks: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """The blocks' columns joined, in tick order."""
+    names = list(blocks[0])
+    if any(list(b) != names for b in blocks):
+        raise ValueError("tick messages do not all carry the same fields")
+    joined = {}
+    for name in names:  # one column at a time: the blocks' copies go as it is joined
+        joined[name] = np.concatenate([b.pop(name) for b in blocks])
+    return _in_tick_order(joined)
+
+
 def _read_record(opcode: int, body: bytes, payloads: dict[int, list[bytes]],
                  topics: dict[int, str], metadata: dict[str, dict[str, Any]]) -> bool:
     """Take one top-level record's contents; True for the footer (the writer finished)."""
@@ -442,9 +515,12 @@ _MESSAGE_CHANNEL = struct.Struct("<H")
 _MESSAGE_HEADER_BYTES = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
 
 
-def _file_records(f: IO[bytes]) -> Iterator[tuple[int, bytes, int, int]]:
+def _file_records(f: IO[bytes], skip_chunks: bool = False
+                  ) -> Iterator[tuple[int, bytes, int, int]]:
     """(opcode, content, offset, CRC-32 of the file before the record) of each complete record
-    from where ``f`` stands (a truncated tail, or a length beyond the file's end, is dropped)."""
+    from where ``f`` stands (a truncated tail, or a length beyond the file's end, is dropped).
+    With ``skip_chunks`` a chunk's content is passed over unread (given as ``b""``), and the
+    CRCs from it on are not the file's."""
     header = _RECORD_HEADER.size
     pos = f.tell()
     size = os.fstat(f.fileno()).st_size
@@ -454,9 +530,13 @@ def _file_records(f: IO[bytes]) -> Iterator[tuple[int, bytes, int, int]]:
         opcode, length = _RECORD_HEADER.unpack(head)
         if pos + header + length > size:
             return
-        body = f.read(length)
-        if len(body) < length:
-            return
+        if skip_chunks and opcode == Opcode.CHUNK:
+            f.seek(length, os.SEEK_CUR)
+            body = b""
+        else:
+            body = f.read(length)
+            if len(body) < length:
+                return
         yield opcode, body, pos, crc
         crc = zlib.crc32(body, zlib.crc32(head, crc))
         pos += header + length
@@ -502,10 +582,23 @@ def _decode_all(messages: list[bytes]) -> list[dict]:
     return json.loads(b"[" + b",".join(messages) + b"]") if messages else []
 
 
-def _tick_columns(messages: list[bytes]) -> dict[str, np.ndarray]:
-    """The tick columns of ``messages``, decoded as :func:`_decode_all` decodes them, by
-    :func:`_tick_values` when their layout allows, else record by record."""
-    return _TickBlocks(None).columns(messages)
+def _tick_columns(messages: list[bytes], keep: Collection[str] | None = None
+                  ) -> dict[str, np.ndarray]:
+    """The tick columns of ``messages`` in ``keep`` (all when None), in tick order, decoded as
+    :func:`_decode_all` decodes them: by :func:`_tick_values` when their layout allows, else
+    record by record."""
+    if not messages:
+        return {name: np.empty(0, dtype=_DTYPES.get(name)) for name in TICK_FIELDS}
+    values = _tick_values(messages)
+    if values is None:
+        records = _decode_all(messages)
+        names = [n for n in _TICK_NAMES if n in records[0]]
+        values = {n: np.array([r[n] for r in records]) for n in names
+                  if keep is None or n in keep}
+    elif keep is not None:
+        values = {n: v for n, v in values.items() if n in keep}
+    return _in_tick_order({n: np.asarray(v, dtype=_DTYPES.get(n)) for n, v in values.items()
+                           if n in _TICK_SET})
 
 
 #: Tick messages as one table of text: a record's separators become spaces, its end a new line.

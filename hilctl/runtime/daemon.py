@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from hilctl.children import die_with_parent, lock_data_dir
 from hilctl.drivers.rig import open_rig
+from hilctl.protocols.runner import Provenance
 from hilctl.recording.recorder import RecorderLink, RecorderStartError
 from hilctl.runs.calibration import uncalibrated_bench
 from hilctl.runtime.command_handlers import serve_command
@@ -68,6 +69,9 @@ class LoopConfig(LoopSettings):
 
     socket_path: Path = Field(description="the command socket to create")
     data_dir: Path = Field(description="trial files must lie inside it")
+    lock_fd: int | None = Field(None, ge=0, description=(
+        "the data directory's lock, inherited from the service that took it before starting "
+        "anything (else the loop takes it itself)"))
 
 
 class LoopDaemon:
@@ -128,6 +132,12 @@ class LoopDaemon:
             answer({"ok": False, "error": f"pulse_amplitude_mv = {amplitude_mv!r}: must be a "
                                           f"whole number of mV in [0, 10000]"})
             return
+        try:  # a protocol trial's link to its run, for the file's metadata
+            provenance = (None if request.get("protocol") is None
+                          else Provenance.model_validate(request["protocol"]))
+        except ValidationError as exc:
+            answer({"ok": False, "error": describe_validation_error(exc)})
+            return
         problem = None if pulses is not None else uncalibrated_bench(
             self.rig_meta.get("file", "sim") if self.rig_meta.get("kind") == "bench" else "sim",
             self.runtime.coupling.stimulation)
@@ -136,7 +146,7 @@ class LoopDaemon:
             return
         self.pending = {"id": str(request.get("trial_id") or out.stem), "trial": trial,
                         "out": out, "pulses": None if pulses is None else frozenset(pulses),
-                        "amplitude_mv": amplitude_mv}
+                        "amplitude_mv": amplitude_mv, "provenance": provenance}
         answer({"ok": True, "tick": 0})
 
     def serve(self, server: CommandServer) -> None:
@@ -167,6 +177,8 @@ class LoopDaemon:
         self.pending = None
         metadata = self.runtime.trial_metadata(trial, self.rig_meta, "realtime")
         metadata["hilctl.trial"]["trial_id"] = pending["id"]
+        if pending["provenance"] is not None:
+            metadata["hilctl.protocol"] = pending["provenance"].model_dump(mode="json")
         try:
             summary = run_recorded(out, metadata, trial.params.dt_s,
                                    partial(self._run_ticks, pending), on_start=self._name_ring)
@@ -183,7 +195,7 @@ class LoopDaemon:
 def run_daemon(config: LoopConfig) -> int:
     die_with_parent()  # the service died, even by SIGKILL: the rig made safe, the trial finished
     config.data_dir.mkdir(parents=True, exist_ok=True)
-    lock_fd = lock_data_dir(config.data_dir)  # one loop per data directory, rig-sim's too
+    lock_fd = lock_data_dir(config.data_dir, config.lock_fd)  # one per data dir, rig-sim's too
     try:
         with rig_configuration(config.rig, config.coupling, config.seed, config.faults,
                                config.sample_timeout_ticks,

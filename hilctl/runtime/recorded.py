@@ -24,12 +24,14 @@ from hilctl.runtime.status import TrialStatus, TrialSummary
 
 def run_recorded(out: Path, metadata: Mapping[str, Mapping[str, Any]], dt_s: float,
                  run: Callable[[RecordSink], TrialSummary], *, lockstep: bool = False,
-                 on_start: Callable[[RecorderLink], None] | None = None) -> TrialSummary:
+                 on_start: Callable[[RecorderLink], None] | None = None,
+                 start_time_ns: int | None = None) -> TrialSummary:
     """``run`` the trial into a fresh recorder writing ``out``; the summary, failed on a
     ``recorder`` fault if the recorder ended other than cleanly. ``lockstep``: the loop waits for
     a recorder that falls behind (:class:`~hilctl.runtime.rigs.LockstepRing`). ``on_start`` is
-    told the link before the first tick (the loop daemon names the ring to the telemetry)."""
-    with recording(out, metadata, dt_s) as link:
+    told the link before the first tick (the loop daemon names the ring to the telemetry).
+    ``start_time_ns``: where the file's tick 0 sits on the time axis (by default now)."""
+    with recording(out, metadata, dt_s, start_time_ns) as link:
         if on_start is not None:
             on_start(link)
         summary = run(LockstepRing(link) if lockstep else link)
