@@ -126,7 +126,8 @@ def test_nwb_round_trip_and_inspector(trial, tmp_path):
     log = read_trial_log(trial)
     with NWBHDF5IO(out, "r") as io:
         f = io.read()
-        assert f.identifier == log.metadata["hilctl.trial"].get("trial_id", "rt")
+        # a file without a trial id (None in its metadata) is named by its file's stem
+        assert f.identifier == (log.metadata["hilctl.trial"].get("trial_id") or "rt")
         assert f.subject.species == "Rana pipiens"
         assert f.session_start_time.timestamp() * 1e9 == pytest.approx(
             log.metadata["hilctl.time"]["start_time_ns"], abs=1e3)
