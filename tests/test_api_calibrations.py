@@ -124,6 +124,7 @@ class _LoopUp:
     """The supervisor as a route sees it, with the status a loop last answered."""
 
     status_error = None
+    running_protocol_run = None
 
     def __init__(self, status: dict) -> None:
         self.status, self.status_at = status, time.monotonic()

@@ -161,7 +161,7 @@ def test_a_start_sent_as_the_telemetry_shows_the_end_runs(c, server):
     url = server.url.replace("http", "ws") + "/api/v1/telemetry"
     with connect(url, open_timeout=10) as ws:
         first = c.post("/trials", json={"duration_s": 0.5}).json()["id"]
-        while not any(r["kind"] == "end" for r in json.loads(ws.recv(timeout=GUARD_S))
+        while not any(r.get("record") == "end" for r in json.loads(ws.recv(timeout=GUARD_S))
                       .get("records", ())):
             pass
         second = c.post("/trials", json={"duration_s": 0.5})

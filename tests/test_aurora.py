@@ -166,6 +166,8 @@ def test_corrupt_files_give_one_clear_line(tmp_path, capsys, edit, message):
 
 def test_missing_file_and_unwritable_output(tmp_path, capsys):
     assert main(["ddf", str(tmp_path / "absent.ddf")]) == 2
-    assert "absent.ddf: file not found" in capsys.readouterr().err
-    assert main(["ddf", str(DATA / "twitch.ddf"), "--out", str(tmp_path / "no" / "x.mcap")]) == 2
-    assert "cannot write" in capsys.readouterr().err
+    assert "absent.ddf': no such file" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as refused:  # the output path is checked with the flags
+        main(["ddf", str(DATA / "twitch.ddf"), "--out", str(tmp_path / "no" / "x.mcap")])
+    assert refused.value.code == 2
+    assert "does not exist" in capsys.readouterr().err

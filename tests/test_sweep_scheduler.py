@@ -3,6 +3,8 @@ and a cluster without workers ends the sweep with a message instead of waiting f
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from hilctl.cli import main
@@ -30,7 +32,7 @@ def test_a_good_address_is_the_url_dask_takes(text, url):
     ("http://127.0.0.1:8786", "unknown protocol 'http'; allowed tcp, tls, ws, wss, ucx"),
 ])
 def test_a_bad_address_names_the_problem(text, problem):
-    with pytest.raises(UserError, match=f"--scheduler {text}: ") as info:
+    with pytest.raises(UserError, match=re.escape(f"--scheduler '{text}': ")) as info:
         scheduler_address(text)
     assert problem in str(info.value)
 
@@ -39,7 +41,7 @@ def test_the_cli_exits_2_on_a_bad_port_whether_or_not_dask_is_installed(tmp_path
     assert main(["sweep", "--scheduler", "127.0.0.1:notaport", "--duration-s", "0.2",
                  "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("hilctl sweep: --scheduler 127.0.0.1:notaport: expected [tcp://]HOST")
+    assert err.startswith("hilctl sweep: --scheduler '127.0.0.1:notaport': expected [tcp://]HOST")
     assert "Traceback" not in err
 
 

@@ -203,7 +203,7 @@ def test_cli_table_and_errors(capsys):
         (["workloop", str(DATA / "twitch.ddf")], "not a work loop"),
         (["workloop", str(DATA / "workloop.ddf"), "--keep-cycles", "5-9"], "out of range"),
         (["workloop", str(DATA / "workloop.ddf"), "--gear-ratio", "-2"], "gear ratio is -2"),
-        (["workloop", str(DATA / "absent.ddf")], "file not found"),
+        (["workloop", str(DATA / "absent.ddf")], "no such file"),
     ]:
         assert main(argv) == 2
         err = capsys.readouterr().err
