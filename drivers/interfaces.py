@@ -78,6 +78,7 @@ class Fault(IntFlag):
     DRIVE_FAULT = 128  # the VCM drive reports fault bits
     LINK_DOWN = 1 << 16  # LinkDown (above the loop's own bits 8–15 of a logged fault_bits)
     REFUSING = 1 << 17  # StimulatorNack: every pulse refused for timing.stim_refusal_ticks
+    DEVICE = 1 << 18  # a device reported its own fault (a CANopen EMCY, drive state, heartbeat)
 
 
 FAULT_ERRORS: dict[Fault, type[DriverError]] = {
@@ -90,6 +91,7 @@ FAULT_ERRORS: dict[Fault, type[DriverError]] = {
     Fault.STIM_TIMEOUT: StimulatorTimeout,
     Fault.DRIVE_FAULT: DriverError,
     Fault.LINK_DOWN: LinkDown,
+    Fault.DEVICE: DriverError,
     Fault.REFUSING: StimulatorNack,
 }
 
@@ -105,6 +107,7 @@ FAULT_WORDS: dict[Fault, str] = {
     Fault.DRIVE_FAULT: "the VCM drive reports a fault: it holds after missing setpoints",
     Fault.LINK_DOWN: "a link raised an I/O error: adapter unplugged, port gone",
     Fault.REFUSING: "the stimulator refused every pulse for timing.stim_refusal_ticks",
+    Fault.DEVICE: "a device reported a fault of its own; the link is up",
 }
 
 

@@ -77,6 +77,8 @@ class RigIO(Lifecycle):
         #: The I/O error that took a link down; from then on every read flags LINK_DOWN and
         #: nothing is sent (a port that raised once is gone until the rig is opened again).
         self.link_error: str | None = None
+        #: hilctl's own nodes report their faults in their frames' bits, not in words
+        self.device_error: str | None = None
 
     def _on_configure(self) -> None:
         self.can.configure()

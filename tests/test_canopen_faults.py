@@ -66,28 +66,28 @@ def _io_reports_pre_operational(bench: Bench) -> None:
 #: at the next read
 FAULTS = {
     "emcy from the drive": (
-        _emcy(1, 0x2310), 2, Fault.DRIVE_FAULT | Fault.LINK_DOWN,
+        _emcy(1, 0x2310), 2, Fault.DRIVE_FAULT | Fault.DEVICE,
         "EMCY 0x2310 from node 1 (drive): continuous over-current"),
     "emcy from the i/o node": (
-        _emcy(2, 0x8130), 2, Fault.LINK_DOWN,
+        _emcy(2, 0x8130), 2, Fault.DEVICE,
         "EMCY 0x8130 from node 2 (io): life guard or heartbeat error"),
     "statusword fault bit": (
-        _statusword(STATUSWORDS[State.FAULT]), 2, Fault.DRIVE_FAULT | Fault.LINK_DOWN,
+        _statusword(STATUSWORDS[State.FAULT]), 2, Fault.DRIVE_FAULT | Fault.DEVICE,
         "drive node 1 (drive) reports a fault: statusword 0x0218 (fault)"),
     "leaving operation enabled": (
-        _statusword(STATUSWORDS[State.SWITCHED_ON]), 2, Fault.DRIVE_FAULT | Fault.LINK_DOWN,
+        _statusword(STATUSWORDS[State.SWITCHED_ON]), 2, Fault.DRIVE_FAULT | Fault.DEVICE,
         "drive node 1 (drive) left operation enabled: statusword 0x0233 (switched on)"),
     "following error": (
         _statusword(STATUSWORDS[State.OPERATION_ENABLED] | 1 << 13), 2,
-        Fault.DRIVE_FAULT | Fault.LINK_DOWN,
+        Fault.DRIVE_FAULT | Fault.DEVICE,
         "following error: drive node 1 (drive) is more than 750 counts (750 µm) behind its "
         "target (statusword 0x2237 (operation enabled))"),
     "a node leaving nmt operational": (
-        _io_reports_pre_operational, 1, Fault.DRIVE_FAULT | Fault.LINK_DOWN,
+        _io_reports_pre_operational, 1, Fault.DRIVE_FAULT | Fault.DEVICE,
         "node 2 (io) left NMT operational: its heartbeat reports pre-operational"),
     # the last TPDO is read at the tick after, then 5 ticks without: past 4
     "a tpdo missing for n ticks": (
-        _tpdos_off, 6, Fault.TIMEOUT | Fault.LINK_DOWN,
+        _tpdos_off, 6, Fault.TIMEOUT | Fault.DEVICE,
         "TPDO 1 of node 1 (drive) missing for 5 ticks (canopen.tpdo_timeout_ticks = 4)"),
 }
 
@@ -105,7 +105,7 @@ def test_each_fault_ends_the_tick_it_is_seen_worded_and_made_safe(trial, name):
         assert _io(t.bench, 0x6200, 1, "<B") == 1 and _io(t.bench, 0x6411, 1, "<h") > 0
     assert sample.tick - injected_at == seen
     assert sample.faults == flags
-    assert t.rig.link_error == words
+    assert t.rig.device_error == words
     # made safe on that tick, at a SYNC of its own: quick stop, trigger low, amplitude zero
     t.bench.syncs.wait_answered(t.rig.syncs)
     drive = t.bench.drive
@@ -117,7 +117,7 @@ def test_each_fault_ends_the_tick_it_is_seen_worded_and_made_safe(trial, name):
     assert drive.controlwords[-2:] == [Command.QUICK_STOP, Command.DISABLE_VOLTAGE]
     assert drive.state is State.SWITCH_ON_DISABLED
     assert t.bench.drive_node.nmt.state == t.bench.io_node.nmt.state == "PRE-OPERATIONAL"
-    assert all(step.ok for step in t.rig.bringup) and t.rig.link_error == words
+    assert all(step.ok for step in t.rig.bringup) and t.rig.device_error == words
 
 
 def test_a_missed_heartbeat_ends_the_trial_past_the_consumer_time(trial):
@@ -126,10 +126,10 @@ def test_a_missed_heartbeat_ends_the_trial_past_the_consumer_time(trial):
     t.bench.syncs.heartbeat_on = False
     activated_tick = t.rig.tick
     sample = t.until_fault(700)
-    assert sample.faults == Fault.TIMEOUT | Fault.LINK_DOWN
+    assert sample.faults == Fault.TIMEOUT | Fault.DEVICE
     # the consumer time is 250 ms, 500 ticks; the last heartbeat was at activation
     assert sample.tick - activated_tick == 501
-    assert t.rig.link_error == ("heartbeat of node 1 (drive) missed for 250.5 ms, past the "
+    assert t.rig.device_error == ("heartbeat of node 1 (drive) missed for 250.5 ms, past the "
                                 "consumer time 250 ms")
     t.bench.syncs.wait_answered(t.rig.syncs)
     assert t.bench.drive.controlwords[-1] == Command.QUICK_STOP
@@ -141,7 +141,7 @@ def test_after_a_fault_nothing_more_is_sent(trial):
         t.tick()
     _statusword(STATUSWORDS[State.FAULT])(t.bench)
     t.tick()
-    assert t.rig.read().faults & Fault.LINK_DOWN
+    assert t.rig.read().faults & Fault.DEVICE
     syncs = t.rig.syncs
     t.rig.write(100.0, True, True)
     assert t.rig.syncs == syncs  # the outputs stay safe
@@ -152,7 +152,7 @@ def test_a_normal_end_walks_back_too(trial):
     for _ in range(10):
         assert t.tick().faults == Fault.NONE
     t.rig.deactivate()
-    assert t.rig.state is LifecycleState.INACTIVE and t.rig.link_error is None
+    assert t.rig.state is LifecycleState.INACTIVE and t.rig.device_error is None
     drive = t.bench.drive
     assert drive.controlwords[-2:] == [Command.QUICK_STOP, Command.DISABLE_VOLTAGE]
     assert drive.state is State.SWITCH_ON_DISABLED
@@ -209,7 +209,10 @@ def test_a_fault_lands_in_the_trial_events_and_status_and_the_rig_walks_back():
     (fault,) = summary.faults
     assert fault["detail"] == words and fault["reason"] == "sensor"
     assert 100 <= fault["tick"] <= 102
-    assert [e["detail"] for e in recorder.events if e["kind"] == "fault"] == [fault]
+    # the ring's event carries the fault without its words (the file's writer adds them)
+    assert [e["detail"] for e in recorder.events if e["kind"] == "fault"] == [
+        {k: v for k, v in fault.items() if k not in ("driver_fault_names", "text")}]
+    assert "DEVICE" in fault["driver_fault_names"] and "LINK_DOWN" not in fault["text"]
     assert status["state"] == "fault" and status["faults"][0]["detail"] == words
     assert bench.drive.state is State.SWITCH_ON_DISABLED
     assert bench.drive_node.nmt.state == bench.io_node.nmt.state == "PRE-OPERATIONAL"

@@ -9,8 +9,9 @@ Order within a tick: ``read()`` takes in the TPDOs that answered the last SYNC, 
 heartbeat frames; ``write()`` sends the drive's target, any RPDO whose content changed, hilctl's
 heartbeat when it is due, and then the SYNC, at which the nodes apply the RPDOs and sample their
 inputs. A fault (an EMCY, the drive's fault bit or its leaving *operation enabled*, a following
-error, a heartbeat or TPDO that stops) is flagged on the tick it is seen, with its reason in
-words as :attr:`CanopenRig.link_error`, and the rig made safe at once: quick stop, the trigger
+error, a heartbeat or TPDO that stops) is flagged on the tick it is seen (``DEVICE``, the link
+still up), with its reason in words as :attr:`CanopenRig.device_error`, and the rig made safe at
+once: quick stop, the trigger
 low, the amplitude zero; shutdown then disables the voltage and walks the nodes back.
 """
 
@@ -100,6 +101,7 @@ class CanopenRig(RigIO):
         self.counters = RigCounters()
         self.tick = 0
         self.link_error: str | None = None
+        self.device_error: str | None = None
         self.bus: can.BusABC | None = None
         self.master: Master | None = None
         self._steps: list[Step] = []
@@ -179,7 +181,7 @@ class CanopenRig(RigIO):
 
     def _on_activate(self) -> None:
         assert self.master is not None
-        self.link_error = None
+        self.link_error = self.device_error = None
         self.master.attach()
         try:
             self.master.enable()
@@ -261,10 +263,12 @@ class CanopenRig(RigIO):
         self.drain()
         faults = Fault.NONE
         active = self._state is LifecycleState.ACTIVE
-        if self.link_error is None and active:
+        if self.link_error is None and self.device_error is None and active:
             faults = self._check(tick)
         if self.link_error is not None:
             faults |= Fault.LINK_DOWN | self._fault_flags
+        elif self.device_error is not None:
+            faults |= Fault.DEVICE | self._fault_flags
         force = self._force_tpdo
         fresh = force.frames != self._force_frames
         self._force_frames = force.frames
@@ -330,11 +334,12 @@ class CanopenRig(RigIO):
                            Fault.DRIVE_FAULT)
 
     def _latch(self, reason: str, flag: Fault) -> Fault:
-        """Latch a device's fault: its reason in words, its flag (with LINK_DOWN, which ends the
+        """Latch a device's fault: its reason in words, its flag (with DEVICE, which ends the
         trial on this tick) on every read from now on; the outputs made safe on this tick."""
-        self._down(reason, flag)
+        self.device_error, self._fault_flags = reason, flag
+        self.counters.link_errors += 1
         self._make_safe(Command.QUICK_STOP)
-        return flag | Fault.LINK_DOWN
+        return flag | Fault.DEVICE
 
     def _down(self, reason: str, flag: Fault) -> None:
         self.link_error = reason
@@ -360,7 +365,7 @@ class CanopenRig(RigIO):
         outputs stay safe and nothing is sent."""
         if enable and self._state is not LifecycleState.ACTIVE:
             raise LifecycleError(f"CanopenRig.write(enable=True) in state {self._state.value}")
-        if self.link_error is not None or self.bus is None:
+        if self.link_error is not None or self.device_error is not None or self.bus is None:
             return
         outputs = self.outputs
         outputs["target"] = self._target_counts(setpoint_um)

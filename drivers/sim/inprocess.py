@@ -142,6 +142,10 @@ class LockstepRig:
     def link_error(self) -> str | None:
         return self.io.link_error
 
+    @property
+    def device_error(self) -> str | None:
+        return self.io.device_error
+
     def write(self, setpoint_um: float, enable: bool, pulse: bool,
               amplitude_mv: int | None = None) -> None:
         self.io.write(setpoint_um, enable, pulse, amplitude_mv)

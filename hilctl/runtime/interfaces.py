@@ -25,6 +25,11 @@ class Rig(Protocol):
     def link_error(self) -> str | None:
         """The I/O error that took a link down (reads then flag ``LINK_DOWN``), or None."""
 
+    @property
+    def device_error(self) -> str | None:
+        """A device's own fault in its words, the link still up (reads then flag ``DEVICE``):
+        a CANopen EMCY, a drive leaving *operation enabled*, a lost heartbeat; or None."""
+
 
 class RecordSink(Protocol):
     """Where a trial's records go (hilctl.recording.ring.TickRing provides it)."""

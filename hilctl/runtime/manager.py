@@ -304,8 +304,9 @@ class LoopRuntime:
                                  "driver_faults": int(sample.faults)}
         if fatigue is not None:
             fault["fatigue"] = fatigue
-        if self.rig.link_error is not None:
-            detail = self.rig.link_error if detail is None else f"{detail}: {self.rig.link_error}"
+        for why in (self.rig.link_error, self.rig.device_error):
+            if why is not None:
+                detail = why if detail is None else f"{detail}: {why}"
         if detail is not None:
             fault["detail"] = detail
         fault = with_fault_words(fault)

@@ -105,7 +105,8 @@ def without_words(fault: Mapping[str, Any]) -> dict[str, Any]:
 #: Driver faults that stop a trial; the others (CRC, nack, sequence gap, late) are counted.
 #: The drivers debounce timeouts and stuck sensors themselves; a drive fault (the drive holding
 #: after missing setpoints) stops the trial once it persists for ``drive_fault_ticks``.
-FATAL_DRIVER_FAULTS = Fault.TIMEOUT | Fault.STALE | Fault.LINK_DOWN | Fault.REFUSING
+FATAL_DRIVER_FAULTS = (Fault.TIMEOUT | Fault.STALE | Fault.LINK_DOWN | Fault.REFUSING
+                       | Fault.DEVICE)
 #: The same masks as plain ints for the tick: an IntFlag's own ``&`` builds a new member, which
 #: costs microseconds on every tick.
 _FATAL_BITS = int(FATAL_DRIVER_FAULTS)
