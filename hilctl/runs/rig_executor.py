@@ -108,7 +108,8 @@ class RealtimeExecutor:
         metrics = trial_metrics(log.columns, step.trial.params, collapsed)
         metrics["peak_force_n"] = float(log.columns["force_n"].max()) if summary.ticks else 0.0
         metrics["timing"] = summary.timing
-        return TrialOutcome(status=summary.status.outcome, metrics=metrics, mcap_path=out_path)
+        return TrialOutcome(status=summary.status.outcome, metrics=_with_fault(metrics, summary),
+                            mcap_path=out_path)
 
     def run_isometric(self, step: PlannedIsometric, out_path: Path, provenance: Provenance
                       ) -> TrialOutcome:
@@ -121,7 +122,8 @@ class RealtimeExecutor:
                                                                    amplitude_mv))
         cols = read_trial_log(out_path).columns
         metrics = isometric_results(cols["time_s"], cols["force_n"], last_pulse_s, step.rate_pps)
-        return TrialOutcome(status=summary.status.outcome, metrics=metrics, mcap_path=out_path)
+        return TrialOutcome(status=summary.status.outcome, metrics=_with_fault(metrics, summary),
+                            mcap_path=out_path)
 
     def use_stimulation(self, stimulation: StimulationMap) -> None:
         """The run's later trials code their stimulation with ``stimulation`` (a calibration
@@ -149,3 +151,11 @@ class RealtimeExecutor:
         self._stack.close()
         self._runtime = self._sim = None
 
+
+def _with_fault(metrics: dict, summary: TrialSummary) -> dict:
+    """``metrics`` with the trial's faults in words under ``fault``, which the run's abort
+    reason quotes (as the service's executor gives its registry error)."""
+    if not summary.faults:
+        return metrics
+    said = "; ".join(f"{f.get('text') or f['reason']} at tick {f['tick']}" for f in summary.faults)
+    return {**metrics, "fault": said}
