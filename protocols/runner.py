@@ -67,6 +67,7 @@ class StepOutcome(StrEnum):
     COLLAPSED = "collapsed"  # a trial the hopper ended by collapsing: its data is valid too
     FAULT = "fault"  # the rig faulted: the run aborts
     NOT_RUN = "not_run"  # a study's trial its prediction ends on a rig limit: no data, no tissue
+    LIMITED = "limited"  # a study's trial the VCM's travel or slew ended, the rig safe: kept
 
 
 class RunState(StrEnum):
@@ -89,7 +90,9 @@ class TrialOutcome(BaseModel):
 
     ``status``: ``completed`` (data valid), ``collapsed`` (a trial the hopper ended by collapsing;
     its data is valid too), ``fault`` (the rig faulted: the run aborts), ``not_run`` (a study
-    left the trial out, its prediction ending on a rig limit). ``metrics`` go to the
+    left the trial out, its prediction ending on a rig limit), ``limited`` (a study's trial the
+    VCM's travel or slew limit ended, the rig made safe: its data up to there is kept and the
+    study goes on). ``metrics`` go to the
     journal and the registry; ``peak_force_n`` is read for the force limit and the fatigue rule.
     """
 

@@ -59,12 +59,17 @@ def test_every_tour_command_parses_as_written(words):
     build_parser(_command_in(args)).parse_args([a.replace("RUN_ID", "x") for a in args])
 
 
+#: Tour commands whose end the README states is not a success, with the words that end says.
+ENDS_AS_STATED = {"hilctl study run --rig lockstep": (1, "fatigue: reference twitch peak")}
+
+
 def _run(words: list[str], cwd: Path, made: dict[str, str]) -> str:
     argv = [made.get(w, w) for w in words[1:]]
     done = subprocess.run([sys.executable, "-m", "hilctl.cli", *argv], cwd=cwd,
                           capture_output=True, text=True, timeout=1800, check=False)
-    assert done.returncode == 0, f"{' '.join(words)}: exit {done.returncode}\n{done.stderr}"
-    assert "Traceback" not in done.stderr
+    code, said = ENDS_AS_STATED.get(" ".join(words), (0, ""))
+    assert done.returncode == code, f"{' '.join(words)}: exit {done.returncode}\n{done.stderr}"
+    assert said in done.stderr and "Traceback" not in done.stderr
     return done.stdout
 
 
@@ -75,7 +80,7 @@ def _tour(commands: list[str], cwd: Path) -> None:
         if command.startswith("hilctl protocol run stimulation_calibration"):
             made["RUN_ID"] = re.search(r"^run (\S+): finished", out, re.M).group(1)
         if command.startswith("hilctl study run"):
-            made["RUN_ID"] = re.search(r"^run (\S+): finished", out, re.M).group(1)
+            made["RUN_ID"] = re.search(r"^run (\S+): (finished|aborted)", out, re.M).group(1)
         if command.startswith("hilctl simulate --gain"):
             assert json.loads(out)["steady_apex_m"] > 0.0
 

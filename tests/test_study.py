@@ -13,7 +13,7 @@ import pytest
 from hilctl.cli import main
 from hilctl.commands.protocol import resolve
 from hilctl.protocols.plan import expand
-from hilctl.protocols.runner import JOURNAL, Journal, ProtocolRunner, StepOutcome
+from hilctl.protocols.runner import JOURNAL, Journal, ProtocolRunner, StepOutcome, TrialOutcome
 from hilctl.protocols.schema import parse_protocol
 from hilctl.runs.offline_executor import OfflineExecutor
 from hilctl.runs.study import EXTRA_TRIALS_CAP, PredictingExecutor, Predictor, fatigue_budget
@@ -245,3 +245,49 @@ def test_trend_statistics_on_constructed_series():
     noisy = trend(x, [1.0, 1.3, 0.8, 1.2, 1.1])
     assert noisy["p"] > 0.05 and noisy["per_point"] > 1.0
     assert math.isnan(trend([1.0, 2.0], [1.0, 2.0])["p"])  # too few points
+
+
+class _StoppedBy:
+    """A rig whose every trial the loop ends on ``reason`` (as the VCM's travel would)."""
+
+    simulated = True
+
+    def __init__(self, reason: str) -> None:
+        self.reason, self.ran, self.recovered = reason, [], 0
+
+    def recover(self):
+        self.recovered += 1
+
+    def run_trial(self, step, out_path, provenance):
+        self.ran.append(step.index)
+        return TrialOutcome(status=StepOutcome.FAULT, metrics={
+            "peak_force_n": 1.0, "fault": f"{self.reason}: stopped at tick 9",
+            "fault_reasons": [self.reason]})
+
+    def run_isometric(self, step, out_path, provenance):
+        raise AssertionError("no contraction here")
+
+    def rest(self, duration_s, wait_s):
+        pass
+
+
+@pytest.mark.parametrize(("reason", "goes_on"), [("vcm_range", True), ("vcm_slew", True),
+                                                 ("sensor", False), ("estop", False)])
+def test_a_trial_the_rigs_limits_end_is_kept_and_the_study_goes_on(tmp_path, reason, goes_on):
+    two = """
+metadata: {name: two_hops, version: "1.0", description: two cells the prediction passes}
+defaults: {delay_ms: 20.0, initial_height_m: 1.2, duration_s: 2.0, gain: 4.0}
+steps:
+  - {kind: trial, offset: 0.1}
+  - {kind: trial, offset: 0.12}
+"""
+    rig = _StoppedBy(reason)
+    result = ProtocolRunner(expand(parse_protocol(two)),
+                            PredictingExecutor(rig, _predictor(), report=str), tmp_path).run()
+    assert (result.status == "finished") is goes_on
+    assert rig.ran == ([0, 1] if goes_on else [0])
+    assert rig.recovered == (2 if goes_on else 0)  # the latched stop acknowledged, each time
+    (run_dir,) = tmp_path.iterdir()
+    first = next(r for r in Journal(run_dir / JOURNAL).records()
+                 if r["event"] == "step_completed")
+    assert first["status"] == (StepOutcome.LIMITED if goes_on else StepOutcome.FAULT)

@@ -39,6 +39,12 @@ class RegisteredExecutor:
     def rest(self, duration_s: float, wait_s: float) -> None:
         self.inner.rest(duration_s, wait_s)
 
+    def recover(self) -> None:
+        """The rig's fault acknowledged, where its executor has one to acknowledge."""
+        recover = getattr(self.inner, "recover", None)
+        if recover is not None:
+            recover()
+
     def _recorded(self, params: dict[str, Any], out_path: Path, provenance: Provenance,
                   run: Any) -> TrialOutcome:
         reg = self.registry

@@ -37,7 +37,7 @@ from hilctl.runtime.rigs import (
 )
 from hilctl.runtime.rt import VirtualClock
 from hilctl.runtime.safety import SafetyLimits
-from hilctl.runtime.status import TrialStatus, TrialSummary
+from hilctl.runtime.status import LoopState, TrialStatus, TrialSummary
 from hilctl.virtual_env.hil import CouplingParams
 from hilctl.virtual_env.metrics import trial_metrics
 from hilctl.virtual_env.params import Trial
@@ -125,6 +125,12 @@ class RealtimeExecutor:
         return TrialOutcome(status=summary.status.outcome, metrics=_with_fault(metrics, summary),
                             mcap_path=out_path)
 
+    def recover(self) -> None:
+        """Acknowledge the loop's fault (a study's trial its rig's limits ended, the rig safe),
+        so that the next step may start."""
+        if self._runtime is not None and self._runtime.state == LoopState.FAULT:
+            self._runtime.recover()
+
     def use_stimulation(self, stimulation: StimulationMap) -> None:
         """The run's later trials code their stimulation with ``stimulation`` (a calibration
         the run made)."""
@@ -154,8 +160,9 @@ class RealtimeExecutor:
 
 def _with_fault(metrics: dict, summary: TrialSummary) -> dict:
     """``metrics`` with the trial's faults in words under ``fault``, which the run's abort
-    reason quotes (as the service's executor gives its registry error)."""
+    reason quotes (as the service's executor gives its registry error), and their reasons
+    under ``fault_reasons`` (a study goes on after a trial its rig's limits ended)."""
     if not summary.faults:
         return metrics
     said = "; ".join(f"{f.get('text') or f['reason']} at tick {f['tick']}" for f in summary.faults)
-    return {**metrics, "fault": said}
+    return {**metrics, "fault": said, "fault_reasons": [f["reason"] for f in summary.faults]}

@@ -9,6 +9,9 @@ on any rig. What makes it a study is what this module puts around the rig's exec
   the loop's own safety check on the commands it would send). It is shown before the trial and
   journaled beside its result (``metrics.prediction``). Once the study's own calibration is made,
   the later trials are predicted from it.
+* **the limit rule**: a trial the VCM's travel or slew limit ends on the rig anyway (the
+  prediction missed it) was stopped safely by the loop, the tissue unharmed: it is kept as
+  ``limited``, its data up to the stop, and the study goes on; any other fault aborts it.
 * **the skip rule**: a trial whose prediction ends on a rig limit (VCM travel or slew, load-cell
   range) would end on that fault on the rig, after stimulating the tissue for nothing. It is not
   run (outcome ``not_run``, with the reason) unless the study is forced.
@@ -48,6 +51,8 @@ from hilctl.virtual_env.stimulation import (
     StimulationMap,
 )
 
+#: The faults of a trial the hopper asked more of the VCM than it has: the loop stopped it safely.
+RIG_LIMIT_FAULTS = frozenset({"vcm_range", "vcm_slew"})
 #: The preparation's sub-step in the fatigue replay, as the simulated rigs advance it.
 SUBSTEP_S = 0.25e-3
 #: Trials replayed past the study's end, repeating its last rest, reference and trial, to count
@@ -303,6 +308,14 @@ class PredictingExecutor:
             return TrialOutcome(status=StepOutcome.NOT_RUN,
                                 metrics={"prediction": prediction.summary(), "not_run": reason})
         outcome = self.inner.run_trial(step, out_path, provenance)
+        reasons = set(outcome.metrics.get("fault_reasons") or ())
+        if outcome.status == StepOutcome.FAULT and reasons and reasons <= RIG_LIMIT_FAULTS:
+            self.report(f"{where}: ended by the rig's limits ({outcome.metrics.get('fault')}); "
+                        f"the rig is safe and the study goes on")
+            outcome = outcome.model_copy(update={"status": StepOutcome.LIMITED})
+            recover = getattr(self.inner, "recover", None)
+            if recover is not None:  # the loop latched the stop: acknowledged, as an operator
+                recover()
         return replace_metrics(outcome, prediction=prediction.summary())
 
     def run_isometric(self, step: PlannedIsometric, out_path: Path, provenance: Provenance

@@ -9,8 +9,9 @@ metadata:
   description: >-
     One preparation, one run. The stimulation calibration of stimulation_calibration (a twitch,
     tetani at 30-120 pps, an 80 pps amplitude sweep), whose fitted model then predicts every
-    trial; a fatigue reference twitch; then the initial-height set (G_n 4, offset 0.01, five drop
-    heights 1.02-1.20 x the landing height), the gain set (G_n 1-8 at offset 0.1) and the offset
+    trial; a fatigue reference twitch; then the initial-height set (G_n 4, five drop heights
+    1.02-1.20 x the landing height, at offset 0.1: the thesis's 0.01 needs more VCM travel than
+    the rig's +-3 mm, and a rehearsal ends on vcm_range there), the gain set (G_n 1-8 at offset 0.1) and the offset
     set (offsets 0.02-0.18 at G_n 1), 15 s per trial at delay 20 ms. Trials are 5 min apart, each
     preceded by a reference twitch; the run aborts when one falls below 70 % of the first, or on
     a peak force above 3 N. Edit the sets here; hilctl study runs any protocol of this shape.
@@ -42,7 +43,7 @@ steps:
   - kind: set
     label: initial height
     gain: 4.0
-    offset: 0.01
+    offset: 0.1
     values:
       initial_height_m: [1.0098, 1.0395, 1.089, 1.1385, 1.188]
     between: &between
