@@ -1,6 +1,7 @@
 """FastSlcanBus parses what a Lawicel adapter sends: every complete line of a chunk at once,
 frames in order, refusals and malformed lines counted, a partial line kept for the next read."""
 
+import errno
 import os
 import pty
 import select
@@ -8,6 +9,7 @@ import threading
 import tty
 
 import pytest
+from can import CanOperationError
 
 from hilctl.drivers.can.slcan_fast import FastSlcanBus
 
@@ -90,3 +92,16 @@ def test_a_ticks_frames_go_out_in_order_in_one_write(adapter, monkeypatch):
     bus.send_frames([(0x201, bytes.fromhex("10270000")), (0x080, b"")])
     assert writes == [b"t201410270000\rt0800\r"]
     assert os.read(master, 64) == writes[0]
+
+
+def test_an_adapter_gone_under_a_write_is_said_as_under_a_read(adapter, monkeypatch):
+    """A pulled adapter makes the tty's write fail with EIO, as its read: the same words either
+    way, whichever the loop tried first."""
+    bus, _ = adapter
+
+    def gone(fd, data):
+        raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr(os, "write", gone)
+    with pytest.raises(CanOperationError, match="adapter disconnected"):
+        bus.send_frame(0x201, bytes(4))

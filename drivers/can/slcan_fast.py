@@ -234,6 +234,9 @@ class FastSlcanBus(BusABC):
                     raise CanOperationError(f"{self.channel_info}: transmit buffer full"
                                             ) from None
             except OSError as exc:
+                if exc.errno == errno.EIO:  # the same words as a read that finds it gone
+                    raise CanOperationError(f"{self.channel_info}: adapter disconnected"
+                                            ) from None
                 raise CanOperationError(f"{self.channel_info}: {exc.strerror}") from None
 
     def fileno(self) -> int:
