@@ -20,7 +20,7 @@ from hilctl.analysis import plots
 from hilctl.analysis.scoring import TrialAnalysis, analyze_file
 from hilctl.recording.trial_log import TrialLog
 
-_STYLE = """
+STYLE = """
 body { font-family: sans-serif; margin: 2em; max-width: 75em; color: #222; }
 table { border-collapse: collapse; margin: 0.5em 0 1.5em; font-size: 0.9em; }
 th, td { border: 1px solid #ccc; padding: 0.2em 0.6em; text-align: right; }
@@ -78,16 +78,16 @@ def load_trials(paths: Iterable[Path]) -> tuple[list[ReportedTrial], list[tuple[
 
 def build_report(title: str, trials: Sequence[ReportedTrial],
                  skipped: Sequence[tuple[Path, str]] = ()) -> str:
-    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{_e(title)}</title>"
-             f"<style>{_STYLE}</style></head><body><h1>{_e(title)}</h1>"
+    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{escape(title)}</title>"
+             f"<style>{STYLE}</style></head><body><h1>{escape(title)}</h1>"
              f"<p>hilctl {__version__}: {len(trials)} trial(s).</p>"]
     if len(trials) > 1:
         parts.append("<h2>Run summary</h2>" + _summary_table(trials))
         runs = [(f"{t.path.stem} (from {t.analysis.initial_height_m:g} m)", _apexes(t.analysis))
                 for t in trials]
-        parts.append(_img(plots.convergence_figure(runs)))
+        parts.append(png_img(plots.convergence_figure(runs)))
     for path, reason in skipped:
-        parts.append(f"<p class='note'>{_e(path.name)}: not reported ({_e(reason)})</p>")
+        parts.append(f"<p class='note'>{escape(path.name)}: not reported ({escape(reason)})</p>")
     for t in trials:
         parts.append(_trial_section(t))
     parts.append("</body></html>")
@@ -107,14 +107,14 @@ def _trial_section(t: ReportedTrial) -> str:
     ret = [("pairs fitted", rm["pairs"]), ("slope", rm["slope"]),
            ("fixed point (mm)", _scaled(rm["fixed_point_m"], 1e3)),
            ("locally stable (|slope| < 1)", "—" if rm["stable"] is None else rm["stable"])]
-    parts = [f"<h2>{_e(t.path.name)}</h2>"]
+    parts = [f"<h2>{escape(t.path.name)}</h2>"]
     if a.note is not None:  # scored, but not the whole trial: said where the reader looks
-        parts.append(f"<p class='note'>Not the whole trial: {_e(a.note)}.</p>")
+        parts.append(f"<p class='note'>Not the whole trial: {escape(a.note)}.</p>")
     parts.append("<div class='figs'>")
-    parts += [_img(fig) for fig in trial_figures(t.log, a).values()]
-    parts.append("</div><h3>Parameters</h3>" + _kv_table(params))
-    parts.append("<h3>Metrics (docs/design/model.md §9)</h3>" + _kv_table(metrics))
-    parts.append("<h3>Return map</h3>" + _kv_table(ret))
+    parts += [png_img(fig) for fig in trial_figures(t.log, a).values()]
+    parts.append("</div><h3>Parameters</h3>" + kv_table(params))
+    parts.append("<h3>Metrics (docs/design/model.md §9)</h3>" + kv_table(metrics))
+    parts.append("<h3>Return map</h3>" + kv_table(ret))
     if a.timing:
         parts.append("<h3>Timing</h3>" + _timing_table(a.timing))
     parts.append("<h3>Hops</h3>" + _hop_table(a.hops))
@@ -131,14 +131,14 @@ def _summary_table(trials: Sequence[ReportedTrial]) -> str:
                      a.initial_height_m, _scaled(a.metrics["steady_apex_m"], 1e3),
                      a.metrics["hop_frequency_hz"], a.return_map["slope"],
                      a.metrics["collapsed"]))
-    return _table(head, rows)
+    return html_table(head, rows)
 
 
 def _hop_table(hops: Sequence[dict]) -> str:
     head = ("hop", "apex mm", "flight s", "contact s", "peak force N", "peak stim", "complete")
     rows = [(h["hop"], _scaled(h["apex_m"], 1e3), h["flight_time_s"], h["contact_time_s"],
              h["peak_force_n"], h["peak_stim"], h["complete"]) for h in hops]
-    return _table(head, rows)
+    return html_table(head, rows)
 
 
 def _timing_table(timing: dict) -> str:
@@ -147,7 +147,7 @@ def _timing_table(timing: dict) -> str:
             for name in ("lateness_us", "tet_us") if name in timing]
     note = (f"<p>{timing['ticks_over_budget']} ticks over budget, "
             f"{timing['overrun_events']} overrun events.</p>")
-    return _table(head, rows) + note
+    return html_table(head, rows) + note
 
 
 def _apexes(a: TrialAnalysis) -> list[float]:
@@ -158,13 +158,13 @@ def _scaled(value, scale: float | None):
     return value * scale if scale is not None and isinstance(value, float) else value
 
 
-def _kv_table(pairs: Sequence[tuple[str, object]]) -> str:
-    body = "".join(f"<tr><td class='l'>{_e(k)}</td><td>{_cell(v)}</td></tr>" for k, v in pairs)
+def kv_table(pairs: Sequence[tuple[str, object]]) -> str:
+    body = "".join(f"<tr><td class='l'>{escape(k)}</td><td>{_cell(v)}</td></tr>" for k, v in pairs)
     return f"<table>{body}</table>"
 
 
-def _table(head: Sequence[str], rows: Iterable[Sequence]) -> str:
-    th = "".join(f"<th>{_e(h)}</th>" for h in head)
+def html_table(head: Sequence[str], rows: Iterable[Sequence]) -> str:
+    th = "".join(f"<th>{escape(h)}</th>" for h in head)
     body = "".join("<tr>" + "".join(f"<td>{_cell(v)}</td>" for v in r) + "</tr>" for r in rows)
     return f"<table><tr>{th}</tr>{body}</table>"
 
@@ -174,13 +174,13 @@ def _cell(value) -> str:
         return "yes" if value else "no"
     if isinstance(value, float):
         return "—" if not math.isfinite(value) else f"{value:.6g}"
-    return _e(str(value))
+    return escape(str(value))
 
 
-def _img(fig: Figure) -> str:
+def png_img(fig: Figure) -> str:
     data = base64.b64encode(plots.png_bytes(fig)).decode("ascii")
     return f"<img alt='figure' src='data:image/png;base64,{data}'>"
 
 
-def _e(text: str) -> str:
+def escape(text: str) -> str:
     return html.escape(text, quote=True)

@@ -35,7 +35,15 @@ from matplotlib.figure import Figure
 from scipy import stats
 
 from hilctl.analysis import plots
-from hilctl.analysis.report import ReportedTrial, _e, _img, _kv_table, _table, load_trials
+from hilctl.analysis.report import (
+    STYLE,
+    ReportedTrial,
+    escape,
+    html_table,
+    kv_table,
+    load_trials,
+    png_img,
+)
 from hilctl.offline.sweep_engine import simulate_fast
 from hilctl.offline.trials import run_offline
 from hilctl.protocols.plan import PlannedTrial, expand
@@ -314,14 +322,12 @@ def modulation_verdict(sets: Sequence[StudySet]) -> Verdict:
 
 
 def _figure(fig: Figure, caption: str) -> str:
-    return f"<figure>{_img(fig)}<figcaption>{_e(caption)}</figcaption></figure>"
+    return f"<figure>{png_img(fig)}<figcaption>{escape(caption)}</figcaption></figure>"
 
 
 def build_study_report(run_dir: Path, calibration: Calibration,
                        coupling: CouplingParams | None = None) -> str:
     """The study run in ``run_dir`` as one self-contained HTML page."""
-    from hilctl.analysis.report import _STYLE
-
     coupling = coupling or CouplingParams()
     if calibration.model_fit is None:
         raise ValueError(f"calibration {calibration.run_id} has no model fit")
@@ -331,13 +337,13 @@ def build_study_report(run_dir: Path, calibration: Calibration,
     trials = [t for s in sets for _, t in s.trials]
     heights = next((s for s in sets if s.field == "initial_height_m"), None)
     title = f"Study {run_dir.name}"
-    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{_e(title)}</title>"
-             f"<style>{_STYLE}</style></head><body><h1>{_e(title)}</h1>",
+    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{escape(title)}</title>"
+             f"<style>{STYLE}</style></head><body><h1>{escape(title)}</h1>",
              f"<p>{len(trials)} trial(s) in {len(sets)} set(s); predictions from calibration "
-             f"{_e(calibration.run_id)}.</p><h2>Hypotheses</h2>"]
+             f"{escape(calibration.run_id)}.</p><h2>Hypotheses</h2>"]
     for v in (spring_verdict(trials), one_state_verdict(heights), modulation_verdict(sets)):
-        parts.append(f"<h3>{_e(v.hypothesis)}</h3><p><b>{_e(v.verdict)}</b></p>"
-                     + (_kv_table(v.statistic) if v.statistic else ""))
+        parts.append(f"<h3>{escape(v.hypothesis)}</h3><p><b>{escape(v.verdict)}</b></p>"
+                     + (kv_table(v.statistic) if v.statistic else ""))
     parts.append("<h2>Figures</h2><div class='figs'>")
     for s in sets:
         label, figs = _LABELS.get(s.field, (s.field, ""))
@@ -356,8 +362,8 @@ def build_study_report(run_dir: Path, calibration: Calibration,
     parts.append("</div><h2>Trials</h2>")
     rows = [(s.field, v, t.path.name, _nan(t.analysis.metrics["steady_apex_m"]) * 1e3,
              _nan(t.analysis.metrics["hop_frequency_hz"])) for s in sets for v, t in s.trials]
-    parts.append(_table(("set", "value", "file", "steady apex mm", "hop Hz"), rows))
+    parts.append(html_table(("set", "value", "file", "steady apex mm", "hop Hz"), rows))
     for path, reason in unreadable:
-        parts.append(f"<p class='note'>{_e(path.name)}: not reported ({_e(reason)})</p>")
+        parts.append(f"<p class='note'>{escape(path.name)}: not reported ({escape(reason)})</p>")
     parts.append("</body></html>")
     return "\n".join(parts)
